@@ -1,0 +1,128 @@
+"""Co-teaching hyper-parameters: declared once, validated early, kept apart from Ultralytics' own keys (STYLE.md §7).
+
+Ultralytics rejects unknown keys, so these never enter ``trainer.args``. A hyp yaml may hold both kinds:
+``split_overrides`` separates them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+MODES = ("per-object", "per-image", "none")
+SELECTS = ("object", "anchor")
+TERMS = ("box", "cls", "dfl", "obj")
+SIGNALS = ("hard", "weighted")
+REDUCES = ("mean", "min", "max", "sum")
+
+
+@dataclass
+class CoTeachConfig:
+    """Settings of per-object co-teaching (../shared/method.md, Algorithm 1).
+
+    Attributes:
+        mode: ``per-object`` (the paper), ``per-image`` (standard co-teaching, Han et al. 2018) or ``none`` (plain
+            training of one model: the paper's "Base").
+        select: ``object`` ranks ground-truth boxes (the peer's loss aggregated over the anchors assigned to each box,
+            whole boxes kept or dropped); ``anchor`` ranks positive anchors one by one.
+        select_loss: terms of l_sel joined by ``+``: ``box`` (1 − CIoU), ``cls`` (BCE vs the hard one-hot label),
+            ``dfl``; ``obj`` only for heads with objectness.
+        select_signal: ``hard`` (the paper's definitions) or ``weighted`` (Ultralytics' assigner-weighted terms; an
+            ablation: it ranks hallucinated boxes as clean).
+        object_reduce: aggregation of an object's anchor losses when ``select == "object"``.
+        noise_rate: r̂, the estimated share of noisy positives (paper: 0.2).
+        ramp_epochs: T_k, epochs over which the forget rate ramps from 0 to r̂ (paper: 150 of 300).
+        sel_box, sel_cls, sel_dfl, sel_obj: λ weights of l_sel (paper: λ_box 0.05, λ_cls 0.3, λ_obj 0.7).
+    """
+
+    mode: str = "per-object"  # per-object | per-image | none
+    select: str = "object"  # object | anchor (per-object mode only)
+    select_loss: str = "box+cls"  # l_sel terms, '+'-joined from box, cls, dfl, obj
+    select_signal: str = "hard"  # hard (paper) | weighted (Ultralytics' assigner-weighted terms, ablation)
+    object_reduce: str = "mean"  # mean | min | max | sum over an object's anchors
+    noise_rate: float = 0.2  # r̂ (paper 0.2)
+    ramp_epochs: int = 150  # T_k (paper 150)
+    sel_box: float = 0.05  # λ_box in l_sel (paper)
+    sel_cls: float = 0.3  # λ_cls in l_sel (paper)
+    sel_dfl: float = 0.05  # λ_dfl in l_sel, used only when 'dfl' is a selection term
+    sel_obj: float = 0.7  # λ_obj in l_sel, used only with an objectness head
+    weights_g: str | None = field(default=None)  # optional .pt for the second model (else built from the cfg)
+
+    def __post_init__(self):
+        """Validate every field, naming the key in the error."""
+        self.validate()
+
+    @property
+    def terms(self) -> tuple[str, ...]:
+        """The selection-loss terms as a tuple, e.g. ``("box", "cls")``."""
+        return tuple(t.strip() for t in self.select_loss.split("+") if t.strip())
+
+    def validate(self) -> CoTeachConfig:
+        """Raise ``ValueError`` naming the offending key if any value is out of range."""
+        def _in(key, allowed):
+            if getattr(self, key) not in allowed:
+                raise ValueError(f"coteach key '{key}' must be one of {allowed}, got {getattr(self, key)!r}")
+
+        _in("mode", MODES)
+        _in("select", SELECTS)
+        _in("select_signal", SIGNALS)
+        _in("object_reduce", REDUCES)
+        bad = [t for t in self.terms if t not in TERMS]
+        if bad or not self.terms:
+            raise ValueError(f"coteach key 'select_loss' must be '+'-joined terms from {TERMS}, got {self.select_loss!r}")
+        if not 0.0 <= float(self.noise_rate) < 1.0:
+            raise ValueError(f"coteach key 'noise_rate' must be in [0, 1), got {self.noise_rate}")
+        if int(self.ramp_epochs) < 0:
+            raise ValueError(f"coteach key 'ramp_epochs' must be >= 0, got {self.ramp_epochs}")
+        for k in ("sel_box", "sel_cls", "sel_dfl", "sel_obj"):
+            if float(getattr(self, k)) < 0:
+                raise ValueError(f"coteach key '{k}' must be >= 0, got {getattr(self, k)}")
+        self.noise_rate, self.ramp_epochs = float(self.noise_rate), int(self.ramp_epochs)
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict of all fields (saved next to the run and inside checkpoints)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def keys(cls) -> set[str]:
+        """Names of all co-teaching keys."""
+        return {f.name for f in dataclasses.fields(cls)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> CoTeachConfig:
+        """Build from a dict, rejecting unknown keys by name."""
+        unknown = set(d) - cls.keys()
+        if unknown:
+            raise ValueError(f"unknown coteach keys {sorted(unknown)}; valid keys are {sorted(cls.keys())}")
+        return cls(**d)
+
+
+def split_overrides(overrides: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Split a mixed dict into (Ultralytics overrides, co-teaching keys).
+
+    Args:
+        overrides (dict): Keys of both kinds, e.g. from a hyp yaml or ``CoTeachTrainer(overrides=...)``.
+
+    Returns:
+        (tuple[dict, dict]): Ultralytics keys, co-teaching keys.
+    """
+    ours = CoTeachConfig.keys()
+    ul = {k: v for k, v in overrides.items() if k not in ours}
+    ct = {k: v for k, v in overrides.items() if k in ours}
+    return ul, ct
+
+
+def load_hyp(path: str | Path) -> dict[str, Any]:
+    """Read a hyp yaml (Ultralytics keys and co-teaching keys together) with a clear error for a bad file."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"hyp file not found: {p}")
+    d = yaml.safe_load(p.read_text()) or {}
+    if not isinstance(d, dict):
+        raise ValueError(f"{p}: a hyp file must be a mapping of key: value, got {type(d).__name__}")
+    return d
