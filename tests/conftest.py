@@ -1,0 +1,32 @@
+"""Offline, isolated Ultralytics for every test (set before ultralytics is imported)."""
+
+import os
+import tempfile
+
+_cfg = tempfile.mkdtemp(prefix="yolo_cfg_")
+os.environ.setdefault("YOLO_CONFIG_DIR", _cfg)
+os.environ.setdefault("YOLO_OFFLINE", "1")
+os.environ.setdefault("YOLO_AUTOINSTALL", "0")
+os.environ.setdefault("ULTRALYTICS_SKIP_REQUIREMENTS_CHECKS", "1")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("YOLO_VERBOSE", "False")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+torch.set_num_threads(2)
+
+
+@pytest.fixture(scope="session")
+def tiny_demo(tmp_path_factory):
+    """A tiny generated demo dataset and its data yaml (16 train / 8 val images, 64 px)."""
+    import yaml
+
+    from yolov5_coteach.demo import NAMES, make_demo
+
+    root = tmp_path_factory.mktemp("demo")
+    make_demo(root / "demo", n_train=16, n_val=8, size=64, seed=0)
+    data = {"path": str(root / "demo"), "train": "images/train", "val": "images/val", "names": NAMES}
+    p = root / "demo.yaml"
+    p.write_text(yaml.safe_dump(data))
+    return p

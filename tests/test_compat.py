@@ -1,0 +1,37 @@
+"""Every private Ultralytics symbol the plugin relies on imports from compat: an upgrade fails here first."""
+
+import inspect
+
+import pytest
+
+from yolov5_coteach import compat
+
+
+def test_private_symbols_import():
+    for name in ("DEFAULT_CFG", "DEFAULT_CFG_DICT", "DEFAULT_CFG_KEYS", "BaseTrainer", "DetectionTrainer",
+                 "DetectionValidator", "DetectionModel", "load_checkpoint", "BboxLoss", "DFLoss", "E2ELoss",
+                 "v8DetectionLoss", "bbox_iou", "bbox2dist", "make_anchors", "ModelEMA",
+                 "convert_optimizer_state_dict_to_fp16", "unwrap_model", "get_cfg", "cfg2dict"):
+        assert getattr(compat, name) is not None, name
+
+
+def test_mirrored_upstream_methods_have_the_expected_shape():
+    # the methods our overrides mirror must still exist with the parameters we rely on
+    sig = inspect.signature(compat.v8DetectionLoss.get_assigned_targets_and_loss)
+    assert list(sig.parameters)[:3] == ["self", "preds", "batch"]
+    sig = inspect.signature(compat.BboxLoss.forward)
+    assert list(sig.parameters) == ["self", "pred_dist", "pred_bboxes", "anchor_points", "target_bboxes",
+                                    "target_scores", "target_scores_sum", "fg_mask", "imgsz", "stride"]
+    for m in ("save_model", "_handle_nan_recovery", "optimizer_step", "_load_checkpoint_state", "resume_training"):
+        assert hasattr(compat.BaseTrainer, m), m
+    for key in compat.MIRRORED:
+        cls, meth = key.split(".")
+        assert hasattr(getattr(compat, cls), meth), key
+
+
+def test_version_check_names_the_range():
+    with pytest.raises(compat.UnsupportedUltralyticsError, match="8.4.150"):
+        compat.check_ultralytics_version("8.3.99")
+    with pytest.raises(compat.UnsupportedUltralyticsError):
+        compat.check_ultralytics_version("8.5.0")
+    assert compat.check_ultralytics_version("8.4.190") == "8.4.190"

@@ -1,0 +1,136 @@
+"""The loss adapter on a tiny model with a synthetic batch (STYLE.md §12, layer 2)."""
+
+import pytest
+import torch
+
+from yolov5_coteach.compat import DetectionModel, get_cfg, v8DetectionLoss
+from yolov5_coteach.config import CoTeachConfig
+from yolov5_coteach.criterion import CoTeachCriterion, selection_loss
+from yolov5_coteach.loss import AnchorFreeLoss, target_rows
+from yolov5_coteach.pair import CoTeachPair
+
+
+def make_model(seed=0, cfg="yolov5n.yaml", nc=3):
+    torch.manual_seed(seed)
+    m = DetectionModel(cfg, nc=nc, verbose=False)
+    m.args = get_cfg()
+    return m.train()
+
+
+def make_batch(bs=2):
+    torch.manual_seed(1)
+    return {
+        "img": torch.rand(bs, 3, 64, 64),
+        "batch_idx": torch.tensor([0.0, 0.0, 1.0, 1.0]),
+        "cls": torch.tensor([[0.0], [2.0], [1.0], [1.0]]),
+        "bboxes": torch.tensor([[0.3, 0.3, 0.3, 0.4], [0.7, 0.6, 0.3, 0.3], [0.5, 0.5, 0.5, 0.5], [0.2, 0.8, 0.2, 0.2]]),
+    }
+
+
+@pytest.fixture(scope="module")
+def model():
+    return make_model(0)
+
+
+def test_nothing_dropped_equals_upstream_exactly(model):
+    batch = make_batch()
+    preds = model(batch["img"])
+    up_loss, up_items = v8DetectionLoss(model)(preds, batch)
+    ours, items = AnchorFreeLoss(model)(preds, batch)
+    assert torch.equal(up_loss, ours)
+    assert {k: float(v) for k, v in up_items.items()} == {k: float(v) for k, v in items.items()}
+
+
+def test_pair_at_rate_zero_equals_upstream_for_each_model():
+    f, g = make_model(0), make_model(1)
+    batch = make_batch()
+    pair = CoTeachPair(f, g, CoTeachConfig(noise_rate=0.3))
+    pair.rate = 0.0
+    loss, items = pair(batch)
+    up_f = v8DetectionLoss(f)(f(batch["img"]), batch)[0]
+    up_g = v8DetectionLoss(g)(g(batch["img"]), batch)[0]
+    assert torch.allclose(loss[:3], up_f) and torch.allclose(loss[3:], up_g)
+    assert float(items["keep_f"]) == 1.0 and float(items["keep_g"]) == 1.0
+
+
+def test_rows_map_positives_to_their_target(model):
+    batch = make_batch()
+    fam = AnchorFreeLoss(model)
+    a = fam.assign(fam.decode(model(batch["img"])), batch)
+    assert a.fg.any()
+    # each positive's one-hot target class is the class of the target row it points at
+    labels = batch["cls"].view(-1).long()[a.fg_rows]
+    assert torch.equal(labels, a.target_scores[a.fg].argmax(-1))
+    assert target_rows(torch.tensor([0.0, 1.0, 1.0]), torch.tensor([[0, 0], [1, 0]]), torch.tensor([[True, False], [True, True]])).tolist() == [[0, -1], [2, 1]]
+
+
+def test_dropped_positives_get_no_gradient_and_are_not_background(model):
+    batch = make_batch()
+    fam = AnchorFreeLoss(model)
+    preds = model(batch["img"])
+    d = fam.decode(preds)
+    d.pred_scores.retain_grad()
+    d.pred_distri.retain_grad()
+    a = fam.assign(d, batch)
+    fg_idx = a.fg.nonzero()
+    assert len(fg_idx) >= 4
+    keep = a.fg.clone()
+    dropped = fg_idx[::2]  # drop every other positive
+    keep[dropped[:, 0], dropped[:, 1]] = False
+    loss, _ = fam.masked_loss(d, a, keep)
+    loss.sum().backward()
+    gs, gd = d.pred_scores.grad, d.pred_distri.grad
+    for b, j in dropped.tolist():
+        assert torch.all(gs[b, j] == 0), "a dropped positive must not be taught as background"
+        assert torch.all(gd[b, j] == 0)
+    kept = (a.fg & keep).nonzero().tolist()
+    assert all(gd[b, j].abs().sum() > 0 for b, j in kept)
+    # a background anchor still learns 'background'
+    bg = (~a.fg).nonzero()[0].tolist()
+    assert gs[bg[0], bg[1]].abs().sum() > 0
+
+
+def test_batch_without_targets_is_finite(model):
+    batch = {"img": torch.rand(2, 3, 64, 64), "batch_idx": torch.zeros(0), "cls": torch.zeros(0, 1), "bboxes": torch.zeros(0, 4)}
+    pair = CoTeachPair(model, make_model(1), CoTeachConfig())
+    pair.rate = 0.2
+    loss, items = pair(batch)
+    assert torch.isfinite(loss).all() and float(items["keep_f"]) == 1.0
+    loss.sum().backward()
+
+
+def test_hard_signal_definitions(model):
+    # box = 1 - CIoU and cls = mean_c BCE(logit, one-hot) at each positive: recompute by hand for the first one
+    batch = make_batch()
+    fam = AnchorFreeLoss(model)
+    d = fam.decode(model(batch["img"]))
+    a = fam.assign(d, batch)
+    t = fam.selection_terms(d, a, batch, "hard")
+    b, j = a.fg.nonzero()[0].tolist()
+    logit = d.pred_scores[b, j].float().detach()
+    onehot = torch.zeros(3)
+    onehot[int(batch["cls"].view(-1)[a.rows[b, j]])] = 1
+    bce = -(onehot * torch.log(torch.sigmoid(logit)) + (1 - onehot) * torch.log(1 - torch.sigmoid(logit))).mean()
+    assert float(t["cls"][0]) == pytest.approx(float(bce), rel=1e-5)
+    assert 0 <= float(t["box"][0]) <= 2
+    w = fam.selection_terms(d, a, batch, "weighted")
+    ts = a.target_scores[b, j]
+    assert float(w["box"][0]) == pytest.approx(float(t["box"][0] * ts.sum()), rel=1e-5)
+
+
+def test_end2end_head_refused():
+    with pytest.raises(NotImplementedError, match="end-to-end"):
+        AnchorFreeLoss(make_model(0, "yolo26n.yaml"))
+
+
+def test_objectness_term_refused_for_anchor_free(model):
+    fam = AnchorFreeLoss(model)
+    with pytest.raises(ValueError, match="obj"):
+        CoTeachCriterion(fam, fam, CoTeachConfig(select_loss="box+obj"))
+
+
+def test_selection_loss_weights():
+    terms = {"box": torch.tensor([1.0, 0.5]), "cls": torch.tensor([2.0, 0.0]), "dfl": torch.tensor([9.0, 9.0])}
+    # 0.05 * 1.0 + 0.3 * 2.0 = 0.65 ; 0.05 * 0.5 + 0 = 0.025 (dfl not selected)
+    assert torch.allclose(selection_loss(terms, CoTeachConfig()), torch.tensor([0.65, 0.025]))
+    assert torch.allclose(selection_loss(terms, CoTeachConfig(select_loss="box")), torch.tensor([0.05, 0.025]))

@@ -1,0 +1,41 @@
+import pytest
+
+from yolov5_coteach.schedule import forget_rate, num_keep
+
+
+@pytest.mark.parametrize(
+    "epoch, rate, ramp, expected",
+    [
+        (0, 0.2, 150, 0.0),  # before training
+        (1, 0.2, 150, 0.2 / 150),  # epochs count from 1: 0.2 * 1/150
+        (75, 0.2, 150, 0.1),  # half-way up the ramp: 0.2 * 75/150
+        (150, 0.2, 150, 0.2),  # end of ramp
+        (300, 0.2, 150, 0.2),  # min(1, e/T_k) caps at r_hat
+        (3, 0.3, 0, 0.3),  # no ramp
+    ],
+)
+def test_forget_rate(epoch, rate, ramp, expected):
+    assert forget_rate(epoch, rate, ramp) == pytest.approx(expected)
+
+
+@pytest.mark.parametrize(
+    "n, r, k",
+    [
+        (10, 0.2, 8),  # ceil(0.8 * 10) = 8 exactly, despite 0.8*10 = 8.000000000000002 in floats
+        (10, 0.25, 8),  # ceil(7.5) = 8: the paper rounds up
+        (7, 0.2, 6),  # ceil(5.6) = 6
+        (3, 0.5, 2),  # ceil(1.5) = 2
+        (1, 0.9, 1),  # ceil(0.1) = 1
+        (0, 0.2, 0),  # nothing to keep
+        (5, 0.0, 5),
+    ],
+)
+def test_num_keep(n, r, k):
+    assert num_keep(n, r) == k
+
+
+def test_bad_schedule_args():
+    with pytest.raises(ValueError, match="noise_rate"):
+        forget_rate(1, 1.0, 10)
+    with pytest.raises(ValueError, match="ramp_epochs"):
+        forget_rate(1, 0.2, -1)

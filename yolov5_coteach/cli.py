@@ -1,0 +1,120 @@
+"""``train_coteach.py``: YOLOv5's training flags, plus the co-teaching ones (STYLE.md §8)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from .compat import disable_integrations, offline_env
+
+ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_HYP = ROOT / "hyp" / "hyp.coteach.yaml"
+
+
+def get_args_parser() -> argparse.ArgumentParser:
+    """Arguments of ``train_coteach.py`` (YOLOv5 flag names where one exists)."""
+    p = argparse.ArgumentParser(description="Train two YOLO detectors on noisy labels with per-object co-teaching.")
+    p.add_argument("--data", required=True, help="YOLOv5/Ultralytics data yaml, e.g. data/kitti.yaml or data/demo.yaml")
+    p.add_argument("--cfg", default=None, help="model yaml (default yolov5m.yaml, trained from scratch as in the paper)")
+    p.add_argument("--weights", nargs="+", default=None, metavar="PT",
+                   help="initial weights: one .pt for both models (warned: identical start) or two, f then g")
+    p.add_argument("--hyp", default=str(DEFAULT_HYP), help="hyp yaml: Ultralytics keys and co-teaching keys")
+    p.add_argument("--epochs", type=int, default=None, help="epochs (default: the hyp file's, 300)")
+    p.add_argument("--batch-size", type=int, default=None, help="total batch size (default 16)")
+    p.add_argument("--imgsz", "--img-size", type=int, default=None, help="train/val image size in pixels (default 640)")
+    p.add_argument("--device", default=None, help="cuda device, i.e. 0 or 0,1,2,3 or cpu")
+    p.add_argument("--workers", type=int, default=None, help="dataloader workers (per rank)")
+    p.add_argument("--project", default=str(ROOT / "runs" / "coteach"), help="save to project/name")
+    p.add_argument("--name", default="exp", help="save to project/name")
+    p.add_argument("--exist-ok", action="store_true", help="reuse an existing project/name")
+    p.add_argument("--resume", nargs="?", const=True, default=False, help="resume from last.pt (or the latest run)")
+    p.add_argument("--seed", type=int, default=None, help="global seed (g is initialised from seed + 1000)")
+    p.add_argument("--optimizer", default=None, help="SGD, AdamW, ... or auto (never MuSGD for a pair)")
+    p.add_argument("--no-plots", action="store_true", help="skip plots (faster; no font needed)")
+    # co-teaching
+    p.add_argument("--mode", choices=("per-object", "per-image", "none"), default=None,
+                   help="per-object (paper), per-image (standard co-teaching), none (plain training, one model)")
+    p.add_argument("--select", choices=("object", "anchor"), default=None,
+                   help="per-object mode: rank whole ground-truth boxes (object) or positive anchors (anchor)")
+    p.add_argument("--select-loss", default=None, help="l_sel terms joined by '+': box, cls, dfl (default box+cls)")
+    p.add_argument("--select-signal", choices=("hard", "weighted"), default=None,
+                   help="hard: paper's 1-CIoU and hard-label BCE; weighted: Ultralytics' assigner-weighted (ablation)")
+    p.add_argument("--noise-rate", type=float, default=None, help="estimated noise rate r_hat (paper 0.2)")
+    p.add_argument("--ramp-epochs", type=int, default=None, help="T_k, forget-rate ramp (default: half the epochs)")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="any other Ultralytics train key")
+    return p
+
+
+def _parse_value(v: str):
+    import yaml
+
+    return yaml.safe_load(v)
+
+
+def resolve_overrides(args: argparse.Namespace) -> dict:
+    """Merge hyp file and flags into one dict of Ultralytics + co-teaching keys (flags win)."""
+    from .config import load_hyp
+
+    ov = load_hyp(args.hyp) if args.hyp else {}
+    weights = args.weights or []
+    if len(weights) > 2:
+        raise ValueError(f"--weights takes one or two .pt files, got {len(weights)}")
+    model = args.cfg or (weights[0] if weights else None) or ov.pop("model", None) or "yolov5m.yaml"
+    ov["model"] = model
+    if weights:  # a .pt given means "start from these weights", whatever the hyp's from-scratch default says
+        ov["pretrained"] = weights[0] if args.cfg else True
+    if len(weights) == 2:
+        ov["weights_g"] = weights[1]
+    flags = {
+        "data": args.data, "epochs": args.epochs, "batch": args.batch_size, "imgsz": args.imgsz,
+        "device": args.device, "workers": args.workers, "project": str(Path(args.project).resolve()),
+        "name": args.name, "seed": args.seed, "optimizer": args.optimizer,
+        "mode": args.mode, "select": args.select, "select_loss": args.select_loss,
+        "select_signal": args.select_signal, "noise_rate": args.noise_rate, "ramp_epochs": args.ramp_epochs,
+    }
+    ov.update({k: v for k, v in flags.items() if v is not None})
+    if args.exist_ok:
+        ov["exist_ok"] = True
+    if args.resume:
+        ov["resume"] = args.resume
+    if args.no_plots:
+        ov["plots"] = False
+    for kv in args.set:
+        if "=" not in kv:
+            raise ValueError(f"--set expects KEY=VALUE, got {kv!r}")
+        k, v = kv.split("=", 1)
+        ov[k] = _parse_value(v)
+    if "ramp_epochs" not in ov:
+        ov["ramp_epochs"] = max(1, int(ov.get("epochs", 300)) // 2)  # the paper ramps over the first half (150/300)
+    return ov
+
+
+def summary(trainer) -> dict:
+    """Final metrics of both models, as printed at the end of a run."""
+    out = {"f": dict(trainer.metrics or {}), "save_dir": str(trainer.save_dir), "best": str(trainer.best)}
+    if getattr(trainer, "metrics_g", None):
+        out["g"] = dict(trainer.metrics_g)
+        out["best_g"] = str(trainer.best_g)
+    return out
+
+
+def main(args: argparse.Namespace):
+    """Train and print both models' final mAP. Returns the trainer."""
+    offline_env()
+    disable_integrations()
+    from .trainer import CoTeachTrainer
+
+    trainer = CoTeachTrainer(overrides=resolve_overrides(args))
+    trainer.train()
+    s = summary(trainer)
+    for role in ("f", "g"):
+        if role in s:
+            m = s[role]
+            print(f"model {role}: mAP50 {m.get('metrics/mAP50(B)', float('nan')):.4f}  "
+                  f"mAP50-95 {m.get('metrics/mAP50-95(B)', float('nan')):.4f}  ({s['best' if role == 'f' else 'best_g']})")
+    return trainer
+
+
+def cli(argv=None):
+    """Console-script entry point."""
+    main(get_args_parser().parse_args(argv))
