@@ -401,4 +401,4 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
     pair.rate = forget_rate(trainer.epoch + 1, cfg.noise_rate, cfg.ramp_epochs) if cfg.mode != "none" else 0.0
 
 
-__all__ = ["CoTeachTrainer", "CoTeachValidator", "ModelEMA", "atomic_write_bytes"]
+__all__ = ["CoTeachTrainer", "CoTeachValidator", "atomic_write_bytes"]

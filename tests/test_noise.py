@@ -1,0 +1,110 @@
+import json
+
+import numpy as np
+import pytest
+
+from yolov5_coteach.demo import make_demo, make_scene
+from yolov5_coteach.noise import (
+    NoiseRates,
+    corrupt_boxes,
+    corrupt_dataset,
+    format_yolo_line,
+    parse_yolo_line,
+    read_label_file,
+)
+
+
+@pytest.mark.parametrize(
+    "line, expected",
+    [
+        ("0 0.5 0.5 0.2 0.1", (0, 0.5, 0.5, 0.2, 0.1)),
+        ("2 0.25 0.75 1.0 1.0", (2, 0.25, 0.75, 1.0, 1.0)),
+        ("1.0 0.1 0.1 0.1 0.1", (1, 0.1, 0.1, 0.1, 0.1)),
+    ],
+)
+def test_parse_yolo_line(line, expected):
+    assert parse_yolo_line(line, nc=3) == pytest.approx(expected)
+
+
+@pytest.mark.parametrize(
+    "line, msg",
+    [
+        ("0 0.5 0.5 0.2", "expected 5 fields"),
+        ("3 0.5 0.5 0.2 0.2", "class id 3 out of range"),
+        ("0 1.5 0.5 0.2 0.2", "normalised"),
+        ("a 0.5 0.5 0.2 0.2", "non-numeric"),
+    ],
+)
+def test_bad_lines_name_file_and_line(line, msg):
+    with pytest.raises(ValueError, match=msg) as e:
+        parse_yolo_line(line, nc=3, where="labels/x.txt:4")
+    assert "labels/x.txt:4" in str(e.value)
+
+
+def test_format_line():
+    assert format_yolo_line(1, 0.5, 0.25, 0.1, 0.2) == "1 0.500000 0.250000 0.100000 0.200000"
+
+
+def test_read_label_file_skips_and_reports(tmp_path):
+    p = tmp_path / "a.txt"
+    p.write_text("0 0.5 0.5 0.2 0.2\n9 0.5 0.5 0.2 0.2\n\n1 0.1 0.1 0.1 0.1\n")
+    boxes, warnings = read_label_file(p, nc=3)
+    assert len(boxes) == 2 and len(warnings) == 1 and f"{p}:2" in warnings[0]
+
+
+def test_corrupt_boxes_extremes():
+    rng = np.random.default_rng(0)
+    boxes = [(0, 0.5, 0.5, 0.2, 0.2), (1, 0.2, 0.2, 0.1, 0.3)]
+    none = NoiseRates(miss=0, loose=0, wrong=0, halluc=0)
+    assert corrupt_boxes(boxes, none, 3, rng) == (boxes, ["clean", "clean"], [])
+    allmiss = NoiseRates(miss=1, loose=0, wrong=0, halluc=1)
+    noisy, tags, missed = corrupt_boxes(boxes, allmiss, 3, rng, distractors=[(2, 0.7, 0.7, 0.1, 0.1)])
+    assert noisy == [(2, 0.7, 0.7, 0.1, 0.1)] and tags == ["halluc"] and missed == [0, 1]
+    wrong = NoiseRates(miss=0, loose=0, wrong=1, halluc=0)
+    noisy, tags, _ = corrupt_boxes(boxes, wrong, 3, rng)
+    assert [b[0] for b in noisy] != [0, 1] and all(b[0] != o[0] for b, o in zip(noisy, boxes)) and tags == ["wrong"] * 2
+    loose = NoiseRates(miss=0, loose=1, wrong=0, halluc=0)
+    noisy, tags, _ = corrupt_boxes(boxes, loose, 3, rng)
+    assert all(0 <= v <= 1 for b in noisy for v in b[1:]) and noisy != boxes
+
+
+def test_rates_validated():
+    with pytest.raises(ValueError, match="miss"):
+        NoiseRates(miss=1.5).validate()
+
+
+def test_corrupt_dataset_on_foreign_labels(tmp_path):
+    src = tmp_path / "labels"
+    src.mkdir()
+    for i in range(20):
+        (src / f"{i}.txt").write_text("0 0.5 0.5 0.2 0.2\n1 0.2 0.2 0.1 0.1\n")
+    res = corrupt_dataset(src, tmp_path / "out", NoiseRates(miss=0.5, loose=0, wrong=0, halluc=0.5), nc=3, seed=0)
+    log = json.loads((tmp_path / "out" / "noise.json").read_text())
+    assert len(log["images"]) == 20
+    assert res["counts"]["missed"] == sum(len(v["missed"]) for v in log["images"].values())
+    n_out = sum(len((tmp_path / "out" / f"{i}.txt").read_text().splitlines()) for i in range(20))
+    assert n_out == 40 - res["counts"]["missed"] + res["counts"].get("halluc", 0)
+    # deterministic for a seed
+    res2 = corrupt_dataset(src, tmp_path / "out2", NoiseRates(miss=0.5, loose=0, wrong=0, halluc=0.5), nc=3, seed=0)
+    assert res2["counts"] == res["counts"]
+
+
+def test_demo_is_deterministic_and_cached(tmp_path):
+    a = make_demo(tmp_path / "a", n_train=6, n_val=3, size=64, seed=3)
+    b = make_demo(tmp_path / "b", n_train=6, n_val=3, size=64, seed=3)
+    for sub in ("labels/train", "labels/val", "clean/labels/train"):
+        for f in sorted((a / sub).glob("*.txt")):
+            assert f.read_text() == (b / sub / f.name).read_text()
+    mtime = (a / "demo.json").stat().st_mtime_ns
+    make_demo(tmp_path / "a", n_train=6, n_val=3, size=64, seed=3)  # identical spec: not rebuilt
+    assert (a / "demo.json").stat().st_mtime_ns == mtime
+    noise = json.loads((a / "noise.json").read_text())
+    for stem, rec in noise["images"].items():  # one tag per noisy train box
+        assert len(rec["tags"]) == len((a / "labels" / "train" / f"{stem}.txt").read_text().splitlines())
+
+
+def test_scene_boxes_inside_image():
+    img, boxes, dis = make_scene(np.random.default_rng(0), 96)
+    assert img.shape == (96, 96, 3) and boxes
+    for _, cx, cy, w, h in boxes + dis:
+        assert 0 <= cx - w / 2 and cx + w / 2 <= 1 and 0 <= cy - h / 2 and cy + h / 2 <= 1

@@ -1,0 +1,158 @@
+"""One short end-to-end run on a generated dataset, offline (STYLE.md §12, layer 3)."""
+
+import csv
+
+import cv2
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from yolov5_coteach.cli import get_args_parser, main, resolve_overrides
+from yolov5_coteach.trainer import CoTeachTrainer
+
+pytestmark = pytest.mark.slow
+
+COMMON = ["--cfg", "yolov5n.yaml", "--imgsz", "64", "--batch-size", "8", "--device", "cpu", "--workers", "0",
+          "--no-plots", "--exist-ok", "--noise-rate", "0.3", "--ramp-epochs", "1"]
+
+
+def run(tmp_path, data, *extra):
+    args = get_args_parser().parse_args(["--data", str(data), "--project", str(tmp_path), *COMMON, *extra])
+    return main(args)
+
+
+@pytest.fixture(scope="module")
+def coteach_run(tiny_demo, tmp_path_factory):
+    return run(tmp_path_factory.mktemp("runs"), tiny_demo, "--epochs", "2", "--name", "co")
+
+
+def test_writes_both_models_and_metrics(coteach_run):
+    t = coteach_run
+    w = t.save_dir / "weights"
+    for f in ("best.pt", "last.pt", "best_g.pt", "last_g.pt"):
+        assert (w / f).is_file(), f
+    rows = list(csv.DictReader(open(t.save_dir / "results.csv")))
+    assert len(rows) == 2
+    cols = [c.strip() for c in rows[0]]
+    for c in ("train/keep_f", "train/keep_g", "train/rate", "metrics/mAP50(B)", "metrics_g/mAP50(B)",
+              "metrics_g/mAP50-95(B)", "val/g_box_loss", "val/box_loss"):
+        assert c in cols, c
+    # ramp 1 epoch: r_e = 0.3 from epoch 1 on, so about 70 % of positives are kept (object selection: +- a box)
+    assert float(rows[1]["train/rate"]) == pytest.approx(0.3)
+    assert 0.4 < float(rows[1]["train/keep_f"]) < 0.95
+    ct = yaml.safe_load(open(t.save_dir / "coteach.yaml"))
+    assert ct["noise_rate"] == 0.3 and ct["mode"] == "per-object"
+    args = yaml.safe_load(open(t.save_dir / "args.yaml"))
+    assert "noise_rate" not in args and "mode" in args  # Ultralytics' own 'mode' (train), not ours
+
+
+def test_each_model_loads_alone_in_ultralytics(coteach_run, tiny_demo, tmp_path):
+    from ultralytics import YOLO
+
+    t = coteach_run
+    f, g = YOLO(t.best), YOLO(t.best_g)
+    sf = f.model.state_dict()
+    sg = g.model.state_dict()
+    assert any(not torch.equal(sf[k], sg[k]) for k in sf if sf[k].is_floating_point())  # two different models
+    img = cv2.imread(str(next((tiny_demo.parent / "demo" / "images" / "val").glob("*.jpg"))))
+    res = f.predict(img, imgsz=64, verbose=False)
+    assert res[0].boxes is not None
+    m = g.val(data=str(tiny_demo), imgsz=64, batch=8, plots=False, verbose=False, project=str(tmp_path))
+    assert 0.0 <= m.box.map <= 1.0
+    ts = f.export(format="torchscript", imgsz=64)
+    assert ts and str(ts).endswith(".torchscript")
+
+
+def test_resume_restores_both_models(tiny_demo, tmp_path):
+    # stop after epoch 1 of 3 (as an interruption would), then resume from last.pt
+    args = get_args_parser().parse_args(["--data", str(tiny_demo), "--project", str(tmp_path), *COMMON,
+                                         "--epochs", "3", "--name", "r"])
+    t = CoTeachTrainer(overrides=resolve_overrides(args))
+
+    def interrupt(tr):
+        raise KeyboardInterrupt  # as Ctrl-C right after the first checkpoint
+
+    t.add_callback("on_model_save", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        t.train()
+    last = t.save_dir / "weights" / "last.pt"
+    ck = torch.load(last, weights_only=False)
+    assert ck["epoch"] == 0 and ck["ema_g"] is not None and ck["coteach"]["noise_rate"] == 0.3
+    t2 = CoTeachTrainer(overrides={"resume": str(last)})
+    t2.add_callback("on_train_start", lambda tr: setattr(tr, "_resumed_at", tr.start_epoch))
+    t2.add_callback("on_train_epoch_start", lambda tr: setattr(tr, "stop", True))
+    seen = {}
+
+    def grab(tr):
+        if "g" not in seen:  # EMA of g right after restore equals the saved ema_g
+            seen["g"] = {k: v.clone() for k, v in tr.ema.ema.model_g.state_dict().items()}
+            seen["rate"] = tr.model.rate
+
+    t2.add_callback("on_train_batch_start", grab)
+    t2.train()
+    assert t2._resumed_at == 1 and t2.coteach.noise_rate == 0.3
+    saved = ck["ema_g"].float().state_dict()
+    k = next(k for k in saved if saved[k].is_floating_point() and saved[k].numel() > 10)
+    assert torch.allclose(seen["g"][k], saved[k], atol=1e-3)
+    assert seen["rate"] == pytest.approx(0.3)
+    assert t2.optimizer.state  # optimizer state restored (momentum buffers exist before the first step)
+
+
+def test_mode_none_trains_one_model(tiny_demo, tmp_path):
+    t = run(tmp_path, tiny_demo, "--epochs", "1", "--name", "base", "--mode", "none")
+    assert t.best.is_file() and not t.best_g.exists()
+    rows = list(csv.DictReader(open(t.save_dir / "results.csv")))
+    assert "train/keep_f" not in rows[0] and "metrics_g/mAP50(B)" not in rows[0]
+
+
+def test_bad_input_is_skipped_not_fatal(tiny_demo, tmp_path):
+    # copy the tiny dataset, then corrupt one image, put a class id >= nc in one label and a row outside [0,1] in another
+    import shutil
+
+    root = tmp_path / "bad"
+    shutil.copytree(tiny_demo.parent / "demo", root, symlinks=False)
+    imgs = sorted((root / "images" / "train").glob("*.jpg"))
+    imgs[0].write_bytes(b"not a jpeg")
+    (root / "labels" / "train" / f"{imgs[1].stem}.txt").write_text("7 0.5 0.5 0.2 0.2\n")
+    (root / "labels" / "train" / f"{imgs[2].stem}.txt").write_text("0 1.5 0.5 0.2 0.2\n")
+    (root / "labels" / "train" / f"{imgs[3].stem}.txt").write_text("")  # empty: an image with no objects
+    data = tmp_path / "bad.yaml"
+    data.write_text(yaml.safe_dump({"path": str(root), "train": "images/train", "val": "images/val",
+                                    "names": {0: "car", 1: "person", 2: "sign"}}))
+    t = run(tmp_path, data, "--epochs", "1", "--name", "bad")
+    n_train = len(t.train_loader.dataset)
+    assert n_train == len(imgs) - 3  # corrupt image, class 7 and out-of-range row skipped; empty label kept
+    assert np.isfinite(float(t.loss))
+
+
+def test_nan_loss_recovers_both_models_from_last(tiny_demo, tmp_path):
+    args = get_args_parser().parse_args(["--data", str(tiny_demo), "--project", str(tmp_path), *COMMON,
+                                         "--epochs", "3", "--name", "nan"])
+    t = CoTeachTrainer(overrides=resolve_overrides(args))
+    state = {"injected": False, "epochs": []}
+
+    def poison(tr):
+        if tr.epoch == 1 and not state["injected"]:
+            state["injected"] = True
+            tr.loss = torch.tensor(float("nan"))
+
+    t.add_callback("on_train_epoch_end", poison)
+    t.add_callback("on_train_epoch_start", lambda tr: state["epochs"].append(tr.epoch))
+    t.train()
+    assert state["epochs"] == [0, 1, 1, 2]  # epoch 1 redone after restoring f, g, EMA and optimizer from last.pt
+    assert t.best_g.is_file()
+
+
+def test_demo_yaml_generates_its_dataset_on_first_use(tmp_path):
+    import shutil
+    from pathlib import Path
+
+    from ultralytics.data.utils import check_det_dataset
+
+    src = Path(__file__).resolve().parent.parent / "data" / "demo.yaml"
+    shutil.copy(src, tmp_path / "demo.yaml")
+    data = check_det_dataset(str(tmp_path / "demo.yaml"))
+    assert Path(data["val"]).is_dir() and len(list(Path(data["train"]).glob("*.jpg"))) == 400
+    assert (tmp_path / "demo" / "noise.json").is_file()
+    assert data["names"] == {0: "car", 1: "person", 2: "sign"}
