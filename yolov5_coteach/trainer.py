@@ -24,7 +24,6 @@ from .compat import (
     RANK,
     DetectionTrainer,
     DetectionValidator,
-    ModelEMA,
     __version__,
     convert_optimizer_state_dict_to_fp16,
     is_end2end_head,
