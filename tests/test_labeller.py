@@ -1,0 +1,203 @@
+"""OWLv2 labeller: pure functions with hand numbers, the model path on a tiny saved OWLv2, the dataset job."""
+
+import argparse
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from yolov5_coteach.label_dataset import get_args_parser, label_dataset, parse_shard
+from yolov5_coteach.labeller import (
+    LabellerConfig,
+    OwlLabeller,
+    aggregate_class_scores,
+    boxes_to_pixels,
+    class_prompts,
+    map_back,
+    select_pseudo,
+    to_yolo_lines,
+    tta_views,
+    weighted_box_fusion,
+)
+
+NAMES = {0: "car", 1: "person", 2: "sign"}
+
+
+def test_class_prompts_default_template_and_checks():
+    assert class_prompts({0: "traffic_light"}) == {0: ["a photo of a traffic light"]}
+    assert class_prompts({0: "a", 1: "b"}, {1: "a bee"}) == {0: ["a photo of a a"], 1: ["a bee"]}
+    with pytest.raises(ValueError, match="class ids \\[5\\]"):
+        class_prompts({0: "a"}, {5: ["x"]})
+
+
+def test_aggregate_max_and_mean():
+    p = torch.tensor([[0.1, 0.7, 0.2, 0.4]])
+    qc = torch.tensor([0, 0, 1, 1])
+    assert torch.allclose(aggregate_class_scores(p, qc, 2, "max"), torch.tensor([[0.7, 0.4]]))
+    assert torch.allclose(aggregate_class_scores(p, qc, 2, "mean"), torch.tensor([[0.4, 0.3]]))  # (0.1+0.7)/2, (0.2+0.4)/2
+
+
+def test_boxes_to_pixels_non_square():
+    # 200x100 image padded to a 200x200 square; a box centred at (0.5, 0.25) of the square, 0.2x0.1 of it:
+    # x 0.4..0.6 * 200 = 80..120, y 0.2..0.3 * 200 = 40..60 (NOT * 100: the square side is max(w, h))
+    px = lambda b, w, h: boxes_to_pixels(torch.tensor([b]), w, h)  # noqa: E731
+    assert torch.allclose(px([0.5, 0.25, 0.2, 0.1], 200, 100), torch.tensor([[80.0, 40.0, 120.0, 60.0]]))
+    # tall image 100x200: x uses the same side 200
+    assert torch.allclose(px([0.25, 0.5, 0.1, 0.2], 100, 200), torch.tensor([[40.0, 80.0, 60.0, 120.0]]))
+    # a box in the padding is clipped to the image (here to zero height)
+    assert torch.allclose(px([0.5, 0.8, 0.2, 0.1], 200, 100), torch.tensor([[80.0, 100.0, 120.0, 100.0]]))
+
+
+def test_select_pseudo_threshold_nms_degenerate():
+    boxes = torch.tensor([[0, 0, 10, 10], [1, 1, 11, 11], [50, 50, 60, 60], [20, 20, 20.5, 30], [70, 70, 80, 80.0]])
+    scores = torch.tensor([[0.9, 0.0], [0.8, 0.1], [0.1, 0.35], [0.9, 0.0], [0.25, 0.1]])
+    b, s, c = select_pseudo(boxes, scores, torch.tensor([0.3, 0.3]), iou=0.5)
+    # box 1 suppressed by box 0 (IoU 0.68, same class); box 3 degenerate (0.5 px); box 4 below 0.3
+    assert b.tolist() == [[0, 0, 10, 10], [50, 50, 60, 60]] and c.tolist() == [0, 1]  # sorted by score 0.9, 0.35
+    b, _, _ = select_pseudo(boxes, scores, torch.tensor([0.3, 0.5]), iou=0.5)  # per-class threshold for class 1
+    assert b.tolist() == [[0, 0, 10, 10]]
+
+
+def test_weighted_box_fusion_hand_numbers():
+    b = torch.tensor([[0.0, 0.0, 10.0, 10.0], [1.0, 1.0, 11.0, 11.0]])
+    fb, fs, fc = weighted_box_fusion(b, torch.tensor([0.9, 0.3]), torch.tensor([0, 0]), 0.5)
+    # (0.9*0 + 0.3*1) / 1.2 = 0.25 ; (0.9*10 + 0.3*11) / 1.2 = 10.25 ; score mean 0.6
+    assert torch.allclose(fb, torch.tensor([[0.25, 0.25, 10.25, 10.25]])) and torch.allclose(fs, torch.tensor([0.6]))
+
+
+def test_tta_flip_and_zoom_map_back():
+    img = np.zeros((100, 250, 3), np.uint8)
+    views = tta_views(img, ("flip", "zoom"))
+    assert [v[0].shape[:2] for v in views] == [(100, 250), (100, 250), (100, 100), (100, 100), (100, 100)]
+    assert [v[1] for v in views[2:]] == [(False, 0, 0), (False, 75, 0), (False, 150, 0)]  # ceil(250/100)=3 crops
+    box = torch.tensor([[10.0, 20.0, 40.0, 60.0]])
+    assert map_back(box, 250, (True, 0, 0)).tolist() == [[210.0, 20.0, 240.0, 60.0]]  # x1' = W - x2, x2' = W - x1
+    assert map_back(box, 100, (False, 75, 0)).tolist() == [[85.0, 20.0, 115.0, 60.0]]
+
+
+def test_to_yolo_lines():
+    assert to_yolo_lines(torch.tensor([[80.0, 40.0, 120.0, 60.0]]), torch.tensor([2]), 200, 100) == \
+        "2 0.500000 0.500000 0.200000 0.200000\n"
+
+
+def test_parse_shard():
+    assert parse_shard("1/4") == (1, 4) and parse_shard(None) == (0, 1)
+    with pytest.raises(ValueError):
+        parse_shard("4/4")
+
+
+@pytest.fixture(scope="module")
+def labeller(tiny_owlv2):
+    return OwlLabeller(LabellerConfig(model=str(tiny_owlv2), prompts=class_prompts(NAMES, {1: ["a person", "a man"]})),
+                       NAMES)
+
+
+def test_matches_transformers_post_processing(labeller, tiny_owlv2):
+    # our decomposed, cached-text path gives the boxes and scores of the plain transformers path (non-square image)
+    from transformers import Owlv2ForObjectDetection, Owlv2Processor
+
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (30, 50, 3), dtype=np.uint8)
+    model = Owlv2ForObjectDetection.from_pretrained(tiny_owlv2).eval()
+    proc = Owlv2Processor.from_pretrained(tiny_owlv2)
+    texts = ["a photo of a car", "a person", "a man", "a photo of a sign"]
+    with torch.no_grad():
+        out = model(**proc(text=[texts], images=[img], return_tensors="pt", truncation=True))
+    ref = proc.post_process_grounded_object_detection(out, threshold=0.0, target_sizes=[(30, 50)])[0]
+    boxes, scores, _ = labeller.predict_raw([img])[0]
+    ref_boxes = ref["boxes"].clone()
+    ref_boxes[:, [0, 2]] = ref_boxes[:, [0, 2]].clamp(0, 50)
+    ref_boxes[:, [1, 3]] = ref_boxes[:, [1, 3]].clamp(0, 30)
+    assert torch.allclose(boxes, ref_boxes, atol=1e-3)
+    probs = out.logits[0].sigmoid()  # (P, 4 prompts) -> classes: car, max(person, man), sign
+    expect = torch.stack([probs[:, 0], probs[:, 1:3].max(-1).values, probs[:, 3]], -1)
+    assert torch.allclose(scores, expect, atol=1e-5)
+
+
+def test_known_outputs_map_to_known_yolo_line(labeller, monkeypatch):
+    # synthetic head outputs: one patch fires for 'sign' with a box at (0.5, 0.25, 0.2, 0.1) of the padded square
+    m = labeller.model
+    n_p = m.box_bias.shape[0]
+
+    def fake_boxes(feats, fmap, *a, **k):
+        b = torch.full((feats.shape[0], n_p, 4), 0.01)
+        b[:, 5] = torch.tensor([0.5, 0.25, 0.2, 0.1])
+        return b
+
+    def fake_logits(feats, q, mask):
+        lg = torch.full((feats.shape[0], n_p, q.shape[1]), -10.0)
+        lg[:, 5, -1] = 10.0  # the last prompt is the sign's
+        return lg, None
+
+    monkeypatch.setattr(m, "box_predictor", fake_boxes)
+    monkeypatch.setattr(m, "class_predictor", fake_logits)
+    r = labeller.label([np.zeros((100, 200, 3), np.uint8)])[0]  # 200 wide, 100 high
+    # pixels: x 80..120, y 40..60 -> YOLO of a 200x100 image: cx 0.5, cy 0.5, w 0.2, h 0.2
+    assert to_yolo_lines(r["boxes"], r["classes"], 200, 100) == "2 0.500000 0.500000 0.200000 0.200000\n"
+    assert r["auto"]["boxes"][0].tolist() == pytest.approx([0.5, 0.5, 0.2, 0.2])
+    assert r["auto"]["scores"].shape == (min(300, n_p), 3)
+
+
+def args_for(tiny_owlv2, data, out, *extra):
+    return get_args_parser().parse_args(["--data", str(data), "--model", str(tiny_owlv2), "--out", str(out),
+                                         "--device", "cpu", "--workers", "0", "--batch-size", "4", *extra])
+
+
+def test_label_dataset_resume_settings_shards_and_training(tiny_owlv2, tiny_demo, tmp_path):
+    out = tmp_path / "lab"
+    src_train = tiny_demo.parent / "demo" / "images" / "train"
+    n = len(list(src_train.glob("*.jpg")))
+    c = label_dataset(args_for(tiny_owlv2, tiny_demo, out, "--conf", "0.0"))
+    assert c["labelled"] == n and c["corrupt"] == 0
+    labels = sorted((out / "labels" / "train").glob("*.txt"))
+    assert len(labels) == n and len(list((out / "auto_labels" / "train").glob("*.npz"))) == n
+    assert all((out / "images" / "train" / f"{p.stem}.jpg").is_symlink() for p in labels)
+    # val keeps its ground truth
+    val = sorted((tiny_demo.parent / "demo" / "labels" / "val").glob("*.txt"))
+    assert (out / "labels" / "val" / val[0].name).read_text() == val[0].read_text()
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["settings"]["conf"] == [0.0] and "transformers" in man["versions"]
+    a = np.load(out / "auto_labels" / "train" / f"{labels[0].stem}.npz")
+    assert a["scores"].shape[1] == 3 and a["boxes"].shape[1] == 4
+    # resume: nothing left to do
+    assert label_dataset(args_for(tiny_owlv2, tiny_demo, out, "--conf", "0.0"))["skipped_done"] == n
+    # other settings: refused, then --overwrite relabels everything
+    with pytest.raises(RuntimeError, match="conf"):
+        label_dataset(args_for(tiny_owlv2, tiny_demo, out, "--conf", "0.5"))
+    assert label_dataset(args_for(tiny_owlv2, tiny_demo, out, "--conf", "0.5", "--overwrite"))["labelled"] == n
+    # the new dataset trains
+    from yolov5_coteach.cli import get_args_parser as train_parser, main as train
+
+    t = train(train_parser().parse_args(["--data", str(out / "data.yaml"), "--cfg", "yolov5n.yaml", "--imgsz", "64",
+                                         "--epochs", "1", "--batch-size", "8", "--device", "cpu", "--workers", "0",
+                                         "--no-plots", "--project", str(tmp_path / "runs")]))
+    assert t.best.is_file()
+
+
+def test_shards_cover_once_and_corrupt_images_are_counted(tiny_owlv2, tmp_path):
+    src = tmp_path / "imgs"
+    src.mkdir()
+    for i in range(7):
+        cv2.imwrite(str(src / f"{i}.png"), np.full((20, 40, 3), i * 30, np.uint8))
+    (src / "7.png").write_bytes(b"broken")
+    seen = []
+    for i in range(3):
+        a = get_args_parser().parse_args(["--source", str(src), "--names", "car,person,sign", "--model", str(tiny_owlv2),
+                                          "--out", str(tmp_path / "o"), "--device", "cpu", "--workers", "0",
+                                          "--shard", f"{i}/3"])
+        c = label_dataset(a)
+        seen.append(c["images"])
+    labels = sorted(p.stem for p in (tmp_path / "o" / "labels" / "train").glob("*.txt"))
+    assert sum(seen) == 8 and labels == [str(i) for i in range(7)]  # each once; the corrupt one has no label
+    assert "7.png" in (tmp_path / "o" / "corrupt.txt").read_text()
+    data = yaml.safe_load((tmp_path / "o" / "data.yaml").read_text())
+    assert data["names"] == NAMES
+
+
+def test_eval_gives_map(tiny_owlv2, tiny_demo, tmp_path):
+    c = label_dataset(args_for(tiny_owlv2, tiny_demo, tmp_path / "e", "--eval"))
+    assert 0.0 <= c["eval"]["mAP50"] <= 1.0 and 0.0 <= c["eval"]["mAP50-95"] <= c["eval"]["mAP50"] + 1e-9
+    assert (tmp_path / "e" / "eval.json").is_file()
