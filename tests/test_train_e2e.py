@@ -64,6 +64,29 @@ def test_each_model_loads_alone_in_ultralytics(coteach_run, tiny_demo, tmp_path)
     assert ts and str(ts).endswith(".torchscript")
 
 
+def test_auto_optimizer_never_picks_musgd(coteach_run):
+    t = coteach_run
+    opt = t.build_optimizer(t.model, name="auto", lr=0.01, momentum=0.9, decay=5e-4, iterations=20000)
+    assert type(opt).__name__ == "SGD" and t.args.optimizer == "SGD"  # upstream would pick MuSGD here
+    n_pair = sum(p.numel() for p in t.model.parameters())
+    assert sum(p.numel() for g in opt.param_groups for p in g["params"]) == n_pair  # both models optimised
+    with pytest.raises(ValueError, match="MuSGD"):
+        t.build_optimizer(t.model, name="MuSGD")
+
+
+def test_ddp_worker_takes_settings_from_the_pickled_pair(coteach_run):
+    import cloudpickle
+
+    t = coteach_run
+    pair = cloudpickle.loads(cloudpickle.dumps(t.model))  # what a DDP worker receives
+    w = CoTeachTrainer(overrides={"model": "yolov5n.yaml", "data": t.args.data, "project": str(t.save_dir.parent),
+                                  "name": "w", "exist_ok": True, "device": "cpu", "imgsz": 64})
+    assert w.coteach.noise_rate == 0.2  # a worker starts from defaults ...
+    w.model = pair
+    w.setup_model()
+    assert w.coteach.noise_rate == 0.3 and w.model is pair  # ... and takes the run's settings from the pair
+
+
 def test_resume_restores_both_models(tiny_demo, tmp_path):
     # stop after epoch 1 of 3 (as an interruption would), then resume from last.pt
     args = get_args_parser().parse_args(["--data", str(tiny_demo), "--project", str(tmp_path), *COMMON,

@@ -129,7 +129,8 @@ class CoTeachTrainer(DetectionTrainer):
     # ---- model ---------------------------------------------------------------------------------------------
     def setup_model(self):
         """Build (or restore) f as upstream does, then g, and wrap both in a ``CoTeachPair``."""
-        if isinstance(self.model, CoTeachPair):  # DDP worker or pre-built pair
+        if isinstance(self.model, CoTeachPair):  # DDP worker (gets only args + the pickled pair) or pre-built pair
+            self.coteach = CoTeachConfig.from_dict(self.model.coteach)  # the pair carries the co-teaching settings
             return None
         ckpt = super().setup_model()
         model_f = self.model
