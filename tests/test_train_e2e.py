@@ -179,3 +179,11 @@ def test_demo_yaml_generates_its_dataset_on_first_use(tmp_path):
     assert Path(data["val"]).is_dir() and len(list(Path(data["train"]).glob("*.jpg"))) == 400
     assert (tmp_path / "demo" / "noise.json").is_file()
     assert data["names"] == {0: "car", 1: "person", 2: "sign"}
+
+
+def test_noise_probe_columns(coteach_run):
+    rows = list(csv.DictReader(open(coteach_run.save_dir / "results.csv")))
+    for k in ("noise/precision_f", "noise/recall_g", "noise/recall_halluc_f", "noise/auroc_g"):
+        assert k in rows[0], k
+        assert 0.0 <= float(rows[-1][k]) <= 1.0 or rows[-1][k].strip() == "nan"
+    assert coteach_run.noise_probe.skipped == 0  # every train image's boxes matched its noise tags

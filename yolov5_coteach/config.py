@@ -51,6 +51,7 @@ class CoTeachConfig:
     sel_dfl: float = 0.05  # λ_dfl in l_sel, used only when 'dfl' is a selection term
     sel_obj: float = 0.7  # λ_obj in l_sel, used only with an objectness head
     weights_g: str | None = field(default=None)  # optional .pt for the second model (else built from the cfg)
+    noise_log: str = "auto"  # noise.json of injected noise: 'auto' (found next to the train images), 'none', or a path
 
     def __post_init__(self):
         """Validate every field, naming the key in the error."""

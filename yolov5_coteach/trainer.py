@@ -31,6 +31,7 @@ from .compat import (
     unwrap_model,
 )
 from .config import CoTeachConfig, split_overrides
+from .instrument import NoiseProbe, find_noise_log, selection_quality
 from .pair import CoTeachPair, models_identical
 from .schedule import forget_rate
 
@@ -215,8 +216,18 @@ class CoTeachTrainer(DetectionTrainer):
     def _setup_train(self):
         """Upstream set-up; then g's metric columns exist from the first row of ``results.csv``."""
         super()._setup_train()
+        self.noise_probe = None
         if RANK in {-1, 0} and self.validator_g is not None:
             self.metrics = self._merge_metrics(self.metrics, dict(self.metrics))
+            log = self.coteach.noise_log
+            path = find_noise_log(self.data["train"]) if log == "auto" else (None if log == "none" else Path(log))
+            if path is not None:
+                if not path.is_file():
+                    raise FileNotFoundError(f"coteach key 'noise_log': {path} not found")
+                LOGGER.info(f"co-teaching: noise probe on, scoring the selection against {path}")
+                self.noise_probe = NoiseProbe(self, path)
+                keys = selection_quality(np.zeros(2), ["clean", "halluc"], 0.5)
+                self.metrics.update({f"noise/{k}_{r}": 0.0 for r in ("f", "g") for k in keys})
 
     def _merge_metrics(self, mf: dict, mg: dict) -> dict:
         """f's metrics as upstream names them, then g's as ``metrics_g/...`` and ``val/g_...``."""
@@ -239,7 +250,10 @@ class CoTeachTrainer(DetectionTrainer):
         self.fitness_g = mg.pop("fitness", None)
         if self.fitness_g is not None and (self.best_fitness_g is None or self.best_fitness_g < self.fitness_g):
             self.best_fitness_g = self.fitness_g
-        return self._merge_metrics(metrics, mg), fitness
+        metrics = self._merge_metrics(metrics, mg)
+        if getattr(self, "noise_probe", None) is not None:
+            metrics.update(self.noise_probe(self, self.coteach.noise_rate))
+        return metrics, fitness
 
     def label_loss_items(self, loss_items=None, prefix="train"):
         """Upstream labels; ``rate`` (the forget rate) is added to the training columns."""
