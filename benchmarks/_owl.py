@@ -9,30 +9,9 @@ import numpy as np
 
 def make_owlv2_base(d: Path, image_size: int = 960) -> Path:
     """Save an OWLv2-base-patch16 architecture (random weights) and an in-memory CLIP tokenizer to ``d``."""
-    import torch
-    from tokenizers import pre_tokenizers
-    from transformers import CLIPTokenizer, Owlv2Config, Owlv2ForObjectDetection, Owlv2ImageProcessor, Owlv2Processor
+    from yolov5_coteach.owl_offline import save_random_owlv2
 
-    d = Path(d)
-    if (d / "config.json").exists():
-        return d
-    bl = sorted(pre_tokenizers.ByteLevel.alphabet())
-    vocab = {"!": 0}
-    for c in bl:
-        vocab.setdefault(c, len(vocab))
-    for c in bl:
-        vocab[c + "</w>"] = len(vocab)
-    vocab["<|startoftext|>"] = len(vocab)
-    vocab["<|endoftext|>"] = len(vocab)
-    tok = CLIPTokenizer(vocab=vocab, merges=[], pad_token="!", model_max_length=16)
-    proc = Owlv2Processor(image_processor=Owlv2ImageProcessor(size={"height": image_size, "width": image_size}),
-                          tokenizer=tok)
-    cfg = Owlv2Config(text_config=dict(pad_token_id=0, bos_token_id=tok.bos_token_id, eos_token_id=tok.eos_token_id),
-                      vision_config=dict(image_size=image_size, patch_size=16))  # base: 768 wide, 12 layers
-    torch.manual_seed(0)
-    Owlv2ForObjectDetection(cfg).eval().save_pretrained(d)
-    proc.save_pretrained(d)
-    return d
+    return save_random_owlv2(d, image_size=image_size, tiny=False)
 
 
 def driving_frames(n: int, w: int = 1242, h: int = 375, seed: int = 0) -> list[np.ndarray]:
