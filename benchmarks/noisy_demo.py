@@ -18,16 +18,41 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 RUNS = {
-    "clean": ["--data", "data/demo_clean.yaml", "--mode", "none"],
-    "noisy": ["--data", "data/demo.yaml", "--mode", "none"],
-    "per-image": ["--data", "data/demo.yaml", "--mode", "per-image"],
-    "per-object/anchor": ["--data", "data/demo.yaml", "--mode", "per-object", "--select", "anchor"],
-    "per-object/object": ["--data", "data/demo.yaml", "--mode", "per-object", "--select", "object"],
+    "clean": ["--mode", "none"],
+    "noisy": ["--mode", "none"],
+    "per-image": ["--mode", "per-image"],
+    "per-object/anchor": ["--mode", "per-object", "--select", "anchor"],
+    "per-object/object": ["--mode", "per-object", "--select", "object"],
+}
+# noise profiles: the demo's default mix, and one noise type at a time (same images and clean labels)
+PROFILES = {
+    "default": {},
+    "miss": {"miss": 0.3, "loose": 0.0, "wrong": 0.0, "halluc": 0.0},
+    "loose": {"miss": 0.0, "loose": 0.5, "wrong": 0.0, "halluc": 0.0},
+    "wrong": {"miss": 0.0, "loose": 0.0, "wrong": 0.3, "halluc": 0.0},
+    "halluc": {"miss": 0.0, "loose": 0.0, "wrong": 0.0, "halluc": 1.0},
 }
 
 
+def profile_yaml(profile: str, clean: bool) -> str:
+    """Data yaml of a noise profile (generated once under benchmarks/out/datasets/)."""
+    if profile == "default" or clean:  # clean labels do not depend on the profile
+        return "data/demo_clean.yaml" if clean else "data/demo.yaml"
+    import yaml
+
+    from yolov5_coteach.demo import NAMES, make_demo
+    from yolov5_coteach.noise import NoiseRates
+
+    root = ROOT / "benchmarks" / "out" / "datasets" / profile
+    make_demo(root, rates=NoiseRates(**PROFILES[profile]))
+    y = root / "demo.yaml"
+    y.write_text(yaml.safe_dump({"path": str(root), "train": "images/train", "val": "images/val", "names": NAMES}))
+    return str(y)
+
+
 def run_one(name: str, seed: int, args) -> dict:
-    out = ROOT / "benchmarks" / "out" / "noisy_demo" / f"{name.replace('/', '_')}_s{seed}"
+    tag = "" if args.profile == "default" or name == "clean" else f"_{args.profile}"
+    out = ROOT / "benchmarks" / "out" / "noisy_demo" / f"{name.replace('/', '_')}{tag}_s{seed}"
     done = out / "metrics.json"
     if done.exists() and not args.force:  # resumable: a finished run is not redone
         return json.loads(done.read_text())
@@ -35,7 +60,8 @@ def run_one(name: str, seed: int, args) -> dict:
         "import json,sys; from yolov5_coteach.cli import get_args_parser, main, summary;"
         "t = main(get_args_parser().parse_args(sys.argv[1:])); print('@@' + json.dumps(summary(t)))"
     )
-    cmd = [sys.executable, "-c", code, *RUNS[name], "--cfg", "yolov5n.yaml", "--imgsz", str(args.imgsz),
+    data = profile_yaml(args.profile, clean=name == "clean")
+    cmd = [sys.executable, "-c", code, "--data", data, *RUNS[name], "--cfg", "yolov5n.yaml", "--imgsz", str(args.imgsz),
            "--epochs", str(args.epochs), "--batch-size", str(args.batch), "--seed", str(seed), "--device", "cpu",
            "--workers", "2", "--project", str(out.parent), "--name", out.name, "--exist-ok", "--no-plots",
            *args.extra]
@@ -59,6 +85,7 @@ def main():
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--runs", nargs="+", default=list(RUNS))
+    p.add_argument("--profile", choices=list(PROFILES), default="default", help="noise profile of the train labels")
     p.add_argument("--force", action="store_true")
     p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more train_coteach.py flags")
     args = p.parse_args()
@@ -68,21 +95,30 @@ def main():
             results.setdefault(name, []).append(run_one(name, seed, args))
             print(name, seed, results[name][-1], flush=True)
 
+    def vals(name, key, model):
+        return [r[model][key] for r in results.get(name, []) if model in r]
+
     def mean(name, key, model="f"):
-        vals = [r[model][key] for r in results.get(name, []) if model in r]
-        return sum(vals) / len(vals) if vals else float("nan")
+        v = vals(name, key, model)
+        return sum(v) / len(v) if v else float("nan")
+
+    def spread(name, key, model="f"):
+        v = vals(name, key, model)
+        return (max(v) - min(v)) / 2 if len(v) > 1 else 0.0
 
     key = "metrics/mAP50-95(B)"
     lo, hi = mean("noisy", key), mean("clean", key)
-    print(f"\n| method | model | mAP50 | mAP50-95 | gap closed (50-95) |\n|---|---|---|---|---|")
+    print(f"\nprofile {args.profile}, seeds {args.seeds}, {args.epochs} epochs, imgsz {args.imgsz}")
+    print("| method | model | mAP50 | mAP50-95 (mean ± half-range) | gap closed (50-95) |\n|---|---|---|---|---|")
     for name in results:
         for model in ("f", "g"):
-            if not any(model in r for r in results[name]):
+            if not vals(name, key, model):
                 continue
             v = mean(name, key, model)
             gap = (v - lo) / (hi - lo) if hi > lo else float("nan")
-            print(f"| {name} | {model} | {mean(name, 'metrics/mAP50(B)', model):.3f} | {v:.3f} | {gap:+.0%} |")
-    out = ROOT / "benchmarks" / "out" / "noisy_demo.json"
+            print(f"| {name} | {model} | {mean(name, 'metrics/mAP50(B)', model):.3f} | {v:.3f} ± {spread(name, key, model):.3f} "
+                  f"| {gap:+.0%} |")
+    out = ROOT / "benchmarks" / "out" / f"noisy_demo_{args.profile}.json"
     out.write_text(json.dumps({"args": vars(args), "results": results}, indent=1))
 
 
