@@ -6,7 +6,8 @@ augmentation: for model f, the loss its peer g gives the box (``l_sel`` averaged
 box), and vice versa. At the target rate r̂ it "drops" the highest-loss share and reports, per model:
 
 - ``precision``: of the dropped boxes, the share truly noisy; ``recall``: of the noisy boxes, the share dropped;
-- ``recall_<type>``: the share of each noise type dropped; ``auroc``: P(a noisy box outranks a clean one).
+- ``recall_<type>``: the share of each noise type dropped; ``auroc``: P(a noisy box outranks a clean one);
+- ``auroc_<other signal>``: the same AUROC with the other selection signal (``hard`` vs ``weighted``).
 
 Columns ``noise/...`` appear in ``results.csv``. Ranking is global over the train set (training ranks within each
 mini-batch; the two agree in expectation).
@@ -121,6 +122,8 @@ class NoiseProbe:
             return {}
         models = {"f": pair.model_f, "g": pair.model_g}
         losses = {"f": [], "g": []}
+        other = "weighted" if crit.cfg.select_signal == "hard" else "hard"
+        losses_other = {"f": [], "g": []}  # the other signal, for its AUROC only (ablation for free)
         tags = []
         for batch in self.loader:
             batch = trainer.preprocess_batch(batch)
@@ -142,13 +145,17 @@ class NoiseProbe:
                 tags += t
             for me, peer in (("f", "g"), ("g", "f")):
                 a = crit.loss_f.assign(dec[me], batch)
-                terms = crit.loss_f.selection_terms(dec[peer], a, batch, crit.cfg.select_signal)
-                l_anchor = selection_loss(terms, crit.cfg)
-                obj, has = aggregate_per_object(l_anchor, a.fg_rows, n_t, crit.cfg.object_reduce)
-                obj = torch.where(has, obj, torch.full_like(obj, float("nan")))
-                losses[me].append(obj.cpu().numpy()[valid_rows])
+                for sig, store in ((crit.cfg.select_signal, losses), (other, losses_other)):
+                    terms = crit.loss_f.selection_terms(dec[peer], a, batch, sig)
+                    obj, has = aggregate_per_object(selection_loss(terms, crit.cfg), a.fg_rows, n_t,
+                                                    crit.cfg.object_reduce)
+                    obj = torch.where(has, obj, torch.full_like(obj, float("nan")))
+                    store[me].append(obj.cpu().numpy()[valid_rows])
         out = {}
         for r in ("f", "g"):
             q = selection_quality(np.concatenate(losses[r]) if losses[r] else np.zeros(0), tags, rate)
             out.update({f"noise/{k}_{r}": round(v, 5) for k, v in q.items()})
+            lo = np.concatenate(losses_other[r]) if losses_other[r] else np.zeros(0)
+            ok = ~np.isnan(lo)
+            out[f"noise/auroc_{other}_{r}"] = round(auroc(lo[ok], np.array([is_noisy(t) for t in tags])[ok]), 5)
         return out

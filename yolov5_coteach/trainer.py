@@ -226,7 +226,8 @@ class CoTeachTrainer(DetectionTrainer):
                     raise FileNotFoundError(f"coteach key 'noise_log': {path} not found")
                 LOGGER.info(f"co-teaching: noise probe on, scoring the selection against {path}")
                 self.noise_probe = NoiseProbe(self, path)
-                keys = selection_quality(np.zeros(2), ["clean", "halluc"], 0.5)
+                keys = list(selection_quality(np.zeros(2), ["clean", "halluc"], 0.5))
+                keys.append("auroc_" + ("weighted" if self.coteach.select_signal == "hard" else "hard"))
                 self.metrics.update({f"noise/{k}_{r}": 0.0 for r in ("f", "g") for k in keys})
 
     def _merge_metrics(self, mf: dict, mg: dict) -> dict:
