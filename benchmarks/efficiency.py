@@ -1,7 +1,7 @@
 """efficiency benchmark (the paper's latency section): OWLv2 vs YOLO on one device, side by side.
 
 For each model: parameters, size in MB (fp32 weights), ms per image at batch 1 (after warm-up, median of runs),
-FPS, and peak memory of inference (CUDA: max_memory_allocated; CPU: peak RSS growth). OWLv2-base/16 at 960 px
+FPS, and peak memory of inference on top of the loaded weights (CUDA: max_memory_allocated; CPU: peak RSS growth). OWLv2-base/16 at 960 px
 (random weights, same cost), YOLO at 640 px.
 
     python benchmarks/efficiency.py --runs 5 --device cpu
@@ -56,8 +56,7 @@ def run_child(name, args):
                 model(x)
     params = sum(p.numel() for p in model.parameters())
     size_mb = sum(p.numel() * 4 for p in model.parameters()) / 2**20
-    for _ in range(2):
-        step()
+    # peak memory: what inference allocates on top of the loaded weights, warm-up runs included
     if dev.type == "cuda":
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
@@ -66,6 +65,8 @@ def run_child(name, args):
         with open("/proc/self/clear_refs", "w") as f:
             f.write("5")
         base = _status_kib("VmRSS") * 1024
+    for _ in range(2):
+        step()
     ts = []
     for _ in range(args.runs):
         t = time.perf_counter()

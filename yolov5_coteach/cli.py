@@ -31,6 +31,7 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="global seed (g is initialised from seed + 1000)")
     p.add_argument("--optimizer", default=None, help="SGD, AdamW, ... or auto (never MuSGD for a pair)")
     p.add_argument("--no-plots", action="store_true", help="skip plots (faster; no font needed)")
+    p.add_argument("--threads", type=int, default=None, help="CPU training threads (default: all cores)")
     # co-teaching
     p.add_argument("--mode", choices=("per-object", "per-image", "none"), default=None,
                    help="per-object (paper), per-image (standard co-teaching), none (plain training, one model)")
@@ -71,6 +72,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "name": args.name, "seed": args.seed, "optimizer": args.optimizer,
         "mode": args.mode, "select": args.select, "select_loss": args.select_loss,
         "select_signal": args.select_signal, "noise_rate": args.noise_rate, "ramp_epochs": args.ramp_epochs,
+        "cpu_threads": args.threads,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
     if args.exist_ok:

@@ -51,6 +51,7 @@ class CoTeachConfig:
     sel_dfl: float = 0.05  # λ_dfl in l_sel, used only when 'dfl' is a selection term
     sel_obj: float = 0.7  # λ_obj in l_sel, used only with an objectness head
     weights_g: str | None = field(default=None)  # optional .pt for the second model (else built from the cfg)
+    cpu_threads: int | None = None  # CPU training threads; None = all cores (Ultralytics would leave one idle)
     noise_log: str = "auto"  # noise.json of injected noise: 'auto' (found next to the train images), 'none', or a path
 
     def __post_init__(self):
@@ -79,6 +80,8 @@ class CoTeachConfig:
             raise ValueError(f"coteach key 'noise_rate' must be in [0, 1), got {self.noise_rate}")
         if int(self.ramp_epochs) < 0:
             raise ValueError(f"coteach key 'ramp_epochs' must be >= 0, got {self.ramp_epochs}")
+        if self.cpu_threads is not None and int(self.cpu_threads) < 1:
+            raise ValueError(f"coteach key 'cpu_threads' must be >= 1, got {self.cpu_threads}")
         for k in ("sel_box", "sel_cls", "sel_dfl", "sel_obj"):
             if float(getattr(self, k)) < 0:
                 raise ValueError(f"coteach key '{k}' must be >= 0, got {getattr(self, k)}")

@@ -113,6 +113,10 @@ class CoTeachTrainer(DetectionTrainer):
         ul["compile"] = False
         super().__init__(cfg, ul, _callbacks)
         self.args.compile = False
+        if self.device.type == "cpu":
+            # Ultralytics' select_device sets min(8, cores - 1) threads, i.e. 1 on a 2-core machine; measured on the
+            # demo (2 cores, 2 loader workers): 26.9 s/epoch with 1 thread, 16.3 s with 2.
+            torch.set_num_threads(self.coteach.cpu_threads or os.cpu_count() or 1)
         self.best_fitness_g = self.fitness_g = None
         self.validator_g = None
         self.last_g, self.best_g = self.wdir / "last_g.pt", self.wdir / "best_g.pt"
