@@ -52,6 +52,8 @@ def profile_yaml(profile: str, clean: bool) -> str:
 
 def run_one(name: str, seed: int, args) -> dict:
     tag = "" if args.profile == "default" or name == "clean" else f"_{args.profile}"
+    if args.tag and name not in ("clean", "noisy"):
+        tag += f"_{args.tag}"
     out = ROOT / "benchmarks" / "out" / "noisy_demo" / f"{name.replace('/', '_')}{tag}_s{seed}"
     done = out / "metrics.json"
     if done.exists() and not args.force:  # resumable: a finished run is not redone
@@ -64,7 +66,7 @@ def run_one(name: str, seed: int, args) -> dict:
     cmd = [sys.executable, "-c", code, "--data", data, *RUNS[name], "--cfg", "yolov5n.yaml", "--imgsz", str(args.imgsz),
            "--epochs", str(args.epochs), "--batch-size", str(args.batch), "--seed", str(seed), "--device", "cpu",
            "--workers", "2", "--project", str(out.parent), "--name", out.name, "--exist-ok", "--no-plots",
-           *args.extra]
+           *([] if name in ("clean", "noisy") else args.extra)]
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     (out.parent / f"{out.name}.log").write_text(res.stdout[-20000:] + res.stderr[-20000:])
     line = [x for x in res.stdout.splitlines() if x.startswith("@@")]
@@ -87,10 +89,11 @@ def main():
     p.add_argument("--runs", nargs="+", default=list(RUNS))
     p.add_argument("--profile", choices=list(PROFILES), default="default", help="noise profile of the train labels")
     p.add_argument("--force", action="store_true")
-    p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more train_coteach.py flags")
+    p.add_argument("--tag", default="", help="name suffix of the co-teaching runs (use with --extra)")
+    p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more train_coteach.py flags (co-teaching runs)")
     args = p.parse_args()
     results = {}
-    for name in args.runs:
+    for name in dict.fromkeys(["clean", "noisy", *args.runs]):  # the two references are needed for the gap (cached)
         for seed in args.seeds:
             results.setdefault(name, []).append(run_one(name, seed, args))
             print(name, seed, results[name][-1], flush=True)
