@@ -34,3 +34,17 @@ def test_unknown_key_rejected_by_name():
 def test_split_overrides_keeps_ultralytics_keys_clean():
     ul, ct = split_overrides({"epochs": 3, "lr0": 0.01, "noise_rate": 0.3, "mode": "none"})
     assert ul == {"epochs": 3, "lr0": 0.01} and ct == {"noise_rate": 0.3, "mode": "none"}
+
+
+def test_cli_resolves_hyp_flags_and_resume():
+    from yolov5_coteach.cli import get_args_parser, resolve_overrides
+
+    ov = resolve_overrides(get_args_parser().parse_args(["--data", "d.yaml", "--epochs", "40", "--noise-rate", "0.3",
+                                                         "--weights", "a.pt", "b.pt", "--set", "lr0=0.005"]))
+    assert ov["model"] == "a.pt" and ov["weights_g"] == "b.pt" and ov["pretrained"] is True
+    assert ov["ramp_epochs"] == 20 and ov["noise_rate"] == 0.3 and ov["lr0"] == 0.005 and ov["epochs"] == 40
+    assert ov["mode"] == "per-object" and ov["select"] == "object"  # from hyp/hyp.coteach.yaml
+    assert resolve_overrides(get_args_parser().parse_args(["--resume", "last.pt", "--device", "cpu"])) == {
+        "resume": "last.pt", "device": "cpu"}
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        resolve_overrides(get_args_parser().parse_args(["--data", "d.yaml", "--set", "lr0"]))

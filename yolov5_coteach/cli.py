@@ -14,7 +14,7 @@ DEFAULT_HYP = ROOT / "hyp" / "hyp.coteach.yaml"
 def get_args_parser() -> argparse.ArgumentParser:
     """Arguments of ``train_coteach.py`` (YOLOv5 flag names where one exists)."""
     p = argparse.ArgumentParser(description="Train two YOLO detectors on noisy labels with per-object co-teaching.")
-    p.add_argument("--data", required=True, help="YOLOv5/Ultralytics data yaml, e.g. data/kitti.yaml or data/demo.yaml")
+    p.add_argument("--data", default=None, help="YOLOv5/Ultralytics data yaml, e.g. data/kitti.yaml or data/demo.yaml")
     p.add_argument("--cfg", default=None, help="model yaml (default yolov5m.yaml, trained from scratch as in the paper)")
     p.add_argument("--weights", nargs="+", default=None, metavar="PT",
                    help="initial weights: one .pt for both models (warned: identical start) or two, f then g")
@@ -56,6 +56,9 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
     """Merge hyp file and flags into one dict of Ultralytics + co-teaching keys (flags win)."""
     from .config import load_hyp
 
+    if args.resume:  # everything else comes from the checkpoint; only what Ultralytics lets a resume change
+        keep = {"device": args.device, "workers": args.workers, "batch": args.batch_size, "imgsz": args.imgsz}
+        return {"resume": args.resume, **{k: v for k, v in keep.items() if v is not None}}
     ov = load_hyp(args.hyp) if args.hyp else {}
     weights = args.weights or []
     if len(weights) > 2:
@@ -77,8 +80,6 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
     ov.update({k: v for k, v in flags.items() if v is not None})
     if args.exist_ok:
         ov["exist_ok"] = True
-    if args.resume:
-        ov["resume"] = args.resume
     if args.no_plots:
         ov["plots"] = False
     for kv in args.set:
@@ -102,6 +103,8 @@ def summary(trainer) -> dict:
 
 def main(args: argparse.Namespace):
     """Train and print both models' final mAP. Returns the trainer."""
+    if not args.data and not args.resume:
+        raise SystemExit("train_coteach.py: --data is required (or --resume a run)")
     offline_env()
     disable_integrations()
     from .trainer import CoTeachTrainer
