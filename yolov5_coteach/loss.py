@@ -185,7 +185,7 @@ class AnchorFreeLoss(v8DetectionLoss):
         BCE, so it is neither a positive nor taught as background. All three terms are normalised by the kept
         target-score mass (the upstream normaliser restricted to kept positives): the loss stays an average over
         the objects the model is trained on, as in co-teaching's mean over the selected samples; the background
-        share of the BCE grows by at most 1 / (1 − r_e) (1.25 at the paper's r̂ = 0.2).
+        share of the BCE grows by the ratio of all to kept target mass, about 1 / (1 − r_e) (1.25 at r̂ = 0.2).
 
         Args:
             d (Decoded): This model's predictions (with gradient).
