@@ -25,21 +25,15 @@ from .noise import read_label_file
 KINDS = ("tight", "loose", "shifted", "wrong_class", "hallucinated")
 
 
-def _xyxy(b):
-    _, cx, cy, w, h = b
-    return np.array([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2])
-
-
 def iou_matrix(a: list, b: list) -> np.ndarray:
-    """IoU between two lists of normalised YOLO boxes, (len(a), len(b))."""
+    """IoU between two lists of normalised YOLO boxes, (len(a), len(b)) (torchvision's ``box_iou``)."""
+    import torch
+    from torchvision.ops import box_convert, box_iou
+
     if not a or not b:
         return np.zeros((len(a), len(b)))
-    A, B = np.stack([_xyxy(x) for x in a]), np.stack([_xyxy(x) for x in b])
-    lt = np.maximum(A[:, None, :2], B[None, :, :2])
-    rb = np.minimum(A[:, None, 2:], B[None, :, 2:])
-    inter = np.clip(rb - lt, 0, None).prod(-1)
-    area = lambda X: (X[:, 2] - X[:, 0]) * (X[:, 3] - X[:, 1])  # noqa: E731
-    return inter / (area(A)[:, None] + area(B)[None] - inter + 1e-12)
+    ta, tb = (box_convert(torch.tensor([x[1:] for x in v], dtype=torch.float64), "cxcywh", "xyxy") for v in (a, b))
+    return box_iou(ta, tb).numpy()
 
 
 def classify_image(pseudo: list, gt: list) -> tuple[list[str], list[int]]:
