@@ -187,7 +187,3 @@ def make_demo(
     write_text_atomic(marker, json.dumps({"spec": spec, "counts": counts}, indent=1))
     return root
 
-
-def demo_root_from_yaml(data: dict) -> Path:
-    """Dataset root of a demo data yaml as parsed by Ultralytics (its ``download:`` script calls ``make_demo``)."""
-    return Path(data["path"])

@@ -35,9 +35,6 @@ from .instrument import NoiseProbe, find_noise_log, selection_quality
 from .pair import CoTeachPair, models_identical
 from .schedule import forget_rate
 
-ROLES = {"model_f": "", "model_g": "_g"}  # pair attribute -> suffix of its files and metric columns
-
-
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file and ``os.replace``, so a crash never leaves half a file."""
     path = Path(path)
