@@ -1,6 +1,7 @@
+import pytest
 import torch
 
-from yolov5_coteach.selection import aggregate_per_object, select_images, select_objects, select_small_loss
+from yolov5_coteach.selection import aggregate_per_object, candidate_scores, normalized_rank, select_small_loss
 
 
 def test_select_small_loss_global_over_batch():
@@ -37,17 +38,59 @@ def test_aggregate_per_object():
     assert aggregate_per_object(loss, idx, 3, "sum")[0].tolist() == [4.0, 0.0, 7.0]
 
 
-def test_select_objects_drops_whole_boxes():
+def test_object_selection_drops_whole_boxes():
     # object 0: anchors 0.1, 0.2 (mean 0.15); object 1: 0.05, 3.0 (mean 1.525); object 2: 0.4.
     # rate 0.34 -> k = ceil(0.66 * 3) = 2 objects kept: 0 and 2; both anchors of object 1 dropped, even its 0.05.
     loss = torch.tensor([0.1, 0.05, 0.2, 3.0, 0.4])
     idx = torch.tensor([0, 1, 0, 1, 2])
-    assert select_objects(loss, idx, 3, 0.34).tolist() == [True, False, True, False, True]
+    score, has = candidate_scores({"box": loss}, {"box": 1.0}, idx, 3)
+    assert torch.allclose(score, torch.tensor([0.15, 1.525, 0.4]))
+    assert select_small_loss(score, 0.34, valid=has)[idx].tolist() == [True, False, True, False, True]
 
 
-def test_select_images_keeps_images_without_positives():
-    # image 0 mean 0.2, image 1 mean 2.0, image 2 has no positives (always kept), image 3 mean 0.5.
+def test_image_selection_skips_images_without_positives():
+    # image 0 mean 0.2, image 1 mean 2.0, image 2 has no positives (not a candidate), image 3 mean 0.5.
     # 3 candidates, rate 0.34 -> keep ceil(0.66 * 3) = 2 -> drop image 1.
     loss = torch.tensor([0.1, 0.3, 2.0, 0.5])
     idx = torch.tensor([0, 0, 1, 3])
-    assert select_images(loss, idx, 4, 0.34).tolist() == [True, False, True, True]
+    score, has = candidate_scores({"cls": loss}, {"cls": 1.0}, idx, 4)
+    assert has.tolist() == [True, True, False, True]
+    assert select_small_loss(score, 0.34, valid=has).tolist() == [True, False, False, True]
+
+
+def test_sum_combine_weights_terms_after_aggregation():
+    # object 0: box (0.2+0.4)/2 = 0.3, cls (1+3)/2 = 2 -> 0.05*0.3 + 0.3*2 = 0.615 ; object 1: 0.05*1 + 0.3*0 = 0.05
+    t = {"box": torch.tensor([0.2, 0.4, 1.0]), "cls": torch.tensor([1.0, 3.0, 0.0])}
+    score, _ = candidate_scores(t, {"box": 0.05, "cls": 0.3}, torch.tensor([0, 0, 1]), 2)
+    assert torch.allclose(score, torch.tensor([0.615, 0.05]))
+    # min over anchors per term: box 0.2, cls 1 -> 0.01 + 0.3 = 0.31
+    assert torch.allclose(candidate_scores(t, {"box": 0.05, "cls": 0.3}, torch.tensor([0, 0, 1]), 2, "min")[0][0],
+                          torch.tensor(0.31))
+
+
+def test_normalized_rank():
+    assert torch.allclose(normalized_rank(torch.tensor([0.3, 0.1, 0.9, 0.5])), torch.tensor([1 / 3, 0.0, 1.0, 2 / 3]))
+    # ties by position; NaN ranks largest; invalid entries get 0 and do not count
+    r = normalized_rank(torch.tensor([0.2, float("nan"), 0.2, 7.0]), torch.tensor([True, True, True, False]))
+    assert r.tolist() == [0.0, 1.0, 0.5, 0.0]
+    assert normalized_rank(torch.tensor([4.0])).tolist() == [0.0]
+
+
+def test_max_rank_combine_flags_either_term():
+    # box ranks 0, 1, .5 ; cls ranks 1, 0, .5 -> max 1, 1, .5: each of the first two is bad in one term.
+    t = {"box": torch.tensor([0.1, 0.5, 0.3]), "cls": torch.tensor([0.9, 0.1, 0.2])}
+    score, has = candidate_scores(t, {"box": 0.05, "cls": 0.3}, combine="max-rank")
+    assert score.tolist() == [1.0, 1.0, 0.5] and has.all()
+    # keep ceil(2/3 * 3) = 2: object 2 (0.5), then the tie 0 vs 1 goes to position 0
+    assert select_small_loss(score, 1 / 3).tolist() == [True, False, True]
+    # the λ-sum (0.275, 0.055, 0.075) drops 0 only: its class term dominates, box outlier 1 is kept
+    s_sum, _ = candidate_scores(t, {"box": 0.05, "cls": 0.3})
+    assert torch.allclose(s_sum, torch.tensor([0.275, 0.055, 0.075]))
+    assert select_small_loss(s_sum, 1 / 3).tolist() == [False, True, True]
+    # per object: each term reduced over the object's anchors first, then ranked among objects
+    t2 = {"box": torch.tensor([0.1, 0.9, 0.5, 0.4]), "cls": torch.tensor([0.0, 0.0, 2.0, 0.1])}
+    s2, _ = candidate_scores(t2, {"box": 1.0, "cls": 1.0}, torch.tensor([0, 0, 1, 2]), 3, "min", "max-rank")
+    # min box per object 0.1, 0.5, 0.4 -> ranks 0, 1, .5 ; min cls 0, 2, .1 -> ranks 0, 1, .5
+    assert s2.tolist() == [0.0, 1.0, 0.5]
+    with pytest.raises(ValueError, match="combine"):
+        candidate_scores(t, {"box": 1.0}, combine="vote")

@@ -5,16 +5,16 @@ Importing the package imports nothing heavy and patches nothing; the trainer pul
 
 from .config import CoTeachConfig
 from .schedule import forget_rate, num_keep
-from .selection import aggregate_per_object, select_images, select_objects, select_small_loss
+from .selection import aggregate_per_object, candidate_scores, normalized_rank, select_small_loss
 
 __all__ = [
     "CoTeachConfig",
     "CoTeachTrainer",
     "aggregate_per_object",
+    "candidate_scores",
     "forget_rate",
     "num_keep",
-    "select_images",
-    "select_objects",
+    "normalized_rank",
     "select_small_loss",
 ]
 

@@ -40,6 +40,10 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--select-loss", default=None, help="l_sel terms joined by '+': box, cls, dfl (default box+cls)")
     p.add_argument("--select-signal", choices=("hard", "weighted"), default=None,
                    help="hard: paper's 1-CIoU and hard-label BCE; weighted: Ultralytics' assigner-weighted (ablation)")
+    p.add_argument("--select-combine", choices=("sum", "max-rank"), default=None,
+                   help="sum: paper's lambda-weighted l_sel; max-rank: each term ranked in the batch, worst rank counts")
+    p.add_argument("--object-reduce", choices=("mean", "min", "max", "sum"), default=None,
+                   help="aggregation of each l_sel term over an object's anchors")
     p.add_argument("--noise-rate", type=float, default=None, help="estimated noise rate r_hat (paper 0.2)")
     p.add_argument("--ramp-epochs", type=int, default=None, help="T_k, forget-rate ramp (default: half the epochs)")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="any other Ultralytics train key")
@@ -74,7 +78,8 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "device": args.device, "workers": args.workers, "project": str(Path(args.project).resolve()),
         "name": args.name, "seed": args.seed, "optimizer": args.optimizer,
         "mode": args.mode, "select": args.select, "select_loss": args.select_loss,
-        "select_signal": args.select_signal, "noise_rate": args.noise_rate, "ramp_epochs": args.ramp_epochs,
+        "select_signal": args.select_signal, "select_combine": args.select_combine,
+        "object_reduce": args.object_reduce, "noise_rate": args.noise_rate, "ramp_epochs": args.ramp_epochs,
         "cpu_threads": args.threads,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})

@@ -18,6 +18,7 @@ SELECTS = ("object", "anchor")
 TERMS = ("box", "cls", "dfl", "obj")
 SIGNALS = ("hard", "weighted")
 REDUCES = ("mean", "min", "max", "sum")
+COMBINES = ("sum", "max-rank")
 
 
 @dataclass
@@ -33,7 +34,9 @@ class CoTeachConfig:
             ``dfl``; ``obj`` only for heads with objectness.
         select_signal: ``hard`` (the paper's definitions) or ``weighted`` (Ultralytics' assigner-weighted terms; an
             ablation: it ranks hallucinated boxes as clean).
-        object_reduce: aggregation of an object's anchor losses when ``select == "object"``.
+        select_combine: how the terms make one score: ``sum`` (the paper's λ-weighted l_sel) or ``max-rank`` (each
+            term ranked among the batch's candidates, a candidate scored by its worst term; no λ needed).
+        object_reduce: aggregation of each term over an object's anchors when ``select == "object"``.
         noise_rate: r̂, the estimated share of noisy positives (paper: 0.2).
         ramp_epochs: T_k, epochs over which the forget rate ramps from 0 to r̂ (paper: 150 of 300).
         sel_box, sel_cls, sel_dfl, sel_obj: λ weights of l_sel (paper: λ_box 0.05, λ_cls 0.3, λ_obj 0.7).
@@ -43,6 +46,7 @@ class CoTeachConfig:
     select: str = "object"  # object | anchor (per-object mode only)
     select_loss: str = "box+cls"  # l_sel terms, '+'-joined from box, cls, dfl, obj
     select_signal: str = "hard"  # hard (paper) | weighted (Ultralytics' assigner-weighted terms, ablation)
+    select_combine: str = "sum"  # sum (paper: λ-weighted) | max-rank (worst per-term rank)
     object_reduce: str = "mean"  # mean | min | max | sum over an object's anchors
     noise_rate: float = 0.2  # r̂ (paper 0.2)
     ramp_epochs: int = 150  # T_k (paper 150)
@@ -63,6 +67,11 @@ class CoTeachConfig:
         """The selection-loss terms as a tuple, e.g. ``("box", "cls")``."""
         return tuple(t.strip() for t in self.select_loss.split("+") if t.strip())
 
+    @property
+    def weights(self) -> dict[str, float]:
+        """λ of each selection term, e.g. ``{"box": 0.05, "cls": 0.3}``."""
+        return {t: float(getattr(self, f"sel_{t}")) for t in self.terms}
+
     def validate(self) -> CoTeachConfig:
         """Raise ``ValueError`` naming the offending key if any value is out of range."""
         def _in(key, allowed):
@@ -72,6 +81,7 @@ class CoTeachConfig:
         _in("mode", MODES)
         _in("select", SELECTS)
         _in("select_signal", SIGNALS)
+        _in("select_combine", COMBINES)
         _in("object_reduce", REDUCES)
         bad = [t for t in self.terms if t not in TERMS]
         if bad or not self.terms:

@@ -9,11 +9,11 @@ from __future__ import annotations
 import torch
 
 from .config import CoTeachConfig
-from .selection import select_images, select_objects, select_small_loss
+from .selection import candidate_scores, select_small_loss
 
 
 def selection_loss(terms: dict[str, torch.Tensor], cfg: CoTeachConfig) -> torch.Tensor:
-    """``l_sel = Σ_t λ_t · l_t`` over the configured terms (the paper's λ_box·l_box + λ_cls·l_cls by default).
+    """Per-anchor ``l_sel = Σ_t λ_t · l_t`` over the configured terms (the paper's λ_box·l_box + λ_cls·l_cls).
 
     Args:
         terms (dict[str, torch.Tensor]): Per-positive terms, each (M,).
@@ -22,13 +22,20 @@ def selection_loss(terms: dict[str, torch.Tensor], cfg: CoTeachConfig) -> torch.
     Returns:
         (torch.Tensor): (M,) selection loss.
     """
-    out = None
+    return candidate_scores(_checked(terms, cfg), cfg.weights)[0]
+
+
+def object_scores(terms: dict[str, torch.Tensor], a, cfg: CoTeachConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """One score per ground-truth object of the batch from the peer's per-positive terms (``cfg`` decides how)."""
+    return candidate_scores(_checked(terms, cfg), cfg.weights, a.fg_rows, a.n_targets, cfg.object_reduce,
+                            cfg.select_combine)
+
+
+def _checked(terms, cfg):
     for t in cfg.terms:
         if t not in terms:
             raise ValueError(f"select_loss term '{t}' is not available for this head (has {sorted(terms)})")
-        v = float(getattr(cfg, f"sel_{t}")) * terms[t]
-        out = v if out is None else out + v
-    return out
+    return terms
 
 
 class CoTeachCriterion:
@@ -55,27 +62,31 @@ class CoTeachCriterion:
         names = tuple(loss_f.loss_names)
         self.loss_names = names + (tuple(f"g_{n}" for n in names) + ("keep_f", "keep_g") if loss_g else ())
 
-    def keep_masks(self, peer_loss: torch.Tensor, a) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Turn the peer's per-positive selection loss into (keep, ignore) masks over this model's anchors.
+    def keep_masks(self, peer_terms: dict[str, torch.Tensor], a) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Turn the peer's per-positive selection terms into (keep, ignore) masks over this model's anchors.
 
         Args:
-            peer_loss (torch.Tensor): (M,) the peer's l_sel at this model's positives.
+            peer_terms (dict[str, torch.Tensor]): The peer's l_sel terms at this model's positives, each (M,).
             a (Assignment): This model's assignment.
 
         Returns:
             keep (torch.Tensor): (B, A) bool, positives to train on.
             ignore (torch.Tensor | None): (B, A) bool, anchors removed from the classification term.
         """
-        fg = a.fg
+        cfg, fg = self.cfg, a.fg
+        peer_terms = _checked(peer_terms, cfg)
         keep = torch.zeros_like(fg)
-        if self.cfg.mode == "per-image":
-            keep_img = select_images(peer_loss, a.fg_images, fg.shape[0], self.rate)  # (B,)
+        if cfg.mode == "per-image":  # standard co-teaching: an image's score is the mean over its positives
+            score, has = candidate_scores(peer_terms, cfg.weights, a.fg_images, fg.shape[0], "mean", cfg.select_combine)
+            keep_img = select_small_loss(score, self.rate, valid=has) | ~has  # images without positives always kept
             ignore = (~keep_img)[:, None].expand_as(fg)  # a dropped image is removed from the loss entirely
             return fg & ~ignore, ignore
-        if self.cfg.select == "object":
-            keep[fg] = select_objects(peer_loss, a.fg_rows, a.n_targets, self.rate, self.cfg.object_reduce)
+        if cfg.select == "object":
+            score, has = object_scores(peer_terms, a, cfg)
+            keep[fg] = select_small_loss(score, self.rate, valid=has)[a.fg_rows]
         else:
-            keep[fg] = select_small_loss(peer_loss, self.rate)
+            score, _ = candidate_scores(peer_terms, cfg.weights, combine=cfg.select_combine)
+            keep[fg] = select_small_loss(score, self.rate)
         return keep, None
 
     def __call__(self, preds_f, preds_g, batch: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -98,8 +109,8 @@ class CoTeachCriterion:
         keep_f = keep_g = ignore_f = ignore_g = None
         if self.rate > 0:
             sig = self.cfg.select_signal
-            peer_on_f = selection_loss(lg_fam.selection_terms(d_g, a_f, batch, sig), self.cfg)  # g judges f's positives
-            peer_on_g = selection_loss(lf_fam.selection_terms(d_f, a_g, batch, sig), self.cfg)  # f judges g's positives
+            peer_on_f = lg_fam.selection_terms(d_g, a_f, batch, sig)  # g judges f's positives
+            peer_on_g = lf_fam.selection_terms(d_f, a_g, batch, sig)  # f judges g's positives
             keep_f, ignore_f = self.keep_masks(peer_on_f, a_f)
             keep_g, ignore_g = self.keep_masks(peer_on_g, a_g)
         loss_f, items_f = lf_fam.masked_loss(d_f, a_f, keep_f, ignore_f)

@@ -2,8 +2,9 @@
 
 When the train labels were made by the noise injector (``noise.json``: a tag per label line — ``clean``,
 ``loose``, ``wrong``, ``loose+wrong``, ``halluc``), each epoch the probe scores every train box without
-augmentation: for model f, the loss its peer g gives the box (``l_sel`` averaged over f's anchors assigned to the
-box), and vice versa. At the target rate r̂ it "drops" the highest-loss share and reports, per model:
+augmentation: for model f, the score its peer g gives the box (each ``l_sel`` term reduced over f's anchors of the
+box, then combined, exactly as training scores objects), and vice versa. At the target rate r̂ it "drops" the
+highest-scoring share and reports, per model:
 
 - ``precision``: of the dropped boxes, the share truly noisy; ``recall``: of the noisy boxes, the share dropped;
 - ``recall_<type>``: the share of each noise type dropped; ``auroc``: P(a noisy box outranks a clean one);
@@ -21,8 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .criterion import selection_loss
-from .selection import aggregate_per_object
+from .criterion import object_scores
 
 TYPES = ("loose", "wrong", "halluc")
 
@@ -147,8 +147,7 @@ class NoiseProbe:
                 a = crit.loss_f.assign(dec[me], batch)
                 for sig, store in ((crit.cfg.select_signal, losses), (other, losses_other)):
                     terms = crit.loss_f.selection_terms(dec[peer], a, batch, sig)
-                    obj, has = aggregate_per_object(selection_loss(terms, crit.cfg), a.fg_rows, n_t,
-                                                    crit.cfg.object_reduce)
+                    obj, has = object_scores(terms, a, crit.cfg)
                     obj = torch.where(has, obj, torch.full_like(obj, float("nan")))
                     store[me].append(obj.cpu().numpy()[valid_rows])
         out = {}

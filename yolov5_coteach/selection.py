@@ -77,46 +77,79 @@ def aggregate_per_object(anchor_loss: torch.Tensor, gt_index: torch.Tensor, n_ob
     return out, has
 
 
-def select_objects(
-    anchor_loss: torch.Tensor, gt_index: torch.Tensor, n_objects: int, rate: float, reduce: str = "mean"
-) -> torch.Tensor:
-    """Per-object selection: keep the ``ceil((1 − rate)·N_obj)`` objects with the smallest aggregated loss.
+def normalized_rank(score: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """Rank of each valid entry among the valid ones, scaled to [0, 1] (0 = smallest; NaN ranks largest).
 
-    Args:
-        anchor_loss (torch.Tensor): (M,) the peer's selection loss at M positive anchors.
-        gt_index (torch.Tensor): (M,) long, object assigned to each anchor.
-        n_objects (int): Number of objects in the batch; only objects with anchors are candidates.
-        rate (float): Forget rate r_e.
-        reduce (str): Aggregation over an object's anchors (see ``aggregate_per_object``).
-
-    Returns:
-        (torch.Tensor): (M,) bool, True for anchors whose object is kept.
+    Ties are broken by position (stable), as in ``select_small_loss``. Invalid entries get 0.
 
     Examples:
-        >>> select_objects(torch.tensor([0.1, 0.3, 2.0, 0.2]), torch.tensor([0, 0, 1, 2]), 3, 0.34)
-        tensor([ True,  True, False,  True])
+        >>> normalized_rank(torch.tensor([0.3, 0.1, 0.9]))
+        tensor([0.5000, 0.0000, 1.0000])
     """
-    obj_loss, has = aggregate_per_object(anchor_loss, gt_index, n_objects, reduce)
-    keep_obj = select_small_loss(obj_loss, rate, valid=has)
-    return keep_obj[gt_index]
+    flat = score.detach().reshape(-1).float().nan_to_num(nan=float("inf"))
+    v = torch.ones_like(flat, dtype=torch.bool) if valid is None else valid.reshape(-1).bool()
+    idx = v.nonzero().squeeze(1)
+    out = torch.zeros_like(flat)
+    if idx.numel():
+        order = torch.sort(flat[idx], stable=True).indices
+        r = torch.empty_like(order, dtype=torch.float)
+        r[order] = torch.arange(idx.numel(), device=flat.device, dtype=torch.float)
+        out[idx] = r / max(idx.numel() - 1, 1)
+    return out.view(score.shape)
 
 
-def select_images(anchor_loss: torch.Tensor, image_index: torch.Tensor, n_images: int, rate: float) -> torch.Tensor:
-    """Per-image selection (standard co-teaching): keep the images whose mean positive loss is smallest.
+COMBINES = ("sum", "max-rank")
+
+
+def candidate_scores(
+    terms: dict[str, torch.Tensor],
+    weights: dict[str, float],
+    index: torch.Tensor | None = None,
+    n: int | None = None,
+    reduce: str = "mean",
+    combine: str = "sum",
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One selection score per candidate (anchor, object or image) from per-anchor loss terms.
+
+    Each term is first aggregated over a candidate's anchors (``aggregate_per_object``), then the terms are combined:
+
+    - ``sum``: ``Σ_t λ_t · l_t``, the paper's ``l_sel = λ_box·l_box + λ_cls·l_cls`` (with ``reduce="mean"`` this
+      equals the mean of the per-anchor l_sel);
+    - ``max-rank``: each term is ranked among the batch's candidates (``normalized_rank``) and a candidate scores
+      its worst rank: a box is suspect when *either* its box or its class disagrees with the peer. Scale-free, so
+      no λ balances terms of different units (the λ are ignored; only which terms take part matters).
 
     Args:
-        anchor_loss (torch.Tensor): (M,) the peer's selection loss at M positive anchors.
-        image_index (torch.Tensor): (M,) long, image of each anchor.
-        n_images (int): Batch size; images without positives are always kept (they hold no label to doubt).
-        rate (float): Forget rate r_e.
+        terms (dict[str, torch.Tensor]): Per-anchor terms, each (M,); only keys in ``weights`` are used.
+        weights (dict[str, float]): λ per term taking part.
+        index (torch.Tensor, optional): (M,) long, candidate of each anchor; None: every anchor is a candidate.
+        n (int, optional): Number of candidates (required with ``index``).
+        reduce (str): Aggregation over a candidate's anchors: mean, min, max or sum.
+        combine (str): ``sum`` or ``max-rank``.
 
     Returns:
-        (torch.Tensor): (n_images,) bool, True for kept images.
+        score (torch.Tensor): (n,) or (M,) score, larger = more likely noisy; 0 where a candidate has no anchor.
+        valid (torch.Tensor): Bool, candidates with at least one anchor.
 
     Examples:
-        >>> select_images(torch.tensor([0.1, 0.3, 2.0]), torch.tensor([0, 0, 1]), 3, 0.5)
-        tensor([ True, False,  True])
+        >>> t = {"box": torch.tensor([0.1, 0.5, 0.3]), "cls": torch.tensor([0.9, 0.1, 0.2])}
+        >>> candidate_scores(t, {"box": 1.0, "cls": 1.0}, combine="max-rank")[0]
+        tensor([1.0000, 1.0000, 0.5000])
     """
-    img_loss, has = aggregate_per_object(anchor_loss, image_index, n_images, "mean")
-    keep = select_small_loss(img_loss, rate, valid=has)
-    return keep | ~has
+    if combine not in COMBINES:
+        raise ValueError(f"combine must be one of {COMBINES}, got {combine!r}")
+    if not weights:
+        raise ValueError("candidate_scores needs at least one term")
+    per_term, valid = {}, None
+    for t in weights:
+        v = terms[t].detach().float()
+        if index is not None:
+            v, valid = aggregate_per_object(v, index, n, reduce)
+        per_term[t] = v
+    if valid is None:
+        valid = torch.ones_like(v, dtype=torch.bool)
+    if combine == "sum":
+        score = sum(float(weights[t]) * v for t, v in per_term.items())
+    else:
+        score = torch.stack([normalized_rank(v, valid) for v in per_term.values()]).amax(0)
+    return torch.where(valid, score, torch.zeros_like(score)), valid

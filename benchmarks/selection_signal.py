@@ -1,0 +1,143 @@
+"""Which selection signal finds which noise? AUROC per noise type of every l_sel variant, from saved weights.
+
+Offline companion of the noise probe (``yolov5_coteach/instrument.py``): loads a judge model and a student model
+(for co-teaching: the peer judges this model's positives; one model judging itself is the "small-loss on a model
+trained on the noisy labels" view), runs them over the demo's noisy train split without augmentation and scores
+every labelled box with each term (``box`` = 1 − CIoU, ``cls`` = hard-label BCE, ``dfl``), with the paper's λ mix,
+and with mean / min / max over the box's anchors. Prints, for each variant, the AUROC of each noise type against
+the clean boxes and the precision of dropping the top ``--rate`` share.
+
+    python benchmarks/selection_signal.py --judge runs/x/weights/last_g.pt --student runs/x/weights/last.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from yolov5_coteach.instrument import TYPES, auroc, is_noisy, selection_quality  # noqa: E402
+from yolov5_coteach.selection import aggregate_per_object  # noqa: E402
+
+# l_sel variants: name -> {term: weight}; the paper's mix first
+VARIANTS = {
+    "box+cls (paper λ)": {"box": 0.05, "cls": 0.3},
+    "box": {"box": 1.0},
+    "cls": {"cls": 1.0},
+    "dfl": {"dfl": 1.0},
+    "box+cls (λ 1:1)": {"box": 1.0, "cls": 1.0},
+    "box+cls (mean rank)": "rank-mean",  # mean of the two terms' ranks: no λ to tune
+    "box+cls (max rank)": "rank-max",  # a box is as noisy as its worse term
+}
+
+
+def load(path: str):
+    from ultralytics.nn.tasks import load_checkpoint
+
+    model, _ = load_checkpoint(path, device="cpu")
+    return model.float().eval()
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--judge", required=True, help="weights that compute the loss")
+    p.add_argument("--student", default=None, help="weights whose assignment defines the positives (default: judge)")
+    p.add_argument("--data", default=str(ROOT / "data" / "demo.yaml"))
+    p.add_argument("--imgsz", type=int, default=128)
+    p.add_argument("--rate", type=float, default=0.2)
+    p.add_argument("--json", default=None, help="write the table as JSON here")
+    args = p.parse_args()
+
+    from ultralytics.cfg import get_cfg
+    from ultralytics.data import build_dataloader, build_yolo_dataset
+    from ultralytics.data.utils import check_det_dataset
+
+    from yolov5_coteach.compat import offline_env
+    from yolov5_coteach.loss import build_loss_family
+
+    offline_env()
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    cfg = get_cfg(overrides={"imgsz": args.imgsz, "mode": "val"})
+    data = check_det_dataset(args.data)
+    judge = load(args.judge)
+    student = load(args.student) if args.student else judge
+    for m in (judge, student):
+        m.args = cfg
+    fam_j, fam_s = build_loss_family(judge), build_loss_family(student)
+    noise = json.loads((Path(data["train"]).parent.parent / "noise.json").read_text())["images"]
+    ds = build_yolo_dataset(cfg, data["train"], 32, data, mode="val", stride=32)
+    loader = build_dataloader(ds, 32, 0, shuffle=False, rank=-1)
+    terms_all = {t: {r: [] for r in ("mean", "min", "max")} for t in ("box", "cls", "dfl")}
+    tags = []
+    with torch.no_grad():
+        for batch in loader:
+            batch["img"] = batch["img"].float() / 255
+            n_t = int(batch["cls"].shape[0])
+            d_j, d_s = fam_j.decode(judge(batch["img"])), fam_s.decode(student(batch["img"]))
+            a = fam_s.assign(d_s, batch)
+            terms = fam_j.selection_terms(d_j, a, batch, "hard")
+            bidx = batch["batch_idx"].long().tolist()
+            rows = {}
+            for row, b in enumerate(bidx):
+                rows.setdefault(b, []).append(row)
+            valid = []
+            for b, rr in rows.items():
+                t = noise.get(Path(batch["im_file"][b]).stem, {}).get("tags")
+                if t is not None and len(t) == len(rr):
+                    valid += rr
+                    tags += t
+            for t, v in terms.items():
+                for r in ("mean", "min", "max"):
+                    obj, has = aggregate_per_object(v, a.fg_rows, n_t, r)
+                    obj = torch.where(has, obj, torch.full_like(obj, float("nan")))
+                    terms_all[t][r].append(obj.numpy()[valid])
+    terms_all = {t: {r: np.concatenate(v) for r, v in rs.items()} for t, rs in terms_all.items()}
+    tags_arr = np.array(tags)
+    clean = tags_arr == "clean"
+    counts = {t: int(sum(t in x.split("+") for x in tags)) for t in TYPES}
+    print(f"{len(tags)} boxes: {int(clean.sum())} clean, " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+    print(f"judge {args.judge}\nstudent {args.student or args.judge}\n")
+    print(f"| l_sel | reduce | AUROC all | " + " | ".join(f"AUROC {t}" for t in TYPES)
+          + f" | precision@{args.rate:g} | recall@{args.rate:g} |")
+    print("|---|---|---|" + "---|" * len(TYPES) + "---|---|")
+    table = []
+    for name, w in VARIANTS.items():
+        for r in ("mean", "min", "max"):
+            if isinstance(w, str):
+                b, c = terms_all["box"][r], terms_all["cls"][r]
+                s = (_rank(b) + _rank(c)) / 2 if w == "rank-mean" else np.fmax(_rank(b), _rank(c))
+                s[np.isnan(b)] = np.nan
+            else:
+                s = sum(wt * terms_all[t][r] for t, wt in w.items())
+            ok = ~np.isnan(s)
+            row = {"l_sel": name, "reduce": r, "auroc": auroc(s[ok], ~clean[ok])}
+            for t in TYPES:
+                m = np.array([t in x.split("+") for x in tags_arr]) | clean
+                m &= ok
+                row[f"auroc_{t}"] = auroc(s[m], ~clean[m])
+            q = selection_quality(s, tags, args.rate)
+            row["precision"], row["recall"] = q["precision"], q["recall"]
+            table.append(row)
+            print(f"| {name} | {r} | {row['auroc']:.3f} | " + " | ".join(f"{row[f'auroc_{t}']:.3f}" for t in TYPES)
+                  + f" | {row['precision']:.3f} | {row['recall']:.3f} |")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"args": vars(args), "counts": counts, "table": table}, indent=1))
+
+
+def _rank(x: np.ndarray) -> np.ndarray:
+    """Ranks in [0, 1] (NaN kept as NaN)."""
+    out = np.full_like(x, np.nan, dtype=float)
+    ok = ~np.isnan(x)
+    out[ok] = x[ok].argsort().argsort() / max(ok.sum() - 1, 1)
+    return out
+
+
+if __name__ == "__main__":
+    main()
