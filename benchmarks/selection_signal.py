@@ -5,7 +5,7 @@ Offline companion of the noise probe (``yolov5_coteach/instrument.py``): loads a
 trained on the noisy labels" view), runs them over the demo's noisy train split without augmentation and scores
 every labelled box with each term (``box`` = 1 − CIoU, ``cls`` = hard-label BCE, ``dfl``), with the paper's λ mix,
 and with mean / min / max over the box's anchors. Prints, for each variant, the AUROC of each noise type against
-the clean boxes and the precision of dropping the top ``--rate`` share.
+the clean boxes and the precision and recall of dropping the top ``--rates`` shares.
 
     python benchmarks/selection_signal.py --judge runs/x/weights/last_g.pt --student runs/x/weights/last.pt
 """
@@ -23,19 +23,20 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from yolov5_coteach.instrument import TYPES, auroc, is_noisy, selection_quality  # noqa: E402
-from yolov5_coteach.selection import aggregate_per_object  # noqa: E402
+from yolov5_coteach.instrument import TYPES, auroc, selection_quality  # noqa: E402
+from yolov5_coteach.selection import candidate_scores  # noqa: E402
 
-# l_sel variants: name -> {term: weight}; the paper's mix first
+# l_sel variants: name -> (λ per term, combine); the paper's mix first. Scored per mini-batch, as in training.
 VARIANTS = {
-    "box+cls (paper λ)": {"box": 0.05, "cls": 0.3},
-    "box": {"box": 1.0},
-    "cls": {"cls": 1.0},
-    "dfl": {"dfl": 1.0},
-    "box+cls (λ 1:1)": {"box": 1.0, "cls": 1.0},
-    "box+cls (mean rank)": "rank-mean",  # mean of the two terms' ranks: no λ to tune
-    "box+cls (max rank)": "rank-max",  # a box is as noisy as its worse term
+    "box+cls (paper λ)": ({"box": 0.05, "cls": 0.3}, "sum"),
+    "box": ({"box": 1.0}, "sum"),
+    "cls": ({"cls": 1.0}, "sum"),
+    "dfl": ({"dfl": 1.0}, "sum"),
+    "box+cls (λ 1:1)": ({"box": 1.0, "cls": 1.0}, "sum"),
+    "box+cls (max-rank)": ({"box": 1.0, "cls": 1.0}, "max-rank"),
+    "box+cls+dfl (max-rank)": ({"box": 1.0, "cls": 1.0, "dfl": 1.0}, "max-rank"),
 }
+REDUCES = ("mean", "min", "max")
 
 
 def load(path: str):
@@ -51,7 +52,7 @@ def main():
     p.add_argument("--student", default=None, help="weights whose assignment defines the positives (default: judge)")
     p.add_argument("--data", default=str(ROOT / "data" / "demo.yaml"))
     p.add_argument("--imgsz", type=int, default=128)
-    p.add_argument("--rate", type=float, default=0.2)
+    p.add_argument("--rates", type=float, nargs="+", default=[0.2, 0.35], help="drop shares to report precision at")
     p.add_argument("--json", default=None, help="write the table as JSON here")
     args = p.parse_args()
 
@@ -74,7 +75,7 @@ def main():
     noise = json.loads((Path(data["train"]).parent.parent / "noise.json").read_text())["images"]
     ds = build_yolo_dataset(cfg, data["train"], 32, data, mode="val", stride=32)
     loader = build_dataloader(ds, 32, 0, shuffle=False, rank=-1)
-    terms_all = {t: {r: [] for r in ("mean", "min", "max")} for t in ("box", "cls", "dfl")}
+    scores = {(v, r): [] for v in VARIANTS for r in REDUCES}
     tags = []
     with torch.no_grad():
         for batch in loader:
@@ -83,9 +84,8 @@ def main():
             d_j, d_s = fam_j.decode(judge(batch["img"])), fam_s.decode(student(batch["img"]))
             a = fam_s.assign(d_s, batch)
             terms = fam_j.selection_terms(d_j, a, batch, "hard")
-            bidx = batch["batch_idx"].long().tolist()
             rows = {}
-            for row, b in enumerate(bidx):
+            for row, b in enumerate(batch["batch_idx"].long().tolist()):
                 rows.setdefault(b, []).append(row)
             valid = []
             for b, rr in rows.items():
@@ -93,50 +93,34 @@ def main():
                 if t is not None and len(t) == len(rr):
                     valid += rr
                     tags += t
-            for t, v in terms.items():
-                for r in ("mean", "min", "max"):
-                    obj, has = aggregate_per_object(v, a.fg_rows, n_t, r)
-                    obj = torch.where(has, obj, torch.full_like(obj, float("nan")))
-                    terms_all[t][r].append(obj.numpy()[valid])
-    terms_all = {t: {r: np.concatenate(v) for r, v in rs.items()} for t, rs in terms_all.items()}
+            for (v, r), store in scores.items():
+                w, combine = VARIANTS[v]
+                obj, has = candidate_scores(terms, w, a.fg_rows, n_t, r, combine)
+                store.append(torch.where(has, obj, torch.full_like(obj, float("nan"))).numpy()[valid])
     tags_arr = np.array(tags)
     clean = tags_arr == "clean"
     counts = {t: int(sum(t in x.split("+") for x in tags)) for t in TYPES}
     print(f"{len(tags)} boxes: {int(clean.sum())} clean, " + ", ".join(f"{k} {v}" for k, v in counts.items()))
     print(f"judge {args.judge}\nstudent {args.student or args.judge}\n")
-    print(f"| l_sel | reduce | AUROC all | " + " | ".join(f"AUROC {t}" for t in TYPES)
-          + f" | precision@{args.rate:g} | recall@{args.rate:g} |")
-    print("|---|---|---|" + "---|" * len(TYPES) + "---|---|")
+    print(f"| l_sel | reduce | AUROC all | " + " | ".join(f"AUROC {t}" for t in TYPES) + " | "
+          + " | ".join(f"precision@{r:g} | recall@{r:g}" for r in args.rates) + " |")
+    print("|---|---|---|" + "---|" * len(TYPES) + "---|---|" * len(args.rates))
     table = []
-    for name, w in VARIANTS.items():
-        for r in ("mean", "min", "max"):
-            if isinstance(w, str):
-                b, c = terms_all["box"][r], terms_all["cls"][r]
-                s = (_rank(b) + _rank(c)) / 2 if w == "rank-mean" else np.fmax(_rank(b), _rank(c))
-                s[np.isnan(b)] = np.nan
-            else:
-                s = sum(wt * terms_all[t][r] for t, wt in w.items())
-            ok = ~np.isnan(s)
-            row = {"l_sel": name, "reduce": r, "auroc": auroc(s[ok], ~clean[ok])}
-            for t in TYPES:
-                m = np.array([t in x.split("+") for x in tags_arr]) | clean
-                m &= ok
-                row[f"auroc_{t}"] = auroc(s[m], ~clean[m])
-            q = selection_quality(s, tags, args.rate)
-            row["precision"], row["recall"] = q["precision"], q["recall"]
-            table.append(row)
-            print(f"| {name} | {r} | {row['auroc']:.3f} | " + " | ".join(f"{row[f'auroc_{t}']:.3f}" for t in TYPES)
-                  + f" | {row['precision']:.3f} | {row['recall']:.3f} |")
+    for (name, r), parts in scores.items():
+        s = np.concatenate(parts)
+        ok = ~np.isnan(s)
+        row = {"l_sel": name, "reduce": r, "auroc": auroc(s[ok], ~clean[ok])}
+        for t in TYPES:
+            m = (np.array([t in x.split("+") for x in tags_arr]) | clean) & ok
+            row[f"auroc_{t}"] = auroc(s[m], ~clean[m])
+        for rate in args.rates:
+            q = selection_quality(s, tags, rate)
+            row[f"precision@{rate:g}"], row[f"recall@{rate:g}"] = q["precision"], q["recall"]
+        table.append(row)
+        print(f"| {name} | {r} | {row['auroc']:.3f} | " + " | ".join(f"{row[f'auroc_{t}']:.3f}" for t in TYPES) + " | "
+              + " | ".join(f"{row[f'precision@{x:g}']:.3f} | {row[f'recall@{x:g}']:.3f}" for x in args.rates) + " |")
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "counts": counts, "table": table}, indent=1))
-
-
-def _rank(x: np.ndarray) -> np.ndarray:
-    """Ranks in [0, 1] (NaN kept as NaN)."""
-    out = np.full_like(x, np.nan, dtype=float)
-    ok = ~np.isnan(x)
-    out[ok] = x[ok].argsort().argsort() / max(ok.sum() - 1, 1)
-    return out
 
 
 if __name__ == "__main__":

@@ -187,3 +187,12 @@ def test_noise_probe_columns(coteach_run):
         assert k in rows[0], k
         assert 0.0 <= float(rows[-1][k]) <= 1.0 or rows[-1][k].strip() == "nan"
     assert coteach_run.noise_probe.skipped == 0  # every train image's boxes matched its noise tags
+
+
+def test_pair_ensemble_validates_in_ultralytics(coteach_run, tiny_demo):
+    from yolov5_coteach.ensemble import load_ensemble, validate
+
+    t = coteach_run
+    for kind in ("mean", "nms"):
+        m = validate(load_ensemble([t.best, t.best_g], kind), str(tiny_demo), imgsz=64, batch=8)
+        assert 0.0 <= m["metrics/mAP50-95(B)"] <= 1.0
