@@ -66,17 +66,17 @@ def oracle_yaml(profile: str) -> str:
     """Data yaml of the profile's train labels minus every box the injector made noisy (tag != clean)."""
     import yaml
 
-    from yolov5_coteach.demo import NAMES
+    from yolov5_coteach.demo import NAMES, _link
     from yolov5_coteach.noise import write_text_atomic
 
     src = profile_root(profile)
     root = ROOT / "benchmarks" / "out" / "datasets" / f"oracle_{profile}"
     tags = {k: v["tags"] for k, v in json.loads((src / "noise.json").read_text())["images"].items()}
     for split in ("train", "val"):
-        (root / "images").mkdir(parents=True, exist_ok=True)
-        link = root / "images" / split
-        if not link.exists():
-            link.symlink_to((src / "images" / split).resolve(), target_is_directory=True)
+        # hard links per file: Ultralytics resolves a symlinked folder and would then read the source's labels
+        for im in sorted((src / "images" / split).iterdir()):
+            if not (root / "images" / split / im.name).exists():
+                _link(im, root / "images" / split / im.name)
         (root / "labels" / split).mkdir(parents=True, exist_ok=True)
         for f in sorted((src / "labels" / split).glob("*.txt")):
             lines = f.read_text().splitlines()
@@ -105,7 +105,8 @@ def run_one(name: str, seed: int, args) -> dict:
     data = oracle_yaml(args.profile) if name == "oracle-drop" else profile_yaml(args.profile, clean=name == "clean")
     cmd = [sys.executable, "-c", code, "--data", data, *RUNS[name], "--cfg", "yolov5n.yaml", "--imgsz", str(args.imgsz),
            "--epochs", str(args.epochs), "--batch-size", str(args.batch), "--seed", str(seed), "--device", "cpu",
-           "--workers", "2", "--project", str(out.parent), "--name", out.name, "--exist-ok", "--no-plots",
+           "--workers", str(args.workers), *(["--threads", str(args.threads)] if args.threads else []),
+           "--project", str(out.parent), "--name", out.name, "--exist-ok", "--no-plots",
            *([] if name in ("clean", "noisy", "oracle-drop") else args.extra)]
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     (out.parent / f"{out.name}.log").write_text(res.stdout[-20000:] + res.stderr[-20000:])
@@ -129,6 +130,8 @@ def main():
     p.add_argument("--runs", nargs="+", default=list(RUNS))
     p.add_argument("--profile", choices=list(PROFILES), default="default", help="noise profile of the train labels")
     p.add_argument("--force", action="store_true")
+    p.add_argument("--threads", type=int, default=None, help="CPU threads per run (default: all cores)")
+    p.add_argument("--workers", type=int, default=2, help="dataloader workers per run")
     p.add_argument("--tag", default="", help="name suffix of the co-teaching runs (use with --extra)")
     p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more train_coteach.py flags (co-teaching runs)")
     args = p.parse_args()

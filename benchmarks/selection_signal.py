@@ -24,6 +24,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from yolov5_coteach.instrument import TYPES, auroc, selection_quality  # noqa: E402
+from yolov5_coteach.schedule import estimate_noise_rate  # noqa: E402
 from yolov5_coteach.selection import candidate_scores  # noqa: E402
 
 # l_sel variants: name -> (λ per term, combine); the paper's mix first. Scored per mini-batch, as in training.
@@ -100,11 +101,11 @@ def main():
     tags_arr = np.array(tags)
     clean = tags_arr == "clean"
     counts = {t: int(sum(t in x.split("+") for x in tags)) for t in TYPES}
-    print(f"{len(tags)} boxes: {int(clean.sum())} clean, " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+    print(f"{len(tags)} boxes ({1 - clean.mean():.1%} noisy): {int(clean.sum())} clean, " + ", ".join(f"{k} {v}" for k, v in counts.items()))
     print(f"judge {args.judge}\nstudent {args.student or args.judge}\n")
     print(f"| l_sel | reduce | AUROC all | " + " | ".join(f"AUROC {t}" for t in TYPES) + " | "
-          + " | ".join(f"precision@{r:g} | recall@{r:g}" for r in args.rates) + " |")
-    print("|---|---|---|" + "---|" * len(TYPES) + "---|---|" * len(args.rates))
+          + " | ".join(f"precision@{r:g} | recall@{r:g}" for r in args.rates) + " | r̂ estimate |")
+    print("|---|---|---|" + "---|" * len(TYPES) + "---|---|" * len(args.rates) + "---|")
     table = []
     for (name, r), parts in scores.items():
         s = np.concatenate(parts)
@@ -116,9 +117,12 @@ def main():
         for rate in args.rates:
             q = selection_quality(s, tags, rate)
             row[f"precision@{rate:g}"], row[f"recall@{rate:g}"] = q["precision"], q["recall"]
+        # 2-component mixture on the losses (meaningless on ranks, which are uniform by construction)
+        row["r_hat"] = estimate_noise_rate(s) if VARIANTS[name][1] == "sum" else float("nan")
         table.append(row)
         print(f"| {name} | {r} | {row['auroc']:.3f} | " + " | ".join(f"{row[f'auroc_{t}']:.3f}" for t in TYPES) + " | "
-              + " | ".join(f"{row[f'precision@{x:g}']:.3f} | {row[f'recall@{x:g}']:.3f}" for x in args.rates) + " |")
+              + " | ".join(f"{row[f'precision@{x:g}']:.3f} | {row[f'recall@{x:g}']:.3f}" for x in args.rates)
+              + f" | {row['r_hat']:.2f} |")
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "counts": counts, "table": table}, indent=1))
 

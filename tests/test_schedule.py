@@ -39,3 +39,17 @@ def test_bad_schedule_args():
         forget_rate(1, 1.0, 10)
     with pytest.raises(ValueError, match="ramp_epochs"):
         forget_rate(1, 0.2, -1)
+
+
+def test_estimate_noise_rate_two_modes():
+    import numpy as np
+
+    from yolov5_coteach.schedule import estimate_noise_rate
+
+    rng = np.random.default_rng(0)
+    # 700 clean boxes with loss ~ e^N(-3, 0.3), 300 noisy with ~ e^N(0, 0.3): the noisy mode holds 30 %
+    x = np.exp(np.r_[rng.normal(-3, 0.3, 700), rng.normal(0, 0.3, 300)])
+    assert abs(estimate_noise_rate(x) - 0.3) < 0.02
+    assert abs(estimate_noise_rate(np.r_[x, [np.nan] * 50]) - 0.3) < 0.02  # NaN (unrankable boxes) ignored
+    assert estimate_noise_rate(np.full(100, 0.5)) == 0.0  # one mode: nothing to drop
+    assert estimate_noise_rate([0.1, 2.0]) == 0.0  # too few to say
