@@ -138,8 +138,11 @@ def main():
     results = {}
     for name in dict.fromkeys(["clean", "noisy", *args.runs]):  # the two references are needed for the gap (cached)
         for seed in args.seeds:
-            results.setdefault(name, []).append(run_one(name, seed, args))
-            print(name, seed, results[name][-1], flush=True)
+            r = run_one(name, seed, args)
+            if "g" in r:  # the pair's average: the fair single-number summary of a co-teaching run
+                r["f+g"] = {k: (r["f"][k] + r["g"][k]) / 2 for k in r["f"]}
+            results.setdefault(name, []).append(r)
+            print(name, seed, r, flush=True)
 
     def vals(name, key, model):
         return [r[model][key] for r in results.get(name, []) if model in r]
@@ -157,14 +160,14 @@ def main():
     print(f"\nprofile {args.profile}, seeds {args.seeds}, {args.epochs} epochs, imgsz {args.imgsz}")
     print("| method | model | mAP50 | mAP50-95 (mean ± half-range) | gap closed (50-95) |\n|---|---|---|---|---|")
     for name in results:
-        for model in ("f", "g"):
+        for model in ("f", "g", "f+g"):
             if not vals(name, key, model):
                 continue
             v = mean(name, key, model)
             gap = (v - lo) / (hi - lo) if hi > lo else float("nan")
             print(f"| {name} | {model} | {mean(name, 'metrics/mAP50(B)', model):.3f} | {v:.3f} ± {spread(name, key, model):.3f} "
                   f"| {gap:+.0%} |")
-    out = ROOT / "benchmarks" / "out" / f"noisy_demo_{args.profile}.json"
+    out = ROOT / "benchmarks" / "out" / f"noisy_demo_{args.profile}{'_' + args.tag if args.tag else ''}.json"
     out.write_text(json.dumps({"args": vars(args), "results": results}, indent=1))
 
 

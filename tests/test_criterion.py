@@ -13,8 +13,9 @@ class FakeFamily:
     has_objectness = False
     loss_names = ("box_loss", "cls_loss", "dfl_loss")
 
-    def __init__(self, opinion):
+    def __init__(self, opinion, box=None):
         self.opinion = opinion  # (M,) cls loss this model gives to ANY assignment's positives
+        self.box = torch.zeros(4) if box is None else box  # (M,) its box loss
         self.seen = None
 
     def decode(self, preds):
@@ -29,7 +30,7 @@ class FakeFamily:
         return Assignment(fg, rows, torch.zeros(2, 4, 4), torch.zeros(2, 4, 3), 4)
 
     def selection_terms(self, d, a, batch, signal):
-        return {"box": torch.zeros(4), "cls": self.opinion.clone(), "dfl": torch.zeros(4)}
+        return {"box": self.box.clone(), "cls": self.opinion.clone(), "dfl": torch.zeros(4)}
 
     def masked_loss(self, d, a, keep=None, ignore=None):
         self.seen = (keep, ignore)
@@ -67,3 +68,19 @@ def test_rate_zero_drops_nothing():
     crit.rate = 0.0
     crit(None, None, {})
     assert f.seen == (None, None) and g.seen == (None, None)
+
+
+def test_max_rank_drops_box_and_class_outliers_where_the_lambda_sum_keeps_one():
+    # g's view of f's 4 objects (one anchor each): object 1 has a bad box, object 2 a bad class.
+    box = torch.tensor([0.1, 0.9, 0.2, 0.3])  # ranks 0, 1, 1/3, 2/3
+    cls = torch.tensor([0.0, 0.1, 0.3, 0.25])  # ranks 0, 1/3, 1, 2/3 -> worse rank 0, 1, 1, 2/3
+    f, g = FakeFamily(torch.zeros(4)), FakeFamily(cls, box)
+    crit = CoTeachCriterion(f, g, CoTeachConfig(select_combine="max-rank", object_reduce="min"))
+    crit.rate = 0.5  # keep 2 of 4 objects
+    crit(None, None, {})
+    assert f.seen[0].tolist() == [[True, False, False, False], [False, False, True, False]]  # objects 0 and 3
+    # the paper's sum 0.05*box + 0.3*cls = 0.005, 0.075, 0.1, 0.09 keeps objects 0 and 1: the bad box stays in
+    crit = CoTeachCriterion(f, g, CoTeachConfig(select_combine="sum"))
+    crit.rate = 0.5
+    crit(None, None, {})
+    assert f.seen[0].tolist() == [[True, True, False, False], [False, False, False, False]]
