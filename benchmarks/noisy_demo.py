@@ -27,10 +27,11 @@ RUNS = {
     # best any box-dropping rule can do, i.e. the share of the gap that selection can close at all
     "oracle-drop": ["--mode", "none"],
 }
-# noise profiles: the demo's default mix, and one noise type at a time (same images and clean labels)
+# noise profiles: the demo's default mix, and one noise type at a time (same images and clean labels). "miss" uses
+# the default mix's own rate: the part of its gap that no box selection can touch (nothing is there to drop).
 PROFILES = {
     "default": {},
-    "miss": {"miss": 0.3, "loose": 0.0, "wrong": 0.0, "halluc": 0.0},
+    "miss": {"miss": 0.15, "loose": 0.0, "wrong": 0.0, "halluc": 0.0},
     "loose": {"miss": 0.0, "loose": 0.5, "wrong": 0.0, "halluc": 0.0},
     "wrong": {"miss": 0.0, "loose": 0.0, "wrong": 0.3, "halluc": 0.0},
     "halluc": {"miss": 0.0, "loose": 0.0, "wrong": 0.0, "halluc": 1.0},
