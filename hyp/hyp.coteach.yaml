@@ -23,12 +23,12 @@ mode: per-object # per-object | per-image | none
 select: object # object (whole boxes) | anchor
 select_loss: box+cls # the paper's best l_sel (ablation: box 31.45, cls 4.5, box+cls 46.61 KITTI mAP50)
 select_signal: hard # paper's definitions; noise-probe AUROC 0.73 vs 0.52 for 'weighted' (assigner-weighted terms)
-# How the terms make one score per box (README "Why these defaults"): each term is reduced over the box's anchors
-# by its best anchor (min), ranked among the mini-batch's boxes, and a box scores its worse rank. The paper's
-# lambda-sum (select_combine: sum, object_reduce: mean) is dominated by the class term and hardly sees loose boxes.
-select_combine: max-rank # sum (paper) | max-rank
-object_reduce: min # mean (paper) | min | max | sum
+# How the terms make one score per box: the paper's lambda-sum, each term averaged over the box's anchors.
+# max-rank (each term ranked in the batch, a box scores its worse rank) with min (best anchor) finds the noise
+# better (probe AUROC 0.80 vs 0.72) but did not train better models (README "Why these defaults"), so it stays opt-in.
+select_combine: sum # sum (paper) | max-rank
+object_reduce: mean # mean (paper) | min | max | sum
 noise_rate: 0.2 # r_hat
 # ramp_epochs: T_k. Unset here so it defaults to half of --epochs (the paper's 150 of 300).
-sel_box: 0.05 # lambda_box in l_sel (used by select_combine: sum; max-rank needs no lambda)
+sel_box: 0.05 # lambda_box in l_sel (select_combine: sum; max-rank needs no lambda)
 sel_cls: 0.3 # lambda_cls in l_sel
