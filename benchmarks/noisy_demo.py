@@ -23,9 +23,6 @@ RUNS = {
     "per-image": ["--mode", "per-image"],
     "per-object/anchor": ["--mode", "per-object", "--select", "anchor"],
     "per-object/object": ["--mode", "per-object", "--select", "object"],
-    # plain training on the noisy labels with every injected-noisy box removed (missed objects stay missed): the
-    # best any box-dropping rule can do, i.e. the share of the gap that selection can close at all
-    "oracle-drop": ["--mode", "none"],
 }
 # noise profiles: the demo's default mix, and one noise type at a time (same images and clean labels). "miss" uses
 # the default mix's own rate: the part of its gap that no box selection can touch (nothing is there to drop).
@@ -54,46 +51,9 @@ def profile_yaml(profile: str, clean: bool) -> str:
     return str(y)
 
 
-def profile_root(profile: str) -> Path:
-    """Root of a profile's generated dataset (``noise.json`` and ``labels/`` inside)."""
-    if profile == "default":
-        from yolov5_coteach.demo import make_demo
-
-        return make_demo(ROOT / "data" / "demo")
-    return Path(profile_yaml(profile, clean=False)).parent
-
-
-def oracle_yaml(profile: str) -> str:
-    """Data yaml of the profile's train labels minus every box the injector made noisy (tag != clean)."""
-    import yaml
-
-    from yolov5_coteach.demo import NAMES, _link
-    from yolov5_coteach.noise import write_text_atomic
-
-    src = profile_root(profile)
-    root = ROOT / "benchmarks" / "out" / "datasets" / f"oracle_{profile}"
-    tags = {k: v["tags"] for k, v in json.loads((src / "noise.json").read_text())["images"].items()}
-    for split in ("train", "val"):
-        # hard links per file: Ultralytics resolves a symlinked folder and would then read the source's labels
-        for im in sorted((src / "images" / split).iterdir()):
-            if not (root / "images" / split / im.name).exists():
-                _link(im, root / "images" / split / im.name)
-        (root / "labels" / split).mkdir(parents=True, exist_ok=True)
-        for f in sorted((src / "labels" / split).glob("*.txt")):
-            lines = f.read_text().splitlines()
-            if split == "train":
-                t = tags[f.stem]
-                assert len(t) == len(lines), f"{f}: {len(lines)} lines but {len(t)} noise tags"
-                lines = [x for x, tag in zip(lines, t) if tag == "clean"]
-            write_text_atomic(root / "labels" / split / f.name, "".join(x + "\n" for x in lines))
-    y = root / "demo.yaml"
-    y.write_text(yaml.safe_dump({"path": str(root), "train": "images/train", "val": "images/val", "names": NAMES}))
-    return str(y)
-
-
 def run_one(name: str, seed: int, args) -> dict:
     tag = "" if args.profile == "default" or name == "clean" else f"_{args.profile}"
-    if args.tag and name not in ("clean", "noisy", "oracle-drop"):
+    if args.tag and name not in ("clean", "noisy"):
         tag += f"_{args.tag}"
     out = ROOT / "benchmarks" / "out" / "noisy_demo" / f"{name.replace('/', '_')}{tag}_s{seed}"
     done = out / "metrics.json"
@@ -103,12 +63,12 @@ def run_one(name: str, seed: int, args) -> dict:
         "import json,sys; from yolov5_coteach.cli import get_args_parser, main, summary;"
         "t = main(get_args_parser().parse_args(sys.argv[1:])); print('@@' + json.dumps(summary(t)))"
     )
-    data = oracle_yaml(args.profile) if name == "oracle-drop" else profile_yaml(args.profile, clean=name == "clean")
+    data = profile_yaml(args.profile, clean=name == "clean")
     cmd = [sys.executable, "-c", code, "--data", data, *RUNS[name], "--cfg", "yolov5n.yaml", "--imgsz", str(args.imgsz),
            "--epochs", str(args.epochs), "--batch-size", str(args.batch), "--seed", str(seed), "--device", "cpu",
            "--workers", str(args.workers), *(["--threads", str(args.threads)] if args.threads else []),
            "--project", str(out.parent), "--name", out.name, "--exist-ok", "--no-plots",
-           *([] if name in ("clean", "noisy", "oracle-drop") else args.extra)]
+           *([] if name in ("clean", "noisy") else args.extra)]
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     (out.parent / f"{out.name}.log").write_text(res.stdout[-20000:] + res.stderr[-20000:])
     line = [x for x in res.stdout.splitlines() if x.startswith("@@")]
