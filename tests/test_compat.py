@@ -9,7 +9,7 @@ from yolov5_coteach import compat
 
 def test_private_symbols_import():
     for name in ("DEFAULT_CFG", "DEFAULT_CFG_DICT", "DEFAULT_CFG_KEYS", "BaseTrainer", "DetectionTrainer",
-                 "DetectionValidator", "DetectionModel", "load_checkpoint", "BboxLoss", "DFLoss", "E2ELoss",
+                 "DetectionValidator", "DetectionModel", "Ensemble", "load_checkpoint", "BboxLoss", "DFLoss", "E2ELoss",
                  "v8DetectionLoss", "bbox_iou", "bbox2dist", "make_anchors", "ModelEMA",
                  "convert_optimizer_state_dict_to_fp16", "unwrap_model", "get_cfg", "cfg2dict"):
         assert getattr(compat, name) is not None, name

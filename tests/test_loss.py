@@ -5,7 +5,8 @@ import torch
 
 from yolov5_coteach.compat import DetectionModel, get_cfg, v8DetectionLoss
 from yolov5_coteach.config import CoTeachConfig
-from yolov5_coteach.criterion import CoTeachCriterion, selection_loss
+from yolov5_coteach.criterion import CoTeachCriterion
+from yolov5_coteach.selection import candidate_scores
 from yolov5_coteach.loss import AnchorFreeLoss, target_rows
 from yolov5_coteach.pair import CoTeachPair
 
@@ -132,5 +133,5 @@ def test_objectness_term_refused_for_anchor_free(model):
 def test_selection_loss_weights():
     terms = {"box": torch.tensor([1.0, 0.5]), "cls": torch.tensor([2.0, 0.0]), "dfl": torch.tensor([9.0, 9.0])}
     # 0.05 * 1.0 + 0.3 * 2.0 = 0.65 ; 0.05 * 0.5 + 0 = 0.025 (dfl not selected)
-    assert torch.allclose(selection_loss(terms, CoTeachConfig()), torch.tensor([0.65, 0.025]))
-    assert torch.allclose(selection_loss(terms, CoTeachConfig(select_loss="box")), torch.tensor([0.05, 0.025]))
+    assert torch.allclose(candidate_scores(terms, CoTeachConfig().weights)[0], torch.tensor([0.65, 0.025]))
+    assert torch.allclose(candidate_scores(terms, CoTeachConfig(select_loss="box").weights)[0], torch.tensor([0.05, 0.025]))

@@ -12,30 +12,15 @@ from .config import CoTeachConfig
 from .selection import candidate_scores, select_small_loss
 
 
-def selection_loss(terms: dict[str, torch.Tensor], cfg: CoTeachConfig) -> torch.Tensor:
-    """Per-anchor ``l_sel = Σ_t λ_t · l_t`` over the configured terms (the paper's λ_box·l_box + λ_cls·l_cls).
-
-    Args:
-        terms (dict[str, torch.Tensor]): Per-positive terms, each (M,).
-        cfg (CoTeachConfig): Which terms and their λ weights.
-
-    Returns:
-        (torch.Tensor): (M,) selection loss.
-    """
-    return candidate_scores(_checked(terms, cfg), cfg.weights)[0]
-
-
 def object_scores(terms: dict[str, torch.Tensor], a, cfg: CoTeachConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """One score per ground-truth object of the batch from the peer's per-positive terms (``cfg`` decides how)."""
-    return candidate_scores(_checked(terms, cfg), cfg.weights, a.fg_rows, a.n_targets, cfg.object_reduce,
-                            cfg.select_combine)
+    return candidate_scores(terms, cfg.weights, a.fg_rows, a.n_targets, cfg.object_reduce, cfg.select_combine)
 
 
-def _checked(terms, cfg):
+def _check_terms(terms, cfg):
     for t in cfg.terms:
         if t not in terms:
             raise ValueError(f"select_loss term '{t}' is not available for this head (has {sorted(terms)})")
-    return terms
 
 
 class CoTeachCriterion:
@@ -74,8 +59,8 @@ class CoTeachCriterion:
             ignore (torch.Tensor | None): (B, A) bool, anchors removed from the classification term.
         """
         cfg, fg = self.cfg, a.fg
-        peer_terms = _checked(peer_terms, cfg)
         keep = torch.zeros_like(fg)
+        _check_terms(peer_terms, cfg)
         if cfg.mode == "per-image":  # standard co-teaching: an image's score is the mean over its positives
             score, has = candidate_scores(peer_terms, cfg.weights, a.fg_images, fg.shape[0], "mean", cfg.select_combine)
             keep_img = select_small_loss(score, self.rate, valid=has) | ~has  # images without positives always kept

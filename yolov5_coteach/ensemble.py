@@ -19,10 +19,12 @@ import argparse
 import torch
 from torch import nn
 
+from .compat import Ensemble
+
 KINDS = ("mean", "nms")
 
 
-class DetectorEnsemble(nn.ModuleList):
+class DetectorEnsemble(Ensemble):
     """Several detection models evaluated as one (inference only).
 
     Args:
@@ -32,7 +34,8 @@ class DetectorEnsemble(nn.ModuleList):
 
     def __init__(self, models: list[nn.Module], kind: str = "mean"):
         """Check that the models can be merged and copy the attributes Ultralytics reads from a model."""
-        super().__init__(models)
+        super().__init__()
+        self.extend(models)
         if kind not in KINDS:
             raise ValueError(f"ensemble kind must be one of {KINDS}, got {kind!r}")
         if len(models) < 2:
@@ -46,12 +49,11 @@ class DetectorEnsemble(nn.ModuleList):
             if hasattr(first, k):
                 setattr(self, k, getattr(first, k))
 
-    def forward(self, x, *args, **kwargs):
-        """(B, 4 + nc, A) for ``mean``, (B, 4 + nc, A·n) for ``nms``; second output None (inference only)."""
-        ys = [m(x)[0] for m in self]
-        if self.kind == "mean":
-            return torch.stack(ys).mean(0), None
-        return torch.cat(ys, 2), None
+    def forward(self, x, augment=False, profile=False):
+        """(B, 4 + nc, A) for ``mean``; ``nms`` is Ultralytics' pooling, (B, 4 + nc, A·n); second output None."""
+        if self.kind == "nms":
+            return super().forward(x, augment=augment, profile=profile)
+        return torch.stack([m(x)[0] for m in self]).mean(0), None
 
     def fuse(self, verbose: bool = True):
         """Fuse each member's conv+bn (Ultralytics calls this before validation)."""
