@@ -48,7 +48,8 @@ def main():
     p.add_argument("--data", default=str(ROOT / "data" / "demo_clean.yaml"))
     p.add_argument("--imgsz", type=int, default=128)
     args = p.parse_args()
-    from yolov5_coteach.compat import load_checkpoint, offline_env
+    from yolov5_coteach.compat import load_checkpoint
+    from yolov5_coteach.offline import offline_env
     from yolov5_coteach.ensemble import DetectorEnsemble, validate
 
     offline_env()

@@ -61,7 +61,7 @@ def main():
     from ultralytics.data import build_dataloader, build_yolo_dataset
     from ultralytics.data.utils import check_det_dataset
 
-    from yolov5_coteach.compat import offline_env
+    from yolov5_coteach.offline import offline_env
     from yolov5_coteach.loss import build_loss_family
 
     offline_env()

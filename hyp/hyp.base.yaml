@@ -8,4 +8,4 @@ scale: 0.9
 mixup: 0.1
 copy_paste: 0.1
 pretrained: false
-mode: none
+coteach_mode: none # CLI: --mode none

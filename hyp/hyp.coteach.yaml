@@ -19,7 +19,7 @@ copy_paste: 0.1
 pretrained: false # from scratch, as in the paper
 
 # --- co-teaching keys (yolov5_coteach.config.CoTeachConfig) ---
-mode: per-object # per-object | per-image | none
+coteach_mode: per-object # per-object | per-image | none (CLI: --mode)
 select: object # object (whole boxes) | anchor
 select_loss: box+cls # the paper's best l_sel (ablation: box 31.45, cls 4.5, box+cls 46.61 KITTI mAP50)
 select_signal: hard # paper's definitions; noise-probe AUROC 0.73 vs 0.52 for 'weighted' (assigner-weighted terms)

@@ -5,7 +5,10 @@ from yolov5_coteach.config import CoTeachConfig, split_overrides
 
 def test_defaults_are_the_papers():
     c = CoTeachConfig()
-    assert (c.mode, c.select_loss, c.noise_rate, c.ramp_epochs) == ("per-object", "box+cls", 0.2, 150)
+    assert (c.coteach_mode, c.select_loss, c.noise_rate, c.ramp_epochs) == ("per-object", "box+cls", 0.2, None)
+    assert CoTeachConfig().resolve_ramp(300).ramp_epochs == 150  # the paper: T_k 150 of 300 epochs
+    assert CoTeachConfig().resolve_ramp(25).ramp_epochs == 12 and CoTeachConfig().resolve_ramp(1).ramp_epochs == 1
+    assert CoTeachConfig(ramp_epochs=7).resolve_ramp(300).ramp_epochs == 7  # an explicit value is kept
     assert (c.sel_box, c.sel_cls, c.sel_obj) == (0.05, 0.3, 0.7)
     assert c.terms == ("box", "cls")
 
@@ -13,7 +16,7 @@ def test_defaults_are_the_papers():
 @pytest.mark.parametrize(
     "kw, key",
     [
-        ({"mode": "per-batch"}, "mode"),
+        ({"coteach_mode": "per-batch"}, "coteach_mode"),
         ({"select": "image"}, "select"),
         ({"select_loss": "box+iou"}, "select_loss"),
         ({"noise_rate": 1.2}, "noise_rate"),
@@ -32,19 +35,34 @@ def test_unknown_key_rejected_by_name():
 
 
 def test_split_overrides_keeps_ultralytics_keys_clean():
-    ul, ct = split_overrides({"epochs": 3, "lr0": 0.01, "noise_rate": 0.3, "mode": "none"})
-    assert ul == {"epochs": 3, "lr0": 0.01} and ct == {"noise_rate": 0.3, "mode": "none"}
+    ul, ct = split_overrides({"epochs": 3, "lr0": 0.01, "noise_rate": 0.3, "coteach_mode": "none"})
+    assert ul == {"epochs": 3, "lr0": 0.01} and ct == {"noise_rate": 0.3, "coteach_mode": "none"}
+    # Ultralytics' Model.train() adds mode="train": it is Ultralytics' key and stays theirs
+    ul, ct = split_overrides({"mode": "train", "noise_rate": 0.3})
+    assert ul == {"mode": "train"} and ct == {"noise_rate": 0.3}
+    # a hyp file of an earlier release ('mode: none') still means ours
+    assert split_overrides({"mode": "none"}) == ({}, {"coteach_mode": "none"})
+    assert CoTeachConfig.from_dict({"mode": "per-image"}).coteach_mode == "per-image"  # an old checkpoint's settings
 
 
-def test_cli_resolves_hyp_flags_and_resume():
+def test_no_coteach_key_collides_with_an_ultralytics_key():
+    from ultralytics.utils import DEFAULT_CFG_KEYS
+
+    assert not CoTeachConfig.keys() & set(DEFAULT_CFG_KEYS)
+
+
+def test_cli_resolves_hyp_flags_and_resume(tmp_path):
     from yolov5_coteach.cli import get_args_parser, resolve_overrides
 
-    ov = resolve_overrides(get_args_parser().parse_args(["--data", "d.yaml", "--epochs", "40", "--noise-rate", "0.3",
+    d = tmp_path / "d.yaml"
+    d.write_text("names: {0: a}\n")
+    ov = resolve_overrides(get_args_parser().parse_args(["--data", str(d), "--epochs", "40", "--noise-rate", "0.3",
                                                          "--weights", "a.pt", "b.pt", "--set", "lr0=0.005"]))
     assert ov["model"] == "a.pt" and ov["weights_g"] == "b.pt" and ov["pretrained"] is True
-    assert ov["ramp_epochs"] == 20 and ov["noise_rate"] == 0.3 and ov["lr0"] == 0.005 and ov["epochs"] == 40
-    assert ov["mode"] == "per-object" and ov["select"] == "object"  # from hyp/hyp.coteach.yaml
+    assert ov["data"] == str(d) and "ramp_epochs" not in ov  # the trainer resolves the ramp (one default)
+    assert ov["noise_rate"] == 0.3 and ov["lr0"] == 0.005 and ov["epochs"] == 40
+    assert ov["coteach_mode"] == "per-object" and ov["select"] == "object"  # from hyp/hyp.coteach.yaml
     assert resolve_overrides(get_args_parser().parse_args(["--resume", "last.pt", "--device", "cpu"])) == {
         "resume": "last.pt", "device": "cpu"}
     with pytest.raises(ValueError, match="KEY=VALUE"):
-        resolve_overrides(get_args_parser().parse_args(["--data", "d.yaml", "--set", "lr0"]))
+        resolve_overrides(get_args_parser().parse_args(["--data", str(d), "--set", "lr0"]))

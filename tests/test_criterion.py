@@ -54,7 +54,7 @@ def test_each_model_is_masked_by_its_peer():
 def test_per_image_mode_ignores_whole_images():
     f = FakeFamily(torch.tensor([0.0, 0.0, 0.0, 0.0]))
     g = FakeFamily(torch.tensor([4.0, 4.0, 0.0, 0.0]))  # g: image 0 is noisy (mean 4 vs 0)
-    crit = CoTeachCriterion(f, g, CoTeachConfig(mode="per-image"))
+    crit = CoTeachCriterion(f, g, CoTeachConfig(coteach_mode="per-image"))
     crit.rate = 0.5  # 2 images -> keep 1
     crit(None, None, {})
     keep_f, ignore_f = f.seen

@@ -42,7 +42,7 @@ def test_writes_both_models_and_metrics(coteach_run):
     assert float(rows[1]["train/rate"]) == pytest.approx(0.3)
     assert 0.4 < float(rows[1]["train/keep_f"]) < 0.95
     ct = yaml.safe_load(open(t.save_dir / "coteach.yaml"))
-    assert ct["noise_rate"] == 0.3 and ct["mode"] == "per-object"
+    assert ct["noise_rate"] == 0.3 and ct["coteach_mode"] == "per-object"
     args = yaml.safe_load(open(t.save_dir / "args.yaml"))
     assert "noise_rate" not in args and "mode" in args  # Ultralytics' own 'mode' (train), not ours
 

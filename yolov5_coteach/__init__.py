@@ -5,13 +5,15 @@ Importing the package imports nothing heavy and patches nothing; the trainer pul
 
 from .config import CoTeachConfig
 from .schedule import forget_rate, num_keep
-from .selection import aggregate_per_object, candidate_scores, normalized_rank, select_small_loss
+from .selection import aggregate_per_object, aggregate_terms, candidate_scores, combine_terms, normalized_rank, select_small_loss
 
 __all__ = [
     "CoTeachConfig",
     "CoTeachTrainer",
     "aggregate_per_object",
+    "aggregate_terms",
     "candidate_scores",
+    "combine_terms",
     "forget_rate",
     "num_keep",
     "normalized_rank",

@@ -6,7 +6,6 @@ imported here; ``tests/test_compat.py`` imports each one, so an upgrade that mov
 
 from __future__ import annotations
 
-import os
 import re
 
 SUPPORTED_ULTRALYTICS = (">=8.4.150", "<8.5")
@@ -54,7 +53,7 @@ from ultralytics.utils import DEFAULT_CFG, DEFAULT_CFG_DICT, DEFAULT_CFG_KEYS  #
 from ultralytics.engine.trainer import BaseTrainer  # noqa: E402
 from ultralytics.models.yolo.detect import DetectionTrainer, DetectionValidator  # noqa: E402
 from ultralytics.nn.tasks import DetectionModel, Ensemble, load_checkpoint  # noqa: E402
-from ultralytics.utils import LOGGER, RANK, SETTINGS, __version__  # noqa: E402
+from ultralytics.utils import LOGGER, RANK, __version__  # noqa: E402
 from ultralytics.utils.loss import BboxLoss, DFLoss, E2ELoss, v8DetectionLoss  # noqa: E402
 from ultralytics.utils.metrics import bbox_iou  # noqa: E402
 from ultralytics.utils.tal import bbox2dist, make_anchors  # noqa: E402
@@ -77,20 +76,3 @@ def is_end2end_head(model) -> bool:
     """Return True for heads trained with the end-to-end (one-to-one + one-to-many) loss: YOLO26, YOLOv10."""
     head = model.model[-1]
     return getattr(head, "one2one_cv2", None) is not None or getattr(head, "end2end", False)
-
-
-def offline_env() -> None:
-    """Make Ultralytics offline-safe: no DNS probe, no downloads, no telemetry, no pip auto-install.
-
-    Sets environment variables only where the user has not set them, so an explicit choice wins. Call before
-    importing ultralytics (the CLI and tests do); ``YOLO_OFFLINE`` is read at import time.
-    """
-    os.environ.setdefault("YOLO_OFFLINE", "1")
-    os.environ.setdefault("YOLO_AUTOINSTALL", "0")
-    os.environ.setdefault("ULTRALYTICS_SKIP_REQUIREMENTS_CHECKS", "1")
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
-
-
-def disable_integrations() -> None:
-    """Turn off sync and logger integrations that reach the network (settings are persistent per config dir)."""
-    SETTINGS.update(sync=False, clearml=False, comet=False, mlflow=False, dvc=False, raytune=False, wandb=False)

@@ -1,7 +1,9 @@
 """Co-teaching hyper-parameters: declared once, validated early, kept apart from Ultralytics' own keys (STYLE.md §7).
 
 Ultralytics rejects unknown keys, so these never enter ``trainer.args``. A hyp yaml may hold both kinds:
-``split_overrides`` separates them.
+``split_overrides`` separates them. No key here shares a name with an Ultralytics key (``tests/test_config.py``
+checks it against ``DEFAULT_CFG_KEYS``): Ultralytics' ``Model.train`` puts ``mode="train"`` into the overrides, so the
+co-teaching mode is ``coteach_mode`` (the CLI flag stays ``--mode``).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ class CoTeachConfig:
     """Settings of per-object co-teaching (../shared/method.md, Algorithm 1).
 
     Attributes:
-        mode: ``per-object`` (the paper), ``per-image`` (standard co-teaching, Han et al. 2018) or ``none`` (plain
+        coteach_mode: ``per-object`` (the paper), ``per-image`` (standard co-teaching, Han et al. 2018) or ``none`` (plain
             training of one model: the paper's "Base").
         select: ``object`` ranks ground-truth boxes (the peer's loss aggregated over the anchors assigned to each box,
             whole boxes kept or dropped); ``anchor`` ranks positive anchors one by one.
@@ -38,18 +40,19 @@ class CoTeachConfig:
             term ranked among the batch's candidates, a candidate scored by its worst term; no λ needed).
         object_reduce: aggregation of each term over an object's anchors when ``select == "object"``.
         noise_rate: r̂, the estimated share of noisy positives (paper: 0.2).
-        ramp_epochs: T_k, epochs over which the forget rate ramps from 0 to r̂ (paper: 150 of 300).
+        ramp_epochs: T_k, epochs over which the forget rate ramps from 0 to r̂; ``None`` (the default, for every
+            entry point) means half of the run's epochs, the paper's 150 of 300 (``resolve_ramp``).
         sel_box, sel_cls, sel_dfl, sel_obj: λ weights of l_sel (paper: λ_box 0.05, λ_cls 0.3, λ_obj 0.7).
     """
 
-    mode: str = "per-object"  # per-object | per-image | none
+    coteach_mode: str = "per-object"  # per-object | per-image | none
     select: str = "object"  # object | anchor (per-object mode only)
     select_loss: str = "box+cls"  # l_sel terms, '+'-joined from box, cls, dfl, obj
     select_signal: str = "hard"  # hard (paper) | weighted (Ultralytics' assigner-weighted terms, ablation)
     select_combine: str = "sum"  # sum (paper: λ-weighted) | max-rank (worst per-term rank)
     object_reduce: str = "mean"  # mean | min | max | sum over an object's anchors
     noise_rate: float = 0.2  # r̂ (paper 0.2)
-    ramp_epochs: int = 150  # T_k (paper 150)
+    ramp_epochs: int | None = None  # T_k; None = half of the epochs (paper: 150 of 300)
     sel_box: float = 0.05  # λ_box in l_sel (paper)
     sel_cls: float = 0.3  # λ_cls in l_sel (paper)
     sel_dfl: float = 0.05  # λ_dfl in l_sel, used only when 'dfl' is a selection term
@@ -78,7 +81,7 @@ class CoTeachConfig:
             if getattr(self, key) not in allowed:
                 raise ValueError(f"coteach key '{key}' must be one of {allowed}, got {getattr(self, key)!r}")
 
-        _in("mode", MODES)
+        _in("coteach_mode", MODES)
         _in("select", SELECTS)
         _in("select_signal", SIGNALS)
         _in("select_combine", COMBINES)
@@ -88,14 +91,21 @@ class CoTeachConfig:
             raise ValueError(f"coteach key 'select_loss' must be '+'-joined terms from {TERMS}, got {self.select_loss!r}")
         if not 0.0 <= float(self.noise_rate) < 1.0:
             raise ValueError(f"coteach key 'noise_rate' must be in [0, 1), got {self.noise_rate}")
-        if int(self.ramp_epochs) < 0:
+        if self.ramp_epochs is not None and int(self.ramp_epochs) < 0:
             raise ValueError(f"coteach key 'ramp_epochs' must be >= 0, got {self.ramp_epochs}")
         if self.cpu_threads is not None and int(self.cpu_threads) < 1:
             raise ValueError(f"coteach key 'cpu_threads' must be >= 1, got {self.cpu_threads}")
         for k in ("sel_box", "sel_cls", "sel_dfl", "sel_obj"):
             if float(getattr(self, k)) < 0:
                 raise ValueError(f"coteach key '{k}' must be >= 0, got {getattr(self, k)}")
-        self.noise_rate, self.ramp_epochs = float(self.noise_rate), int(self.ramp_epochs)
+        self.noise_rate = float(self.noise_rate)
+        self.ramp_epochs = None if self.ramp_epochs is None else int(self.ramp_epochs)
+        return self
+
+    def resolve_ramp(self, epochs: int) -> CoTeachConfig:
+        """Fix ``ramp_epochs`` for a run of ``epochs`` epochs if unset: half of them, at least 1 (the paper: 150/300)."""
+        if self.ramp_epochs is None:
+            self.ramp_epochs = max(1, int(epochs) // 2)
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -109,7 +119,10 @@ class CoTeachConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> CoTeachConfig:
-        """Build from a dict, rejecting unknown keys by name."""
+        """Build from a dict, rejecting unknown keys by name (a checkpoint's legacy ``mode`` is read as ``coteach_mode``)."""
+        d = dict(d)
+        if "mode" in d and "coteach_mode" not in d:
+            d["coteach_mode"] = d.pop("mode")
         unknown = set(d) - cls.keys()
         if unknown:
             raise ValueError(f"unknown coteach keys {sorted(unknown)}; valid keys are {sorted(cls.keys())}")
@@ -128,6 +141,8 @@ def split_overrides(overrides: dict[str, Any]) -> tuple[dict[str, Any], dict[str
     ours = CoTeachConfig.keys()
     ul = {k: v for k, v in overrides.items() if k not in ours}
     ct = {k: v for k, v in overrides.items() if k in ours}
+    if ul.get("mode") in MODES:  # a hyp file of an earlier release: 'mode: per-object' meant ours
+        ct.setdefault("coteach_mode", ul.pop("mode"))
     return ul, ct
 
 

@@ -9,12 +9,31 @@ from __future__ import annotations
 import torch
 
 from .config import CoTeachConfig
-from .selection import candidate_scores, select_small_loss
+from .distributed import gather_candidates
+from .selection import aggregate_terms, candidate_scores, combine_terms, select_small_loss
 
 
 def object_scores(terms: dict[str, torch.Tensor], a, cfg: CoTeachConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """One score per ground-truth object of the batch from the peer's per-positive terms (``cfg`` decides how)."""
     return candidate_scores(terms, cfg.weights, a.fg_rows, a.n_targets, cfg.object_reduce, cfg.select_combine)
+
+
+def select_over_batch(per_term: dict[str, torch.Tensor], valid: torch.Tensor, rate: float, cfg: CoTeachConfig):
+    """Keep mask of this process's candidates, ranked among the whole mini-batch's (all DDP ranks' candidates).
+
+    Args:
+        per_term (dict[str, torch.Tensor]): The peer's terms per candidate (``selection.aggregate_terms``), each (n,).
+        valid (torch.Tensor): (n,) bool, candidates with at least one positive.
+        rate (float): Forget rate r_e.
+        cfg (CoTeachConfig): ``weights`` and ``select_combine``.
+
+    Returns:
+        (torch.Tensor): (n,) bool, the candidates to train on.
+    """
+    names = list(per_term)
+    values, valid_all, mine = gather_candidates(torch.stack([per_term[t] for t in names], 1), valid)
+    score = combine_terms({t: values[:, i] for i, t in enumerate(names)}, cfg.weights, valid_all, cfg.select_combine)
+    return select_small_loss(score, rate, valid=valid_all)[mine]
 
 
 def _check_terms(terms, cfg):
@@ -61,17 +80,17 @@ class CoTeachCriterion:
         cfg, fg = self.cfg, a.fg
         keep = torch.zeros_like(fg)
         _check_terms(peer_terms, cfg)
-        if cfg.mode == "per-image":  # standard co-teaching: an image's score is the mean over its positives
-            score, has = candidate_scores(peer_terms, cfg.weights, a.fg_images, fg.shape[0], "mean", cfg.select_combine)
-            keep_img = select_small_loss(score, self.rate, valid=has) | ~has  # images without positives always kept
+        if cfg.coteach_mode == "per-image":  # standard co-teaching: an image's score is the mean over its positives
+            per_term, has = aggregate_terms(peer_terms, cfg.weights, a.fg_images, fg.shape[0], "mean")
+            keep_img = select_over_batch(per_term, has, self.rate, cfg) | ~has  # images without positives kept
             ignore = (~keep_img)[:, None].expand_as(fg)  # a dropped image is removed from the loss entirely
             return fg & ~ignore, ignore
         if cfg.select == "object":
-            score, has = object_scores(peer_terms, a, cfg)
-            keep[fg] = select_small_loss(score, self.rate, valid=has)[a.fg_rows]
+            per_term, has = aggregate_terms(peer_terms, cfg.weights, a.fg_rows, a.n_targets, cfg.object_reduce)
+            keep[fg] = select_over_batch(per_term, has, self.rate, cfg)[a.fg_rows]
         else:
-            score, _ = candidate_scores(peer_terms, cfg.weights, combine=cfg.select_combine)
-            keep[fg] = select_small_loss(score, self.rate)
+            per_term, has = aggregate_terms(peer_terms, cfg.weights)
+            keep[fg] = select_over_batch(per_term, has, self.rate, cfg)
         return keep, None
 
     def __call__(self, preds_f, preds_g, batch: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:

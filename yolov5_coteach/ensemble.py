@@ -20,6 +20,7 @@ import torch
 from torch import nn
 
 from .compat import Ensemble
+from .offline import offline_env
 
 KINDS = ("mean", "nms")
 
@@ -87,10 +88,12 @@ def main(argv=None):
     p.add_argument("--imgsz", type=int, default=640)
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--offline", action="store_true", help="no downloads, no network checks")
     a = p.parse_args(argv)
-    from .compat import load_checkpoint, offline_env
+    if a.offline:
+        offline_env()
+    from .compat import load_checkpoint
 
-    offline_env()
     rows = {}
     for w in a.weights:
         rows[w] = validate(load_checkpoint(w, device=a.device)[0].float().eval(), a.data, a.imgsz, a.batch, a.device)

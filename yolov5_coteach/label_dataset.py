@@ -124,13 +124,13 @@ class ImageFiles(torch.utils.data.Dataset):
 def resolve_source(args) -> tuple[dict, dict[str, list[Path]], dict[str, Path | None]]:
     """Names, prompts and image lists per split from ``--data`` or ``--source``/``--names``."""
     if args.data:
-        from .compat import offline_env
-
-        offline_env()
         from ultralytics.data.utils import check_det_dataset
 
-        raw = yaml.safe_load(Path(args.data).read_text()) or {}
-        data = check_det_dataset(str(args.data))
+        from .resources import resolve_config
+
+        path = resolve_config(args.data, "data")
+        raw = yaml.safe_load(Path(path).read_text()) or {} if Path(path).is_file() else {}
+        data = check_det_dataset(path)
         names = {int(k): v for k, v in data["names"].items()}
         splits, roots = {}, {}
         for s in ("train", "val", "test"):
@@ -286,7 +286,8 @@ def evaluate_owlv2(lab: OwlLabeller, files: list[Path], names: dict, args) -> di
 def get_args_parser() -> argparse.ArgumentParser:
     """Arguments of ``label_owlv2.py``."""
     p = argparse.ArgumentParser(description="Label images with OWLv2 into a YOLO dataset of pseudo labels.")
-    p.add_argument("--data", default=None, help="YOLOv5 data yaml (names; optional prompts: {class: [text, ...]})")
+    p.add_argument("--data", default=None,
+                   help="data yaml, a path or a built-in name such as kitti.yaml (names; optional prompts: {class: [text]})")
     p.add_argument("--source", default=None, help="folder of images (with --names) instead of --data")
     p.add_argument("--names", default=None, help="comma-separated class names for --source")
     p.add_argument("--model", default=DEFAULT_MODEL, help="local checkpoint directory or hub id")
@@ -306,6 +307,8 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--shard", default=None, help="i/n: label the i-th of n disjoint shards")
     p.add_argument("--overwrite", action="store_true", help="relabel everything (settings changed)")
     p.add_argument("--eval", action="store_true", help="also evaluate OWLv2 as a detector on val (eval.json)")
+    p.add_argument("--offline", action="store_true",
+                   help="local checkpoints only, no downloads (HF_HUB_OFFLINE=1, YOLO_OFFLINE=1 for this process)")
     return p
 
 
@@ -317,5 +320,10 @@ def main(args: argparse.Namespace) -> dict:
 
 
 def cli(argv=None):
-    """Console-script entry point."""
-    main(get_args_parser().parse_args(argv))
+    """Console-script entry point (``--offline`` is applied before Ultralytics or transformers is imported)."""
+    args = get_args_parser().parse_args(argv)
+    if args.offline:
+        from .offline import offline_env
+
+        offline_env()
+    main(args)

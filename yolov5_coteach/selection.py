@@ -101,6 +101,49 @@ def normalized_rank(score: torch.Tensor, valid: torch.Tensor | None = None) -> t
 COMBINES = ("sum", "max-rank")
 
 
+def aggregate_terms(
+    terms: dict[str, torch.Tensor],
+    weights: dict[str, float],
+    index: torch.Tensor | None = None,
+    n: int | None = None,
+    reduce: str = "mean",
+) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """Each term taking part (the keys of ``weights``) reduced over a candidate's anchors.
+
+    Returns:
+        per_term (dict[str, torch.Tensor]): Term → (n,) per candidate ((M,) per anchor when ``index`` is None).
+        valid (torch.Tensor): Bool, candidates with at least one anchor.
+    """
+    if not weights:
+        raise ValueError("candidate_scores needs at least one term")
+    per_term, valid = {}, None
+    for t in weights:
+        v = terms[t].detach().float()
+        if index is not None:
+            v, valid = aggregate_per_object(v, index, n, reduce)
+        per_term[t] = v
+    if valid is None:
+        valid = torch.ones_like(v, dtype=torch.bool)
+    return per_term, valid
+
+
+def combine_terms(
+    per_term: dict[str, torch.Tensor], weights: dict[str, float], valid: torch.Tensor, combine: str = "sum"
+) -> torch.Tensor:
+    """One score per candidate from its aggregated terms: ``sum`` (Σ λ_t·l_t) or ``max-rank`` (worst per-term rank).
+
+    The ranks of ``max-rank`` are taken among all candidates given, so the caller decides what "the batch" is (under
+    DDP, every rank's candidates: ``distributed.gather_candidates``). 0 where ``valid`` is False.
+    """
+    if combine not in COMBINES:
+        raise ValueError(f"combine must be one of {COMBINES}, got {combine!r}")
+    if combine == "sum":
+        score = sum(float(weights[t]) * v for t, v in per_term.items())
+    else:
+        score = torch.stack([normalized_rank(v, valid) for v in per_term.values()]).amax(0)
+    return torch.where(valid, score, torch.zeros_like(score))
+
+
 def candidate_scores(
     terms: dict[str, torch.Tensor],
     weights: dict[str, float],
@@ -138,18 +181,5 @@ def candidate_scores(
     """
     if combine not in COMBINES:
         raise ValueError(f"combine must be one of {COMBINES}, got {combine!r}")
-    if not weights:
-        raise ValueError("candidate_scores needs at least one term")
-    per_term, valid = {}, None
-    for t in weights:
-        v = terms[t].detach().float()
-        if index is not None:
-            v, valid = aggregate_per_object(v, index, n, reduce)
-        per_term[t] = v
-    if valid is None:
-        valid = torch.ones_like(v, dtype=torch.bool)
-    if combine == "sum":
-        score = sum(float(weights[t]) * v for t, v in per_term.items())
-    else:
-        score = torch.stack([normalized_rank(v, valid) for v in per_term.values()]).amax(0)
-    return torch.where(valid, score, torch.zeros_like(score)), valid
+    per_term, valid = aggregate_terms(terms, weights, index, n, reduce)
+    return combine_terms(per_term, weights, valid, combine), valid

@@ -31,6 +31,7 @@ from .compat import (
     unwrap_model,
 )
 from .config import CoTeachConfig, split_overrides
+from .resources import find_config
 from .instrument import NoiseProbe, find_noise_log, selection_quality
 from .pair import CoTeachPair, models_identical
 from .schedule import forget_rate
@@ -39,21 +40,64 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file and ``os.replace``, so a crash never leaves half a file."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # a full disk or a kill leaves no partial file behind; the old one stays
+        raise
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """Load a checkpoint dict, with an error naming the file when it is unreadable (truncated, corrupt, not torch)."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {p}")
+    try:
+        ckpt = torch.load(p, map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001 - torch raises several kinds for a damaged file
+        raise ValueError(f"{p}: not a readable checkpoint ({type(e).__name__}: {e})") from e
+    if not isinstance(ckpt, dict):
+        raise ValueError(f"{p}: not an Ultralytics/co-teaching checkpoint (a {type(ckpt).__name__}, not a dict)")
+    return ckpt
 
 
 def _read_coteach_from_ckpt(resume) -> dict | None:
-    """Co-teaching settings stored in a resume checkpoint (``None`` if it has none)."""
+    """Co-teaching settings stored in a resume checkpoint; a clear error for a file that cannot be resumed."""
     from ultralytics.utils.files import get_latest_run
 
-    p = Path(resume) if isinstance(resume, (str, Path)) and Path(resume).exists() else Path(get_latest_run())
-    if not p.is_file():
-        raise FileNotFoundError(f"resume checkpoint not found: {resume!r}")
-    ckpt = torch.load(p, map_location="cpu", weights_only=False)
+    p = Path(resume) if isinstance(resume, (str, Path)) and Path(resume).exists() else None
+    if p is None:
+        if isinstance(resume, (str, Path)):
+            raise FileNotFoundError(f"resume checkpoint not found: {resume}")
+        p = Path(get_latest_run() or "")
+        if not p.is_file():
+            raise FileNotFoundError("resume: no last.pt found under the runs folder; pass --resume path/to/last.pt")
+    ckpt = read_checkpoint(p)
     ct = dict(ckpt.get("coteach") or {})
-    ct.pop("role", None)
-    return ct or None
+    role = ct.pop("role", None)
+    if not ct:
+        raise ValueError(
+            f"{p}: not a co-teaching checkpoint (no 'coteach' settings): it was not written by train_coteach.py. "
+            f"To start a pair from its weights, use --weights {p}"
+        )
+    if role == "g" or ckpt.get("optimizer") is None or ckpt.get("epoch", -1) < 0:
+        raise ValueError(
+            f"{p}: not resumable (a finished or single-model file: role {role!r}, epoch {ckpt.get('epoch')}); "
+            f"resume from the run's weights/last.pt"
+        )
+    return ct
+
+
+def peer_from_checkpoint(path: str | Path):
+    """Model g stored inside one of our checkpoints (``ema_g``), as float32, or None for any other file."""
+    if not str(path).endswith(".pt") or not Path(path).is_file():
+        return None
+    g = read_checkpoint(path).get("ema_g")
+    return None if g is None else g.float()
 
 
 class CoTeachValidator(DetectionValidator):
@@ -105,11 +149,15 @@ class CoTeachTrainer(DetectionTrainer):
                     LOGGER.warning(f"Resume ignores co-teaching keys {changed}, using the checkpoint's values.")
                 ct = saved
         self.coteach = CoTeachConfig.from_dict(ct)
+        if isinstance(ul.get("data"), str) and (ours := find_config(ul["data"], "data")) is not None:
+            if Path(ul["data"]).name == ul["data"]:  # a bare name of ours (demo.yaml, kitti.yaml): from any folder
+                ul["data"] = str(ours)
         if ul.get("compile"):
             LOGGER.warning("compile is not supported for a model pair and is disabled.")
         ul["compile"] = False
         super().__init__(cfg, ul, _callbacks)
         self.args.compile = False
+        self.coteach.resolve_ramp(self.args.epochs)  # the one default for every entry point: half of the epochs
         if self.device.type == "cpu":
             # Ultralytics' select_device sets min(8, cores - 1) threads, i.e. 1 on a 2-core machine; measured on the
             # demo (2 cores, 2 loader workers): 26.9 s/epoch with 1 thread, 16.3 s with 2.
@@ -126,7 +174,7 @@ class CoTeachTrainer(DetectionTrainer):
     @property
     def has_peer(self) -> bool:
         """True unless training one model plainly (mode ``none``)."""
-        return self.coteach.mode != "none"
+        return self.coteach.coteach_mode != "none"
 
     # ---- model ---------------------------------------------------------------------------------------------
     def setup_model(self):
@@ -158,7 +206,8 @@ class CoTeachTrainer(DetectionTrainer):
                 torch.manual_seed(int(self.args.seed) + 1000)
                 weights = None
                 if str(self.args.model).endswith(".pt") and self.args.pretrained is not False:
-                    weights, _ = load_checkpoint(self.args.model)
+                    # one of our checkpoints carries its own g: fine-tune the pair, not two copies of f
+                    weights = peer_from_checkpoint(self.args.model) or load_checkpoint(self.args.model)[0]
                 model_g = self.get_model(cfg=cfg, weights=weights, verbose=verbose)
         if models_identical(model_f, model_g):
             LOGGER.warning(
@@ -274,6 +323,12 @@ class CoTeachTrainer(DetectionTrainer):
             self.metrics_g = self.validator_g(model=self.best_g)
             self.metrics_g.pop("fitness", None)
 
+    def plot_metrics(self):
+        """``results.png`` with f and g on shared axes, the forget rate and kept shares, and the noise probe."""
+        from .plots import plot_pair_results
+
+        self.on_plot(plot_pair_results(self.csv))
+
     # ---- checkpoints ---------------------------------------------------------------------------------------
     @staticmethod
     def _snapshot(model: nn.Module) -> nn.Module:
@@ -285,6 +340,20 @@ class CoTeachTrainer(DetectionTrainer):
         return m
 
     def save_model(self):
+        """Checkpoints of both models; a failed write (full disk, lost mount) is reported and training goes on.
+
+        The previous files stay intact (each write is atomic), so a later epoch or ``--resume`` still has them.
+        """
+        try:
+            return self._save_pair()
+        except OSError as e:
+            LOGGER.error(
+                f"co-teaching: could not write checkpoints to {self.wdir} ({type(e).__name__}: {e}); the previous "
+                f"{self.last.name} is kept and the next epoch tries again"
+            )
+            return False
+
+    def _save_pair(self):
         """Write ``last.pt``/``best.pt`` (f; g inside as ``ema_g`` for resume) and ``last_g.pt``/``best_g.pt``.
 
         Mirrors ``BaseTrainer.save_model`` of ultralytics 8.4.190 (EMA NaN resync, fp16 snapshot, same keys), but
@@ -351,7 +420,10 @@ class CoTeachTrainer(DetectionTrainer):
     def _pair_from_ckpt(self, ckpt) -> CoTeachPair:
         g = ckpt.get("ema_g") if self.has_peer else None
         if self.has_peer and g is None:
-            raise RuntimeError("checkpoint has no 'ema_g' (model g): it was not written by a co-teaching run")
+            raise RuntimeError(
+                f"{self.args.resume if isinstance(self.args.resume, str) else 'checkpoint'}: has no 'ema_g' (model g), "
+                "so it was not written by a co-teaching run"
+            )
         return CoTeachPair(ckpt["ema"], g, self.coteach)
 
     def _load_checkpoint_state(self, ckpt):
@@ -414,7 +486,7 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
     """``on_train_epoch_start``: set r_e for this epoch (the paper counts epochs from 1)."""
     pair = unwrap_model(trainer.model)
     cfg = trainer.coteach
-    pair.rate = forget_rate(trainer.epoch + 1, cfg.noise_rate, cfg.ramp_epochs) if cfg.mode != "none" else 0.0
+    pair.rate = forget_rate(trainer.epoch + 1, cfg.noise_rate, cfg.ramp_epochs) if cfg.coteach_mode != "none" else 0.0
 
 
 __all__ = ["CoTeachTrainer", "CoTeachValidator", "atomic_write_bytes"]

@@ -12,8 +12,11 @@ from pathlib import Path
 import yaml
 
 from ..noise import format_yolo_line, write_text_atomic
+from ..resources import find_config
 
-DATA_DIR = Path(__file__).resolve().parent.parent.parent / "data"
+
+class DatasetNotFoundError(FileNotFoundError):
+    """A dataset is not on disk (and could not be fetched); the message says how to get it."""
 
 
 def xyxy_to_yolo(x1: float, y1: float, x2: float, y2: float, w: int, h: int, min_size: float = 1.0):
@@ -39,8 +42,11 @@ def xyxy_to_yolo(x1: float, y1: float, x2: float, y2: float, w: int, h: int, min
 
 
 def load_class_yaml(name: str) -> dict:
-    """The project's data yaml for ``name`` (``data/<name>.yaml``): names and prompts."""
-    return yaml.safe_load((DATA_DIR / f"{name}.yaml").read_text())
+    """The project's data yaml for ``name`` (``data/<name>.yaml``, shipped in the package): names and prompts."""
+    p = find_config(name, "data")
+    if p is None:
+        raise FileNotFoundError(f"no built-in data yaml {name!r}")
+    return yaml.safe_load(p.read_text())
 
 
 def image_size(path: Path) -> tuple[int, int]:
