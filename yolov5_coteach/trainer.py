@@ -314,14 +314,23 @@ class CoTeachTrainer(DetectionTrainer):
         return out
 
     def final_eval(self):
-        """Upstream final validation of ``best.pt`` (f), then of ``best_g.pt``."""
-        super().final_eval()
+        """Final validation of ``best_g.pt`` (g), then upstream's of ``best.pt`` (f); its ``on_fit_epoch_end`` sees both."""
+        self._final_metrics_g = None
         if self.validator_g is not None and self.best_g.exists() and RANK in {-1, 0}:
             LOGGER.info(f"\nValidating {self.best_g}...")
             self.validator_g.args.plots = self.args.plots
             self.validator_g.args.compile = False
             self.metrics_g = self.validator_g(model=self.best_g)
             self.metrics_g.pop("fitness", None)
+            self._final_metrics_g = self.metrics_g
+        super().final_eval()
+        self._final_metrics_g = None
+
+    def run_callbacks(self, event: str):
+        """Upstream callbacks; the final ``on_fit_epoch_end`` gets g's final metrics next to f's (loggers log both)."""
+        if event == "on_fit_epoch_end" and getattr(self, "_final_metrics_g", None):
+            self.metrics = self._merge_metrics(self.metrics, self._final_metrics_g)
+        super().run_callbacks(event)
 
     def plot_metrics(self):
         """``results.png`` with f and g on shared axes, the forget rate and kept shares, and the noise probe."""
@@ -392,6 +401,9 @@ class CoTeachTrainer(DetectionTrainer):
             **common,
         }
         self.wdir.mkdir(parents=True, exist_ok=True)
+        for stale in self.wdir.glob(".*.pt.tmp*"):  # left by a process killed mid-write (atomic_write_bytes)
+            if stale.name.rsplit("tmp", 1)[-1] != str(os.getpid()):
+                stale.unlink(missing_ok=True)
         buf = io.BytesIO()
         torch.save(ckpt_f, buf)
         data = buf.getvalue()
@@ -444,6 +456,18 @@ class CoTeachTrainer(DetectionTrainer):
         LOGGER.info(f"Resuming co-teaching {self.args.model} from epoch {start_epoch + 1} to {self.epochs} epochs")
         self._load_checkpoint_state(ckpt)
         self.start_epoch = start_epoch
+        if RANK in {-1, 0}:
+            self._trim_results(start_epoch)
+
+    def _trim_results(self, epochs_done: int) -> None:
+        """Drop ``results.csv`` rows past the checkpoint (a run killed after logging epoch e but before saving it
+        would otherwise log e twice)."""
+        if not self.csv.is_file():
+            return
+        lines = self.csv.read_text().splitlines(keepends=True)
+        keep = lines[:1] + [ln for ln in lines[1:] if ln.strip() and float(ln.split(",")[0]) <= epochs_done]
+        if len(keep) != len(lines):
+            atomic_write_bytes(self.csv, "".join(keep).encode())
 
     def _handle_nan_recovery(self, epoch):
         """Detect a NaN/Inf loss or fitness and restore both models from ``last.pt``.

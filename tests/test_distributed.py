@@ -1,0 +1,56 @@
+"""Selection under DDP: two gloo processes on CPU keep exactly what one process keeps on the whole batch."""
+
+import socket
+
+import pytest
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+
+from yolov5_coteach.config import CoTeachConfig
+from yolov5_coteach.criterion import select_over_batch
+
+# 9 candidates of one mini-batch: rank 0 holds the first 4 (its images), rank 1 the other 5.
+BOX = torch.tensor([0.10, 0.90, 0.30, 0.20, 0.80, 0.05, 0.60, 0.40, 0.70])
+CLS = torch.tensor([0.50, 0.10, 0.20, 0.90, 0.30, 0.40, 0.05, 0.10, 0.15])
+VALID = torch.tensor([True, True, True, True, False, True, True, True, True])
+SPLIT = 4
+CFGS = [CoTeachConfig(), CoTeachConfig(select_combine="max-rank")]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _worker(rank, port, out):
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=2)
+    sl = slice(0, SPLIT) if rank == 0 else slice(SPLIT, None)
+    for i, cfg in enumerate(CFGS):
+        out[rank, i, sl.start or 0: (sl.start or 0) + len(BOX[sl])] = select_over_batch(
+            {"box": BOX[sl], "cls": CLS[sl]}, VALID[sl], 0.3, cfg
+        ).to(torch.uint8)
+    dist.barrier()
+    dist.destroy_process_group()
+
+
+def test_single_process_reference_by_hand():
+    # l_sel = 0.05 box + 0.3 cls: 0.155, 0.075, 0.075, 0.28, (4 invalid), 0.1225, 0.045, 0.05, 0.08.
+    # k = ceil(0.7 * 8 valid) = 6 kept: the two largest, candidates 3 (0.28) and 0 (0.155), are dropped; 4 never kept.
+    # Rank 0 alone would drop only 3 (k = ceil(0.7 * 4) = 3) and rank 1 alone its largest, 5 (0.1225).
+    keep = select_over_batch({"box": BOX, "cls": CLS}, VALID, 0.3, CFGS[0])
+    assert keep.tolist() == [False, True, True, False, False, True, True, True, True]
+
+
+@pytest.mark.parametrize("i", range(len(CFGS)))
+def test_two_gloo_ranks_select_what_one_process_selects(i):
+    out = torch.zeros(2, len(CFGS), len(BOX), dtype=torch.uint8).share_memory_()
+    mp.spawn(_worker, args=(_free_port(), out), nprocs=2, join=True)
+    got = torch.cat([out[0, i, :SPLIT], out[1, i, SPLIT:]]).bool()
+    ref = select_over_batch({"box": BOX, "cls": CLS}, VALID, 0.3, CFGS[i])
+    assert got.tolist() == ref.tolist()
+    # ... and differs from ranking each rank's share alone (what the result would be without the gather)
+    alone = torch.cat([select_over_batch({"box": BOX[:SPLIT], "cls": CLS[:SPLIT]}, VALID[:SPLIT], 0.3, CFGS[i]),
+                       select_over_batch({"box": BOX[SPLIT:], "cls": CLS[SPLIT:]}, VALID[SPLIT:], 0.3, CFGS[i])])
+    assert alone.tolist() != ref.tolist()
