@@ -1,4 +1,6 @@
 # The demo with CLEAN train labels (same images, hard-linked): the upper bound of the noisy_demo benchmark.
+# Same dataset root as demo.yaml (under Ultralytics' datasets_dir).
+path: coteach_demo
 train: demo/clean/images/train
 val: demo/images/val
 names:

@@ -1,7 +1,9 @@
-# KITTI 2D object detection as a YOLO dataset, made by:
-#   python -m yolov5_coteach.convert kitti --src /data/kitti --out /data/kitti_yolo   (seeded 80:20 split)
-# which writes /data/kitti_yolo/data.yaml with an absolute `path:`. To use this file instead, set `path:` below.
-# Vague classes Misc and DontCare are removed (the paper: a prompt cannot describe them).
+# KITTI 2D object detection, the paper's 7 classes (vague Misc and DontCare removed: a prompt cannot describe them).
+# `train-coteach --data kitti.yaml` finds it under Ultralytics' datasets_dir/kitti_yolo; when it is missing, the
+# download step below fetches Ultralytics' KITTI archive (5,985 train / 1,496 val) and drops `misc` (online only).
+# Offline or with the official zips, make it yourself (each writes OUT/data.yaml):
+#   python -m yolov5_coteach.convert kitti-yolo --src kitti.zip --out DATASETS_DIR/kitti_yolo   (Ultralytics' archive)
+#   python -m yolov5_coteach.convert kitti --src /data/kitti --out /data/kitti_yolo   (official zips, seeded 80:20)
 path: kitti_yolo # dataset root (relative paths resolve under Ultralytics' datasets_dir)
 train: images/train
 val: images/val
@@ -22,3 +24,6 @@ prompts:
   4: ["a person sitting", "a seated person"]
   5: ["a cyclist", "a person riding a bicycle"]
   6: ["a tram", "a streetcar"]
+download: |
+  from yolov5_coteach.convert.kitti_yolo import download
+  download(yaml["path"])

@@ -168,13 +168,18 @@ def test_nan_loss_recovers_both_models_from_last(tiny_demo, tmp_path):
 
 
 def test_demo_yaml_generates_its_dataset_on_first_use(tmp_path):
-    import shutil
     from pathlib import Path
 
     from ultralytics.data.utils import check_det_dataset
 
-    src = Path(__file__).resolve().parent.parent / "data" / "demo.yaml"
-    shutil.copy(src, tmp_path / "demo.yaml")
+    import yaml
+
+    from yolov5_coteach.resources import resolve_config
+
+    y = yaml.safe_load(open(resolve_config("demo.yaml", "data")))
+    assert y["path"] == "coteach_demo"  # relative: Ultralytics puts it under its datasets_dir, never in the package
+    y["path"] = str(tmp_path)  # ... here, the test's own folder
+    (tmp_path / "demo.yaml").write_text(yaml.safe_dump(y))
     data = check_det_dataset(str(tmp_path / "demo.yaml"))
     assert Path(data["val"]).is_dir() and len(list(Path(data["train"]).glob("*.jpg"))) == 400
     assert (tmp_path / "demo" / "noise.json").is_file()

@@ -1,4 +1,4 @@
-"""``python -m yolov5_coteach.convert {kitti,bdd100k,acdc,coco,mix,noise-report} ...``"""
+"""``python -m yolov5_coteach.convert {kitti,kitti-yolo,bdd100k,acdc,coco,mix,noise-report} ...``"""
 
 from __future__ import annotations
 
@@ -23,6 +23,10 @@ def get_args_parser() -> argparse.ArgumentParser:
             s.add_argument("--train-json", required=True)
             s.add_argument("--val-json", required=True)
             s.add_argument("--dataset", default=None, help="project data yaml giving class order (kitti, acdc, ...)")
+    k = sub.add_parser("kitti-yolo", help="Ultralytics' KITTI (kitti.zip, YOLO format, 8 classes) -> the paper's 7")
+    k.add_argument("--src", required=True, help="kitti.zip or the folder it unpacks to")
+    k.add_argument("--out", required=True, help="output YOLO dataset root")
+    k.add_argument("--copy", action="store_true", help="copy images instead of linking them")
     m = sub.add_parser("mix", help="ablation mixes: a share of train images, a share with ground truth")
     m.add_argument("--pseudo", required=True, help="YOLO dataset root whose train labels are pseudo labels")
     m.add_argument("--gt", required=True, help="YOLO dataset root with ground truth for the same images")
@@ -49,7 +53,11 @@ def main(args: argparse.Namespace):
         from ..noise_report import main as report
 
         return report(args)
-    if args.cmd == "kitti":
+    if args.cmd == "kitti-yolo":
+        from .kitti_yolo import convert_kitti_yolo
+
+        w = convert_kitti_yolo(args.src, args.out, args.copy)
+    elif args.cmd == "kitti":
         from .kitti import convert_kitti
 
         w = convert_kitti(args.src, args.out, args.val_fraction, args.seed, args.copy)

@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# A regular install from a wheel, used from an empty folder with no repository file in reach (issue 14):
+# a tiny training on the built-in demo, a tiny labelling with an offline random OWLv2, and the clear error for a
+# dataset that is not there. Offline through the environment of this script only.
+set -euo pipefail
+repo=$(cd "$(dirname "$0")/.." && pwd)
+work=$(mktemp -d)
+trap 'rm -rf "$work"' EXIT
+python3 -m venv "$work/venv"
+py="$work/venv/bin/python"
+"$work/venv/bin/pip" wheel -q --no-deps -w "$work/dist" "$repo"
+"$work/venv/bin/pip" install -q "$work"/dist/*.whl
+mkdir "$work/empty" && cd "$work/empty"
+export YOLO_CONFIG_DIR="$work/cfg" YOLO_OFFLINE=1 YOLO_AUTOINSTALL=0 ULTRALYTICS_SKIP_REQUIREMENTS_CHECKS=1 HF_HUB_OFFLINE=1
+"$py" - <<'PY'
+import yolov5_coteach, pathlib
+assert "site-packages" in yolov5_coteach.__file__, yolov5_coteach.__file__  # the wheel, not the checkout
+PY
+"$work/venv/bin/train-coteach" --data demo.yaml --cfg yolov5n.yaml --epochs 1 --imgsz 64 --batch-size 32 \
+  --device cpu --workers 0 --no-plots --set fraction=0.25
+for f in best.pt best_g.pt last.pt; do test -f "runs/coteach/exp/weights/$f"; done
+ls datasets/coteach_demo/demo/images/train | head -1 >/dev/null  # the demo was generated here, not in site-packages
+"$py" -c "from yolov5_coteach.owl_offline import save_random_owlv2; save_random_owlv2('owl', image_size=64, tiny=True)"
+"$work/venv/bin/label-owlv2" --source datasets/coteach_demo/demo/images/val --names car,person,sign --model owl \
+  --out labelled --device cpu --workers 0 --batch-size 8
+test -f labelled/data.yaml && test -d labelled/labels/train
+if out=$("$work/venv/bin/train-coteach" --data kitti.yaml --epochs 1 --device cpu 2>&1); then
+  echo "train-coteach --data kitti.yaml should fail offline without the dataset"; exit 1
+fi
+echo "$out" | tail -n 8
+echo "$out" | grep -q "KITTI is not at" && ! echo "$out" | grep -q "Traceback"
+echo "wheel smoke test passed"

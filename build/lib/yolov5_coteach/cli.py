@@ -1,0 +1,140 @@
+"""``train_coteach.py``: YOLOv5's training flags, plus the co-teaching ones (STYLE.md §8)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from .offline import offline_env
+from .resources import resolve_config
+
+DEFAULT_HYP = "hyp.coteach.yaml"  # ours, found from any folder (resources.py)
+
+
+def get_args_parser() -> argparse.ArgumentParser:
+    """Arguments of ``train_coteach.py`` (YOLOv5 flag names where one exists)."""
+    p = argparse.ArgumentParser(description="Train two YOLO detectors on noisy labels with per-object co-teaching.")
+    p.add_argument("--data", default=None, help="data yaml: a path, or a built-in name (demo.yaml, kitti.yaml, acdc.yaml, bdd100k.yaml)")
+    p.add_argument("--cfg", default=None, help="model yaml (default yolov5m.yaml, trained from scratch as in the paper)")
+    p.add_argument("--weights", nargs="+", default=None, metavar="PT",
+                   help="initial weights: one .pt for both models (warned: identical start) or two, f then g")
+    p.add_argument("--hyp", default=str(DEFAULT_HYP), help="hyp yaml (path or built-in name: hyp.coteach.yaml, hyp.base.yaml): Ultralytics and co-teaching keys")
+    p.add_argument("--epochs", type=int, default=None, help="epochs (default: the hyp file's, 300)")
+    p.add_argument("--batch-size", type=int, default=None, help="total batch size (default 16)")
+    p.add_argument("--imgsz", "--img-size", type=int, default=None, help="train/val image size in pixels (default 640)")
+    p.add_argument("--device", default=None, help="cuda device, i.e. 0 or 0,1,2,3 or cpu")
+    p.add_argument("--workers", type=int, default=None, help="dataloader workers (per rank)")
+    p.add_argument("--project", default="runs/coteach", help="save to project/name (relative to the current folder)")
+    p.add_argument("--name", default="exp", help="save to project/name")
+    p.add_argument("--exist-ok", action="store_true", help="reuse an existing project/name")
+    p.add_argument("--resume", nargs="?", const=True, default=False, help="resume from last.pt (or the latest run)")
+    p.add_argument("--seed", type=int, default=None, help="global seed (g is initialised from seed + 1000)")
+    p.add_argument("--optimizer", default=None, help="SGD, AdamW, ... or auto (never MuSGD for a pair)")
+    p.add_argument("--no-plots", action="store_true", help="skip plots (faster; no font needed)")
+    p.add_argument("--threads", type=int, default=None, help="CPU training threads (default: all cores)")
+    p.add_argument("--offline", action="store_true",
+                   help="no downloads, update checks or network probes (YOLO_OFFLINE=1 etc. for this process only)")
+    # co-teaching
+    p.add_argument("--mode", choices=("per-object", "per-image", "none"), default=None,
+                   help="per-object (paper), per-image (standard co-teaching), none (plain training, one model)")
+    p.add_argument("--select", choices=("object", "anchor"), default=None,
+                   help="per-object mode: rank whole ground-truth boxes (object) or positive anchors (anchor)")
+    p.add_argument("--select-loss", default=None, help="l_sel terms joined by '+': box, cls, dfl (default box+cls)")
+    p.add_argument("--select-signal", choices=("hard", "weighted"), default=None,
+                   help="hard: paper's 1-CIoU and hard-label BCE; weighted: Ultralytics' assigner-weighted (ablation)")
+    p.add_argument("--select-combine", choices=("sum", "max-rank"), default=None,
+                   help="sum: paper's lambda-weighted l_sel; max-rank: each term ranked in the batch, worst rank counts")
+    p.add_argument("--object-reduce", choices=("mean", "min", "max", "sum"), default=None,
+                   help="aggregation of each l_sel term over an object's anchors")
+    p.add_argument("--noise-rate", type=float, default=None, help="estimated noise rate r_hat (paper 0.2)")
+    p.add_argument("--ramp-epochs", type=int, default=None, help="T_k, forget-rate ramp (default: half the epochs)")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="any other Ultralytics train key")
+    return p
+
+
+def _parse_value(v: str):
+    import yaml
+
+    return yaml.safe_load(v)
+
+
+def resolve_overrides(args: argparse.Namespace) -> dict:
+    """Merge hyp file and flags into one dict of Ultralytics + co-teaching keys (flags win)."""
+    from .config import load_hyp
+
+    if args.resume:  # everything else comes from the checkpoint; only what Ultralytics lets a resume change
+        keep = {"device": args.device, "workers": args.workers, "batch": args.batch_size, "imgsz": args.imgsz}
+        return {"resume": args.resume, **{k: v for k, v in keep.items() if v is not None}}
+    ov = load_hyp(resolve_config(args.hyp, "hyp")) if args.hyp else {}
+    weights = args.weights or []
+    if len(weights) > 2:
+        raise ValueError(f"--weights takes one or two .pt files, got {len(weights)}")
+    model = args.cfg or (weights[0] if weights else None) or ov.pop("model", None) or "yolov5m.yaml"
+    ov["model"] = model
+    if weights:  # a .pt given means "start from these weights", whatever the hyp's from-scratch default says
+        ov["pretrained"] = weights[0] if args.cfg else True
+    if len(weights) == 2:
+        ov["weights_g"] = weights[1]
+    flags = {
+        "data": resolve_config(args.data, "data") if args.data else None, "epochs": args.epochs, "batch": args.batch_size, "imgsz": args.imgsz,
+        "device": args.device, "workers": args.workers, "project": str(Path(args.project).resolve()),
+        "name": args.name, "seed": args.seed, "optimizer": args.optimizer,
+        "coteach_mode": args.mode, "select": args.select, "select_loss": args.select_loss,
+        "select_signal": args.select_signal, "select_combine": args.select_combine,
+        "object_reduce": args.object_reduce, "noise_rate": args.noise_rate, "ramp_epochs": args.ramp_epochs,
+        "cpu_threads": args.threads,
+    }
+    ov.update({k: v for k, v in flags.items() if v is not None})
+    if args.exist_ok:
+        ov["exist_ok"] = True
+    if args.no_plots:
+        ov["plots"] = False
+    for kv in args.set:
+        if "=" not in kv:
+            raise ValueError(f"--set expects KEY=VALUE, got {kv!r}")
+        k, v = kv.split("=", 1)
+        ov[k] = _parse_value(v)
+    return ov  # ramp_epochs unset -> the trainer's one default, half of the epochs (CoTeachConfig.resolve_ramp)
+
+
+def summary(trainer) -> dict:
+    """Final metrics of both models, as printed at the end of a run."""
+    out = {"f": dict(trainer.metrics or {}), "save_dir": str(trainer.save_dir), "best": str(trainer.best)}
+    if getattr(trainer, "metrics_g", None):
+        out["g"] = dict(trainer.metrics_g)
+        out["best_g"] = str(trainer.best_g)
+    return out
+
+
+def main(args: argparse.Namespace):
+    """Train and print both models' final mAP. Returns the trainer."""
+    if not args.data and not args.resume:
+        raise SystemExit("train_coteach.py: --data is required (or --resume a run)")
+    if args.offline:
+        offline_env()
+    from .trainer import CoTeachTrainer
+
+    trainer = CoTeachTrainer(overrides=resolve_overrides(args))
+    trainer.train()
+    s = summary(trainer)
+    for role in ("f", "g"):
+        if role in s:
+            m = s[role]
+            print(f"model {role}: mAP50 {m.get('metrics/mAP50(B)', float('nan')):.4f}  "
+                  f"mAP50-95 {m.get('metrics/mAP50-95(B)', float('nan')):.4f}  ({s['best' if role == 'f' else 'best_g']})")
+    return trainer
+
+
+def cli(argv=None):
+    """Console-script entry point: a missing dataset or config ends with its message, not a traceback."""
+    from .convert.common import DatasetNotFoundError
+
+    try:
+        main(get_args_parser().parse_args(argv))
+    except Exception as e:  # noqa: BLE001 - only the user-facing kinds below are turned into a message
+        err = e
+        while err is not None and not isinstance(err, DatasetNotFoundError):
+            err = err.__cause__
+        if err is None and not isinstance(e, FileNotFoundError):
+            raise
+        raise SystemExit(f"train-coteach: error: {err or e}") from None

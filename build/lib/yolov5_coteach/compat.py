@@ -1,0 +1,78 @@
+"""Everything that depends on a given Ultralytics version, in one place (STYLE.md §4).
+
+The plugin relies on a few private names and on the shape of ``v8DetectionLoss`` in Ultralytics 8.4. They are all
+imported here; ``tests/test_compat.py`` imports each one, so an upgrade that moves them fails loudly in one spot.
+"""
+
+from __future__ import annotations
+
+import re
+
+SUPPORTED_ULTRALYTICS = (">=8.4.150", "<8.5")
+"""The Ultralytics range this plugin is tested on (pyproject pins the same range)."""
+
+
+class UnsupportedUltralyticsError(ImportError):
+    """Raised when the installed Ultralytics is outside ``SUPPORTED_ULTRALYTICS``."""
+
+
+def _version_tuple(v: str) -> tuple[int, ...]:
+    return tuple(int(x) for x in re.findall(r"\d+", v)[:3])
+
+
+def check_ultralytics_version(version: str | None = None) -> str:
+    """Check that Ultralytics is in the supported range and return its version.
+
+    Args:
+        version (str, optional): Version to check; the installed one by default.
+
+    Returns:
+        (str): The checked version.
+
+    Raises:
+        UnsupportedUltralyticsError: With the supported range in the message.
+    """
+    if version is None:
+        import ultralytics
+
+        version = ultralytics.__version__
+    v = _version_tuple(version)
+    if not ((8, 4, 150) <= v < (8, 5, 0)):
+        raise UnsupportedUltralyticsError(
+            f"yolov5_coteach supports ultralytics {','.join(SUPPORTED_ULTRALYTICS)}, found {version}. "
+            f"Install a supported release: pip install 'ultralytics{','.join(SUPPORTED_ULTRALYTICS)}'"
+        )
+    return version
+
+
+ULTRALYTICS_VERSION = check_ultralytics_version()
+
+# Private / semi-private Ultralytics symbols the plugin uses. Keep this list complete.
+from ultralytics.cfg import cfg2dict, get_cfg
+from ultralytics.utils import DEFAULT_CFG, DEFAULT_CFG_DICT, DEFAULT_CFG_KEYS  # noqa: E402
+from ultralytics.engine.trainer import BaseTrainer  # noqa: E402
+from ultralytics.models.yolo.detect import DetectionTrainer, DetectionValidator  # noqa: E402
+from ultralytics.nn.tasks import DetectionModel, Ensemble, load_checkpoint  # noqa: E402
+from ultralytics.utils import LOGGER, RANK, __version__  # noqa: E402
+from ultralytics.utils.loss import BboxLoss, DFLoss, E2ELoss, v8DetectionLoss  # noqa: E402
+from ultralytics.utils.metrics import bbox_iou  # noqa: E402
+from ultralytics.utils.tal import bbox2dist, make_anchors  # noqa: E402
+from ultralytics.utils.torch_utils import (  # noqa: E402
+    ModelEMA,
+    convert_optimizer_state_dict_to_fp16,
+    unwrap_model,
+)
+
+# Methods of upstream classes that our overrides mirror or call; checked by tests/test_compat.py.
+MIRRORED = {
+    "v8DetectionLoss.get_assigned_targets_and_loss": "ultralytics 8.4.190 utils/loss.py:423-490",
+    "BaseTrainer.save_model": "ultralytics 8.4.190 engine/trainer.py:768-837",
+    "BaseTrainer._handle_nan_recovery": "ultralytics 8.4.190 engine/trainer.py:1088-1126",
+    "BaseTrainer.optimizer_step": "ultralytics 8.4.190 engine/trainer.py:909-920",
+}
+
+
+def is_end2end_head(model) -> bool:
+    """Return True for heads trained with the end-to-end (one-to-one + one-to-many) loss: YOLO26, YOLOv10."""
+    head = model.model[-1]
+    return getattr(head, "one2one_cv2", None) is not None or getattr(head, "end2end", False)

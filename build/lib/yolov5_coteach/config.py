@@ -1,0 +1,157 @@
+"""Co-teaching hyper-parameters: declared once, validated early, kept apart from Ultralytics' own keys (STYLE.md §7).
+
+Ultralytics rejects unknown keys, so these never enter ``trainer.args``. A hyp yaml may hold both kinds:
+``split_overrides`` separates them. No key here shares a name with an Ultralytics key (``tests/test_config.py``
+checks it against ``DEFAULT_CFG_KEYS``): Ultralytics' ``Model.train`` puts ``mode="train"`` into the overrides, so the
+co-teaching mode is ``coteach_mode`` (the CLI flag stays ``--mode``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+MODES = ("per-object", "per-image", "none")
+SELECTS = ("object", "anchor")
+TERMS = ("box", "cls", "dfl", "obj")
+SIGNALS = ("hard", "weighted")
+REDUCES = ("mean", "min", "max", "sum")
+COMBINES = ("sum", "max-rank")
+
+
+@dataclass
+class CoTeachConfig:
+    """Settings of per-object co-teaching (../shared/method.md, Algorithm 1).
+
+    Attributes:
+        coteach_mode: ``per-object`` (the paper), ``per-image`` (standard co-teaching, Han et al. 2018) or ``none`` (plain
+            training of one model: the paper's "Base").
+        select: ``object`` ranks ground-truth boxes (the peer's loss aggregated over the anchors assigned to each box,
+            whole boxes kept or dropped); ``anchor`` ranks positive anchors one by one.
+        select_loss: terms of l_sel joined by ``+``: ``box`` (1 − CIoU), ``cls`` (BCE vs the hard one-hot label),
+            ``dfl``; ``obj`` only for heads with objectness.
+        select_signal: ``hard`` (the paper's definitions) or ``weighted`` (Ultralytics' assigner-weighted terms; an
+            ablation: it ranks hallucinated boxes as clean).
+        select_combine: how the terms make one score: ``sum`` (the paper's λ-weighted l_sel) or ``max-rank`` (each
+            term ranked among the batch's candidates, a candidate scored by its worst term; no λ needed).
+        object_reduce: aggregation of each term over an object's anchors when ``select == "object"``.
+        noise_rate: r̂, the estimated share of noisy positives (paper: 0.2).
+        ramp_epochs: T_k, epochs over which the forget rate ramps from 0 to r̂; ``None`` (the default, for every
+            entry point) means half of the run's epochs, the paper's 150 of 300 (``resolve_ramp``).
+        sel_box, sel_cls, sel_dfl, sel_obj: λ weights of l_sel (paper: λ_box 0.05, λ_cls 0.3, λ_obj 0.7).
+    """
+
+    coteach_mode: str = "per-object"  # per-object | per-image | none
+    select: str = "object"  # object | anchor (per-object mode only)
+    select_loss: str = "box+cls"  # l_sel terms, '+'-joined from box, cls, dfl, obj
+    select_signal: str = "hard"  # hard (paper) | weighted (Ultralytics' assigner-weighted terms, ablation)
+    select_combine: str = "sum"  # sum (paper: λ-weighted) | max-rank (worst per-term rank)
+    object_reduce: str = "mean"  # mean | min | max | sum over an object's anchors
+    noise_rate: float = 0.2  # r̂ (paper 0.2)
+    ramp_epochs: int | None = None  # T_k; None = half of the epochs (paper: 150 of 300)
+    sel_box: float = 0.05  # λ_box in l_sel (paper)
+    sel_cls: float = 0.3  # λ_cls in l_sel (paper)
+    sel_dfl: float = 0.05  # λ_dfl in l_sel, used only when 'dfl' is a selection term
+    sel_obj: float = 0.7  # λ_obj in l_sel, used only with an objectness head
+    weights_g: str | None = field(default=None)  # optional .pt for the second model (else built from the cfg)
+    cpu_threads: int | None = None  # CPU training threads; None = all cores (Ultralytics would leave one idle)
+    noise_log: str = "auto"  # noise.json of injected noise: 'auto' (found next to the train images), 'none', or a path
+
+    def __post_init__(self):
+        """Validate every field, naming the key in the error."""
+        self.validate()
+
+    @property
+    def terms(self) -> tuple[str, ...]:
+        """The selection-loss terms as a tuple, e.g. ``("box", "cls")``."""
+        return tuple(t.strip() for t in self.select_loss.split("+") if t.strip())
+
+    @property
+    def weights(self) -> dict[str, float]:
+        """λ of each selection term, e.g. ``{"box": 0.05, "cls": 0.3}``."""
+        return {t: float(getattr(self, f"sel_{t}")) for t in self.terms}
+
+    def validate(self) -> CoTeachConfig:
+        """Raise ``ValueError`` naming the offending key if any value is out of range."""
+        def _in(key, allowed):
+            if getattr(self, key) not in allowed:
+                raise ValueError(f"coteach key '{key}' must be one of {allowed}, got {getattr(self, key)!r}")
+
+        _in("coteach_mode", MODES)
+        _in("select", SELECTS)
+        _in("select_signal", SIGNALS)
+        _in("select_combine", COMBINES)
+        _in("object_reduce", REDUCES)
+        bad = [t for t in self.terms if t not in TERMS]
+        if bad or not self.terms:
+            raise ValueError(f"coteach key 'select_loss' must be '+'-joined terms from {TERMS}, got {self.select_loss!r}")
+        if not 0.0 <= float(self.noise_rate) < 1.0:
+            raise ValueError(f"coteach key 'noise_rate' must be in [0, 1), got {self.noise_rate}")
+        if self.ramp_epochs is not None and int(self.ramp_epochs) < 0:
+            raise ValueError(f"coteach key 'ramp_epochs' must be >= 0, got {self.ramp_epochs}")
+        if self.cpu_threads is not None and int(self.cpu_threads) < 1:
+            raise ValueError(f"coteach key 'cpu_threads' must be >= 1, got {self.cpu_threads}")
+        for k in ("sel_box", "sel_cls", "sel_dfl", "sel_obj"):
+            if float(getattr(self, k)) < 0:
+                raise ValueError(f"coteach key '{k}' must be >= 0, got {getattr(self, k)}")
+        self.noise_rate = float(self.noise_rate)
+        self.ramp_epochs = None if self.ramp_epochs is None else int(self.ramp_epochs)
+        return self
+
+    def resolve_ramp(self, epochs: int) -> CoTeachConfig:
+        """Fix ``ramp_epochs`` for a run of ``epochs`` epochs if unset: half of them, at least 1 (the paper: 150/300)."""
+        if self.ramp_epochs is None:
+            self.ramp_epochs = max(1, int(epochs) // 2)
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict of all fields (saved next to the run and inside checkpoints)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def keys(cls) -> set[str]:
+        """Names of all co-teaching keys."""
+        return {f.name for f in dataclasses.fields(cls)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> CoTeachConfig:
+        """Build from a dict, rejecting unknown keys by name (a checkpoint's legacy ``mode`` is read as ``coteach_mode``)."""
+        d = dict(d)
+        if "mode" in d and "coteach_mode" not in d:
+            d["coteach_mode"] = d.pop("mode")
+        unknown = set(d) - cls.keys()
+        if unknown:
+            raise ValueError(f"unknown coteach keys {sorted(unknown)}; valid keys are {sorted(cls.keys())}")
+        return cls(**d)
+
+
+def split_overrides(overrides: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Split a mixed dict into (Ultralytics overrides, co-teaching keys).
+
+    Args:
+        overrides (dict): Keys of both kinds, e.g. from a hyp yaml or ``CoTeachTrainer(overrides=...)``.
+
+    Returns:
+        (tuple[dict, dict]): Ultralytics keys, co-teaching keys.
+    """
+    ours = CoTeachConfig.keys()
+    ul = {k: v for k, v in overrides.items() if k not in ours}
+    ct = {k: v for k, v in overrides.items() if k in ours}
+    if ul.get("mode") in MODES:  # a hyp file of an earlier release: 'mode: per-object' meant ours
+        ct.setdefault("coteach_mode", ul.pop("mode"))
+    return ul, ct
+
+
+def load_hyp(path: str | Path) -> dict[str, Any]:
+    """Read a hyp yaml (Ultralytics keys and co-teaching keys together) with a clear error for a bad file."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"hyp file not found: {p}")
+    d = yaml.safe_load(p.read_text()) or {}
+    if not isinstance(d, dict):
+        raise ValueError(f"{p}: a hyp file must be a mapping of key: value, got {type(d).__name__}")
+    return d

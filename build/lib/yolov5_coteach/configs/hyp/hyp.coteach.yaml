@@ -1,0 +1,34 @@
+# Per-object co-teaching, the paper's settings (../shared/method.md). Ultralytics keys and co-teaching keys together;
+# train_coteach.py splits them (co-teaching keys never reach Ultralytics' own config).
+#
+# Loss gains: the paper's lambda_box 0.05 / lambda_cls 0.3 / lambda_obj 0.7 are YOLOv5 anchor-head gains. The
+# anchor-free head (YOLOv5u/v8) has no objectness: its class BCE over all anchors plays both roles, and its terms are
+# normalised by the assigner's target-score sum instead of YOLOv5's means, so the numbers do not transfer; we keep the
+# anchor-free head's own defaults (box 7.5, cls 0.5, dfl 1.5) for TRAINING. The paper's lambdas are used where their
+# meaning is preserved: in the SELECTION loss l_sel = sel_box*(1-CIoU) + sel_cls*BCE(hard label), computed exactly as
+# YOLOv5 defines its terms.
+
+# --- Ultralytics training keys (as YOLOv5's hyp.scratch-high: from scratch, scale 0.9, mixup 0.1) ---
+epochs: 300 # paper: 300 epochs for co-teaching
+box: 7.5
+cls: 0.5
+dfl: 1.5
+scale: 0.9
+mixup: 0.1
+copy_paste: 0.1
+pretrained: false # from scratch, as in the paper
+
+# --- co-teaching keys (yolov5_coteach.config.CoTeachConfig) ---
+coteach_mode: per-object # per-object | per-image | none (CLI: --mode)
+select: object # object (whole boxes) | anchor
+select_loss: box+cls # the paper's best l_sel (ablation: box 31.45, cls 4.5, box+cls 46.61 KITTI mAP50)
+select_signal: hard # paper's definitions; noise-probe AUROC 0.73 vs 0.52 for 'weighted' (assigner-weighted terms)
+# How the terms make one score per box: the paper's lambda-sum, each term averaged over the box's anchors.
+# max-rank (each term ranked in the batch, a box scores its worse rank) with min (best anchor) finds the noise
+# better (probe AUROC 0.80 vs 0.72) but did not train better models (README "Why these defaults"), so it stays opt-in.
+select_combine: sum # sum (paper) | max-rank
+object_reduce: mean # mean (paper) | min | max | sum
+noise_rate: 0.2 # r_hat
+# ramp_epochs: T_k. Unset here so it defaults to half of --epochs (the paper's 150 of 300).
+sel_box: 0.05 # lambda_box in l_sel (select_combine: sum; max-rank needs no lambda)
+sel_cls: 0.3 # lambda_cls in l_sel

@@ -1,0 +1,133 @@
+"""The co-teaching criterion: two models' losses, each masked by its peer's small-loss selection.
+
+Framework-free apart from the loss families (``loss.py``): it only calls ``decode``, ``assign``,
+``selection_terms`` and ``masked_loss``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .config import CoTeachConfig
+from .distributed import gather_candidates
+from .selection import aggregate_terms, candidate_scores, combine_terms, select_small_loss
+
+
+def object_scores(terms: dict[str, torch.Tensor], a, cfg: CoTeachConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """One score per ground-truth object of the batch from the peer's per-positive terms (``cfg`` decides how)."""
+    return candidate_scores(terms, cfg.weights, a.fg_rows, a.n_targets, cfg.object_reduce, cfg.select_combine)
+
+
+def select_over_batch(per_term: dict[str, torch.Tensor], valid: torch.Tensor, rate: float, cfg: CoTeachConfig):
+    """Keep mask of this process's candidates, ranked among the whole mini-batch's (all DDP ranks' candidates).
+
+    Args:
+        per_term (dict[str, torch.Tensor]): The peer's terms per candidate (``selection.aggregate_terms``), each (n,).
+        valid (torch.Tensor): (n,) bool, candidates with at least one positive.
+        rate (float): Forget rate r_e.
+        cfg (CoTeachConfig): ``weights`` and ``select_combine``.
+
+    Returns:
+        (torch.Tensor): (n,) bool, the candidates to train on.
+    """
+    names = list(per_term)
+    values, valid_all, mine = gather_candidates(torch.stack([per_term[t] for t in names], 1), valid)
+    score = combine_terms({t: values[:, i] for i, t in enumerate(names)}, cfg.weights, valid_all, cfg.select_combine)
+    return select_small_loss(score, rate, valid=valid_all)[mine]
+
+
+def _check_terms(terms, cfg):
+    for t in cfg.terms:
+        if t not in terms:
+            raise ValueError(f"select_loss term '{t}' is not available for this head (has {sorted(terms)})")
+
+
+class CoTeachCriterion:
+    """Loss of a model pair under co-teaching (the paper's Algorithm 1, per mini-batch).
+
+    Each model is trained only on the positives (anchors, objects or images) that its *peer* ranks lowest by
+    ``l_sel``; the peer scores this model's own positives against this model's own targets, so the judgement is
+    defined even though the anchor-free assigner gives each model different positives.
+
+    Args:
+        loss_f, loss_g: Loss families of the two models (``loss.AnchorFreeLoss``); ``loss_g`` None in mode ``none``.
+        cfg (CoTeachConfig): Co-teaching settings.
+
+    Attributes:
+        rate (float): Current forget rate r_e, set by the trainer at each epoch start.
+    """
+
+    def __init__(self, loss_f, loss_g, cfg: CoTeachConfig):
+        """Store both loss families and the settings."""
+        if loss_g is not None and cfg.terms and "obj" in cfg.terms and not loss_f.has_objectness:
+            raise ValueError("select_loss term 'obj' needs a head with objectness; this head has none")
+        self.loss_f, self.loss_g, self.cfg = loss_f, loss_g, cfg
+        self.rate = 0.0
+        names = tuple(loss_f.loss_names)
+        self.loss_names = names + (tuple(f"g_{n}" for n in names) + ("keep_f", "keep_g") if loss_g else ())
+
+    def keep_masks(self, peer_terms: dict[str, torch.Tensor], a) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Turn the peer's per-positive selection terms into (keep, ignore) masks over this model's anchors.
+
+        Args:
+            peer_terms (dict[str, torch.Tensor]): The peer's l_sel terms at this model's positives, each (M,).
+            a (Assignment): This model's assignment.
+
+        Returns:
+            keep (torch.Tensor): (B, A) bool, positives to train on.
+            ignore (torch.Tensor | None): (B, A) bool, anchors removed from the classification term.
+        """
+        cfg, fg = self.cfg, a.fg
+        keep = torch.zeros_like(fg)
+        _check_terms(peer_terms, cfg)
+        if cfg.coteach_mode == "per-image":  # standard co-teaching: an image's score is the mean over its positives
+            per_term, has = aggregate_terms(peer_terms, cfg.weights, a.fg_images, fg.shape[0], "mean")
+            keep_img = select_over_batch(per_term, has, self.rate, cfg) | ~has  # images without positives kept
+            ignore = (~keep_img)[:, None].expand_as(fg)  # a dropped image is removed from the loss entirely
+            return fg & ~ignore, ignore
+        if cfg.select == "object":
+            per_term, has = aggregate_terms(peer_terms, cfg.weights, a.fg_rows, a.n_targets, cfg.object_reduce)
+            keep[fg] = select_over_batch(per_term, has, self.rate, cfg)[a.fg_rows]
+        else:
+            per_term, has = aggregate_terms(peer_terms, cfg.weights)
+            keep[fg] = select_over_batch(per_term, has, self.rate, cfg)
+        return keep, None
+
+    def __call__(self, preds_f, preds_g, batch: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Loss of both models on one mini-batch.
+
+        Returns:
+            loss (torch.Tensor): (6,) f's then g's (box, cls, dfl) × batch size; ``loss.sum()`` is backpropagated,
+                and since the models share no parameters each gets exactly the gradient of its own loss.
+            items (dict[str, torch.Tensor]): Detached terms plus ``keep_f`` / ``keep_g``, the share of positives kept.
+        """
+        lf_fam, lg_fam = self.loss_f, self.loss_g
+        d_f = lf_fam.decode(preds_f)
+        bs = d_f.pred_scores.shape[0]
+        a_f = lf_fam.assign(d_f, batch)
+        if lg_fam is None:
+            loss, items = lf_fam.masked_loss(d_f, a_f)
+            return loss * bs, items
+        d_g = lg_fam.decode(preds_g)
+        a_g = lg_fam.assign(d_g, batch)
+        keep_f = keep_g = ignore_f = ignore_g = None
+        if self.rate > 0:
+            sig = self.cfg.select_signal
+            peer_on_f = lg_fam.selection_terms(d_g, a_f, batch, sig)  # g judges f's positives
+            peer_on_g = lf_fam.selection_terms(d_f, a_g, batch, sig)  # f judges g's positives
+            keep_f, ignore_f = self.keep_masks(peer_on_f, a_f)
+            keep_g, ignore_g = self.keep_masks(peer_on_g, a_g)
+        loss_f, items_f = lf_fam.masked_loss(d_f, a_f, keep_f, ignore_f)
+        loss_g, items_g = lg_fam.masked_loss(d_g, a_g, keep_g, ignore_g)
+        items = dict(items_f)
+        items.update({f"g_{k}": v for k, v in items_g.items()})
+        items["keep_f"] = _kept_share(a_f.fg, keep_f)
+        items["keep_g"] = _kept_share(a_g.fg, keep_g)
+        return torch.cat([loss_f, loss_g]) * bs, items
+
+
+def _kept_share(fg: torch.Tensor, keep: torch.Tensor | None) -> torch.Tensor:
+    if keep is None:
+        return torch.ones((), device=fg.device)
+    n = fg.sum()
+    return ((fg & keep).sum() / n.clamp(min=1)).where(n > 0, torch.ones((), device=fg.device)).float()

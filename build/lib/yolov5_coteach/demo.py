@@ -1,0 +1,189 @@
+"""The built-in demo dataset: generated deterministically on first use, in seconds.
+
+Scenes are textured backgrounds with three object classes drawn as simple shapes, plus *distractors* that resemble
+a class (the things a VLM hallucinates on):
+
+=====  ========  ===========================================  ===========================================
+id     class     object                                        distractor (resembles the class)
+=====  ========  ===========================================  ===========================================
+0      car       filled box with two dark wheels               the same box without wheels
+1      person    tall bar with a round head                    a tall bar with no head (a pole)
+2      sign      filled disc with a white rim                  a hollow ring
+=====  ========  ===========================================  ===========================================
+
+Validation labels are clean. Train labels are corrupted by ``noise.corrupt_boxes`` (missed objects, loose
+boxes, wrong classes, boxes on distractors); ``noise.json`` records which. A ``clean/`` twin of the train split
+(hard links, no copies) holds the clean train labels for the upper-bound benchmark.
+
+Layout under ``root``: ``images/{train,val}``, ``labels/{train,val}`` (noisy train), ``noise.json``,
+``clean/images/train``, ``clean/labels/train``, ``demo.json`` (the generation settings).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import asdict
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .noise import NoiseRates, corrupt_boxes, format_yolo_line, write_text_atomic
+
+NAMES = {0: "car", 1: "person", 2: "sign"}
+VERSION = 1  # bump when the generator changes, so an old folder is rebuilt
+
+
+def _background(rng: np.random.Generator, size: int) -> np.ndarray:
+    base = rng.integers(40, 200, 3)
+    grad = np.linspace(0, 1, size)[:, None, None] * rng.integers(-60, 60, 3)[None, None]
+    img = np.clip(base[None, None] + grad + rng.normal(0, 12, (size, size, 3)), 0, 255).astype(np.uint8)
+    for _ in range(int(rng.integers(2, 6))):  # clutter: blurred blobs that are neither objects nor distractors
+        c = tuple(int(x) for x in rng.integers(0, 256, 3))
+        p = tuple(int(x) for x in rng.integers(0, size, 2))
+        cv2.ellipse(img, p, tuple(int(x) for x in rng.integers(3, 12, 2)), 0, 0, 360, c, -1)
+    return cv2.GaussianBlur(img, (3, 3), 0)
+
+
+def _draw(img, cls: int, x1: int, y1: int, x2: int, y2: int, color, distractor: bool) -> None:
+    w, h = x2 - x1, y2 - y1
+    if cls == 0:  # car: body (+ wheels)
+        body_bottom = y2 - (0 if distractor else h // 4)
+        cv2.rectangle(img, (x1, y1 + h // 6), (x2, body_bottom), color, -1)
+        if not distractor:
+            r = max(2, h // 4)
+            for cx in (x1 + w // 4, x2 - w // 4):
+                cv2.circle(img, (cx, y2 - r), r, (20, 20, 20), -1)
+    elif cls == 1:  # person: body (+ head)
+        r = max(2, w // 2)
+        top = y1 if distractor else y1 + 2 * r
+        cv2.rectangle(img, (x1, top), (x2, y2), color, -1)
+        if not distractor:
+            cv2.circle(img, ((x1 + x2) // 2, y1 + r), r, color, -1)
+    else:  # sign: disc with a white rim (distractor: a hollow ring)
+        c, r = ((x1 + x2) // 2, (y1 + y2) // 2), max(3, min(w, h) // 2)
+        if distractor:
+            cv2.circle(img, c, r, color, max(1, r // 4))
+        else:
+            cv2.circle(img, c, r, (245, 245, 245), -1)
+            cv2.circle(img, c, max(1, int(r * 0.75)), color, -1)
+
+
+def _shape_box(rng: np.random.Generator, cls: int, size: int) -> tuple[int, int, int, int]:
+    s = size / 128
+    if cls == 0:
+        w, h = rng.integers(int(22 * s), int(44 * s)), rng.integers(int(12 * s), int(22 * s))
+    elif cls == 1:
+        w = rng.integers(int(6 * s), int(11 * s))
+        h = int(w * rng.uniform(2.6, 3.6))
+    else:
+        w = h = rng.integers(int(12 * s), int(24 * s))
+    x1, y1 = rng.integers(0, size - w), rng.integers(0, size - h)
+    return int(x1), int(y1), int(x1 + w), int(y1 + h)
+
+
+def _iou(a, b) -> float:
+    ix = max(0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = ix * iy
+    return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter + 1e-9)
+
+
+def make_scene(rng: np.random.Generator, size: int = 128, max_objects: int = 5, max_distractors: int = 2):
+    """Draw one scene.
+
+    Returns:
+        img (np.ndarray): (size, size, 3) BGR uint8.
+        boxes (list): True objects as normalised ``(cls, cx, cy, w, h)``.
+        distractors (list): Distractors as normalised ``(resembled cls, cx, cy, w, h)``.
+    """
+    img = _background(rng, size)
+    placed, boxes, distractors = [], [], []
+    n_obj, n_dis = int(rng.integers(1, max_objects + 1)), int(rng.integers(0, max_distractors + 1))
+    for j in range(n_obj + n_dis):
+        cls = int(rng.integers(0, len(NAMES)))
+        for _ in range(20):  # rejection sampling: little overlap between shapes
+            b = _shape_box(rng, cls, size)
+            if all(_iou(b, p) < 0.1 for p in placed):
+                break
+        else:
+            continue
+        placed.append(b)
+        color = tuple(int(x) for x in rng.integers(0, 256, 3))
+        distractor = j >= n_obj
+        _draw(img, cls, *b, color, distractor)
+        x1, y1, x2, y2 = b
+        rec = (cls, (x1 + x2) / 2 / size, (y1 + y2) / 2 / size, (x2 - x1) / size, (y2 - y1) / size)
+        (distractors if distractor else boxes).append(rec)
+    return img, boxes, distractors
+
+
+def _link(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    if dst.exists():
+        dst.unlink()
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
+
+
+def make_demo(
+    root: str | Path,
+    n_train: int = 400,
+    n_val: int = 200,
+    size: int = 128,
+    seed: int = 0,
+    rates: NoiseRates | None = None,
+    force: bool = False,
+) -> Path:
+    """Generate the demo dataset under ``root`` (skipped when an identical one is already there).
+
+    Args:
+        root: Output folder.
+        n_train, n_val: Number of images per split.
+        size: Square image side in pixels.
+        seed: Seed of the scenes and of the noise.
+        rates (NoiseRates, optional): Train label noise; the default VLM-like profile if None.
+        force: Rebuild even if present.
+
+    Returns:
+        (Path): ``root``.
+    """
+    root = Path(root)
+    rates = (rates or NoiseRates()).validate()
+    spec = {"version": VERSION, "n_train": n_train, "n_val": n_val, "size": size, "seed": seed, "rates": asdict(rates)}
+    marker = root / "demo.json"
+    if not force and marker.exists() and json.loads(marker.read_text()).get("spec") == spec:
+        return root
+    for sub in ("images", "labels", "clean"):
+        shutil.rmtree(root / sub, ignore_errors=True)
+    scene_rng = np.random.default_rng(seed)
+    noise_rng = np.random.default_rng(seed + 1)
+    log, counts = {}, {}
+    for split, n in (("train", n_train), ("val", n_val)):
+        (root / "images" / split).mkdir(parents=True, exist_ok=True)
+        for i in range(n):
+            stem = f"{split}_{i:05d}"
+            img, boxes, distractors = make_scene(scene_rng, size)
+            im_path = root / "images" / split / f"{stem}.jpg"
+            cv2.imwrite(str(im_path), img, [cv2.IMWRITE_JPEG_QUALITY, 95])
+            clean = "".join(format_yolo_line(*b) + "\n" for b in boxes)
+            if split == "val":
+                write_text_atomic(root / "labels" / split / f"{stem}.txt", clean)
+                continue
+            noisy, tags, missed = corrupt_boxes(boxes, rates, len(NAMES), noise_rng, distractors)
+            write_text_atomic(root / "labels" / split / f"{stem}.txt", "".join(format_yolo_line(*b) + "\n" for b in noisy))
+            write_text_atomic(root / "clean" / "labels" / split / f"{stem}.txt", clean)
+            _link(im_path, root / "clean" / "images" / split / im_path.name)
+            log[stem] = {"tags": tags, "missed": [list(boxes[k]) for k in missed]}
+            counts["true"] = counts.get("true", 0) + len(boxes)
+            counts["missed"] = counts.get("missed", 0) + len(missed)
+            for t in tags:
+                counts[t] = counts.get(t, 0) + 1
+    write_text_atomic(root / "noise.json", json.dumps({"rates": asdict(rates), "seed": seed, "images": log}))
+    write_text_atomic(marker, json.dumps({"spec": spec, "counts": counts}, indent=1))
+    return root
+

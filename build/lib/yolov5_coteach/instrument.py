@@ -1,0 +1,160 @@
+"""Noise probe: how well does the peer's small-loss ranking find the boxes that are truly noisy?
+
+When the train labels were made by the noise injector (``noise.json``: a tag per label line — ``clean``,
+``loose``, ``wrong``, ``loose+wrong``, ``halluc``), each epoch the probe scores every train box without
+augmentation: for model f, the score its peer g gives the box (each ``l_sel`` term reduced over f's anchors of the
+box, then combined, exactly as training scores objects), and vice versa. At the target rate r̂ it "drops" the
+highest-scoring share and reports, per model:
+
+- ``precision``: of the dropped boxes, the share truly noisy; ``recall``: of the noisy boxes, the share dropped;
+- ``recall_<type>``: the share of each noise type dropped; ``auroc``: P(a noisy box outranks a clean one);
+- ``auroc_<other signal>``: the same AUROC with the other selection signal (``hard`` vs ``weighted``).
+
+Columns ``noise/...`` appear in ``results.csv``. Ranking is global over the train set (training ranks within each
+mini-batch; the two agree in expectation).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .criterion import object_scores
+
+TYPES = ("loose", "wrong", "halluc")
+
+
+def is_noisy(tag: str) -> bool:
+    """Any tag but ``clean`` is noise."""
+    return tag != "clean"
+
+
+def auroc(scores: np.ndarray, positive: np.ndarray) -> float:
+    """P(score of a random positive > score of a random negative), ties counting 1/2 (Mann-Whitney U).
+
+    Examples:
+        >>> auroc(np.array([0.9, 0.2, 0.5, 0.1]), np.array([True, False, True, False]))
+        1.0
+    """
+    scores, positive = np.asarray(scores, float), np.asarray(positive, bool)
+    n_pos, n_neg = positive.sum(), (~positive).sum()
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    order = scores.argsort(kind="mergesort")
+    ranks = np.empty(len(scores))
+    s = scores[order]
+    i = 0
+    while i < len(s):  # average ranks over ties
+        j = i
+        while j + 1 < len(s) and s[j + 1] == s[i]:
+            j += 1
+        ranks[order[i:j + 1]] = (i + j) / 2 + 1
+        i = j + 1
+    return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+def selection_quality(loss: np.ndarray, tags: list[str], rate: float) -> dict[str, float]:
+    """Quality of dropping the ``rate`` share of highest-loss boxes, against the true noise tags.
+
+    Args:
+        loss: (N,) the peer's loss per box (NaN: the box had no positive anchor and cannot be ranked).
+        tags: N noise tags.
+        rate: Share of rankable boxes dropped.
+
+    Returns:
+        (dict): precision, recall, recall per noise type, auroc.
+
+    Examples:
+        >>> q = selection_quality(np.array([0.1, 0.9, 0.8, 0.2]), ["clean", "halluc", "clean", "loose"], 0.5)
+        >>> q["precision"], q["recall"], q["recall_halluc"], q["recall_loose"]
+        (0.5, 0.5, 1.0, 0.0)
+    """
+    loss = np.asarray(loss, float)
+    noisy = np.array([is_noisy(t) for t in tags])
+    ok = ~np.isnan(loss)
+    k = int(round(rate * ok.sum()))
+    dropped = np.zeros(len(loss), bool)
+    if k:
+        idx = np.flatnonzero(ok)
+        dropped[idx[np.argsort(-loss[idx], kind="mergesort")[:k]]] = True
+    out = {
+        "precision": float((dropped & noisy).sum() / max(dropped.sum(), 1)),
+        "recall": float((dropped & noisy).sum() / max(noisy.sum(), 1)),
+        "auroc": auroc(loss[ok], noisy[ok]),
+    }
+    for t in TYPES:
+        m = np.array([t in tag.split("+") for tag in tags])
+        out[f"recall_{t}"] = float((dropped & m).sum() / max(m.sum(), 1))
+    return out
+
+
+def find_noise_log(train_path: str | Path) -> Path | None:
+    """``noise.json`` of a dataset made by the injector: next to ``images/`` of the train split, if any."""
+    p = Path(train_path)
+    for cand in (p.parent.parent / "noise.json", p.parent / "noise.json", p / "noise.json"):
+        if cand.is_file():
+            return cand
+    return None
+
+
+class NoiseProbe:
+    """Scores all train boxes with both EMA models each epoch and compares the ranking with ``noise.json``."""
+
+    def __init__(self, trainer, noise_log: Path):
+        """Load the tags and build an augmentation-free loader over the train images."""
+        self.tags = {k: v["tags"] for k, v in json.loads(Path(noise_log).read_text())["images"].items()}
+        data = trainer.data["train"]
+        ds = trainer.build_dataset(data, mode="val", batch=trainer.batch_size)
+        from ultralytics.data import build_dataloader
+
+        self.loader = build_dataloader(ds, trainer.batch_size, 0, shuffle=False, rank=-1)
+        self.skipped = 0
+
+    @torch.no_grad()
+    def __call__(self, trainer, rate: float) -> dict[str, float]:
+        """Return the ``noise/...`` metrics for both models at rate ``rate``."""
+        pair = trainer.ema.ema
+        crit = trainer.model.criterion  # families built on the live models; only their settings are used here
+        if crit is None:
+            return {}
+        models = {"f": pair.model_f, "g": pair.model_g}
+        losses = {"f": [], "g": []}
+        other = "weighted" if crit.cfg.select_signal == "hard" else "hard"
+        losses_other = {"f": [], "g": []}  # the other signal, for its AUROC only (ablation for free)
+        tags = []
+        for batch in self.loader:
+            batch = trainer.preprocess_batch(batch)
+            preds = {r: m(batch["img"]) for r, m in models.items()}
+            dec = {r: crit.loss_f.decode(preds[r]) for r in models}
+            n_t = int(batch["cls"].shape[0])
+            bidx = batch["batch_idx"].long().tolist()
+            per_img = {}
+            for row, b in enumerate(bidx):
+                per_img.setdefault(b, []).append(row)
+            valid_rows = []
+            for b, rows in per_img.items():
+                stem = Path(batch["im_file"][b]).stem
+                t = self.tags.get(stem)
+                if t is None or len(t) != len(rows):
+                    self.skipped += 1
+                    continue
+                valid_rows += rows
+                tags += t
+            for me, peer in (("f", "g"), ("g", "f")):
+                a = crit.loss_f.assign(dec[me], batch)
+                for sig, store in ((crit.cfg.select_signal, losses), (other, losses_other)):
+                    terms = crit.loss_f.selection_terms(dec[peer], a, batch, sig)
+                    obj, has = object_scores(terms, a, crit.cfg)
+                    obj = torch.where(has, obj, torch.full_like(obj, float("nan")))
+                    store[me].append(obj.cpu().numpy()[valid_rows])
+        out = {}
+        for r in ("f", "g"):
+            q = selection_quality(np.concatenate(losses[r]) if losses[r] else np.zeros(0), tags, rate)
+            out.update({f"noise/{k}_{r}": round(v, 5) for k, v in q.items()})
+            lo = np.concatenate(losses_other[r]) if losses_other[r] else np.zeros(0)
+            ok = ~np.isnan(lo)
+            out[f"noise/auroc_{other}_{r}"] = round(auroc(lo[ok], np.array([is_noisy(t) for t in tags])[ok]), 5)
+        return out

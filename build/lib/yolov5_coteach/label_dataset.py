@@ -1,0 +1,329 @@
+"""``label_owlv2.py``: label a YOLO dataset (or a folder of images) with OWLv2 into a ready-to-train dataset.
+
+Output root (``--out``):
+
+- ``images/train/...`` links to the source train images; ``labels/train/...`` OWLv2 pseudo labels (YOLO txt; an
+  empty file for an image without boxes); ``auto_labels/train/....npz`` scored auto labels (``labeller.py``);
+- ``images/{val,test}`` linked with their **ground-truth** labels copied, so evaluation stays honest;
+- ``data.yaml`` (names, prompts) for ``train_coteach.py --data``; ``manifest.json`` (model, prompts, thresholds,
+  TTA, versions, counts). A re-run with other settings refuses to mix labels unless ``--overwrite``.
+
+Interrupted runs resume (finished images are skipped), every file is written atomically, corrupt images are
+reported and counted (``corrupt.txt``), ``--shard i/n`` splits the image list without overlap.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+
+from .labeller import (
+    DEFAULT_MODEL,
+    IMG_EXTS,
+    LabellerConfig,
+    OwlLabeller,
+    class_prompts,
+    save_npz_atomic,
+    select_pseudo,
+    settings_hash,
+    to_yolo_lines,
+)
+from .noise import write_text_atomic
+
+
+def list_images(src) -> tuple[list[Path], Path | None]:
+    """Image files of an Ultralytics split entry (folder, list file or list), sorted; and their common root."""
+    items = src if isinstance(src, (list, tuple)) else [src]
+    files, root = [], None
+    for it in items:
+        p = Path(it)
+        if p.is_dir():
+            root = root or p
+            files += [f for f in p.rglob("*") if f.suffix.lower() in IMG_EXTS]
+        elif p.is_file() and p.suffix == ".txt":
+            for line in p.read_text().splitlines():
+                if line.strip():
+                    q = Path(line.strip())
+                    files.append(q if q.is_absolute() else (p.parent / q).resolve())
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise FileNotFoundError(f"image source not found: {p}")
+    return sorted(set(files)), root
+
+
+def rel_name(f: Path, root: Path | None) -> Path:
+    """Path of an image inside the output split (sub-folders of a split folder are kept)."""
+    if root is not None:
+        try:
+            return f.relative_to(root)
+        except ValueError:
+            pass
+    return Path(f.name)
+
+
+def label_path_of(img: Path) -> Path:
+    """Ultralytics' image -> label path rule (last ``/images/`` -> ``/labels/``, suffix .txt)."""
+    s = str(img)
+    a, b = f"{os.sep}images{os.sep}", f"{os.sep}labels{os.sep}"
+    return Path(b.join(s.rsplit(a, 1)) if a in s else s).with_suffix(".txt")
+
+
+def parse_shard(s: str | None) -> tuple[int, int]:
+    """``"i/n"`` -> (i, n) with 0 <= i < n."""
+    if not s:
+        return 0, 1
+    try:
+        i, n = (int(x) for x in s.split("/"))
+    except ValueError as e:
+        raise ValueError(f"--shard must look like i/n, got {s!r}") from e
+    if not 0 <= i < n:
+        raise ValueError(f"--shard i/n needs 0 <= i < n, got {s!r}")
+    return i, n
+
+
+def _link(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    if dst.is_symlink() or dst.exists():
+        dst.unlink()
+    os.symlink(src.resolve(), dst)
+
+
+class ImageFiles(torch.utils.data.Dataset):
+    """Decode images in DataLoader workers; a corrupt file yields ``None`` and its error, never an exception."""
+
+    def __init__(self, files: list[Path]):
+        """Store the file list."""
+        self.files = files
+
+    def __len__(self):
+        """Number of files."""
+        return len(self.files)
+
+    def __getitem__(self, i):
+        """(index, RGB uint8 array or None, error message)."""
+        import cv2
+
+        try:
+            im = cv2.imread(str(self.files[i]))  # applies EXIF orientation, as Ultralytics' loader
+            if im is None:
+                return i, None, "unreadable image"
+            return i, np.ascontiguousarray(im[..., ::-1]), ""
+        except Exception as e:  # noqa: BLE001 - any decoder failure is a corrupt image
+            return i, None, f"{type(e).__name__}: {e}"
+
+
+def resolve_source(args) -> tuple[dict, dict[str, list[Path]], dict[str, Path | None]]:
+    """Names, prompts and image lists per split from ``--data`` or ``--source``/``--names``."""
+    if args.data:
+        from ultralytics.data.utils import check_det_dataset
+
+        from .resources import resolve_config
+
+        path = resolve_config(args.data, "data")
+        raw = yaml.safe_load(Path(path).read_text()) or {} if Path(path).is_file() else {}
+        data = check_det_dataset(path)
+        names = {int(k): v for k, v in data["names"].items()}
+        splits, roots = {}, {}
+        for s in ("train", "val", "test"):
+            if data.get(s):
+                splits[s], roots[s] = list_images(data[s])
+        return {"names": names, "prompts": raw.get("prompts")}, splits, roots
+    if not args.source or not args.names:
+        raise ValueError("give --data DATA.yaml, or --source DIR with --names a,b,c")
+    names = dict(enumerate(n.strip() for n in args.names.split(",")))
+    files, root = list_images(args.source)
+    return {"names": names, "prompts": None}, {"train": files}, {"train": root}
+
+
+def check_manifest(out: Path, key: dict, overwrite: bool) -> None:
+    """Refuse to mix labels made with other settings (or wipe them with ``overwrite``)."""
+    m = out / "manifest.json"
+    if not m.exists():
+        return
+    old = json.loads(m.read_text()).get("settings", {})
+    if old == key:
+        return
+    if not overwrite:
+        diff = sorted(k for k in set(old) | set(key) if old.get(k) != key.get(k))
+        raise RuntimeError(f"{out} holds labels made with other settings ({', '.join(diff)} differ): "
+                           f"pass --overwrite to relabel everything, or choose another --out")
+    for sub in ("labels/train", "auto_labels/train"):
+        shutil.rmtree(out / sub, ignore_errors=True)
+
+
+def label_dataset(args) -> dict:
+    """Run the labeller over the train split (and ``--eval`` val), write the dataset; return counts."""
+    from tqdm import tqdm
+
+    meta, splits, roots = resolve_source(args)
+    names = meta["names"]
+    prompts = class_prompts(names, meta["prompts"])
+    cfg = LabellerConfig(model=args.model, prompts=prompts, conf=args.conf, iou=args.iou, topk=args.topk,
+                         aggregate=args.aggregate, tta=tuple(args.tta), fuse=args.fuse, quantize=args.quantize,
+                         dtype=args.dtype)
+    key = cfg.key()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    check_manifest(out, key, args.overwrite)
+    shard_i, shard_n = parse_shard(args.shard)
+    # val/test: linked with ground truth (never pseudo labels)
+    for s in ("val", "test"):
+        for f in splits.get(s, []) if shard_i == 0 else []:
+            rel = rel_name(f, roots[s])
+            _link(f, out / "images" / s / rel)
+            gt = label_path_of(f)
+            if gt.exists():
+                write_text_atomic(out / "labels" / s / rel.with_suffix(".txt"), gt.read_text())
+    files = splits["train"][shard_i::shard_n]
+    todo = []
+    for f in files:
+        rel = rel_name(f, roots["train"])
+        lab = out / "labels" / "train" / rel.with_suffix(".txt")
+        auto = out / "auto_labels" / "train" / rel.with_suffix(".npz")
+        if args.overwrite or not (lab.exists() and auto.exists()):
+            todo.append((f, rel, lab, auto))
+    counts = {"images": len(files), "skipped_done": len(files) - len(todo), "labelled": 0, "boxes": 0, "corrupt": 0}
+    write_text_atomic(out / "manifest.json", json.dumps(_manifest(key, names, counts), indent=1))
+    corrupt = []
+    lab_model = OwlLabeller(cfg, names, args.device, compile=args.compile) if todo else None
+    loader = torch.utils.data.DataLoader(ImageFiles([t[0] for t in todo]), batch_size=args.batch_size,
+                                         num_workers=args.workers, collate_fn=list)
+    bar = tqdm(loader, total=len(loader), desc="OWLv2 labelling", unit="batch", disable=not todo)
+    for batch in bar:
+        good = [(i, im) for i, im, err in batch if im is not None]
+        for i, im, err in batch:
+            if im is None:
+                corrupt.append(f"{todo[i][0]}: {err}")
+        res = lab_model.label([im for _, im in good], args.batch_size) if good else []
+        for (i, im), r in zip(good, res):
+            f, rel, lab, auto = todo[i]
+            h, w = im.shape[:2]
+            save_npz_atomic(auto, **r["auto"])
+            write_text_atomic(lab, to_yolo_lines(r["boxes"], r["classes"], w, h))  # label last: marks 'done'
+            _link(f, out / "images" / "train" / rel)
+            counts["labelled"] += 1
+            counts["boxes"] += len(r["classes"])
+        n = bar.format_dict.get("elapsed") or 0
+        bar.set_postfix(img_s=f"{counts['labelled'] / n:.2f}" if n else "-", corrupt=len(corrupt))
+    counts["corrupt"] = len(corrupt)
+    if corrupt:
+        write_text_atomic(out / "corrupt.txt", "\n".join(corrupt) + "\n")
+        for c in corrupt[:20]:
+            print(f"WARNING corrupt image skipped: {c}", file=sys.stderr)
+    data = {"path": str(out.resolve()), "train": "images/train",
+            "val": "images/val" if splits.get("val") else "images/train",
+            **({"test": "images/test"} if splits.get("test") else {}), "names": names,
+            "prompts": {c: p for c, p in prompts.items()}}
+    write_text_atomic(out / "data.yaml", yaml.safe_dump(data, sort_keys=False))
+    write_text_atomic(out / "manifest.json", json.dumps(_manifest(key, names, counts), indent=1))
+    if args.eval and splits.get("val"):
+        counts["eval"] = evaluate_owlv2(lab_model or OwlLabeller(cfg, names, args.device), splits["val"], names, args)
+        write_text_atomic(out / "eval.json", json.dumps(counts["eval"], indent=1))
+    return counts
+
+
+def _manifest(key, names, counts) -> dict:
+    import transformers
+
+    from . import __name__ as pkg
+
+    return {"settings": key, "settings_hash": settings_hash(key), "names": names, "counts": counts,
+            "versions": {"transformers": transformers.__version__, "torch": torch.__version__, "package": pkg}}
+
+
+def evaluate_owlv2(lab: OwlLabeller, files: list[Path], names: dict, args) -> dict:
+    """OWLv2 as a detector on ``files`` (the paper's "OWLv2" row): mAP50 and mAP50-95 with Ultralytics' metrics."""
+    import cv2
+    from types import SimpleNamespace
+
+    from ultralytics.engine.validator import BaseValidator
+    from ultralytics.utils.metrics import DetMetrics, box_iou
+
+    from .noise import read_label_file
+
+    iouv = torch.linspace(0.5, 0.95, 10)
+    matcher = SimpleNamespace(iouv=iouv)
+    metrics = DetMetrics(names=names)
+    stats = {"tp": [], "conf": [], "pred_cls": [], "target_cls": [], "target_img": []}
+    for s in range(0, len(files), args.batch_size):
+        chunk = files[s:s + args.batch_size]
+        ims = [cv2.imread(str(f)) for f in chunk]
+        ok = [(f, im[..., ::-1]) for f, im in zip(chunk, ims) if im is not None]
+        raw = lab.predict_raw([im for _, im in ok])
+        for (f, im), (b, sc, _) in zip(ok, raw):
+            h, w = im.shape[:2]
+            pb, ps, pc = select_pseudo(b, sc, torch.full((len(names),), 0.001), lab.cfg.iou)
+            pb, ps, pc = pb[:300], ps[:300], pc[:300]
+            gt, _ = read_label_file(label_path_of(f)) if label_path_of(f).exists() else ([], [])
+            tcls = torch.tensor([g[0] for g in gt], dtype=torch.long)
+            tb = torch.tensor([[(cx - bw / 2) * w, (cy - bh / 2) * h, (cx + bw / 2) * w, (cy + bh / 2) * h]
+                               for _, cx, cy, bw, bh in gt]).view(-1, 4)
+            if len(pc) and len(tcls):
+                tp = BaseValidator.match_predictions(matcher, pc, tcls, box_iou(tb, pb))
+            else:
+                tp = torch.zeros(len(pc), len(iouv), dtype=torch.bool)
+            stats["tp"].append(tp.numpy())
+            stats["conf"].append(ps.numpy())
+            stats["pred_cls"].append(pc.numpy())
+            stats["target_cls"].append(tcls.numpy())
+            stats["target_img"].append(np.unique(tcls.numpy()))
+    for k, v in stats.items():
+        metrics.stats[k] = v
+    metrics.process()
+    return {"images": len(files), "mAP50": float(metrics.box.map50), "mAP50-95": float(metrics.box.map),
+            "precision": float(metrics.box.mp), "recall": float(metrics.box.mr)}
+
+
+def get_args_parser() -> argparse.ArgumentParser:
+    """Arguments of ``label_owlv2.py``."""
+    p = argparse.ArgumentParser(description="Label images with OWLv2 into a YOLO dataset of pseudo labels.")
+    p.add_argument("--data", default=None,
+                   help="data yaml, a path or a built-in name such as kitti.yaml (names; optional prompts: {class: [text]})")
+    p.add_argument("--source", default=None, help="folder of images (with --names) instead of --data")
+    p.add_argument("--names", default=None, help="comma-separated class names for --source")
+    p.add_argument("--model", default=DEFAULT_MODEL, help="local checkpoint directory or hub id")
+    p.add_argument("--out", required=True, help="root of the new dataset")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--workers", type=int, default=2, help="DataLoader workers decoding images")
+    p.add_argument("--conf", type=float, nargs="+", default=[0.3], help="confidence threshold, one or one per class")
+    p.add_argument("--iou", type=float, default=0.5, help="NMS IoU")
+    p.add_argument("--topk", type=int, default=300, help="auto labels kept per image")
+    p.add_argument("--aggregate", choices=("max", "mean"), default="max", help="over a class's prompts")
+    p.add_argument("--tta", nargs="*", default=[], choices=("flip", "zoom"), help="data distillation views")
+    p.add_argument("--fuse", choices=("nms", "wbf"), default="nms", help="how TTA views' boxes are merged")
+    p.add_argument("--dtype", choices=("auto", "fp32", "fp16", "bf16"), default="auto")
+    p.add_argument("--quantize", choices=("none", "int8"), default="none", help="int8: CPU fast mode")
+    p.add_argument("--compile", action="store_true", help="torch.compile the vision tower")
+    p.add_argument("--shard", default=None, help="i/n: label the i-th of n disjoint shards")
+    p.add_argument("--overwrite", action="store_true", help="relabel everything (settings changed)")
+    p.add_argument("--eval", action="store_true", help="also evaluate OWLv2 as a detector on val (eval.json)")
+    p.add_argument("--offline", action="store_true",
+                   help="local checkpoints only, no downloads (HF_HUB_OFFLINE=1, YOLO_OFFLINE=1 for this process)")
+    return p
+
+
+def main(args: argparse.Namespace) -> dict:
+    """Label and print the counts."""
+    counts = label_dataset(args)
+    print(json.dumps(counts))
+    return counts
+
+
+def cli(argv=None):
+    """Console-script entry point (``--offline`` is applied before Ultralytics or transformers is imported)."""
+    args = get_args_parser().parse_args(argv)
+    if args.offline:
+        from .offline import offline_env
+
+        offline_env()
+    main(args)

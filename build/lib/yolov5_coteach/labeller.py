@@ -1,0 +1,383 @@
+"""OWLv2 labeller: text prompts per class in, YOLO pseudo labels and scored auto labels out.
+
+Pipeline per batch of images (../shared/notes/owlv2-transformers-5.md):
+
+1. text embeddings of all prompts computed **once** (``get_text_features``), one query per prompt;
+2. images decoded in DataLoader workers (``cv2``, which applies EXIF orientation as Ultralytics' loader does),
+   preprocessed by the OWLv2 image processor **on the device** (pad bottom/right to a square with 0, anti-aliased
+   resize to the model's size, CLIP normalisation);
+3. vision tower + heads (``image_embedder``, ``class_predictor``, ``box_predictor``), optionally in fp16/bf16 on
+   GPU, with ``torch.compile``, or with int8 dynamic quantisation of the linear layers (CPU fast mode);
+4. per class the score is the **max over its prompts** of the sigmoid logits; boxes (cxcywh normalised to the
+   padded square) are scaled by ``max(h, w)`` exactly once, clipped to the image, degenerate ones dropped;
+5. *auto labels*: the top-K boxes by best class score, with all per-class scores (soft labels);
+   *pseudo labels*: each box takes its best class (one label per box, as HF post-processing), per-class confidence
+   threshold (default 0.3), class-wise NMS; written as YOLO txt normalised to the original image.
+
+Auto-label format (``auto_labels/<split>/<stem>.npz``, read with ``numpy.load``): ``boxes`` (K, 4) float32
+normalised ``cx cy w h`` of the original image; ``scores`` (K, C) float16 per-class scores (max over prompts);
+``objectness`` (K,) float16; ``image_size`` (2,) int32 ``(w, h)``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .noise import format_yolo_line, write_text_atomic
+
+DEFAULT_MODEL = "google/owlv2-base-patch16-ensemble"
+DEFAULT_TEMPLATE = "a photo of a {name}"  # prompt for a class that has none in the data yaml
+IMG_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".dng", ".mpo"}
+TTA_MODES = ("flip", "zoom")
+
+
+# ---------------------------------------------------------------- pure functions ---------------------------------
+def class_prompts(names: dict[int, str], prompts: dict | None = None, template: str = DEFAULT_TEMPLATE):
+    """Prompts per class: the data yaml's ``prompts:`` where given, ``template`` elsewhere.
+
+    Args:
+        names: Class index -> name.
+        prompts: Class index -> prompt string or list of strings (the data yaml's ``prompts:`` key).
+        template: Format string with ``{name}`` for classes without prompts.
+
+    Returns:
+        (dict[int, list[str]]): Non-empty prompt list per class.
+
+    Examples:
+        >>> class_prompts({0: "car", 1: "bus"}, {1: ["a bus", "a coach"]})
+        {0: ['a photo of a car'], 1: ['a bus', 'a coach']}
+    """
+    prompts = {int(k): v for k, v in (prompts or {}).items()}
+    bad = sorted(set(prompts) - set(names))
+    if bad:
+        raise ValueError(f"prompts: class ids {bad} are not in names (0..{len(names) - 1})")
+    out = {}
+    for c, name in sorted(names.items()):
+        p = prompts.get(c) or [template.format(name=name.replace("_", " "))]
+        p = [p] if isinstance(p, str) else list(p)
+        if not all(isinstance(s, str) and s.strip() for s in p):
+            raise ValueError(f"prompts: class {c} must map to non-empty strings, got {p!r}")
+        out[c] = p
+    return out
+
+
+def aggregate_class_scores(probs: torch.Tensor, query_class: torch.Tensor, nc: int, how: str = "max") -> torch.Tensor:
+    """Per-class scores from per-prompt scores.
+
+    Args:
+        probs (torch.Tensor): (..., Q) sigmoid scores per prompt.
+        query_class (torch.Tensor): (Q,) long, class of each prompt.
+        nc (int): Number of classes.
+        how (str): ``max`` (synonyms: a box is a car if any car prompt fires) or ``mean`` (scenic's template average).
+
+    Returns:
+        (torch.Tensor): (..., nc).
+
+    Examples:
+        >>> aggregate_class_scores(torch.tensor([[0.1, 0.7, 0.2]]), torch.tensor([0, 0, 1]), 2)
+        tensor([[0.7000, 0.2000]])
+    """
+    out = probs.new_zeros(*probs.shape[:-1], nc)
+    idx = query_class.to(probs.device).expand_as(probs)
+    if how == "max":
+        return out.scatter_reduce(-1, idx, probs, reduce="amax", include_self=False)
+    if how == "mean":
+        return out.scatter_reduce(-1, idx, probs, reduce="mean", include_self=False)
+    raise ValueError(f"aggregate must be 'max' or 'mean', got {how!r}")
+
+
+def boxes_to_pixels(cxcywh: torch.Tensor, w: int, h: int) -> torch.Tensor:
+    """Map OWLv2 boxes (cxcywh normalised to the bottom/right-padded square) to clipped pixel xyxy of a w×h image.
+
+    The padded square has side ``max(w, h)`` and the image sits at its top-left, so the mapping is one scale by
+    ``max(w, h)`` (applied exactly once) and a clip to the image.
+
+    Examples:
+        >>> boxes_to_pixels(torch.tensor([[0.5, 0.25, 0.2, 0.1]]), 200, 100)  # square side 200
+        tensor([[ 80.,  40., 120.,  60.]])
+    """
+    s = float(max(w, h))
+    cx, cy, bw, bh = cxcywh.float().unbind(-1)
+    xyxy = torch.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], -1) * s
+    return torch.stack([xyxy[..., 0].clamp(0, w), xyxy[..., 1].clamp(0, h), xyxy[..., 2].clamp(0, w),
+                        xyxy[..., 3].clamp(0, h)], -1)
+
+
+def select_pseudo(boxes: torch.Tensor, class_scores: torch.Tensor, conf: torch.Tensor, iou: float,
+                  fuse: str = "nms", min_size: float = 1.0):
+    """Hard pseudo labels from scored boxes: best class per box, per-class threshold, class-wise NMS or WBF.
+
+    Args:
+        boxes (torch.Tensor): (N, 4) pixel xyxy.
+        class_scores (torch.Tensor): (N, C).
+        conf (torch.Tensor): (C,) per-class confidence thresholds.
+        iou (float): IoU of NMS / fusion.
+        fuse (str): ``nms`` or ``wbf`` (weighted box fusion: overlapping same-class boxes averaged by score).
+        min_size (float): Boxes narrower or shorter than this (pixels) are dropped.
+
+    Returns:
+        (tuple): boxes (M, 4), scores (M,), classes (M,) long, sorted by score.
+    """
+    import torchvision
+
+    boxes, class_scores = boxes.float(), class_scores.float()
+    score, cls = class_scores.max(-1)
+    keep = (score >= conf.to(score.device)[cls]) & ((boxes[:, 2] - boxes[:, 0]) >= min_size) & (
+        (boxes[:, 3] - boxes[:, 1]) >= min_size)
+    boxes, score, cls = boxes[keep], score[keep], cls[keep]
+    if fuse == "wbf":
+        boxes, score, cls = weighted_box_fusion(boxes, score, cls, iou)
+    elif fuse == "nms":
+        k = torchvision.ops.batched_nms(boxes, score, cls, iou)
+        boxes, score, cls = boxes[k], score[k], cls[k]
+    else:
+        raise ValueError(f"fuse must be 'nms' or 'wbf', got {fuse!r}")
+    order = score.argsort(descending=True)
+    return boxes[order], score[order], cls[order]
+
+
+def weighted_box_fusion(boxes: torch.Tensor, score: torch.Tensor, cls: torch.Tensor, iou: float):
+    """Weighted box fusion (Solovyev et al. 2021), greedy: clusters of same-class boxes with IoU > ``iou`` to the
+    cluster's best box are replaced by their score-weighted mean box with the cluster's mean score.
+
+    Examples:
+        >>> b = torch.tensor([[0., 0., 10., 10.], [1., 1., 11., 11.], [50., 50., 60., 60.]])
+        >>> weighted_box_fusion(b, torch.tensor([0.9, 0.3, 0.5]), torch.tensor([0, 0, 0]), 0.5)[0]
+        tensor([[ 0.2500,  0.2500, 10.2500, 10.2500],
+                [50.0000, 50.0000, 60.0000, 60.0000]])
+    """
+    import torchvision
+
+    out_b, out_s, out_c = [], [], []
+    order = score.argsort(descending=True)
+    boxes, score, cls = boxes[order], score[order], cls[order]
+    used = torch.zeros(len(boxes), dtype=torch.bool)
+    ious = torchvision.ops.box_iou(boxes, boxes) if len(boxes) else torch.zeros(0, 0)
+    for i in range(len(boxes)):
+        if used[i]:
+            continue
+        members = (~used) & (cls == cls[i]) & (ious[i] > iou)
+        members[i] = True
+        used |= members
+        w = score[members]
+        out_b.append((boxes[members] * w[:, None]).sum(0) / w.sum())
+        out_s.append(w.mean())
+        out_c.append(cls[i])
+    if not out_b:
+        return boxes[:0], score[:0], cls[:0]
+    return torch.stack(out_b), torch.stack(out_s), torch.stack(out_c)
+
+
+def to_yolo_lines(boxes: torch.Tensor, classes: torch.Tensor, w: int, h: int) -> str:
+    """YOLO txt (``class cx cy w h`` normalised to the original image) for pixel xyxy boxes."""
+    lines = []
+    for (x1, y1, x2, y2), c in zip(boxes.tolist(), classes.tolist()):
+        lines.append(format_yolo_line(c, (x1 + x2) / 2 / w, (y1 + y2) / 2 / h, (x2 - x1) / w, (y2 - y1) / h) + "\n")
+    return "".join(lines)
+
+
+def tta_views(img: np.ndarray, modes: tuple[str, ...]) -> list[tuple[np.ndarray, tuple]]:
+    """Views of one image for test-time augmentation (data distillation) and how to map boxes back.
+
+    ``identity`` always comes first; ``flip`` is the horizontally flipped original; ``zoom`` is ``ceil(long/short)``
+    evenly spaced square crops along the long side, each of which OWLv2 sees at full resolution (a 16:9 frame wastes
+    ~44 % of the padded square, a KITTI frame ~70 %).
+
+    Returns:
+        (list): ``(view, (flip, x0, y0))``: a view box maps back as ``x -> x + x0`` (after un-flipping in the view).
+    """
+    h, w = img.shape[:2]
+    views = [(img, (False, 0, 0))]
+    for m in modes:
+        if m == "flip":
+            views.append((np.ascontiguousarray(img[:, ::-1]), (True, 0, 0)))
+        elif m == "zoom":
+            s, long = min(h, w), max(h, w)
+            n = math.ceil(long / s)
+            if n < 2:
+                continue
+            for k in range(n):
+                off = round(k * (long - s) / (n - 1))
+                if w >= h:
+                    views.append((img[:, off:off + s], (False, off, 0)))
+                else:
+                    views.append((img[off:off + s], (False, 0, off)))
+        else:
+            raise ValueError(f"unknown tta mode {m!r}; choose from {TTA_MODES}")
+    return views
+
+
+def map_back(boxes: torch.Tensor, view_w: int, how: tuple) -> torch.Tensor:
+    """Map pixel xyxy boxes of a view (see ``tta_views``) to the original image."""
+    flip, x0, y0 = how
+    b = boxes.clone()
+    if flip:
+        b[:, 0], b[:, 2] = view_w - boxes[:, 2], view_w - boxes[:, 0]
+    b[:, [0, 2]] += x0
+    b[:, [1, 3]] += y0
+    return b
+
+
+# ---------------------------------------------------------------- the model ---------------------------------------
+@dataclass
+class LabellerConfig:
+    """Settings that determine the labels (all recorded in the manifest)."""
+
+    model: str = DEFAULT_MODEL  # local checkpoint directory or hub id
+    prompts: dict = field(default_factory=dict)  # class -> list of prompts (resolved)
+    conf: list = field(default_factory=lambda: [0.3])  # per-class thresholds (one value = all classes)
+    iou: float = 0.5  # NMS / fusion IoU
+    topk: int = 300  # auto labels kept per image
+    aggregate: str = "max"  # prompt aggregation per class: max | mean
+    tta: tuple = ()  # flip, zoom
+    fuse: str = "nms"  # nms | wbf, for TTA views and duplicates
+    quantize: str = "none"  # none | int8 (dynamic, linear layers; CPU fast mode)
+    dtype: str = "auto"  # auto (fp16 on CUDA, fp32 else) | fp32 | fp16 | bf16
+
+    def key(self) -> dict:
+        """What makes two label sets comparable; stored in and checked against the manifest."""
+        d = asdict(self)
+        d["tta"] = list(d["tta"])
+        d["prompts"] = {str(k): v for k, v in d["prompts"].items()}
+        return d
+
+
+class OwlLabeller:
+    """OWLv2 with cached text queries and batched, on-device image processing.
+
+    Args:
+        cfg (LabellerConfig): Model, prompts and thresholds.
+        names (dict[int, str]): Class names (index order of the dataset).
+        device (str): ``cpu``, ``cuda``, ``cuda:1``...
+        compile (bool): ``torch.compile`` the vision tower (fixed batch shapes avoid recompiles).
+
+    Examples:
+        >>> lab = OwlLabeller(LabellerConfig(model="path/to/owlv2", prompts=class_prompts(names)), names)
+        >>> results = lab.label([rgb_image])  # [(pseudo_boxes, scores, classes, auto_dict)]
+    """
+
+    def __init__(self, cfg: LabellerConfig, names: dict[int, str], device: str = "cpu", compile: bool = False):
+        """Load model and processor (``from_pretrained``) and encode the prompts once."""
+        from transformers import Owlv2ForObjectDetection, Owlv2Processor  # lazy: training never imports transformers
+
+        self.cfg, self.names, self.nc = cfg, names, len(names)
+        self.device = torch.device(device)
+        dtype = {"fp32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}.get(cfg.dtype)
+        if dtype is None:
+            dtype = torch.float16 if self.device.type == "cuda" else torch.float32
+        if dtype != torch.float32 and self.device.type == "cpu" and dtype == torch.float16:
+            raise ValueError("fp16 is not supported on CPU; use fp32 or bf16")
+        self.dtype = dtype
+        self.processor = Owlv2Processor.from_pretrained(cfg.model)
+        model = Owlv2ForObjectDetection.from_pretrained(cfg.model, dtype=dtype).eval()
+        if cfg.quantize == "int8":
+            if self.device.type != "cpu":
+                raise ValueError("int8 dynamic quantisation runs on CPU only")
+            model = torch.ao.quantization.quantize_dynamic(model, {torch.nn.Linear}, dtype=torch.qint8)
+        elif cfg.quantize != "none":
+            raise ValueError(f"quantize must be 'none' or 'int8', got {cfg.quantize!r}")
+        self.model = model.to(self.device)
+        if compile:
+            self.model.owlv2.vision_model = torch.compile(self.model.owlv2.vision_model)
+        conf = list(cfg.conf)
+        if len(conf) == 1:
+            conf = conf * self.nc
+        if len(conf) != self.nc:
+            raise ValueError(f"--conf takes 1 or nc={self.nc} values, got {len(conf)}")
+        self.conf = torch.tensor(conf, dtype=torch.float32)
+        self.query_embeds, self.query_class = self._encode_prompts(cfg.prompts)
+
+    @torch.no_grad()
+    def _encode_prompts(self, prompts: dict[int, list[str]]):
+        texts, qc = [], []
+        for c, ps in sorted(prompts.items()):
+            texts += ps
+            qc += [int(c)] * len(ps)
+        tok = self.processor.tokenizer(texts, padding="max_length", truncation=True, return_tensors="pt")
+        out = self.model.owlv2.get_text_features(input_ids=tok["input_ids"].to(self.device),
+                                                 attention_mask=tok["attention_mask"].to(self.device))
+        q = getattr(out, "pooler_output", out)
+        return q, torch.tensor(qc, dtype=torch.long, device=self.device)
+
+    @torch.no_grad()
+    def predict_raw(self, images: list[np.ndarray]):
+        """Scored boxes for a batch of RGB uint8 images (any sizes).
+
+        Returns:
+            (list): Per image ``(boxes (P, 4) pixel xyxy float32, class_scores (P, C) float32, objectness (P,))``.
+        """
+        tens = [torch.from_numpy(np.ascontiguousarray(im)).permute(2, 0, 1).to(self.device) for im in images]
+        pv = self.processor.image_processor(images=tens, return_tensors="pt", device=str(self.device))["pixel_values"]
+        pv = pv.to(self.device, self.dtype)
+        fmap, _ = self.model.image_embedder(pixel_values=pv)
+        feats = fmap.flatten(1, 2)  # (B, P, D)
+        q = self.query_embeds.to(feats.dtype)[None].expand(len(images), -1, -1)
+        logits, _ = self.model.class_predictor(feats, q, None)  # (B, P, Q)
+        boxes = self.model.box_predictor(feats, fmap).float()  # (B, P, 4) cxcywh of the padded square
+        obj = self.model.objectness_predictor(feats).float().sigmoid()  # (B, P)
+        scores = aggregate_class_scores(logits.float().sigmoid(), self.query_class, self.nc, self.cfg.aggregate)
+        out = []
+        for i, im in enumerate(images):
+            h, w = im.shape[:2]
+            out.append((boxes_to_pixels(boxes[i], w, h).cpu(), scores[i].cpu(), obj[i].cpu()))
+        return out
+
+    def label(self, images: list[np.ndarray], batch_size: int = 8):
+        """Pseudo and auto labels for a list of RGB images (TTA views are batched together).
+
+        Returns:
+            (list): Per image ``dict(boxes, scores, classes, auto)`` with pixel boxes and the auto-label arrays.
+        """
+        jobs = []  # (image index, view, mapping)
+        for i, im in enumerate(images):
+            jobs += [(i, v, how) for v, how in tta_views(im, tuple(self.cfg.tta))]
+        raw = []
+        for s in range(0, len(jobs), batch_size):
+            raw += self.predict_raw([j[1] for j in jobs[s:s + batch_size]])
+        per_image = [[] for _ in images]
+        for (i, view, how), (b, sc, ob) in zip(jobs, raw):
+            per_image[i].append((map_back(b, view.shape[1], how), sc, ob))
+        results = []
+        for im, parts in zip(images, per_image):
+            h, w = im.shape[:2]
+            b = torch.cat([p[0] for p in parts])
+            sc = torch.cat([p[1] for p in parts])
+            ob = torch.cat([p[2] for p in parts])
+            pb, ps, pc = select_pseudo(b, sc, self.conf, self.cfg.iou, self.cfg.fuse)
+            top = sc.max(-1).values.argsort(descending=True)[: self.cfg.topk]
+            tb = b[top]
+            auto = {
+                "boxes": np.stack([(tb[:, 0] + tb[:, 2]) / 2 / w, (tb[:, 1] + tb[:, 3]) / 2 / h,
+                                   (tb[:, 2] - tb[:, 0]) / w, (tb[:, 3] - tb[:, 1]) / h], 1).astype(np.float32)
+                if len(tb) else np.zeros((0, 4), np.float32),
+                "scores": sc[top].numpy().astype(np.float16),
+                "objectness": ob[top].numpy().astype(np.float16),
+                "image_size": np.array([w, h], np.int32),
+            }
+            results.append({"boxes": pb, "scores": ps, "classes": pc, "auto": auto})
+        return results
+
+
+def settings_hash(key: dict) -> str:
+    """Short stable hash of the label settings."""
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def save_npz_atomic(path: Path, **arrays) -> None:
+    """``np.savez_compressed`` through a temporary file and ``os.replace``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.npz")
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+__all__ = ["LabellerConfig", "OwlLabeller", "class_prompts", "aggregate_class_scores", "boxes_to_pixels",
+           "select_pseudo", "weighted_box_fusion", "tta_views", "map_back", "to_yolo_lines"]

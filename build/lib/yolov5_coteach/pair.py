@@ -1,0 +1,98 @@
+"""Two detectors as one ``nn.Module`` (STYLE.md §6), so one optimizer, EMA, GradScaler and DDP wrap serve both."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .config import CoTeachConfig
+from .criterion import CoTeachCriterion
+from .loss import build_loss_family
+
+
+class CoTeachPair(nn.Module):
+    """Model pair f, g trained in lockstep on the same mini-batch.
+
+    ``forward(batch_dict)`` returns the co-teaching loss of both models; ``forward(tensor)`` runs f only (the pair
+    is never exported: each model is saved alone and loads with ``YOLO()``). In mode ``none`` ``model_g`` is None
+    and the pair is plain training of one model.
+
+    Args:
+        model_f (DetectionModel): First model.
+        model_g (DetectionModel | None): Second model, same architecture, different initialisation.
+        coteach (CoTeachConfig | dict, optional): Co-teaching settings (kept on the module so DDP workers,
+            which receive only the pickled model, see them).
+
+    Examples:
+        >>> pair = CoTeachPair(DetectionModel("yolov5n.yaml"), DetectionModel("yolov5n.yaml"))
+        >>> loss, items = pair(batch)
+    """
+
+    def __init__(self, model_f: nn.Module, model_g: nn.Module | None = None, coteach: CoTeachConfig | dict | None = None):
+        """Wrap both models and copy the attributes Ultralytics reads from ``trainer.model``."""
+        super().__init__()
+        self.model_f = model_f
+        self.model_g = model_g
+        cfg = coteach if isinstance(coteach, CoTeachConfig) else CoTeachConfig.from_dict(coteach or {})
+        self.coteach = cfg.to_dict()
+        self.criterion = None
+        self.rate = 0.0  # forget rate r_e, set by the trainer at each epoch start
+        for k in ("stride", "names", "nc", "yaml", "args"):
+            if hasattr(model_f, k):
+                setattr(self, k, getattr(model_f, k))
+
+    @property
+    def models(self) -> tuple[nn.Module, ...]:
+        """The trained models, f first."""
+        return (self.model_f,) if self.model_g is None else (self.model_f, self.model_g)
+
+    def set_attrs(self, **kwargs) -> None:
+        """Set attributes on the pair and on both models (``nc``, ``names``, ``args``, ``class_weights``...)."""
+        for k, v in kwargs.items():
+            setattr(self, k, v)
+            for m in self.models:
+                setattr(m, k, v)
+
+    def set_head_attr(self, **kwargs) -> None:
+        """Forward ``DetectionModel.set_head_attr`` to both models."""
+        for m in self.models:
+            m.set_head_attr(**kwargs)
+
+    def init_criterion(self) -> CoTeachCriterion:
+        """Build the co-teaching criterion from both models' loss families."""
+        cfg = CoTeachConfig.from_dict(self.coteach)
+        loss_g = build_loss_family(self.model_g) if self.model_g is not None else None
+        return CoTeachCriterion(build_loss_family(self.model_f), loss_g, cfg)
+
+    def loss(self, batch: dict, preds=None):
+        """Co-teaching loss of both models on ``batch``.
+
+        Args:
+            batch (dict): Ultralytics training batch (``img``, ``cls``, ``bboxes``, ``batch_idx``).
+            preds (tuple, optional): ``(preds_f, preds_g)`` if already computed.
+
+        Returns:
+            (tuple[torch.Tensor, dict]): Loss vector and detached items, as ``DetectionModel.loss``.
+        """
+        if self.criterion is None:
+            self.criterion = self.init_criterion()
+        self.criterion.rate = float(self.rate)
+        if preds is None:
+            img = batch["img"]
+            preds = (self.model_f(img), self.model_g(img) if self.model_g is not None else None)
+        return self.criterion(preds[0], preds[1], batch)
+
+    def forward(self, x, *args, **kwargs):
+        """Loss for a batch dict; f's predictions for an image tensor."""
+        if isinstance(x, dict):
+            return self.loss(x, *args, **kwargs)
+        return self.model_f(x, *args, **kwargs)
+
+
+@torch.no_grad()
+def models_identical(a: nn.Module, b: nn.Module) -> bool:
+    """True when two models have the same floating-point state (co-teaching would then start degenerate)."""
+    sa, sb = a.state_dict(), b.state_dict()
+    if sa.keys() != sb.keys():
+        return False
+    return all(torch.equal(sa[k], sb[k]) for k in sa if sa[k].is_floating_point())

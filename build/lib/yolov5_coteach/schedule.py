@@ -1,0 +1,99 @@
+"""Forget-rate schedule of co-teaching (the paper's Algorithm 1, line "r_e = r̂·min(e/T_k, 1)")."""
+
+from __future__ import annotations
+
+import math
+
+
+def forget_rate(epoch: int, noise_rate: float, ramp_epochs: int) -> float:
+    """Forget rate ``r_e = r̂ · min(1, e / T_k)`` for 1-based epoch ``e``.
+
+    Args:
+        epoch (int): Epoch index counted from 1, as in the paper. Epoch 0 (before training) gives 0.
+        noise_rate (float): Estimated noise rate r̂ in [0, 1).
+        ramp_epochs (int): T_k, epochs over which the rate ramps linearly from 0 to r̂. 0 means no ramp.
+
+    Returns:
+        (float): The share of positives to drop in this epoch.
+
+    Examples:
+        >>> forget_rate(75, 0.2, 150)
+        0.1
+    """
+    if not 0.0 <= noise_rate < 1.0:
+        raise ValueError(f"noise_rate must be in [0, 1), got {noise_rate}")
+    if ramp_epochs < 0:
+        raise ValueError(f"ramp_epochs must be >= 0, got {ramp_epochs}")
+    if epoch <= 0:
+        return 0.0
+    if ramp_epochs == 0:
+        return float(noise_rate)
+    return float(noise_rate) * min(1.0, epoch / ramp_epochs)
+
+
+def num_keep(n_pos: int, rate: float) -> int:
+    """Number of positives to keep, ``k = ceil((1 − r_e) · N_pos)`` (the paper rounds up).
+
+    The product is rounded to 9 decimals before ``ceil`` so that float error (``0.8 * 10 = 8.000000000000002``)
+    does not keep one sample too many.
+
+    Args:
+        n_pos (int): Number of candidates (positive anchors, objects or images) in the mini-batch.
+        rate (float): Forget rate r_e in [0, 1).
+
+    Returns:
+        (int): k, in [min(1, n_pos), n_pos]; at least one candidate is kept whenever there is one.
+
+    Examples:
+        >>> num_keep(10, 0.25)
+        8
+    """
+    if n_pos <= 0:
+        return 0
+    k = math.ceil(round((1.0 - rate) * n_pos, 9))
+    return max(1, min(n_pos, k))
+
+
+def estimate_noise_rate(loss, iters: int = 200, eps: float = 1e-6) -> float:
+    """Estimate r̂ from per-object losses: the weight of the high-loss component of a 2-Gaussian mixture on log loss.
+
+    The DivideMix-style reading of small-loss selection: clean and noisy boxes form two modes of the loss
+    distribution; EM on ``log(loss)`` (losses are skewed, their logs much less so) fits both, and the share of the
+    component with the larger mean estimates the noise rate.
+
+    Args:
+        loss (array-like): (N,) non-negative per-object losses (e.g. the peer's ``l_sel`` of every train box); NaNs
+            are ignored.
+        iters (int): EM iterations.
+        eps (float): Added before the log.
+
+    Returns:
+        (float): Estimated noise rate in [0, 1]; 0.0 with fewer than 10 losses.
+
+    Examples:
+        >>> import numpy as np
+        >>> x = np.r_[np.full(70, 0.01), np.full(30, 1.0)]
+        >>> round(estimate_noise_rate(x), 2)
+        0.3
+    """
+    import numpy as np
+
+    x = np.asarray(loss, dtype=float)
+    x = np.log(x[~np.isnan(x)] + eps)
+    if x.size < 10:
+        return 0.0
+    mu = np.quantile(x, [0.25, 0.75])
+    if mu[1] - mu[0] < 1e-12:  # no spread at all: one mode, nothing stands out as noise
+        return 0.0
+    var = np.full(2, max(x.var(), 1e-6))
+    pi = np.array([0.5, 0.5])
+    for _ in range(iters):
+        logp = -0.5 * ((x[:, None] - mu) ** 2 / var + np.log(2 * np.pi * var)) + np.log(pi)
+        logp -= logp.max(1, keepdims=True)
+        resp = np.exp(logp)
+        resp /= resp.sum(1, keepdims=True)
+        nk = resp.sum(0) + 1e-12
+        pi = nk / nk.sum()
+        mu = (resp * x[:, None]).sum(0) / nk
+        var = np.maximum((resp * (x[:, None] - mu) ** 2).sum(0) / nk, 1e-6)
+    return float(pi[int(np.argmax(mu))])

@@ -1,0 +1,185 @@
+"""Small-loss selection of co-teaching, as pure tensor functions (no Ultralytics here).
+
+Per-object co-teaching (the paper, Algorithm 1): each model is trained on the ``k = ceil((1 − r_e)·N)`` candidates
+that its *peer* ranks lowest by the selection loss ``l_sel = λ_box·l_box + λ_cls·l_cls``. Candidates are positive
+anchors (``select="anchor"``), ground-truth objects (``select="object"``: the anchors of each box are aggregated and
+whole boxes are kept or dropped), or images (standard co-teaching, Han et al. 2018).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .schedule import num_keep
+
+
+def select_small_loss(loss: torch.Tensor, rate: float, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """Keep the ``ceil((1 − rate)·N)`` valid entries with the smallest loss, ranked over the whole tensor.
+
+    Ranking is global over every element (the whole mini-batch), not per row. Ties are broken by position
+    (stable sort), so the result is deterministic.
+
+    Args:
+        loss (torch.Tensor): Selection loss of any shape; entries where ``valid`` is False are ignored.
+        rate (float): Forget rate r_e in [0, 1).
+        valid (torch.Tensor, optional): Bool mask of the same shape marking the candidates (e.g. positive anchors).
+
+    Returns:
+        (torch.Tensor): Bool mask of ``loss``'s shape, True for kept candidates (always False where not valid).
+
+    Examples:
+        >>> select_small_loss(torch.tensor([0.3, 0.1, 0.9, 0.2]), 0.5)
+        tensor([False,  True, False,  True])
+    """
+    flat = loss.detach().reshape(-1).float()
+    v = torch.ones_like(flat, dtype=torch.bool) if valid is None else valid.reshape(-1).bool()
+    idx = v.nonzero().squeeze(1)
+    keep = torch.zeros_like(v)
+    k = num_keep(int(idx.numel()), rate)
+    if k:
+        vals = flat[idx].nan_to_num(nan=float("inf"))  # a NaN loss ranks as the noisiest, never silently kept
+        order = torch.sort(vals, stable=True).indices[:k]
+        keep[idx[order]] = True
+    return keep.view(loss.shape)
+
+
+def aggregate_per_object(anchor_loss: torch.Tensor, gt_index: torch.Tensor, n_objects: int, reduce: str = "mean"):
+    """Aggregate per-anchor losses into one loss per ground-truth object.
+
+    Args:
+        anchor_loss (torch.Tensor): (M,) loss of M positive anchors.
+        gt_index (torch.Tensor): (M,) long, the object (row of the batch's targets) each anchor is assigned to.
+        n_objects (int): Number of objects in the batch.
+        reduce (str): ``"mean"``, ``"min"``, ``"max"`` or ``"sum"`` over each object's anchors.
+
+    Returns:
+        loss (torch.Tensor): (n_objects,) aggregated loss; 0 for objects without anchors.
+        has_anchor (torch.Tensor): (n_objects,) bool, True for objects with at least one anchor.
+
+    Examples:
+        >>> aggregate_per_object(torch.tensor([1.0, 3.0, 5.0]), torch.tensor([0, 0, 2]), 3)
+        (tensor([2., 0., 5.]), tensor([ True, False,  True]))
+    """
+    anchor_loss = anchor_loss.detach().float()
+    count = torch.zeros(n_objects, device=anchor_loss.device).index_add_(0, gt_index, torch.ones_like(anchor_loss))
+    has = count > 0
+    if reduce in {"mean", "sum"}:
+        out = torch.zeros(n_objects, device=anchor_loss.device).index_add_(0, gt_index, anchor_loss)
+        if reduce == "mean":
+            out = out / count.clamp(min=1)
+    elif reduce in {"min", "max"}:
+        fill = float("inf") if reduce == "min" else float("-inf")
+        out = torch.full((n_objects,), fill, device=anchor_loss.device)
+        out = out.scatter_reduce(0, gt_index, anchor_loss, reduce="amin" if reduce == "min" else "amax")
+        out = torch.where(has, out, torch.zeros_like(out))
+    else:
+        raise ValueError(f"reduce must be one of mean, min, max, sum; got {reduce!r}")
+    return out, has
+
+
+def normalized_rank(score: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """Rank of each valid entry among the valid ones, scaled to [0, 1] (0 = smallest; NaN ranks largest).
+
+    Ties are broken by position (stable), as in ``select_small_loss``. Invalid entries get 0.
+
+    Examples:
+        >>> normalized_rank(torch.tensor([0.3, 0.1, 0.9]))
+        tensor([0.5000, 0.0000, 1.0000])
+    """
+    flat = score.detach().reshape(-1).float().nan_to_num(nan=float("inf"))
+    v = torch.ones_like(flat, dtype=torch.bool) if valid is None else valid.reshape(-1).bool()
+    idx = v.nonzero().squeeze(1)
+    out = torch.zeros_like(flat)
+    if idx.numel():
+        order = torch.sort(flat[idx], stable=True).indices
+        r = torch.empty_like(order, dtype=torch.float)
+        r[order] = torch.arange(idx.numel(), device=flat.device, dtype=torch.float)
+        out[idx] = r / max(idx.numel() - 1, 1)
+    return out.view(score.shape)
+
+
+COMBINES = ("sum", "max-rank")
+
+
+def aggregate_terms(
+    terms: dict[str, torch.Tensor],
+    weights: dict[str, float],
+    index: torch.Tensor | None = None,
+    n: int | None = None,
+    reduce: str = "mean",
+) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """Each term taking part (the keys of ``weights``) reduced over a candidate's anchors.
+
+    Returns:
+        per_term (dict[str, torch.Tensor]): Term → (n,) per candidate ((M,) per anchor when ``index`` is None).
+        valid (torch.Tensor): Bool, candidates with at least one anchor.
+    """
+    if not weights:
+        raise ValueError("candidate_scores needs at least one term")
+    per_term, valid = {}, None
+    for t in weights:
+        v = terms[t].detach().float()
+        if index is not None:
+            v, valid = aggregate_per_object(v, index, n, reduce)
+        per_term[t] = v
+    if valid is None:
+        valid = torch.ones_like(v, dtype=torch.bool)
+    return per_term, valid
+
+
+def combine_terms(
+    per_term: dict[str, torch.Tensor], weights: dict[str, float], valid: torch.Tensor, combine: str = "sum"
+) -> torch.Tensor:
+    """One score per candidate from its aggregated terms: ``sum`` (Σ λ_t·l_t) or ``max-rank`` (worst per-term rank).
+
+    The ranks of ``max-rank`` are taken among all candidates given, so the caller decides what "the batch" is (under
+    DDP, every rank's candidates: ``distributed.gather_candidates``). 0 where ``valid`` is False.
+    """
+    if combine not in COMBINES:
+        raise ValueError(f"combine must be one of {COMBINES}, got {combine!r}")
+    if combine == "sum":
+        score = sum(float(weights[t]) * v for t, v in per_term.items())
+    else:
+        score = torch.stack([normalized_rank(v, valid) for v in per_term.values()]).amax(0)
+    return torch.where(valid, score, torch.zeros_like(score))
+
+
+def candidate_scores(
+    terms: dict[str, torch.Tensor],
+    weights: dict[str, float],
+    index: torch.Tensor | None = None,
+    n: int | None = None,
+    reduce: str = "mean",
+    combine: str = "sum",
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One selection score per candidate (anchor, object or image) from per-anchor loss terms.
+
+    Each term is first aggregated over a candidate's anchors (``aggregate_per_object``), then the terms are combined:
+
+    - ``sum``: ``Σ_t λ_t · l_t``, the paper's ``l_sel = λ_box·l_box + λ_cls·l_cls`` (with ``reduce="mean"`` this
+      equals the mean of the per-anchor l_sel);
+    - ``max-rank``: each term is ranked among the batch's candidates (``normalized_rank``) and a candidate scores
+      its worst rank: a box is suspect when *either* its box or its class disagrees with the peer. Scale-free, so
+      no λ balances terms of different units (the λ are ignored; only which terms take part matters).
+
+    Args:
+        terms (dict[str, torch.Tensor]): Per-anchor terms, each (M,); only keys in ``weights`` are used.
+        weights (dict[str, float]): λ per term taking part.
+        index (torch.Tensor, optional): (M,) long, candidate of each anchor; None: every anchor is a candidate.
+        n (int, optional): Number of candidates (required with ``index``).
+        reduce (str): Aggregation over a candidate's anchors: mean, min, max or sum.
+        combine (str): ``sum`` or ``max-rank``.
+
+    Returns:
+        score (torch.Tensor): (n,) or (M,) score, larger = more likely noisy; 0 where a candidate has no anchor.
+        valid (torch.Tensor): Bool, candidates with at least one anchor.
+
+    Examples:
+        >>> t = {"box": torch.tensor([0.1, 0.5, 0.3]), "cls": torch.tensor([0.9, 0.1, 0.2])}
+        >>> candidate_scores(t, {"box": 1.0, "cls": 1.0}, combine="max-rank")[0]
+        tensor([1.0000, 1.0000, 0.5000])
+    """
+    if combine not in COMBINES:
+        raise ValueError(f"combine must be one of {COMBINES}, got {combine!r}")
+    per_term, valid = aggregate_terms(terms, weights, index, n, reduce)
+    return combine_terms(per_term, weights, valid, combine), valid

@@ -1,0 +1,516 @@
+"""``CoTeachTrainer``: Ultralytics' ``DetectionTrainer`` training a model pair with co-teaching.
+
+The upstream loop is kept; the pair (``pair.CoTeachPair``) is ``trainer.model`` so one optimizer, LR schedule,
+warmup, GradScaler and EMA serve both models. Overrides, each calling ``super()`` where upstream allows it:
+model set-up (build g), attributes, optimizer choice, per-model gradient clipping, validation of both models,
+checkpoints of both (each loadable alone with ``YOLO()``), resume and NaN recovery of both.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from copy import copy, deepcopy
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from .compat import (
+    DEFAULT_CFG,
+    LOGGER,
+    RANK,
+    DetectionTrainer,
+    DetectionValidator,
+    __version__,
+    convert_optimizer_state_dict_to_fp16,
+    is_end2end_head,
+    load_checkpoint,
+    unwrap_model,
+)
+from .config import CoTeachConfig, split_overrides
+from .resources import find_config
+from .instrument import NoiseProbe, find_noise_log, selection_quality
+from .pair import CoTeachPair, models_identical
+from .schedule import forget_rate
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and ``os.replace``, so a crash never leaves half a file."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # a full disk or a kill leaves no partial file behind; the old one stays
+        raise
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """Load a checkpoint dict, with an error naming the file when it is unreadable (truncated, corrupt, not torch)."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {p}")
+    try:
+        ckpt = torch.load(p, map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001 - torch raises several kinds for a damaged file
+        raise ValueError(f"{p}: not a readable checkpoint ({type(e).__name__}: {e})") from e
+    if not isinstance(ckpt, dict):
+        raise ValueError(f"{p}: not an Ultralytics/co-teaching checkpoint (a {type(ckpt).__name__}, not a dict)")
+    return ckpt
+
+
+def _read_coteach_from_ckpt(resume) -> dict | None:
+    """Co-teaching settings stored in a resume checkpoint; a clear error for a file that cannot be resumed."""
+    from ultralytics.utils.files import get_latest_run
+
+    p = Path(resume) if isinstance(resume, (str, Path)) and Path(resume).exists() else None
+    if p is None:
+        if isinstance(resume, (str, Path)):
+            raise FileNotFoundError(f"resume checkpoint not found: {resume}")
+        p = Path(get_latest_run() or "")
+        if not p.is_file():
+            raise FileNotFoundError("resume: no last.pt found under the runs folder; pass --resume path/to/last.pt")
+    ckpt = read_checkpoint(p)
+    ct = dict(ckpt.get("coteach") or {})
+    role = ct.pop("role", None)
+    if not ct:
+        raise ValueError(
+            f"{p}: not a co-teaching checkpoint (no 'coteach' settings): it was not written by train_coteach.py. "
+            f"To start a pair from its weights, use --weights {p}"
+        )
+    if role == "g" or ckpt.get("optimizer") is None or ckpt.get("epoch", -1) < 0:
+        raise ValueError(
+            f"{p}: not resumable (a finished or single-model file: role {role!r}, epoch {ckpt.get('epoch')}); "
+            f"resume from the run's weights/last.pt"
+        )
+    return ct
+
+
+def peer_from_checkpoint(path: str | Path):
+    """Model g stored inside one of our checkpoints (``ema_g``), as float32, or None for any other file."""
+    if not str(path).endswith(".pt") or not Path(path).is_file():
+        return None
+    g = read_checkpoint(path).get("ema_g")
+    return None if g is None else g.float()
+
+
+class CoTeachValidator(DetectionValidator):
+    """``DetectionValidator`` that validates one model of the pair (its ``get_model`` hook picks it)."""
+
+    def __init__(self, *args, role: str = "model_f", **kwargs):
+        """Same arguments as ``DetectionValidator`` plus ``role`` (``model_f`` or ``model_g``)."""
+        super().__init__(*args, **kwargs)
+        self.role = role
+
+    def get_model(self, model, trainer=None):
+        """Return the chosen EMA model of the pair during training; upstream behaviour otherwise."""
+        if trainer is not None:
+            ema = trainer.ema.ema
+            return getattr(ema, self.role) if isinstance(ema, CoTeachPair) else ema
+        return super().get_model(model, trainer)
+
+
+class CoTeachTrainer(DetectionTrainer):
+    """Train two detectors with per-object co-teaching (or per-image co-teaching, or plainly: ``mode``).
+
+    Args:
+        cfg: Ultralytics default config.
+        overrides (dict): Ultralytics keys and co-teaching keys together (``CoTeachConfig`` fields such as
+            ``mode``, ``select``, ``noise_rate``, ``ramp_epochs``); ours are split off and never reach Ultralytics.
+        _callbacks (dict, optional): Ultralytics callbacks.
+        coteach (CoTeachConfig | dict, optional): Co-teaching settings (keys in ``overrides`` win).
+
+    Outputs in ``save_dir``: ``args.yaml`` and ``coteach.yaml`` (resolved settings), ``results.csv`` (both
+    models' losses and metrics, ``rate`` and the kept shares ``keep_f``/``keep_g``), ``weights/{best,last}.pt``
+    (model f, plus g inside for resume) and ``weights/{best,last}_g.pt`` (model g alone).
+
+    Examples:
+        >>> trainer = CoTeachTrainer(overrides={"model": "yolov5n.yaml", "data": "data/demo.yaml", "epochs": 3})
+        >>> trainer.train()
+        >>> YOLO(trainer.best).val(data="data/demo.yaml")
+    """
+
+    def __init__(self, cfg=DEFAULT_CFG, overrides: dict | None = None, _callbacks=None, coteach=None):
+        """Split co-teaching keys off, validate them, and initialise the upstream trainer."""
+        ul, ct = split_overrides(dict(overrides or {}))
+        if coteach is not None:
+            ct = {**(coteach.to_dict() if isinstance(coteach, CoTeachConfig) else dict(coteach)), **ct}
+        if ul.get("resume"):
+            saved = _read_coteach_from_ckpt(ul["resume"])
+            if saved is not None:
+                changed = sorted(k for k, v in ct.items() if k in saved and saved[k] != v)
+                if changed:
+                    LOGGER.warning(f"Resume ignores co-teaching keys {changed}, using the checkpoint's values.")
+                ct = saved
+        self.coteach = CoTeachConfig.from_dict(ct)
+        if isinstance(ul.get("data"), str) and (ours := find_config(ul["data"], "data")) is not None:
+            if Path(ul["data"]).name == ul["data"]:  # a bare name of ours (demo.yaml, kitti.yaml): from any folder
+                ul["data"] = str(ours)
+        if ul.get("compile"):
+            LOGGER.warning("compile is not supported for a model pair and is disabled.")
+        ul["compile"] = False
+        super().__init__(cfg, ul, _callbacks)
+        self.args.compile = False
+        self.coteach.resolve_ramp(self.args.epochs)  # the one default for every entry point: half of the epochs
+        if self.device.type == "cpu":
+            # Ultralytics' select_device sets min(8, cores - 1) threads, i.e. 1 on a 2-core machine; measured on the
+            # demo (2 cores, 2 loader workers): 26.9 s/epoch with 1 thread, 16.3 s with 2.
+            torch.set_num_threads(self.coteach.cpu_threads or os.cpu_count() or 1)
+        self.best_fitness_g = self.fitness_g = None
+        self.validator_g = None
+        self.last_g, self.best_g = self.wdir / "last_g.pt", self.wdir / "best_g.pt"
+        if RANK in {-1, 0}:
+            from ultralytics.utils import YAML
+
+            YAML.save(self.save_dir / "coteach.yaml", self.coteach.to_dict())
+        self.add_callback("on_train_epoch_start", _update_forget_rate)
+
+    @property
+    def has_peer(self) -> bool:
+        """True unless training one model plainly (mode ``none``)."""
+        return self.coteach.coteach_mode != "none"
+
+    # ---- model ---------------------------------------------------------------------------------------------
+    def setup_model(self):
+        """Build (or restore) f as upstream does, then g, and wrap both in a ``CoTeachPair``."""
+        if isinstance(self.model, CoTeachPair):  # DDP worker (gets only args + the pickled pair) or pre-built pair
+            self.coteach = CoTeachConfig.from_dict(self.model.coteach)  # the pair carries the co-teaching settings
+            return None
+        ckpt = super().setup_model()
+        model_f = self.model
+        if is_end2end_head(model_f):
+            raise NotImplementedError(
+                "co-teaching does not support end-to-end heads (YOLO26, YOLOv10); use e.g. yolov5n.yaml or yolov8n.yaml"
+            )
+        model_g = self._build_model_g(model_f, ckpt) if self.has_peer else None
+        self.model = CoTeachPair(model_f, model_g, self.coteach)
+        return ckpt
+
+    def _build_model_g(self, model_f, ckpt):
+        verbose = False
+        cfg = deepcopy(model_f.yaml)
+        if self.resume and ckpt and ckpt.get("ema_g") is not None:
+            return self.get_model(cfg=cfg, weights=ckpt["ema_g"], verbose=verbose)
+        if self.coteach.weights_g:
+            weights_g, _ = load_checkpoint(self.coteach.weights_g)
+            model_g = self.get_model(cfg=deepcopy(weights_g.yaml), weights=weights_g, verbose=verbose)
+        else:
+            # A different, reproducible random initialisation: the RNG is forked so f's stream is untouched.
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(int(self.args.seed) + 1000)
+                weights = None
+                if str(self.args.model).endswith(".pt") and self.args.pretrained is not False:
+                    # one of our checkpoints carries its own g: fine-tune the pair, not two copies of f
+                    weights = peer_from_checkpoint(self.args.model) or load_checkpoint(self.args.model)[0]
+                model_g = self.get_model(cfg=cfg, weights=weights, verbose=verbose)
+        if models_identical(model_f, model_g):
+            LOGGER.warning(
+                "co-teaching: models f and g start with identical weights, so their selections coincide and "
+                "co-teaching degenerates to self-paced training. Pass a second checkpoint (--weights A.pt B.pt) "
+                "or train from a model yaml (--cfg) for different initialisations."
+            )
+        return model_g
+
+    def set_model_attributes(self):
+        """Set ``nc``, ``names`` and ``args`` on the pair and on both models (each model's loss reads its own)."""
+        unwrap_model(self.model).set_attrs(nc=self.data["nc"], names=self.data["names"], args=self.args)
+
+    def set_class_weights(self):
+        """Compute class weights upstream's way and give them to both models."""
+        super().set_class_weights()
+        pair = unwrap_model(self.model)
+        if getattr(pair, "class_weights", None) is not None:
+            pair.set_attrs(class_weights=pair.class_weights)
+
+    def build_optimizer(self, model, name="auto", lr=0.001, momentum=0.9, decay=1e-5, iterations=1e5):
+        """Upstream optimizer over both models' parameters, never MuSGD (it reads ``model.model[-1]``)."""
+        if str(name).lower() == "musgd":
+            raise ValueError("optimizer=MuSGD is not supported for a model pair; use SGD, AdamW or auto")
+        if str(name).lower() == "auto" and iterations > 10000:
+            # upstream 'auto' would pick MuSGD(lr=0.01, momentum=0.9) here; SGD with the same settings instead
+            LOGGER.info("optimizer: 'auto' -> SGD(lr=0.01, momentum=0.9) for the model pair (MuSGD unsupported)")
+            name, lr, momentum = "SGD", 0.01, 0.9
+            self.args.optimizer, self.args.lr0 = name, lr
+            self.args.warmup_bias_lr = 0.0
+        return super().build_optimizer(model, name, lr, momentum, decay, iterations)
+
+    def optimizer_step(self):
+        """Upstream step (8.4.190) but gradients clipped per model, so one model's spike cannot shrink the other's."""
+        self.scaler.unscale_(self.optimizer)
+        for m in unwrap_model(self.model).models:
+            torch.nn.utils.clip_grad_norm_(m.parameters(), max_norm=10.0)
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.optimizer.zero_grad()
+        if self.ema:
+            self.ema.update(self.model)
+
+    # ---- validation ----------------------------------------------------------------------------------------
+    def get_validator(self):
+        """Validators for f and (unless mode ``none``) g; g's plots go to ``save_dir/g``."""
+        if self.has_peer:
+            self.validator_g = CoTeachValidator(
+                self.test_loader, save_dir=self.save_dir / "g", args=copy(self.args), _callbacks=self.callbacks,
+                role="model_g",
+            )
+        return CoTeachValidator(
+            self.test_loader, save_dir=self.save_dir, args=copy(self.args), _callbacks=self.callbacks, role="model_f"
+        )
+
+    def _setup_train(self):
+        """Upstream set-up; then g's metric columns exist from the first row of ``results.csv``."""
+        super()._setup_train()
+        self.noise_probe = None
+        if RANK in {-1, 0} and self.validator_g is not None:
+            self.metrics = self._merge_metrics(self.metrics, dict(self.metrics))
+            log = self.coteach.noise_log
+            path = find_noise_log(self.data["train"]) if log == "auto" else (None if log == "none" else Path(log))
+            if path is not None:
+                if not path.is_file():
+                    raise FileNotFoundError(f"coteach key 'noise_log': {path} not found")
+                LOGGER.info(f"co-teaching: noise probe on, scoring the selection against {path}")
+                self.noise_probe = NoiseProbe(self, path)
+                keys = list(selection_quality(np.zeros(2), ["clean", "halluc"], 0.5))
+                keys.append("auroc_" + ("weighted" if self.coteach.select_signal == "hard" else "hard"))
+                self.metrics.update({f"noise/{k}_{r}": 0.0 for r in ("f", "g") for k in keys})
+
+    def _merge_metrics(self, mf: dict, mg: dict) -> dict:
+        """f's metrics as upstream names them, then g's as ``metrics_g/...`` and ``val/g_...``."""
+        out = {k: v for k, v in mf.items() if not k.startswith(("val/g_", "val/keep_"))}
+        for k, v in mg.items():
+            if k.startswith("metrics/"):
+                out["metrics_g/" + k[len("metrics/"):]] = v
+            elif k.startswith("val/") and not k.startswith(("val/g_", "val/keep_")):
+                out["val/g_" + k[len("val/"):]] = v
+        return out
+
+    def validate(self):
+        """Validate f (upstream: decides ``best.pt`` and early stopping), then g (decides ``best_g.pt``)."""
+        metrics, fitness = super().validate()
+        if self.validator_g is None:
+            return metrics, fitness
+        mg = self.validator_g(self)
+        if metrics is None or mg is None:
+            return metrics, fitness
+        self.fitness_g = mg.pop("fitness", None)
+        if self.fitness_g is not None and (self.best_fitness_g is None or self.best_fitness_g < self.fitness_g):
+            self.best_fitness_g = self.fitness_g
+        metrics = self._merge_metrics(metrics, mg)
+        if getattr(self, "noise_probe", None) is not None:
+            metrics.update(self.noise_probe(self, self.coteach.noise_rate))
+        return metrics, fitness
+
+    def label_loss_items(self, loss_items=None, prefix="train"):
+        """Upstream labels; ``rate`` (the forget rate) is added to the training columns."""
+        out = super().label_loss_items(loss_items, prefix)
+        if loss_items is not None and prefix == "train" and self.has_peer:
+            out[f"{prefix}/rate"] = round(float(unwrap_model(self.model).rate), 5)
+        return out
+
+    def final_eval(self):
+        """Final validation of ``best_g.pt`` (g), then upstream's of ``best.pt`` (f); its ``on_fit_epoch_end`` sees both."""
+        self._final_metrics_g = None
+        if self.validator_g is not None and self.best_g.exists() and RANK in {-1, 0}:
+            LOGGER.info(f"\nValidating {self.best_g}...")
+            self.validator_g.args.plots = self.args.plots
+            self.validator_g.args.compile = False
+            self.metrics_g = self.validator_g(model=self.best_g)
+            self.metrics_g.pop("fitness", None)
+            self._final_metrics_g = self.metrics_g
+        super().final_eval()
+        self._final_metrics_g = None
+
+    def run_callbacks(self, event: str):
+        """Upstream callbacks; the final ``on_fit_epoch_end`` gets g's final metrics next to f's (loggers log both)."""
+        if event == "on_fit_epoch_end" and getattr(self, "_final_metrics_g", None):
+            self.metrics = self._merge_metrics(self.metrics, self._final_metrics_g)
+        super().run_callbacks(event)
+
+    def plot_metrics(self):
+        """``results.png`` with f and g on shared axes, the forget rate and kept shares, and the noise probe."""
+        from .plots import plot_pair_results
+
+        self.on_plot(plot_pair_results(self.csv))
+
+    # ---- checkpoints ---------------------------------------------------------------------------------------
+    @staticmethod
+    def _snapshot(model: nn.Module) -> nn.Module:
+        m = deepcopy(model).half().to(memory_format=torch.contiguous_format)
+        m.criterion = None
+        for v in m.state_dict().values():
+            if isinstance(v, torch.Tensor) and v.is_floating_point():
+                torch.nan_to_num_(v)
+        return m
+
+    def save_model(self):
+        """Checkpoints of both models; a failed write (full disk, lost mount) is reported and training goes on.
+
+        The previous files stay intact (each write is atomic), so a later epoch or ``--resume`` still has them.
+        """
+        try:
+            return self._save_pair()
+        except OSError as e:
+            LOGGER.error(
+                f"co-teaching: could not write checkpoints to {self.wdir} ({type(e).__name__}: {e}); the previous "
+                f"{self.last.name} is kept and the next epoch tries again"
+            )
+            return False
+
+    def _save_pair(self):
+        """Write ``last.pt``/``best.pt`` (f; g inside as ``ema_g`` for resume) and ``last_g.pt``/``best_g.pt``.
+
+        Mirrors ``BaseTrainer.save_model`` of ultralytics 8.4.190 (EMA NaN resync, fp16 snapshot, same keys), but
+        stores each model of the pair as a plain ``DetectionModel`` so ``YOLO(path)`` loads it, and writes every
+        file atomically.
+        """
+        pair = self.ema.ema
+        if not all(torch.isfinite(v).all() for v in pair.state_dict().values() if isinstance(v, torch.Tensor)):
+            live = unwrap_model(self.model).state_dict()
+            for k, v in pair.state_dict().items():
+                if isinstance(v, torch.Tensor) and not torch.isfinite(v).all() and torch.isfinite(live[k]).all():
+                    v.copy_(live[k])
+        f = self._snapshot(pair.model_f)
+        g = self._snapshot(pair.model_g) if pair.model_g is not None else None
+        common = {
+            "date": datetime.now().astimezone().isoformat(),
+            "version": __version__,
+            "train_args": vars(self.args),
+            "license": "AGPL-3.0 (https://ultralytics.com/license)",
+            "docs": "https://docs.ultralytics.com",
+        }
+        ckpt_f = {
+            "epoch": self.epoch,
+            "best_fitness": self.best_fitness,
+            "stopper": {"best_fitness": self.stopper.best_fitness, "best_epoch": self.stopper.best_epoch},
+            "model": None,
+            "ema": f,
+            "ema_g": g,
+            "best_fitness_g": self.best_fitness_g,
+            "updates": self.ema.updates,
+            "optimizer": convert_optimizer_state_dict_to_fp16(deepcopy(self.optimizer.state_dict())),
+            "scaler": self.scaler.state_dict(),
+            "train_metrics": {**self.metrics, "fitness": self.fitness},
+            "train_results": self.read_results_csv(),
+            "coteach": {**self.coteach.to_dict(), "role": "f"},
+            **common,
+        }
+        self.wdir.mkdir(parents=True, exist_ok=True)
+        for stale in self.wdir.glob(".*.pt.tmp*"):  # left by a process killed mid-write (atomic_write_bytes)
+            if stale.name.rsplit("tmp", 1)[-1] != str(os.getpid()):
+                stale.unlink(missing_ok=True)
+        buf = io.BytesIO()
+        torch.save(ckpt_f, buf)
+        data = buf.getvalue()
+        atomic_write_bytes(self.last, data)
+        if self.best_fitness == self.fitness:
+            atomic_write_bytes(self.best, data)
+        if (self.save_period > 0) and (self.epoch % self.save_period == 0):
+            atomic_write_bytes(self.wdir / f"epoch{self.epoch}.pt", data)
+        if g is not None:
+            ckpt_g = {
+                "epoch": -1,  # a finished model, like a stripped checkpoint: resume goes through last.pt
+                "best_fitness": self.best_fitness_g,
+                "model": None,
+                "ema": g,
+                "train_metrics": {"fitness": self.fitness_g},
+                "coteach": {**self.coteach.to_dict(), "role": "g"},
+                **common,
+            }
+            buf = io.BytesIO()
+            torch.save(ckpt_g, buf)
+            atomic_write_bytes(self.last_g, buf.getvalue())
+            if self.best_fitness_g is not None and self.best_fitness_g == self.fitness_g:
+                atomic_write_bytes(self.best_g, buf.getvalue())
+        return True
+
+    def _pair_from_ckpt(self, ckpt) -> CoTeachPair:
+        g = ckpt.get("ema_g") if self.has_peer else None
+        if self.has_peer and g is None:
+            raise RuntimeError(
+                f"{self.args.resume if isinstance(self.args.resume, str) else 'checkpoint'}: has no 'ema_g' (model g), "
+                "so it was not written by a co-teaching run"
+            )
+        return CoTeachPair(ckpt["ema"], g, self.coteach)
+
+    def _load_checkpoint_state(self, ckpt):
+        """Upstream restore of optimizer, scaler, EMA and stopper, with the EMA of both models."""
+        if ckpt.get("ema") is not None:
+            ckpt = {**ckpt, "ema": self._pair_from_ckpt(ckpt)}
+        super()._load_checkpoint_state(ckpt)
+        self.best_fitness_g = ckpt.get("best_fitness_g")
+
+    def resume_training(self, ckpt):
+        """Resume epoch and state of both models (upstream 8.4.190 minus its end-to-end head branch)."""
+        if ckpt is None or not self.resume:
+            return
+        start_epoch = ckpt.get("epoch", -1) + 1
+        assert 0 < start_epoch < self.epochs, (
+            f"{self.args.model} training to {self.epochs} epochs is finished, nothing to resume."
+        )
+        LOGGER.info(f"Resuming co-teaching {self.args.model} from epoch {start_epoch + 1} to {self.epochs} epochs")
+        self._load_checkpoint_state(ckpt)
+        self.start_epoch = start_epoch
+        if RANK in {-1, 0}:
+            self._trim_results(start_epoch)
+
+    def _trim_results(self, epochs_done: int) -> None:
+        """Drop ``results.csv`` rows past the checkpoint (a run killed after logging epoch e but before saving it
+        would otherwise log e twice)."""
+        if not self.csv.is_file():
+            return
+        lines = self.csv.read_text().splitlines(keepends=True)
+        keep = lines[:1] + [ln for ln in lines[1:] if ln.strip() and float(ln.split(",")[0]) <= epochs_done]
+        if len(keep) != len(lines):
+            atomic_write_bytes(self.csv, "".join(keep).encode())
+
+    def _handle_nan_recovery(self, epoch):
+        """Detect a NaN/Inf loss or fitness and restore both models from ``last.pt``.
+
+        Mirrors ``BaseTrainer._handle_nan_recovery`` of ultralytics 8.4.190, loading the pair instead of one model.
+        """
+        loss_nan = self.loss is not None and not self.loss.isfinite()
+        fitness_nan = self.fitness is not None and not np.isfinite(self.fitness)
+        corrupted = RANK in {-1, 0} and (loss_nan or fitness_nan)
+        reason = "Loss NaN/Inf" if loss_nan else "Fitness NaN/Inf"
+        if RANK != -1:
+            import torch.distributed as dist
+
+            flag = [corrupted if RANK == 0 else None]
+            dist.broadcast_object_list(flag, 0)
+            corrupted = flag[0]
+        if not corrupted:
+            return False
+        if epoch == self.start_epoch:
+            LOGGER.warning(f"{reason} detected but can not recover from last.pt...")
+            return False
+        if not self.last.exists():
+            raise RuntimeError(f"{reason} detected but no valid last.pt is available for recovery")
+        self.nan_recovery_attempts += 1
+        if self.nan_recovery_attempts > 3:
+            raise RuntimeError(f"Training failed: NaN persisted for {self.nan_recovery_attempts} epochs")
+        LOGGER.warning(f"{reason} detected (attempt {self.nan_recovery_attempts}/3), recovering from last.pt...")
+        self._model_train()
+        ckpt = torch.load(self.last, map_location="cpu", weights_only=False)
+        state = self._pair_from_ckpt(ckpt).float().state_dict()
+        if not all(torch.isfinite(v).all() for v in state.values() if isinstance(v, torch.Tensor)):
+            raise RuntimeError(f"Checkpoint {self.last} is corrupted with NaN/Inf weights")
+        unwrap_model(self.model).load_state_dict(state)
+        self._load_checkpoint_state(ckpt)
+        self.scheduler.last_epoch = epoch - 1
+        return True
+
+
+def _update_forget_rate(trainer: CoTeachTrainer) -> None:
+    """``on_train_epoch_start``: set r_e for this epoch (the paper counts epochs from 1)."""
+    pair = unwrap_model(trainer.model)
+    cfg = trainer.coteach
+    pair.rate = forget_rate(trainer.epoch + 1, cfg.noise_rate, cfg.ramp_epochs) if cfg.coteach_mode != "none" else 0.0
+
+
+__all__ = ["CoTeachTrainer", "CoTeachValidator", "atomic_write_bytes"]
