@@ -1,0 +1,108 @@
+"""The anchor-based YOLOv5 head and its ported loss (layer 2: a tiny model, fixed tensors)."""
+
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+from tests.upstream.yolov5_loss import ComputeLoss as UpstreamComputeLoss
+from yolov5_coteach.anchor import AnchorDetectionModel, ComputeLoss, scaled_gains
+
+IMGSZ = 64
+
+
+def _model(nc):
+    torch.manual_seed(0)
+    m = AnchorDetectionModel("yolov5n-anchor.yaml", nc=nc, verbose=False)
+    m.args = SimpleNamespace(box=0.05, cls=0.3, imgsz=IMGSZ)
+    return m
+
+
+def _batch(nc):
+    # image 0: a box, a second box centred in the same cell (two targets on one cell), a box whose centre sits on a
+    # cell border (x = 0.25 -> grid x 2.0 on P3, so no left neighbour, and the neighbour rule on the others), and a
+    # 60 px-wide 2 px-high sliver (w/h ratio far beyond anchor_t 4 for every anchor: rejected on every level);
+    # image 1: no targets (an empty image); image 2: one large box.
+    rows = [(0, 0, 0.50, 0.50, 0.30, 0.40), (0, nc - 1, 0.51, 0.51, 0.10, 0.12), (0, 0, 0.25, 0.40, 0.20, 0.20),
+            (0, nc - 1, 0.50, 0.80, 0.94, 0.03), (2, 0, 0.60, 0.40, 0.70, 0.60)]
+    t = torch.tensor(rows)
+    return {"batch_idx": t[:, 0], "cls": t[:, 1:2], "bboxes": t[:, 2:], "img": torch.rand(3, 3, IMGSZ, IMGSZ)}
+
+
+def _upstream(model):
+    gb, gc, go = scaled_gains(0.05, 0.3, 0.7, model.model[-1].nc, 3, IMGSZ)  # upstream train.py scales its hyp
+    head = model.model[-1]
+    shim = SimpleNamespace(anchors=head.anchor_wh, na=head.na, nc=head.nc, nl=head.nl, stride=head.stride)
+    ref = SimpleNamespace(hyp={"box": gb, "cls": gc, "obj": go, "cls_pw": 1.0, "obj_pw": 1.0, "fl_gamma": 0.0,
+                               "anchor_t": 4.0}, model=[shim], parameters=model.parameters)
+    return UpstreamComputeLoss(ref)
+
+
+@pytest.mark.parametrize("nc", [3, 1])
+def test_ported_loss_equals_upstream(nc):
+    model = _model(nc)
+    batch = _batch(nc)
+    preds = model(batch["img"])
+    ours, ours_items = ComputeLoss(model)(preds, batch)
+    targets = torch.cat([batch["batch_idx"].view(-1, 1), batch["cls"], batch["bboxes"]], 1)
+    ref, ref_items = _upstream(model)([p.clone() for p in preds], targets)
+    # upstream returns (lbox + lobj + lcls) * bs and items (box, obj, cls)
+    assert torch.allclose(ours.sum(), ref.sum(), rtol=1e-6, atol=1e-7)
+    assert torch.allclose(ours_items, ref_items, rtol=1e-6, atol=1e-7)
+    if nc == 1:
+        assert ours_items[2] == 0  # no class loss for a single class, as upstream
+
+
+def test_build_targets_by_hand():
+    """One target, class 1, centre (0.30, 0.55), size (0.25, 0.25) of a 64 px image.
+
+    P3 (stride 8, 8x8 grid, anchors in grid units (1.25, 1.625), (2, 3.75), (4.125, 2.875)): the target is 2 x 2 grid
+    units; its worse side ratios to the anchors, 1.6, 1.875 and 2.06, are all < anchor_t 4, so all 3 anchors match.
+    Its centre is at grid (2.4, 4.4): x % 1 = 0.4 < 0.5 and x > 1 adds the left cell (x - 1), y % 1 = 0.4 < 0.5 the
+    upper one (y - 1); from the far side 8 - 2.4 = 5.6 and 8 - 4.4 = 3.6 have fraction 0.6 >= 0.5, so no right or
+    lower cell. Cells (gi, gj): own (2, 4), left (1, 4), upper (2, 3) -> 3 anchors x 3 cells = 9 positives on P3.
+    """
+    model = _model(3)
+    batch = {"batch_idx": torch.tensor([0.0]), "cls": torch.tensor([[1.0]]),
+             "bboxes": torch.tensor([[0.30, 0.55, 0.25, 0.25]])}
+    loss = ComputeLoss(model)
+    pos = loss.build_targets(model(torch.zeros(1, 3, IMGSZ, IMGSZ)), loss.targets_from_batch(batch, "cpu"))
+    b, a, gj, gi = pos.indices[0]
+    cells = sorted(set(zip(gi.tolist(), gj.tolist())))
+    assert cells == [(1, 4), (2, 3), (2, 4)]
+    assert len(b) == 9 and sorted(set(a.tolist())) == [0, 1, 2]
+    assert pos.tcls[0].tolist() == [1] * 9 and pos.rows[0].tolist() == [0] * 9
+    # tbox xy is relative to each positive's cell: (2.4 - 1, 4.4) for the left neighbour, etc.
+    own = (gi == 2) & (gj == 4)
+    assert torch.allclose(pos.tbox[0][own][0], torch.tensor([0.4, 0.4, 2.0, 2.0]), atol=1e-5)
+
+
+def test_inference_layout_is_ultralytics():
+    model = _model(3).eval()
+    y, raw = model(torch.rand(2, 3, IMGSZ, IMGSZ))
+    n = sum(3 * (IMGSZ // s) ** 2 for s in (8, 16, 32))
+    assert y.shape == (2, 4 + 3, n)  # (B, 4 + nc, N), xywh pixels, class score x objectness
+    assert (y[:, 4:] >= 0).all() and (y[:, 4:] <= 1).all()
+    obj = raw[0][..., 4].sigmoid()
+    cls = raw[0][..., 5:].sigmoid()
+    assert torch.allclose(y[:, 4:, : raw[0][0, ..., 0].numel()].permute(0, 2, 1),
+                          (cls * obj[..., None]).reshape(2, -1, 3), atol=1e-6)
+
+
+def test_bias_init_and_anchor_order():
+    import math
+
+    from yolov5_coteach.anchor import AnchorDetect
+
+    head = AnchorDetect(3, [[10, 13, 16, 30, 33, 23], [30, 61, 62, 45, 59, 119], [116, 90, 156, 198, 373, 326]],
+                        (16, 32, 64))
+    head.stride = torch.tensor([8.0, 16.0, 32.0])
+    before = head.m[0].bias.detach().clone().view(3, -1)
+    head.initialize_biases()
+    delta = head.m[0].bias.detach().view(3, -1) - before
+    assert torch.allclose(delta[:, 4], torch.tensor(math.log(8 / (640 / 8) ** 2)))  # 8 objects per 640² image
+    assert torch.allclose(delta[:, 5:], torch.tensor(math.log(0.6 / (3 - 0.99999))))  # class prior 0.6 / nc
+    assert torch.allclose(delta[:, :4], torch.zeros(3, 4))
+    head.anchor_wh[:] = head.anchor_wh.flip(0)  # large anchors on the stride-8 level
+    head.check_anchor_order()
+    assert head.anchor_wh[0, 0].tolist() == [10.0, 13.0]  # flipped back to the stride order
