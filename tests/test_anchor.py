@@ -48,6 +48,7 @@ def test_ported_loss_equals_upstream(nc):
     ref, ref_items = _upstream(model)([p.clone() for p in preds], targets)
     # upstream returns (lbox + lobj + lcls) * bs and items (box, obj, cls)
     assert torch.allclose(ours.sum(), ref.sum(), rtol=1e-6, atol=1e-7)
+    ours_items = torch.stack([ours_items[k] for k in ("box_loss", "obj_loss", "cls_loss")])
     assert torch.allclose(ours_items, ref_items, rtol=1e-6, atol=1e-7)
     if nc == 1:
         assert ours_items[2] == 0  # no class loss for a single class, as upstream
@@ -106,3 +107,47 @@ def test_bias_init_and_anchor_order():
     head.anchor_wh[:] = head.anchor_wh.flip(0)  # large anchors on the stride-8 level
     head.check_anchor_order()
     assert head.anchor_wh[0, 0].tolist() == [10.0, 13.0]  # flipped back to the stride order
+
+
+def test_masked_loss_equals_computeloss_and_ignores_dropped_positives():
+    from yolov5_coteach.anchor.loss import AnchorLoss
+
+    model = _model(3)
+    batch = _batch(3)
+    preds = model(batch["img"])
+    fam = AnchorLoss(model)
+    a = fam.assign(preds, batch)
+    full, _ = fam.masked_loss(preds, a)
+    ref, _ = ComputeLoss(model)(preds, batch)
+    assert torch.allclose(full * 3, ref, rtol=1e-5)  # nothing dropped = the ported (= upstream) loss
+    # drop every positive of target row 4 (image 2's only box): its logits must get no gradient at all
+    keep = a.fg_rows != 4
+    p = [t.detach().requires_grad_(True) for t in preds]
+    loss, _ = fam.masked_loss(p, a, keep)
+    loss.sum().backward()
+    b, an, gj, gi = (torch.cat([ix[k] for ix in a.pos.indices]) for k in range(4))
+    lvl = torch.cat([torch.full_like(ix[0], i) for i, ix in enumerate(a.pos.indices)])
+    for j in (~keep).nonzero().view(-1).tolist():
+        g = p[lvl[j]].grad[b[j], an[j], gj[j], gi[j]]
+        assert torch.count_nonzero(g) == 0  # box, objectness and class logits of a dropped positive: ignored
+    # a kept positive still gets gradient, and background cells of image 2 are still taught as background
+    j = keep.nonzero()[0, 0]
+    assert torch.count_nonzero(p[lvl[j]].grad[b[j], an[j], gj[j], gi[j]]) > 0
+    assert torch.count_nonzero(p[0].grad[2, :, 0, 0, 4]) > 0
+
+
+def test_selection_terms_of_the_peer_at_my_positives():
+    from yolov5_coteach.anchor.loss import AnchorLoss
+
+    f, g = _model(3), _model(3)
+    torch.manual_seed(1)
+    for prm in g.parameters():
+        prm.data.add_(0.01 * torch.randn_like(prm))
+    batch = _batch(3)
+    pf, pg = f(batch["img"]), g(batch["img"])
+    fam = AnchorLoss(f)
+    a_f, a_g = fam.assign(pf, batch), AnchorLoss(g).assign(pg, batch)
+    assert torch.equal(a_f.fg_rows, a_g.fg_rows)  # one positive set for both models (targets and anchors only)
+    terms = fam.selection_terms(pg, a_f, batch)
+    assert set(terms) == {"box", "cls", "obj"} and all(v.shape == a_f.fg_rows.shape for v in terms.values())
+    assert (terms["box"] >= 0).all() and (terms["box"] <= 2).all() and (terms["obj"] > 0).all()

@@ -201,3 +201,30 @@ def test_pair_ensemble_validates_in_ultralytics(coteach_run, tiny_demo):
     for kind in ("mean", "nms"):
         m = validate(load_ensemble([t.best, t.best_g], kind), str(tiny_demo), imgsz=64, batch=8)
         assert 0.0 <= m["metrics/mAP50-95(B)"] <= 1.0
+
+
+def test_anchor_head_end_to_end(tiny_demo, tmp_path):
+    """Both models of the paper's anchor-based YOLOv5 train; each loads alone, predicts and exports (torchscript)."""
+    import subprocess
+    import sys
+
+    from ultralytics import YOLO
+
+    t = run(tmp_path, tiny_demo, "--epochs", "1", "--name", "anchor", "--cfg", "yolov5n-anchor.yaml",
+            "--set", "box=0.05", "cls=0.3", "--select-loss", "box+cls+obj")
+    assert type(t.model.model_f).__name__ == "AnchorDetectionModel"
+    assert t.best.is_file() and t.best_g.is_file()
+    # a fresh interpreter: the pickled head class must import by name
+    code = (f"from ultralytics import YOLO; m = YOLO({str(t.best_g)!r}); "
+            "print(type(m.model).__name__, type(m.model.model[-1]).__name__)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0 and "AnchorDetectionModel AnchorDetect" in out.stdout, out.stderr[-2000:]
+    f = YOLO(t.best)
+    img = torch.rand(1, 3, 64, 64)
+    ts = f.export(format="torchscript", imgsz=64)
+    eager = f.model.float().eval()(img)[0]
+    exported = torch.jit.load(ts)(img)
+    exported = exported[0] if isinstance(exported, (list, tuple)) else exported
+    assert torch.allclose(eager, exported, atol=1e-4)
+    m = YOLO(t.best).val(data=str(tiny_demo), imgsz=64, batch=8, plots=False, verbose=False, project=str(tmp_path))
+    assert 0.0 <= m.box.map <= 1.0

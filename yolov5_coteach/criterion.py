@@ -81,10 +81,10 @@ class CoTeachCriterion:
         keep = torch.zeros_like(fg)
         _check_terms(peer_terms, cfg)
         if cfg.coteach_mode == "per-image":  # standard co-teaching: an image's score is the mean over its positives
-            per_term, has = aggregate_terms(peer_terms, cfg.weights, a.fg_images, fg.shape[0], "mean")
+            per_term, has = aggregate_terms(peer_terms, cfg.weights, a.fg_images, a.n_images, "mean")
             keep_img = select_over_batch(per_term, has, self.rate, cfg) | ~has  # images without positives kept
-            ignore = (~keep_img)[:, None].expand_as(fg)  # a dropped image is removed from the loss entirely
-            return fg & ~ignore, ignore
+            keep[fg] = keep_img[a.fg_images]
+            return keep, a.expand_images(~keep_img)  # a dropped image is removed from the loss entirely
         if cfg.select == "object":
             per_term, has = aggregate_terms(peer_terms, cfg.weights, a.fg_rows, a.n_targets, cfg.object_reduce)
             keep[fg] = select_over_batch(per_term, has, self.rate, cfg)[a.fg_rows]
@@ -103,8 +103,8 @@ class CoTeachCriterion:
         """
         lf_fam, lg_fam = self.loss_f, self.loss_g
         d_f = lf_fam.decode(preds_f)
-        bs = d_f.pred_scores.shape[0]
         a_f = lf_fam.assign(d_f, batch)
+        bs = a_f.n_images
         if lg_fam is None:
             loss, items = lf_fam.masked_loss(d_f, a_f)
             return loss * bs, items

@@ -146,6 +146,8 @@ class NoiseProbe:
             for me, peer in (("f", "g"), ("g", "f")):
                 a = crit.loss_f.assign(dec[me], batch)
                 for sig, store in ((crit.cfg.select_signal, losses), (other, losses_other)):
+                    if sig not in getattr(crit.loss_f, "signals", ("hard", "weighted")):
+                        continue  # e.g. the anchor head has only the paper's terms
                     terms = crit.loss_f.selection_terms(dec[peer], a, batch, sig)
                     obj, has = object_scores(terms, a, crit.cfg)
                     obj = torch.where(has, obj, torch.full_like(obj, float("nan")))

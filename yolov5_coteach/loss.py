@@ -54,6 +54,15 @@ class Assignment:
         """(M,) image index of each positive, in ``fg`` order."""
         return self.fg.nonzero()[:, 0]
 
+    @property
+    def n_images(self) -> int:
+        """Images in the batch."""
+        return self.fg.shape[0]
+
+    def expand_images(self, drop: torch.Tensor) -> torch.Tensor:
+        """(B,) bool of dropped images → the ``ignore`` mask ``masked_loss`` takes: (B, A), every anchor of them."""
+        return drop[:, None].expand_as(self.fg)
+
 
 def target_rows(batch_idx: torch.Tensor, target_gt_idx: torch.Tensor, fg: torch.Tensor) -> torch.Tensor:
     """Map the assigner's per-image GT slot to the row of the batch's flat target list.

@@ -192,6 +192,19 @@ class CoTeachTrainer(DetectionTrainer):
         self.model = CoTeachPair(model_f, model_g, self.coteach)
         return ckpt
 
+    def get_model(self, cfg=None, weights=None, verbose=True):
+        """Upstream's model, or the anchor-based YOLOv5 (``yolov5{n,s,m,l,x}-anchor.yaml``, or a config with anchors)."""
+        from .anchor import AnchorDetectionModel, is_anchor_cfg
+
+        if not is_anchor_cfg(cfg if cfg is not None else self.args.model):
+            return super().get_model(cfg, weights, verbose)
+        model = AnchorDetectionModel(cfg if cfg is not None else self.args.model, nc=self.data["nc"],
+                                     ch=self.data["channels"], verbose=verbose and RANK == -1)
+        model = self.set_model_names_for_load(model)
+        if weights:
+            model.load(weights)
+        return model
+
     def _build_model_g(self, model_f, ckpt):
         verbose = False
         cfg = deepcopy(model_f.yaml)

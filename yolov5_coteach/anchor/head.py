@@ -168,8 +168,15 @@ class AnchorDetectionModel(DetectionModel):
             self.info()
             LOGGER.info("")
 
+    @property
+    def coteach_loss_family(self):
+        """The co-teaching loss family of this head (``loss.build_loss_family`` reads it)."""
+        from .loss import AnchorLoss
+
+        return AnchorLoss
+
     def init_criterion(self):
-        """The ported YOLOv5 loss (``ComputeLoss``)."""
+        """The ported YOLOv5 loss (``ComputeLoss``): validation losses and plain use outside co-teaching."""
         from .loss import ComputeLoss
 
         return ComputeLoss(self)

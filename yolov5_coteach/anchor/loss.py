@@ -9,7 +9,8 @@ Differences from upstream:
   select whole objects;
 - the gains are scaled as upstream's ``train.py`` does before its loss reads them: ``box × 3/nl``,
   ``cls × nc/80 · 3/nl``, ``obj × (imgsz/640)² · 3/nl`` (``scaled_gains``);
-- the loss vector is ``(box, obj, cls)`` × batch size, returned with its detached items, as Ultralytics' losses.
+- the loss vector is ``(box, obj, cls)`` × batch size, returned with its detached items keyed by ``loss_names``, as
+  Ultralytics' losses.
 
 With the same predictions and targets it equals upstream's loss exactly (``tests/test_anchor.py`` against a vendored
 copy of upstream's class).
@@ -173,4 +174,127 @@ class ComputeLoss:
         lcls *= self.cls_gain
         bs = p[0].shape[0]
         loss = torch.cat((lbox, lobj, lcls))
-        return loss * bs, loss.detach()
+        return loss * bs, dict(zip(self.loss_names, loss.detach()))
+
+
+@dataclass
+class AnchorAssignment:
+    """The positives of the anchor head as one flat list (levels concatenated), for the co-teaching criterion.
+
+    Positives depend only on the targets and the anchors, so f and g (same anchors) get the same list and each model is
+    judged by its peer at exactly its own positives (the paper's Algorithm 1).
+    """
+
+    pos: Positives
+    fg: torch.Tensor  # (M,) all True: every entry is a positive
+    fg_rows: torch.Tensor  # (M,) batch row of each positive
+    fg_images: torch.Tensor  # (M,) image of each positive
+    n_targets: int
+    n_images: int
+
+    def expand_images(self, drop: torch.Tensor) -> torch.Tensor:
+        """Dropped images stay a (B,) mask: ``masked_loss`` removes their positives and all their cells."""
+        return drop
+
+
+class AnchorLoss(ComputeLoss):
+    """Co-teaching loss family for the anchor head: ``ComputeLoss`` split into assignment, per-positive selection
+    terms and a loss on kept positives (``loss.py`` documents the interface).
+
+    A dropped positive is ignored: its box and class terms leave the means, and its cell leaves the objectness BCE
+    (a kept positive on the same cell still counts), so it is neither a positive nor taught as background. With
+    nothing dropped ``masked_loss`` equals ``ComputeLoss`` exactly.
+    """
+
+    family = "anchor"
+    has_objectness = True
+    signals = ("hard",)  # the paper's terms; Ultralytics' assigner-weighted ablation has no meaning here
+
+    def decode(self, preds) -> list[torch.Tensor]:
+        """Per-level raw predictions (B, na, ny, nx, 5 + nc)."""
+        return self.raw_preds(preds)
+
+    @torch.no_grad()
+    def assign(self, p: list[torch.Tensor], batch: dict) -> AnchorAssignment:
+        """Upstream ``build_targets``, flattened over levels."""
+        pos = self.build_targets(p, self.targets_from_batch(batch, self.device))
+        rows = torch.cat(pos.rows)
+        images = torch.cat([ix[0] for ix in pos.indices])
+        fg = torch.ones(rows.shape[0], dtype=torch.bool, device=self.device)
+        return AnchorAssignment(pos, fg, rows, images, int(batch["cls"].shape[0]), int(p[0].shape[0]))
+
+    def _level_preds(self, p, a: AnchorAssignment):
+        for i, pi in enumerate(p):
+            b, an, gj, gi = a.pos.indices[i]
+            yield i, pi, pi[b, an, gj, gi]
+
+    def _box_iou(self, ps: torch.Tensor, a: AnchorAssignment, i: int) -> torch.Tensor:
+        pxy = ps[:, :2].sigmoid() * 2 - 0.5
+        pwh = (ps[:, 2:4].sigmoid() * 2) ** 2 * a.pos.anchors[i]
+        return bbox_iou(torch.cat((pxy, pwh), 1), a.pos.tbox[i], CIoU=True).squeeze(-1)
+
+    @torch.no_grad()
+    def selection_terms(self, p, a: AnchorAssignment, batch: dict, signal: str = "hard") -> dict[str, torch.Tensor]:
+        """The judging model's terms at ``a``'s positives: ``box`` 1 − CIoU, ``cls`` mean BCE vs the hard one-hot label
+        (0 for nc = 1), ``obj`` BCE of objectness vs 1; each (M,) in ``a``'s order."""
+        if signal != "hard":
+            raise ValueError("the anchor head has only the paper's ('hard') selection terms")
+        box, cls, obj = [], [], []
+        for i, _, ps in self._level_preds(p, a):
+            ps = ps.float()
+            box.append(1.0 - self._box_iou(ps, a, i))
+            obj.append(nn.functional.binary_cross_entropy_with_logits(ps[:, 4], torch.ones_like(ps[:, 4]),
+                                                                      reduction="none"))
+            if self.nc > 1:
+                onehot = nn.functional.one_hot(a.pos.tcls[i], self.nc).float()
+                cls.append(nn.functional.binary_cross_entropy_with_logits(ps[:, 5:], onehot, reduction="none").mean(-1))
+            else:
+                cls.append(torch.zeros_like(ps[:, 4]))
+        return {"box": torch.cat(box), "cls": torch.cat(cls), "obj": torch.cat(obj)}
+
+    def masked_loss(self, p, a: AnchorAssignment, keep: torch.Tensor | None = None, ignore: torch.Tensor | None = None):
+        """``ComputeLoss`` on the kept positives; ``ignore`` (B,) drops whole images (per-image co-teaching).
+
+        Returns:
+            loss (torch.Tensor): (3,) box, obj, cls (gains applied, not multiplied by batch size).
+            items (dict[str, torch.Tensor]): Detached terms keyed by ``loss_names``.
+        """
+        dev = self.device
+        lcls, lbox, lobj = (torch.zeros(1, device=dev) for _ in range(3))
+        sizes = [ix[0].shape[0] for ix in a.pos.indices]
+        kept_all = torch.ones(sum(sizes), dtype=torch.bool, device=dev) if keep is None else keep.bool()
+        if ignore is not None:
+            kept_all = kept_all & ~ignore[a.fg_images]
+        for i, pi, ps in self._level_preds(p, a):
+            b, an, gj, gi = a.pos.indices[i]
+            kept = kept_all[sum(sizes[:i]): sum(sizes[: i + 1])]
+            tobj = torch.zeros(pi.shape[:4], dtype=pi.dtype, device=dev)
+            weight = torch.ones(pi.shape[:4], dtype=pi.dtype, device=dev)
+            if ignore is not None:
+                weight[ignore] = 0.0  # every cell of a dropped image
+            if (~kept).any():
+                weight[b[~kept], an[~kept], gj[~kept], gi[~kept]] = 0.0  # a dropped positive's cell leaves the BCE
+            if kept.any():
+                bk, ak, gjk, gik = b[kept], an[kept], gj[kept], gi[kept]
+                psk = ps[kept]
+                iou = bbox_iou(torch.cat(((psk[:, :2].sigmoid() * 2 - 0.5),
+                                          (psk[:, 2:4].sigmoid() * 2) ** 2 * a.pos.anchors[i][kept]), 1),
+                               a.pos.tbox[i][kept], CIoU=True).squeeze(-1)
+                lbox += (1.0 - iou).mean()
+                iou = iou.detach().clamp(0).type(tobj.dtype)
+                if self.gr < 1:
+                    iou = (1.0 - self.gr) + self.gr * iou
+                weight[bk, ak, gjk, gik] = 1.0  # ... unless a kept positive shares it
+                tobj[bk, ak, gjk, gik] = iou
+                if self.nc > 1:
+                    t = torch.zeros_like(psk[:, 5:])
+                    t[range(int(kept.sum())), a.pos.tcls[i][kept]] = 1.0
+                    lcls += self.BCEcls(psk[:, 5:], t)
+            bce = nn.functional.binary_cross_entropy_with_logits(
+                pi[..., 4], tobj, pos_weight=self.BCEobj.pos_weight, reduction="none")
+            lobj += (bce * weight).sum() / weight.sum().clamp(min=1) * self.balance[i]
+        lbox *= self.box_gain
+        lobj *= self.obj_gain
+        lcls *= self.cls_gain
+        loss = torch.cat((lbox, lobj, lcls))
+        return loss, dict(zip(self.loss_names, loss.detach()))
