@@ -179,7 +179,5 @@ def candidate_scores(
         >>> candidate_scores(t, {"box": 1.0, "cls": 1.0}, combine="max-rank")[0]
         tensor([1.0000, 1.0000, 0.5000])
     """
-    if combine not in COMBINES:
-        raise ValueError(f"combine must be one of {COMBINES}, got {combine!r}")
     per_term, valid = aggregate_terms(terms, weights, index, n, reduce)
     return combine_terms(per_term, weights, valid, combine), valid

@@ -139,6 +139,13 @@ class ComputeLoss:
         return Positives(tcls, tbox, indices, anch, rows)
 
     @staticmethod
+    def pred_iou(ps: torch.Tensor, anchors: torch.Tensor, tbox: torch.Tensor) -> torch.Tensor:
+        """CIoU of the decoded boxes of positives ``ps`` (n, 5 + nc) with their targets (upstream's box decoding)."""
+        pxy = ps[:, :2].sigmoid() * 2 - 0.5
+        pwh = (ps[:, 2:4].sigmoid() * 2) ** 2 * anchors
+        return bbox_iou(torch.cat((pxy, pwh), 1), tbox, CIoU=True).squeeze(-1)
+
+    @staticmethod
     def raw_preds(preds):
         """The per-level raw tensors, from training output (a list) or inference output ``(y, raw)``."""
         return preds[1] if isinstance(preds, tuple) else preds
@@ -154,11 +161,9 @@ class ComputeLoss:
             b, a, gj, gi = pos.indices[i]
             tobj = torch.zeros(pi.shape[:4], dtype=pi.dtype, device=self.device)
             if n := b.shape[0]:
-                pxy, pwh, _, pcls = pi[b, a, gj, gi].split((2, 2, 1, self.nc), 1)
-                pxy = pxy.sigmoid() * 2 - 0.5
-                pwh = (pwh.sigmoid() * 2) ** 2 * pos.anchors[i]
-                pbox = torch.cat((pxy, pwh), 1)
-                iou = bbox_iou(pbox, pos.tbox[i], CIoU=True).squeeze(-1)
+                ps = pi[b, a, gj, gi]
+                pcls = ps[:, 5:]
+                iou = self.pred_iou(ps, pos.anchors[i], pos.tbox[i])
                 lbox += (1.0 - iou).mean()
                 iou = iou.detach().clamp(0).type(tobj.dtype)
                 if self.gr < 1:
@@ -228,11 +233,6 @@ class AnchorLoss(ComputeLoss):
             b, an, gj, gi = a.pos.indices[i]
             yield i, pi, pi[b, an, gj, gi]
 
-    def _box_iou(self, ps: torch.Tensor, a: AnchorAssignment, i: int) -> torch.Tensor:
-        pxy = ps[:, :2].sigmoid() * 2 - 0.5
-        pwh = (ps[:, 2:4].sigmoid() * 2) ** 2 * a.pos.anchors[i]
-        return bbox_iou(torch.cat((pxy, pwh), 1), a.pos.tbox[i], CIoU=True).squeeze(-1)
-
     @torch.no_grad()
     def selection_terms(self, p, a: AnchorAssignment, batch: dict, signal: str = "hard") -> dict[str, torch.Tensor]:
         """The judging model's terms at ``a``'s positives: ``box`` 1 − CIoU, ``cls`` mean BCE vs the hard one-hot label
@@ -242,7 +242,7 @@ class AnchorLoss(ComputeLoss):
         box, cls, obj = [], [], []
         for i, _, ps in self._level_preds(p, a):
             ps = ps.float()
-            box.append(1.0 - self._box_iou(ps, a, i))
+            box.append(1.0 - self.pred_iou(ps, a.pos.anchors[i], a.pos.tbox[i]))
             obj.append(nn.functional.binary_cross_entropy_with_logits(ps[:, 4], torch.ones_like(ps[:, 4]),
                                                                       reduction="none"))
             if self.nc > 1:
@@ -277,9 +277,7 @@ class AnchorLoss(ComputeLoss):
             if kept.any():
                 bk, ak, gjk, gik = b[kept], an[kept], gj[kept], gi[kept]
                 psk = ps[kept]
-                iou = bbox_iou(torch.cat(((psk[:, :2].sigmoid() * 2 - 0.5),
-                                          (psk[:, 2:4].sigmoid() * 2) ** 2 * a.pos.anchors[i][kept]), 1),
-                               a.pos.tbox[i][kept], CIoU=True).squeeze(-1)
+                iou = self.pred_iou(psk, a.pos.anchors[i][kept], a.pos.tbox[i][kept])
                 lbox += (1.0 - iou).mean()
                 iou = iou.detach().clamp(0).type(tobj.dtype)
                 if self.gr < 1:
