@@ -20,6 +20,16 @@ PY
   --device cpu --workers 0 --no-plots --set fraction=0.25
 for f in best.pt best_g.pt last.pt; do test -f "runs/coteach/exp/weights/$f"; done
 ls datasets/coteach_demo/demo/images/train | head -1 >/dev/null  # the demo was generated here, not in site-packages
+"$py" - <<'PY'
+# the Python API as a user would call it: Ultralytics' own train() with our trainer, by config names
+from ultralytics import YOLO
+from yolov5_coteach import CoTeachTrainer
+
+m = YOLO("yolov5n.yaml")
+m.train(trainer=CoTeachTrainer, data="demo.yaml", epochs=1, imgsz=64, batch=32, device="cpu", workers=0,
+        plots=False, fraction=0.25, noise_rate=0.3, name="api")
+assert m.trainer.best_g.is_file() and "metrics_g/mAP50(B)" in m.trainer.metrics
+PY
 "$py" -c "from yolov5_coteach.owl_offline import save_random_owlv2; save_random_owlv2('owl', image_size=64, tiny=True)"
 "$work/venv/bin/label-owlv2" --source datasets/coteach_demo/demo/images/val --names car,person,sign --model owl \
   --out labelled --device cpu --workers 0 --batch-size 8
