@@ -1,18 +1,18 @@
 # Per-object co-teaching, the paper's settings (../shared/method.md). Ultralytics keys and co-teaching keys together;
 # train_coteach.py splits them (co-teaching keys never reach Ultralytics' own config).
 #
-# Loss gains: the paper's lambda_box 0.05 / lambda_cls 0.3 / lambda_obj 0.7 are YOLOv5 anchor-head gains. The
-# anchor-free head (YOLOv5u/v8) has no objectness: its class BCE over all anchors plays both roles, and its terms are
-# normalised by the assigner's target-score sum instead of YOLOv5's means, so the numbers do not transfer; we keep the
-# anchor-free head's own defaults (box 7.5, cls 0.5, dfl 1.5) for TRAINING. The paper's lambdas are used where their
-# meaning is preserved: in the SELECTION loss l_sel = sel_box*(1-CIoU) + sel_cls*BCE(hard label), computed exactly as
-# YOLOv5 defines its terms.
+# Loss gains are not set here: each head takes its own unless you pass them (--set box=... cls=...).
+# - the anchor-based YOLOv5 (the default --cfg yolov5m-anchor.yaml, the paper's model): the paper's
+#   lambda_box 0.05, lambda_cls 0.3 and objectness `obj` 0.7 (YOLOv5 hyp.scratch-high), scaled as upstream's train.py
+#   (box x 3/nl, cls x nc/80 x 3/nl, obj x (imgsz/640)^2 x 3/nl);
+# - the anchor-free heads (--cfg yolov5m.yaml = YOLOv5u, yolov8*, yolo11*): Ultralytics' box 7.5, cls 0.5, dfl 1.5 (no
+#   objectness; its class BCE over all anchors plays both roles and is normalised differently, so the paper's numbers
+#   do not transfer).
+# The paper's lambdas are also the weights of the SELECTION loss l_sel = sel_box*(1-CIoU) + sel_cls*BCE(hard label),
+# computed as YOLOv5 defines its terms, for both heads.
 
 # --- Ultralytics training keys (as YOLOv5's hyp.scratch-high: from scratch, scale 0.9, mixup 0.1) ---
 epochs: 300 # paper: 300 epochs for co-teaching
-box: 7.5
-cls: 0.5
-dfl: 1.5
 scale: 0.9
 mixup: 0.1
 copy_paste: 0.1

@@ -151,3 +151,62 @@ def test_selection_terms_of_the_peer_at_my_positives():
     terms = fam.selection_terms(pg, a_f, batch)
     assert set(terms) == {"box", "cls", "obj"} and all(v.shape == a_f.fg_rows.shape for v in terms.values())
     assert (terms["box"] >= 0).all() and (terms["box"] <= 2).all() and (terms["obj"] > 0).all()
+
+
+@pytest.mark.parametrize("mode", ["ignore", "background", "positive"])
+def test_drop_obj_modes(mode):
+    from yolov5_coteach.anchor.loss import AnchorLoss
+
+    model = _model(3)
+    model.anchor_hyp = {"drop_obj": mode}
+    batch = _batch(3)
+    preds = model(batch["img"])
+    fam = AnchorLoss(model)
+    a = fam.assign(preds, batch)
+    keep = a.fg_rows != 4  # drop image 2's only object: no kept positive shares its cells
+    p = [t.detach().requires_grad_(True) for t in preds]
+    fam.masked_loss(p, a, keep)[0].sum().backward()
+    j = (~keep).nonzero()[0, 0]
+    sizes = [len(ix[0]) for ix in a.pos.indices]
+    lvl = next(i for i in range(3) if j < sum(sizes[: i + 1]))
+    b, an, gj, gi = (a.pos.indices[lvl][k][j - sum(sizes[:lvl])] for k in range(4))
+    g = p[lvl].grad[b, an, gj, gi]
+    assert torch.count_nonzero(g[:4]) == 0 and torch.count_nonzero(g[5:]) == 0  # box and class: never trained
+    logit = p[lvl][b, an, gj, gi, 4]
+    if mode == "ignore":
+        assert g[4] == 0
+    elif mode == "background":
+        assert g[4] > 0  # BCE against 0: gradient descent lowers the objectness logit
+    else:  # positive: target = the detached IoU of its own box
+        with torch.no_grad():
+            iou = fam.pred_iou(p[lvl][b, an, gj, gi][None], a.pos.anchors[lvl][j - sum(sizes[:lvl])][None],
+                               a.pos.tbox[lvl][j - sum(sizes[:lvl])][None]).clamp(0)
+        assert torch.sign(g[4]) == torch.sign(logit.sigmoid() - iou[0])
+
+
+def test_label_wh_uses_h_w_order():
+    from yolov5_coteach.anchor.autoanchor import label_wh
+
+    import numpy as np
+
+    # a 100 high, 300 wide image at imgsz 600: scale 2; a box 0.1 wide, 0.5 high -> 0.1*300*2 = 60 wide, 0.5*100*2 = 100
+    wh = label_wh([{"shape": (100, 300), "bboxes": np.array([[0.5, 0.5, 0.1, 0.5]])}], 600)
+    assert wh.tolist() == [[60.0, 100.0]]
+
+
+def test_autoanchor_refits_deterministically():
+    import numpy as np
+
+    from yolov5_coteach.anchor.autoanchor import anchor_metric, check_anchors
+
+    rng = np.random.default_rng(3)
+    # 64 px images, tall thin labels (3 x 50..60 px): a side ratio beyond 4 to every default anchor, so none fits
+    labels = [{"shape": (64, 64), "bboxes": np.c_[rng.uniform(0.2, 0.8, (5, 2)), np.full((5, 1), 3 / 64),
+                                                   rng.uniform(50, 60, (5, 1)) / 64]} for _ in range(20)]
+    res = [check_anchors(_model(3).model[-1], labels, 64, seed=0) for _ in range(2)]
+    assert res[0]["bpr"] < 0.98 and res[0]["changed"] and res[0]["bpr_new"] > res[0]["bpr"]
+    assert torch.equal(res[0]["anchors"], res[1]["anchors"])  # same seed, same anchors
+    head = _model(3).model[-1]
+    off = check_anchors(head, labels, 64, refit=False)
+    assert not off["changed"] and off["bpr"] == res[0]["bpr"]  # autoanchor off: reported (warned), not changed
+    assert anchor_metric(torch.tensor([[3.0, 55.0]]), res[0]["anchors"].view(-1, 2))[0] == 1.0

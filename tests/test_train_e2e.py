@@ -228,3 +228,38 @@ def test_anchor_head_end_to_end(tiny_demo, tmp_path):
     assert torch.allclose(eager, exported, atol=1e-4)
     m = YOLO(t.best).val(data=str(tiny_demo), imgsz=64, batch=8, plots=False, verbose=False, project=str(tmp_path))
     assert 0.0 <= m.box.map <= 1.0
+
+
+def test_anchor_autoanchor_same_anchors_everywhere_and_not_on_resume(tmp_path):
+    """Tall thin labels the default anchors cannot fit: AutoAnchor re-fits them in f, g and both EMAs; resume keeps
+    the checkpoint's anchors."""
+    from yolov5_coteach.demo import NAMES
+
+    root = tmp_path / "thin"
+    for split in ("train", "val"):
+        (root / "images" / split).mkdir(parents=True)
+        (root / "labels" / split).mkdir(parents=True)
+        for i in range(8):
+            img = np.full((64, 64, 3), 90, np.uint8)
+            cv2.rectangle(img, (20 + i, 3), (22 + i, 60), (255, 255, 255), -1)  # 3 x 58 px: fits no default anchor
+            cv2.imwrite(str(root / "images" / split / f"{i}.jpg"), img)
+            (root / "labels" / split / f"{i}.txt").write_text(f"0 {(21.5 + i) / 64:.4f} {31.5 / 64:.4f} {3 / 64:.4f} {58 / 64:.4f}\n")
+    y = tmp_path / "thin.yaml"
+    y.write_text(yaml.safe_dump({"path": str(root), "train": "images/train", "val": "images/val", "names": NAMES}))
+    args = get_args_parser().parse_args(["--data", str(y), "--project", str(tmp_path), *COMMON, "--epochs", "2",
+                                         "--name", "aa", "--cfg", "yolov5n-anchor.yaml", "--set", "mosaic=0"])
+    t = CoTeachTrainer(overrides=resolve_overrides(args))
+    t.add_callback("on_model_save", lambda tr: (_ for _ in ()).throw(KeyboardInterrupt))  # stop after epoch 1
+    with pytest.raises(KeyboardInterrupt):
+        t.train()
+    assert t.autoanchor_result["changed"] and t.args.box == 0.05 and t.args.cls == 0.3  # the anchor head's gains
+    pair, ema = t.model, t.ema.ema
+    ref = pair.model_f.model[-1].anchor_wh
+    for h in (pair.model_g.model[-1], ema.model_f.model[-1], ema.model_g.model[-1]):
+        assert torch.equal(h.anchor_wh, ref)
+    saved = torch.load(t.last, map_location="cpu", weights_only=False)
+    assert torch.allclose(saved["ema_g"].model[-1].anchor_wh.float(), ref, rtol=1e-3)
+    r = CoTeachTrainer(overrides={"resume": str(t.last)})
+    r.train()  # resume: no second AutoAnchor, the checkpoint's anchors kept
+    assert r.autoanchor_result is None and r.args.box == 0.05
+    assert torch.allclose(r.model.model_g.model[-1].anchor_wh, ref, rtol=1e-3)

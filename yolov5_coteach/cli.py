@@ -9,13 +9,16 @@ from .offline import offline_env
 from .resources import resolve_config
 
 DEFAULT_HYP = "hyp.coteach.yaml"  # ours, found from any folder (resources.py)
+DEFAULT_CFG = "yolov5m-anchor.yaml"  # the paper's detector
 
 
 def get_args_parser() -> argparse.ArgumentParser:
     """Arguments of ``train_coteach.py`` (YOLOv5 flag names where one exists)."""
     p = argparse.ArgumentParser(description="Train two YOLO detectors on noisy labels with per-object co-teaching.")
     p.add_argument("--data", default=None, help="data yaml: a path, or a built-in name (demo.yaml, kitti.yaml, acdc.yaml, bdd100k.yaml)")
-    p.add_argument("--cfg", default=None, help="model yaml (default yolov5m.yaml, trained from scratch as in the paper)")
+    p.add_argument("--cfg", default=None,
+                   help="model yaml (default yolov5m-anchor.yaml: the paper's anchor-based YOLOv5m, from scratch; "
+                        "yolov5m.yaml is Ultralytics' anchor-free YOLOv5u)")
     p.add_argument("--weights", nargs="+", default=None, metavar="PT",
                    help="initial weights: one .pt for both models (warned: identical start) or two, f then g")
     p.add_argument("--hyp", default=str(DEFAULT_HYP), help="hyp yaml (path or built-in name: hyp.coteach.yaml, hyp.base.yaml): Ultralytics and co-teaching keys")
@@ -69,7 +72,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
     weights = args.weights or []
     if len(weights) > 2:
         raise ValueError(f"--weights takes one or two .pt files, got {len(weights)}")
-    model = args.cfg or (weights[0] if weights else None) or ov.pop("model", None) or "yolov5m.yaml"
+    model = args.cfg or (weights[0] if weights else None) or ov.pop("model", None) or DEFAULT_CFG
     ov["model"] = model
     if weights:  # a .pt given means "start from these weights", whatever the hyp's from-scratch default says
         ov["pretrained"] = weights[0] if args.cfg else True

@@ -21,6 +21,7 @@ TERMS = ("box", "cls", "dfl", "obj")
 SIGNALS = ("hard", "weighted")
 REDUCES = ("mean", "min", "max", "sum")
 COMBINES = ("sum", "max-rank")
+DROP_OBJ = ("ignore", "background", "positive")
 
 
 @dataclass
@@ -43,6 +44,10 @@ class CoTeachConfig:
         ramp_epochs: T_k, epochs over which the forget rate ramps from 0 to r̂; ``None`` (the default, for every
             entry point) means half of the run's epochs, the paper's 150 of 300 (``resolve_ramp``).
         sel_box, sel_cls, sel_dfl, sel_obj: λ weights of l_sel (paper: λ_box 0.05, λ_cls 0.3, λ_obj 0.7).
+        obj, anchor_t, autoanchor, drop_obj: the anchor-based head only (``--cfg yolov5*-anchor.yaml``): objectness
+            gain (upstream's hyp ``obj``, scaled as its train.py), the anchor-target ratio limit, whether AutoAnchor may
+            re-fit the anchors, and what a dropped positive's objectness is taught: ``ignore`` (its cell leaves the
+            BCE), ``background`` (taught as no object) or ``positive`` (still an object; only box and class dropped).
     """
 
     coteach_mode: str = "per-object"  # per-object | per-image | none
@@ -59,6 +64,10 @@ class CoTeachConfig:
     sel_obj: float = 0.7  # λ_obj in l_sel, used only with an objectness head
     weights_g: str | None = field(default=None)  # optional .pt for the second model (else built from the cfg)
     cpu_threads: int | None = None  # CPU training threads; None = all cores (Ultralytics would leave one idle)
+    obj: float = 0.7  # anchor head: objectness gain (upstream hyp.scratch-high)
+    anchor_t: float = 4.0  # anchor head: anchor-target wh ratio limit (upstream)
+    autoanchor: bool = True  # anchor head: re-fit anchors when the best possible recall < 0.98 (never on resume)
+    drop_obj: str = "ignore"  # anchor head: a dropped positive's objectness: ignore | background | positive
     noise_log: str = "auto"  # noise.json of injected noise: 'auto' (found next to the train images), 'none', or a path
 
     def __post_init__(self):
@@ -86,6 +95,11 @@ class CoTeachConfig:
         _in("select_signal", SIGNALS)
         _in("select_combine", COMBINES)
         _in("object_reduce", REDUCES)
+        _in("drop_obj", DROP_OBJ)
+        if float(self.anchor_t) <= 1.0:
+            raise ValueError(f"coteach key 'anchor_t' must be > 1, got {self.anchor_t}")
+        if float(self.obj) < 0:
+            raise ValueError(f"coteach key 'obj' must be >= 0, got {self.obj}")
         bad = [t for t in self.terms if t not in TERMS]
         if bad or not self.terms:
             raise ValueError(f"coteach key 'select_loss' must be '+'-joined terms from {TERMS}, got {self.select_loss!r}")

@@ -149,6 +149,11 @@ class CoTeachTrainer(DetectionTrainer):
                     LOGGER.warning(f"Resume ignores co-teaching keys {changed}, using the checkpoint's values.")
                 ct = saved
         self.coteach = CoTeachConfig.from_dict(ct)
+        if not ul.get("resume") and is_anchor_model(ul.get("model")):
+            # the anchor head's own gains (the paper's λ_box 0.05, λ_cls 0.3; λ_obj is the key 'obj') unless given;
+            # DDP workers and resumed runs already carry the resolved values
+            for k, v in ANCHOR_GAINS.items():
+                ul.setdefault(k, v)
         if isinstance(ul.get("data"), str) and (ours := find_config(ul["data"], "data")) is not None:
             if Path(ul["data"]).name == ul["data"]:  # a bare name of ours (demo.yaml, kitti.yaml): from any folder
                 ul["data"] = str(ours)
@@ -232,7 +237,31 @@ class CoTeachTrainer(DetectionTrainer):
 
     def set_model_attributes(self):
         """Set ``nc``, ``names`` and ``args`` on the pair and on both models (each model's loss reads its own)."""
-        unwrap_model(self.model).set_attrs(nc=self.data["nc"], names=self.data["names"], args=self.args)
+        pair = unwrap_model(self.model)
+        pair.set_attrs(nc=self.data["nc"], names=self.data["names"], args=self.args)
+        if self.has_anchor_head:
+            c = self.coteach
+            pair.set_attrs(anchor_hyp={"obj": c.obj, "anchor_t": c.anchor_t, "drop_obj": c.drop_obj})
+
+    @property
+    def has_anchor_head(self) -> bool:
+        """True when the pair is the anchor-based YOLOv5 (``yolov5*-anchor.yaml``)."""
+        return hasattr(unwrap_model(self.model).model_f.model[-1], "anchor_wh")
+
+    def _autoanchor(self) -> None:
+        """Upstream AutoAnchor on f's head, then the same anchors in g and both EMAs (never on resume)."""
+        from .anchor.autoanchor import check_anchors
+
+        pair = unwrap_model(self.model)
+        res = check_anchors(pair.model_f.model[-1], self.train_loader.dataset.labels, self.args.imgsz,
+                            thr=self.coteach.anchor_t, refit=self.coteach.autoanchor, seed=int(self.args.seed))
+        self.autoanchor_result = res
+        if res["changed"]:
+            src = pair.model_f.model[-1].anchor_wh
+            heads = [m.model[-1] for m in pair.models[1:]] + [m.model[-1] for m in self.ema.ema.models]
+            for h in heads:
+                h.anchor_wh.copy_(src)
+                h.grid = [torch.empty(0) for _ in range(h.nl)]
 
     def set_class_weights(self):
         """Compute class weights upstream's way and give them to both models."""
@@ -279,6 +308,9 @@ class CoTeachTrainer(DetectionTrainer):
     def _setup_train(self):
         """Upstream set-up; then g's metric columns exist from the first row of ``results.csv``."""
         super()._setup_train()
+        self.autoanchor_result = None
+        if self.has_anchor_head and not self.resume:
+            self._autoanchor()
         self.noise_probe = None
         if RANK in {-1, 0} and self.validator_g is not None:
             self.metrics = self._merge_metrics(self.metrics, dict(self.metrics))
@@ -517,6 +549,24 @@ class CoTeachTrainer(DetectionTrainer):
         self._load_checkpoint_state(ckpt)
         self.scheduler.last_epoch = epoch - 1
         return True
+
+
+ANCHOR_GAINS = {"box": 0.05, "cls": 0.3}  # the paper's (= YOLOv5 hyp.scratch-high) gains of the anchor head
+
+
+def is_anchor_model(model) -> bool:
+    """True for an anchor-based model config, or one of our checkpoints holding an anchor-based model."""
+    from .anchor import is_anchor_cfg
+
+    if model is None:
+        return False
+    if isinstance(model, nn.Module):
+        return hasattr(model.model[-1], "anchor_wh")
+    if str(model).endswith(".pt") and Path(model).is_file():
+        ck = read_checkpoint(model)
+        m = ck.get("ema") or ck.get("model")
+        return m is not None and hasattr(m.model[-1], "anchor_wh")
+    return is_anchor_cfg(model)
 
 
 def _update_forget_rate(trainer: CoTeachTrainer) -> None:

@@ -79,6 +79,7 @@ class ComputeLoss:
         self.na, self.nc, self.nl = m.na, m.nc, m.nl
         self.anchors = m.anchor_wh
         self.device = device
+        self.drop_obj = h.get("drop_obj", "ignore")  # co-teaching only (AnchorLoss.masked_loss)
 
     @staticmethod
     def targets_from_batch(batch: dict, device) -> torch.Tensor:
@@ -206,9 +207,11 @@ class AnchorLoss(ComputeLoss):
     """Co-teaching loss family for the anchor head: ``ComputeLoss`` split into assignment, per-positive selection
     terms and a loss on kept positives (``loss.py`` documents the interface).
 
-    A dropped positive is ignored: its box and class terms leave the means, and its cell leaves the objectness BCE
-    (a kept positive on the same cell still counts), so it is neither a positive nor taught as background. With
-    nothing dropped ``masked_loss`` equals ``ComputeLoss`` exactly.
+    A dropped positive is ignored: its box and class terms leave the means, and (``drop_obj="ignore"``, the default)
+    its cell leaves the objectness BCE (a kept positive on the same cell still counts), so it is neither a positive
+    nor taught as background. ``drop_obj="background"`` teaches its cell as no object, ``"positive"`` still as an
+    object (objectness target = its detached IoU, box and class dropped). With nothing dropped ``masked_loss``
+    equals ``ComputeLoss`` exactly.
     """
 
     family = "anchor"
@@ -272,8 +275,16 @@ class AnchorLoss(ComputeLoss):
             weight = torch.ones(pi.shape[:4], dtype=pi.dtype, device=dev)
             if ignore is not None:
                 weight[ignore] = 0.0  # every cell of a dropped image
-            if (~kept).any():
-                weight[b[~kept], an[~kept], gj[~kept], gi[~kept]] = 0.0  # a dropped positive's cell leaves the BCE
+            drop = ~kept if ignore is None else ~kept & ~ignore[b]  # dropped by selection (not with its image)
+            if drop.any():
+                cells = b[drop], an[drop], gj[drop], gi[drop]
+                if self.drop_obj == "ignore":
+                    weight[cells] = 0.0  # a dropped positive's cell leaves the BCE
+                elif self.drop_obj == "positive":  # still an object (the public per-anchor fork); box and class dropped
+                    with torch.no_grad():
+                        iou_d = self.pred_iou(ps[drop], a.pos.anchors[i][drop], a.pos.tbox[i][drop])
+                    tobj[cells] = iou_d.clamp(0).type(tobj.dtype)
+                # "background": the cell keeps weight 1 and target 0, i.e. taught as no object
             if kept.any():
                 bk, ak, gjk, gik = b[kept], an[kept], gj[kept], gi[kept]
                 psk = ps[kept]
