@@ -6,6 +6,7 @@ co-teaching, per-object co-teaching with anchor and with object selection. Print
 noisy→clean gap each method closes (on mAP50-95), and writes benchmarks/out/noisy_demo.json.
 
     python benchmarks/noisy_demo.py --epochs 25 --seeds 0
+    python benchmarks/noisy_demo.py --cfg yolov5n-anchor.yaml --seeds 0 1 2 --jobs 2 --threads 1 --workers 1
 """
 
 from __future__ import annotations
@@ -52,7 +53,8 @@ def profile_yaml(profile: str, clean: bool) -> str:
 
 
 def run_one(name: str, seed: int, args) -> dict:
-    tag = "" if args.profile == "default" or name == "clean" else f"_{args.profile}"
+    tag = "" if args.cfg == "yolov5n.yaml" else "_" + Path(args.cfg).stem  # every run of another model has its own
+    tag += "" if args.profile == "default" or name == "clean" else f"_{args.profile}"
     if args.tag and name not in ("clean", "noisy"):
         tag += f"_{args.tag}"
     out = ROOT / "benchmarks" / "out" / "noisy_demo" / f"{name.replace('/', '_')}{tag}_s{seed}"
@@ -64,7 +66,7 @@ def run_one(name: str, seed: int, args) -> dict:
         "t = main(get_args_parser().parse_args(sys.argv[1:])); print('@@' + json.dumps(summary(t)))"
     )
     data = profile_yaml(args.profile, clean=name == "clean")
-    cmd = [sys.executable, "-c", code, "--data", data, *RUNS[name], "--cfg", "yolov5n.yaml", "--imgsz", str(args.imgsz),
+    cmd = [sys.executable, "-c", code, "--data", data, *RUNS[name], "--cfg", args.cfg, "--imgsz", str(args.imgsz),
            "--epochs", str(args.epochs), "--batch-size", str(args.batch), "--seed", str(seed), "--device", "cpu",
            "--workers", str(args.workers), *(["--threads", str(args.threads)] if args.threads else []),
            "--project", str(out.parent), "--name", out.name, "--exist-ok", "--no-plots",
@@ -88,6 +90,8 @@ def main():
     p.add_argument("--imgsz", type=int, default=128)
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--cfg", default="yolov5n.yaml", help="model (yolov5n-anchor.yaml: the paper's anchor-based head)")
+    p.add_argument("--jobs", type=int, default=1, help="runs at a time (each in its own process; use --threads 1)")
     p.add_argument("--runs", nargs="+", default=list(RUNS))
     p.add_argument("--profile", choices=list(PROFILES), default="default", help="noise profile of the train labels")
     p.add_argument("--force", action="store_true")
@@ -96,14 +100,23 @@ def main():
     p.add_argument("--tag", default="", help="name suffix of the co-teaching runs (use with --extra)")
     p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more train_coteach.py flags (co-teaching runs)")
     args = p.parse_args()
+    from concurrent.futures import ThreadPoolExecutor
+
+    names = list(dict.fromkeys(["clean", "noisy", *args.runs]))  # the two references are needed for the gap (cached)
+    done = {}
+    with ThreadPoolExecutor(max(1, args.jobs)) as pool:
+        for group in (names[:2], names[2:]):  # references first, so variants never race them for the same folder
+            futs = {(n, s): pool.submit(run_one, n, s, args) for n in group for s in args.seeds}
+            for (n, s), f in futs.items():
+                done[n, s] = f.result()
+                print(n, s, done[n, s], flush=True)
     results = {}
-    for name in dict.fromkeys(["clean", "noisy", *args.runs]):  # the two references are needed for the gap (cached)
+    for name in names:
         for seed in args.seeds:
-            r = run_one(name, seed, args)
+            r = done[name, seed]
             if "g" in r:  # the pair's average: the fair single-number summary of a co-teaching run
                 r["f+g"] = {k: (r["f"][k] + r["g"][k]) / 2 for k in r["f"]}
             results.setdefault(name, []).append(r)
-            print(name, seed, r, flush=True)
 
     def vals(name, key, model):
         return [r[model][key] for r in results.get(name, []) if model in r]
@@ -118,7 +131,7 @@ def main():
 
     key = "metrics/mAP50-95(B)"
     lo, hi = mean("noisy", key), mean("clean", key)
-    print(f"\nprofile {args.profile}, seeds {args.seeds}, {args.epochs} epochs, imgsz {args.imgsz}")
+    print(f"\n{args.cfg}, profile {args.profile}, seeds {args.seeds}, {args.epochs} epochs, imgsz {args.imgsz}")
     print("| method | model | mAP50 | mAP50-95 (mean ± half-range) | gap closed (50-95) |\n|---|---|---|---|---|")
     for name in results:
         for model in ("f", "g", "f+g"):
@@ -128,7 +141,8 @@ def main():
             gap = (v - lo) / (hi - lo) if hi > lo else float("nan")
             print(f"| {name} | {model} | {mean(name, 'metrics/mAP50(B)', model):.3f} | {v:.3f} ± {spread(name, key, model):.3f} "
                   f"| {gap:+.0%} |")
-    out = ROOT / "benchmarks" / "out" / f"noisy_demo_{args.profile}{'_' + args.tag if args.tag else ''}.json"
+    cfg = "" if args.cfg == "yolov5n.yaml" else "_" + Path(args.cfg).stem
+    out = ROOT / "benchmarks" / "out" / f"noisy_demo{cfg}_{args.profile}{'_' + args.tag if args.tag else ''}.json"
     out.write_text(json.dumps({"args": vars(args), "results": results}, indent=1))
 
 

@@ -51,6 +51,9 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="aggregation of each l_sel term over an object's anchors")
     p.add_argument("--noise-rate", type=float, default=None, help="estimated noise rate r_hat (paper 0.2)")
     p.add_argument("--ramp-epochs", type=int, default=None, help="T_k, forget-rate ramp (default: half the epochs)")
+    p.add_argument("--drop-obj", choices=("ignore", "background", "positive"), default=None,
+                   help="anchor head: a dropped positive's objectness is ignored (default), background, or positive")
+    p.add_argument("--noautoanchor", action="store_true", help="anchor head: keep the config's anchors (YOLOv5's flag)")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="any other Ultralytics train key")
     return p
 
@@ -85,13 +88,15 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "coteach_mode": args.mode, "select": args.select, "select_loss": args.select_loss,
         "select_signal": args.select_signal, "select_combine": args.select_combine,
         "object_reduce": args.object_reduce, "noise_rate": args.noise_rate, "ramp_epochs": args.ramp_epochs,
-        "cpu_threads": args.threads,
+        "cpu_threads": args.threads, "drop_obj": args.drop_obj,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
     if args.exist_ok:
         ov["exist_ok"] = True
     if args.no_plots:
         ov["plots"] = False
+    if args.noautoanchor:
+        ov["autoanchor"] = False
     for kv in args.set:
         if "=" not in kv:
             raise ValueError(f"--set expects KEY=VALUE, got {kv!r}")
