@@ -31,6 +31,7 @@ from .compat import (
     unwrap_model,
 )
 from .config import CoTeachConfig, split_overrides
+from .anchor.upstream import is_upstream_checkpoint, load_upstream_checkpoint
 from .resources import find_config
 from .instrument import NoiseProbe, find_noise_log, selection_quality
 from .pair import CoTeachPair, models_identical
@@ -92,9 +93,16 @@ def _read_coteach_from_ckpt(resume) -> dict | None:
     return ct
 
 
+def load_weights(path: str | Path) -> nn.Module:
+    """The model of a ``.pt``: Ultralytics' or ours (``load_checkpoint``), or an original YOLOv5 release checkpoint."""
+    if is_upstream_checkpoint(path):
+        return load_upstream_checkpoint(path)
+    return load_checkpoint(path)[0]
+
+
 def peer_from_checkpoint(path: str | Path):
     """Model g stored inside one of our checkpoints (``ema_g``), as float32, or None for any other file."""
-    if not str(path).endswith(".pt") or not Path(path).is_file():
+    if not str(path).endswith(".pt") or not Path(path).is_file() or is_upstream_checkpoint(path):
         return None
     g = read_checkpoint(path).get("ema_g")
     return None if g is None else g.float()
@@ -187,6 +195,10 @@ class CoTeachTrainer(DetectionTrainer):
         if isinstance(self.model, CoTeachPair):  # DDP worker (gets only args + the pickled pair) or pre-built pair
             self.coteach = CoTeachConfig.from_dict(self.model.coteach)  # the pair carries the co-teaching settings
             return None
+        if not isinstance(self.model, nn.Module) and not self.resume and is_upstream_checkpoint(self.model):
+            # an original ultralytics/yolov5 release checkpoint: upstream's classes are mapped while loading
+            src = load_weights(self.model)
+            self.model = self.get_model(cfg=deepcopy(src.yaml), weights=src, verbose=RANK == -1)
         ckpt = super().setup_model()
         model_f = self.model
         if is_end2end_head(model_f):
@@ -216,7 +228,7 @@ class CoTeachTrainer(DetectionTrainer):
         if self.resume and ckpt and ckpt.get("ema_g") is not None:
             return self.get_model(cfg=cfg, weights=ckpt["ema_g"], verbose=verbose)
         if self.coteach.weights_g:
-            weights_g, _ = load_checkpoint(self.coteach.weights_g)
+            weights_g = load_weights(self.coteach.weights_g)
             model_g = self.get_model(cfg=deepcopy(weights_g.yaml), weights=weights_g, verbose=verbose)
         else:
             # A different, reproducible random initialisation: the RNG is forked so f's stream is untouched.
@@ -225,7 +237,7 @@ class CoTeachTrainer(DetectionTrainer):
                 weights = None
                 if str(self.args.model).endswith(".pt") and self.args.pretrained is not False:
                     # one of our checkpoints carries its own g: fine-tune the pair, not two copies of f
-                    weights = peer_from_checkpoint(self.args.model) or load_checkpoint(self.args.model)[0]
+                    weights = peer_from_checkpoint(self.args.model) or load_weights(self.args.model)
                 model_g = self.get_model(cfg=cfg, weights=weights, verbose=verbose)
         if models_identical(model_f, model_g):
             LOGGER.warning(
@@ -563,6 +575,8 @@ def is_anchor_model(model) -> bool:
     if isinstance(model, nn.Module):
         return hasattr(model.model[-1], "anchor_wh")
     if str(model).endswith(".pt") and Path(model).is_file():
+        if is_upstream_checkpoint(model):
+            return True
         ck = read_checkpoint(model)
         m = ck.get("ema") or ck.get("model")
         return m is not None and hasattr(m.model[-1], "anchor_wh")
