@@ -6,6 +6,7 @@ plain losses), ``pair`` (co-teaching at r_e = 0.2: peer scoring + selection + ma
 step is measured in fresh subprocesses (CPU: peak RSS growth over the set-up; CUDA: max_memory_allocated).
 
     python benchmarks/overhead.py --imgsz 128 --batch 16 --steps 20
+    python benchmarks/overhead.py --cfg yolov5n-anchor.yaml   # the anchor head (single = its ComputeLoss)
 """
 
 from __future__ import annotations
@@ -23,14 +24,16 @@ os.environ.setdefault("YOLO_OFFLINE", "1")
 def build(variant, imgsz, batch, device, cfg):
     import torch
 
+    from yolov5_coteach.anchor import AnchorDetectionModel, is_anchor_cfg
     from yolov5_coteach.compat import DetectionModel, get_cfg
     from yolov5_coteach.config import CoTeachConfig
     from yolov5_coteach.pair import CoTeachPair
 
     def model(seed):
         torch.manual_seed(seed)
-        m = DetectionModel(cfg, nc=3, verbose=False).to(device)
-        m.args = get_cfg()
+        anchor = is_anchor_cfg(cfg)  # the anchor-based YOLOv5: its own loss (ComputeLoss) and gains
+        m = (AnchorDetectionModel if anchor else DetectionModel)(cfg, nc=3, verbose=False).to(device)
+        m.args = get_cfg(overrides={"box": 0.05, "cls": 0.3, "imgsz": imgsz} if anchor else None)
         return m.train()
 
     torch.manual_seed(0)
