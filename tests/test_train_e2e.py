@@ -226,6 +226,12 @@ def test_anchor_head_end_to_end(tiny_demo, tmp_path):
     exported = torch.jit.load(ts)(img)
     exported = exported[0] if isinstance(exported, (list, tuple)) else exported
     assert torch.allclose(eager, exported, atol=1e-4)
+    import onnxruntime
+
+    onnx_file = YOLO(t.best).export(format="onnx", imgsz=64, simplify=False)
+    sess = onnxruntime.InferenceSession(onnx_file)
+    y = sess.run(None, {sess.get_inputs()[0].name: img.numpy()})[0]
+    assert y.shape == tuple(eager.shape) and np.abs(y - eager.detach().numpy()).max() < 1e-3
     m = YOLO(t.best).val(data=str(tiny_demo), imgsz=64, batch=8, plots=False, verbose=False, project=str(tmp_path))
     assert 0.0 <= m.box.map <= 1.0
 
