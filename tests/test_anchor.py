@@ -206,7 +206,16 @@ def test_autoanchor_refits_deterministically():
     res = [check_anchors(_model(3).model[-1], labels, 64, seed=0) for _ in range(2)]
     assert res[0]["bpr"] < 0.98 and res[0]["changed"] and res[0]["bpr_new"] > res[0]["bpr"]
     assert torch.equal(res[0]["anchors"], res[1]["anchors"])  # same seed, same anchors
-    head = _model(3).model[-1]
-    off = check_anchors(head, labels, 64, refit=False)
+    from yolov5_coteach.anchor import autoanchor
+
+    warned = []
+    orig = autoanchor.LOGGER.warning
+    autoanchor.LOGGER.warning = lambda msg: warned.append(msg)
+    try:
+        head = _model(3).model[-1]
+        off = check_anchors(head, labels, 64, refit=False)
+    finally:
+        autoanchor.LOGGER.warning = orig
+    assert any(f"BPR {off['bpr']:.3f} < 0.98" in w for w in warned)  # the figure is in the warning
     assert not off["changed"] and off["bpr"] == res[0]["bpr"]  # autoanchor off: reported (warned), not changed
     assert anchor_metric(torch.tensor([[3.0, 55.0]]), res[0]["anchors"].view(-1, 2))[0] == 1.0

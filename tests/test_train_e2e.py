@@ -129,8 +129,9 @@ def test_mode_none_trains_one_model(tiny_demo, tmp_path):
     assert "train/keep_f" not in rows[0] and "metrics_g/mAP50(B)" not in rows[0]
 
 
-def test_bad_input_is_skipped_not_fatal(tiny_demo, tmp_path):
-    # copy the tiny dataset, then corrupt one image, put a class id >= nc in one label and a row outside [0,1] in another
+@pytest.mark.parametrize("cfg", ["yolov5n.yaml", "yolov5n-anchor.yaml"])
+def test_bad_input_is_skipped_not_fatal(tiny_demo, tmp_path, cfg):
+    # both heads; copy the tiny dataset, then corrupt one image, put a class id >= nc in one label and a row outside [0,1] in another
     import shutil
 
     root = tmp_path / "bad"
@@ -143,7 +144,7 @@ def test_bad_input_is_skipped_not_fatal(tiny_demo, tmp_path):
     data = tmp_path / "bad.yaml"
     data.write_text(yaml.safe_dump({"path": str(root), "train": "images/train", "val": "images/val",
                                     "names": {0: "car", 1: "person", 2: "sign"}}))
-    t = run(tmp_path, data, "--epochs", "1", "--name", "bad")
+    t = run(tmp_path, data, "--epochs", "1", "--name", "bad", "--cfg", cfg)
     n_train = len(t.train_loader.dataset)
     assert n_train == len(imgs) - 3  # corrupt image, class 7 and out-of-range row skipped; empty label kept
     assert np.isfinite(float(t.loss))
