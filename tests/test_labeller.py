@@ -34,10 +34,16 @@ def test_class_prompts_default_template_and_checks():
 
 
 def test_aggregate_max_and_mean():
-    p = torch.tensor([[0.1, 0.7, 0.2, 0.4]])
+    # logits of 4 prompts, 2 per class. max: the max logit (= the max of the sigmoids); mean: the OWL reference's
+    # template ensemble, logits averaged BEFORE the sigmoid: class 0 (-2 + 2) / 2 = 0 -> sigmoid 0.5, whereas the
+    # mean of the sigmoids would be (0.119 + 0.881) / 2 = 0.5 too; class 1 (-1 + 3) / 2 = 1 -> 0.731, not
+    # (0.269 + 0.953) / 2 = 0.611 (issue 11, fix 3)
+    lg = torch.tensor([[-2.0, 2.0, -1.0, 3.0]])
     qc = torch.tensor([0, 0, 1, 1])
-    assert torch.allclose(aggregate_class_scores(p, qc, 2, "max"), torch.tensor([[0.7, 0.4]]))
-    assert torch.allclose(aggregate_class_scores(p, qc, 2, "mean"), torch.tensor([[0.4, 0.3]]))  # (0.1+0.7)/2, (0.2+0.4)/2
+    assert torch.allclose(aggregate_class_scores(lg, qc, 2, "max"), torch.tensor([[2.0, 3.0]]))
+    mean = aggregate_class_scores(lg, qc, 2, "mean").sigmoid()
+    assert torch.allclose(mean, torch.tensor([[0.5, 0.7311]]), atol=1e-4)
+    assert not torch.allclose(mean[0, 1], lg[0, 2:].sigmoid().mean(), atol=1e-2)
 
 
 def test_boxes_to_pixels_non_square():
@@ -190,6 +196,10 @@ def test_shards_cover_once_and_corrupt_images_are_counted(tiny_owlv2, tmp_path):
                                           "--shard", f"{i}/3"])
         c = label_dataset(a)
         seen.append(c["images"])
+    from yolov5_coteach.label_dataset import main as label_main
+
+    merged = label_main(get_args_parser().parse_args(["--out", str(tmp_path / "o"), "--merge"]))
+    assert merged["counts"]["images"] == 8 and merged["counts"]["corrupt"] == 1 and merged["missing_shards"] == []
     labels = sorted(p.stem for p in (tmp_path / "o" / "labels" / "train").glob("*.txt"))
     assert sum(seen) == 8 and labels == [str(i) for i in range(7)]  # each once; the corrupt one has no label
     assert "7.png" in (tmp_path / "o" / "corrupt.txt").read_text()
@@ -201,3 +211,68 @@ def test_eval_gives_map(tiny_owlv2, tiny_demo, tmp_path):
     c = label_dataset(args_for(tiny_owlv2, tiny_demo, tmp_path / "e", "--eval"))
     assert 0.0 <= c["eval"]["mAP50"] <= 1.0 and 0.0 <= c["eval"]["mAP50-95"] <= c["eval"]["mAP50"] + 1e-9
     assert (tmp_path / "e" / "eval.json").is_file()
+
+
+def test_per_class_threshold_on_each_class_score():
+    # car 0.35 against its 0.5, cyclist 0.25 against its 0.2: the box passes as a cyclist (issue 11, fix 2)
+    b, s, c = select_pseudo(torch.tensor([[0.0, 0.0, 10.0, 10.0]]), torch.tensor([[0.35, 0.25]]),
+                            torch.tensor([0.5, 0.2]), iou=0.5)
+    assert c.tolist() == [1] and s.tolist() == [0.25]
+
+
+def test_one_label_per_object_across_classes():
+    # car 0.60 and van 0.58 on the same object (IoU 0.95): one label, the car (issue 11, fix 1); a van beside it stays
+    boxes = torch.tensor([[0.0, 0.0, 100.0, 50.0], [0.0, 0.0, 100.0, 47.5], [200.0, 0.0, 300.0, 50.0]])
+    scores = torch.tensor([[0.60, 0.10], [0.10, 0.58], [0.0, 0.9]])
+    b, s, c = select_pseudo(boxes, scores, torch.tensor([0.3, 0.3]), iou=0.5)
+    assert c.tolist() == [1, 0] and b[1].tolist() == [0.0, 0.0, 100.0, 50.0]
+    _, _, c = select_pseudo(boxes, scores, torch.tensor([0.3, 0.3]), iou=0.5, agnostic_iou=None)
+    assert sorted(c.tolist()) == [0, 1, 1]  # the old behaviour: both labels survive class-wise NMS
+
+
+def test_auto_labels_filtered_and_fused():
+    from yolov5_coteach.labeller import auto_candidates
+
+    # box 0 squashed to zero height in the padding (clipped), boxes 1 and 2 the same object from two TTA views
+    boxes = torch.tensor([[0.0, 100.0, 50.0, 100.0], [10.0, 10.0, 40.0, 40.0], [10.5, 10.0, 40.0, 40.5],
+                          [60.0, 60.0, 80.0, 80.0]])
+    scores = torch.tensor([[0.99], [0.8], [0.7], [0.5]])
+    assert auto_candidates(boxes, scores, 10).tolist() == [1, 2, 3]  # sized boxes only (fix 4)
+    assert auto_candidates(boxes, scores, 10, fuse_iou=0.5).tolist() == [1, 3]  # views fused before the top-K
+    assert auto_candidates(boxes, scores, 1, fuse_iou=0.5).tolist() == [1]
+
+
+def test_zoom_crop_edge_pieces_dropped():
+    from yolov5_coteach.labeller import off_crop_edge
+
+    # a 300x100 image, middle crop x 100..200: a box ending on the crop's right edge (an object cut by the crop)
+    # and one starting on its left edge are pieces; a box inside stays; a crop edge on the image border is no cut
+    b = torch.tensor([[50.0, 10.0, 100.0, 60.0], [0.0, 10.0, 30.0, 60.0], [20.0, 10.0, 60.0, 60.0]])
+    assert off_crop_edge(b, 100, 100, (False, 100, 0), 300, 100).tolist() == [False, False, True]
+    assert off_crop_edge(b, 100, 100, (False, 0, 0), 300, 100).tolist() == [False, True, True]  # left crop
+    assert off_crop_edge(b, 300, 100, (True, 0, 0), 300, 100).all()  # the flipped full view: nothing cut
+
+
+def test_bf16_refused_without_bf16_units():
+    from yolov5_coteach.labeller import LabellerConfig, OwlLabeller, cpu_has_bf16
+
+    assert not cpu_has_bf16("flags\t\t: fpu sse avx2 avx512f avx512bw")
+    assert cpu_has_bf16("flags : fpu avx512f avx512_bf16") and cpu_has_bf16("flags : amx_bf16 amx_tile")
+    if not cpu_has_bf16():  # this machine (checked before the model is loaded)
+        with pytest.raises(ValueError, match="no bf16 units"):
+            OwlLabeller(LabellerConfig(model="unused", prompts={0: ["a car"]}, dtype="bf16"), {0: "car"}, "cpu")
+
+
+def test_same_file_names_in_two_folders_stay_apart(tiny_owlv2, tmp_path):
+    for d in ("a", "b"):
+        (tmp_path / "src" / d).mkdir(parents=True)
+        cv2.imwrite(str(tmp_path / "src" / d / "000001.png"), np.full((20, 40, 3), 60 if d == "a" else 200, np.uint8))
+    lst = tmp_path / "train.txt"
+    lst.write_text(f"{tmp_path / 'src' / 'a' / '000001.png'}\n{tmp_path / 'src' / 'b' / '000001.png'}\n")
+    a = get_args_parser().parse_args(["--source", str(lst), "--names", "car,person,sign", "--model", str(tiny_owlv2),
+                                      "--out", str(tmp_path / "o"), "--device", "cpu", "--workers", "0", "--conf", "0"])
+    assert label_dataset(a)["labelled"] == 2  # before the fix: both wrote labels/train/000001.txt (fix 6)
+    got = sorted(str(p.relative_to(tmp_path / "o" / "labels" / "train")) for p in
+                 (tmp_path / "o" / "labels" / "train").rglob("*.txt"))
+    assert got == ["a/000001.txt", "b/000001.txt"]
+    assert label_dataset(a)["skipped_done"] == 2  # resume finds both

@@ -40,24 +40,31 @@ from .noise import write_text_atomic
 
 
 def list_images(src) -> tuple[list[Path], Path | None]:
-    """Image files of an Ultralytics split entry (folder, list file or list), sorted; and their common root."""
+    """Image files of an Ultralytics split entry (folder, list file or list), sorted; and the root output names are
+    taken relative to (the folder, or the common folder of all images)."""
     items = src if isinstance(src, (list, tuple)) else [src]
-    files, root = [], None
+    files, dirs = [], []
     for it in items:
         p = Path(it)
         if p.is_dir():
-            root = root or p
-            files += [f for f in p.rglob("*") if f.suffix.lower() in IMG_EXTS]
+            dirs.append(p.resolve())
+            files += [f.resolve() for f in p.rglob("*") if f.suffix.lower() in IMG_EXTS]
         elif p.is_file() and p.suffix == ".txt":
             for line in p.read_text().splitlines():
                 if line.strip():
                     q = Path(line.strip())
                     files.append(q if q.is_absolute() else (p.parent / q).resolve())
         elif p.is_file():
-            files.append(p)
+            files.append(p.resolve())
         else:
             raise FileNotFoundError(f"image source not found: {p}")
-    return sorted(set(files)), root
+    files = sorted(set(files))
+    if len(items) == 1 and dirs:
+        return files, dirs[0]  # one folder: names relative to it, as before
+    # several folders or a list file: names relative to the common folder of everything, so two images with the
+    # same file name in different folders keep different, stable output names
+    root = Path(os.path.commonpath([str(d) for d in dirs] + [str(f.parent) for f in files])) if files else None
+    return files, root
 
 
 def rel_name(f: Path, root: Path | None) -> Path:
@@ -144,11 +151,46 @@ def resolve_source(args) -> tuple[dict, dict[str, list[Path]], dict[str, Path | 
     return {"names": names, "prompts": None}, {"train": files}, {"train": root}
 
 
+def manifest_name(shard_i: int, shard_n: int) -> str:
+    """``manifest.json`` for an unsharded run; ``manifest.shard-I-of-N.json`` per shard (``--merge`` joins them)."""
+    return "manifest.json" if shard_n == 1 else f"manifest.shard-{shard_i}-of-{shard_n}.json"
+
+
+def merge_manifests(out: str | Path) -> dict:
+    """Join the per-shard manifests of ``out`` into ``manifest.json`` (counts summed); refuses mixed settings.
+
+    Returns:
+        (dict): The merged manifest, with ``shards`` (which were found) and ``missing_shards``.
+    """
+    out = Path(out)
+    parts = sorted(out.glob("manifest.shard-*-of-*.json"))
+    if not parts:
+        raise FileNotFoundError(f"{out}: no manifest.shard-*-of-*.json to merge")
+    ms = [json.loads(p.read_text()) for p in parts]
+    hashes = {m["settings_hash"] for m in ms}
+    ns = {int(p.stem.rsplit("-of-", 1)[1]) for p in parts}
+    if len(hashes) > 1 or len(ns) > 1:
+        raise ValueError(f"{out}: shard manifests disagree (settings {sorted(hashes)}, shard counts {sorted(ns)})")
+    n = ns.pop()
+    got = sorted(int(p.stem.split("shard-")[1].split("-of-")[0]) for p in parts)
+    merged = dict(ms[0])
+    merged["counts"] = {k: sum(m["counts"].get(k, 0) for m in ms) for k in ms[0]["counts"]}
+    merged["shards"], merged["missing_shards"] = got, [i for i in range(n) if i not in got]
+    corrupt = "".join(p.read_text() for p in sorted(out.glob("corrupt.shard-*-of-*.txt")))
+    if corrupt:
+        write_text_atomic(out / "corrupt.txt", corrupt)
+    write_text_atomic(out / "manifest.json", json.dumps(merged, indent=1))
+    return merged
+
+
 def check_manifest(out: Path, key: dict, overwrite: bool) -> None:
-    """Refuse to mix labels made with other settings (or wipe them with ``overwrite``)."""
-    m = out / "manifest.json"
-    if not m.exists():
-        return
+    """Refuse to mix labels made with other settings (or wipe them with ``overwrite``); shard manifests count too."""
+    for m in [out / "manifest.json", *sorted(out.glob("manifest.shard-*-of-*.json"))]:
+        if m.exists():
+            _check_one_manifest(out, m, key, overwrite)
+
+
+def _check_one_manifest(out: Path, m: Path, key: dict, overwrite: bool) -> None:
     old = json.loads(m.read_text()).get("settings", {})
     if old == key:
         return
@@ -158,6 +200,7 @@ def check_manifest(out: Path, key: dict, overwrite: bool) -> None:
                            f"pass --overwrite to relabel everything, or choose another --out")
     for sub in ("labels/train", "auto_labels/train"):
         shutil.rmtree(out / sub, ignore_errors=True)
+    m.unlink()
 
 
 def label_dataset(args) -> dict:
@@ -169,7 +212,7 @@ def label_dataset(args) -> dict:
     prompts = class_prompts(names, meta["prompts"])
     cfg = LabellerConfig(model=args.model, prompts=prompts, conf=args.conf, iou=args.iou, topk=args.topk,
                          aggregate=args.aggregate, tta=tuple(args.tta), fuse=args.fuse, quantize=args.quantize,
-                         dtype=args.dtype)
+                         dtype=args.dtype, agnostic_iou=None if args.agnostic_iou >= 1.0 else args.agnostic_iou)
     key = cfg.key()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -192,7 +235,8 @@ def label_dataset(args) -> dict:
         if args.overwrite or not (lab.exists() and auto.exists()):
             todo.append((f, rel, lab, auto))
     counts = {"images": len(files), "skipped_done": len(files) - len(todo), "labelled": 0, "boxes": 0, "corrupt": 0}
-    write_text_atomic(out / "manifest.json", json.dumps(_manifest(key, names, counts), indent=1))
+    manifest = out / manifest_name(shard_i, shard_n)
+    write_text_atomic(manifest, json.dumps(_manifest(key, names, counts), indent=1))
     corrupt = []
     lab_model = OwlLabeller(cfg, names, args.device, compile=args.compile) if todo else None
     loader = torch.utils.data.DataLoader(ImageFiles([t[0] for t in todo]), batch_size=args.batch_size,
@@ -216,7 +260,8 @@ def label_dataset(args) -> dict:
         bar.set_postfix(img_s=f"{counts['labelled'] / n:.2f}" if n else "-", corrupt=len(corrupt))
     counts["corrupt"] = len(corrupt)
     if corrupt:
-        write_text_atomic(out / "corrupt.txt", "\n".join(corrupt) + "\n")
+        name = "corrupt.txt" if shard_n == 1 else f"corrupt.shard-{shard_i}-of-{shard_n}.txt"
+        write_text_atomic(out / name, "\n".join(corrupt) + "\n")
         for c in corrupt[:20]:
             print(f"WARNING corrupt image skipped: {c}", file=sys.stderr)
     data = {"path": str(out.resolve()), "train": "images/train",
@@ -224,7 +269,7 @@ def label_dataset(args) -> dict:
             **({"test": "images/test"} if splits.get("test") else {}), "names": names,
             "prompts": {c: p for c, p in prompts.items()}}
     write_text_atomic(out / "data.yaml", yaml.safe_dump(data, sort_keys=False))
-    write_text_atomic(out / "manifest.json", json.dumps(_manifest(key, names, counts), indent=1))
+    write_text_atomic(manifest, json.dumps(_manifest(key, names, counts), indent=1))
     if args.eval and splits.get("val"):
         counts["eval"] = evaluate_owlv2(lab_model or OwlLabeller(cfg, names, args.device), splits["val"], names, args)
         write_text_atomic(out / "eval.json", json.dumps(counts["eval"], indent=1))
@@ -261,7 +306,8 @@ def evaluate_owlv2(lab: OwlLabeller, files: list[Path], names: dict, args) -> di
         raw = lab.predict_raw([im for _, im in ok])
         for (f, im), (b, sc, _) in zip(ok, raw):
             h, w = im.shape[:2]
-            pb, ps, pc = select_pseudo(b, sc, torch.full((len(names),), 0.001), lab.cfg.iou)
+            # a detector's standard evaluation: class-wise NMS only
+            pb, ps, pc = select_pseudo(b, sc, torch.full((len(names),), 0.001), lab.cfg.iou, agnostic_iou=None)
             pb, ps, pc = pb[:300], ps[:300], pc[:300]
             gt, _ = read_label_file(label_path_of(f)) if label_path_of(f).exists() else ([], [])
             tcls = torch.tensor([g[0] for g in gt], dtype=torch.long)
@@ -306,6 +352,11 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--compile", action="store_true", help="torch.compile the vision tower")
     p.add_argument("--shard", default=None, help="i/n: label the i-th of n disjoint shards")
     p.add_argument("--overwrite", action="store_true", help="relabel everything (settings changed)")
+    p.add_argument("--merge", action="store_true",
+                   help="only join the per-shard manifests of --out into manifest.json (after all --shard runs)")
+    p.add_argument("--agnostic-iou", type=float, default=0.7,
+                   help="one label per object: boxes of different classes overlapping above this IoU keep only the "
+                        "best (1.0 turns it off)")
     p.add_argument("--eval", action="store_true", help="also evaluate OWLv2 as a detector on val (eval.json)")
     p.add_argument("--offline", action="store_true",
                    help="local checkpoints only, no downloads (HF_HUB_OFFLINE=1, YOLO_OFFLINE=1 for this process)")
@@ -313,7 +364,11 @@ def get_args_parser() -> argparse.ArgumentParser:
 
 
 def main(args: argparse.Namespace) -> dict:
-    """Label and print the counts."""
+    """Label and print the counts (or, with ``--merge``, join the shard manifests)."""
+    if args.merge:
+        merged = merge_manifests(args.out)
+        print(json.dumps({"counts": merged["counts"], "missing_shards": merged["missing_shards"]}))
+        return merged
     counts = label_dataset(args)
     print(json.dumps(counts))
     return counts

@@ -8,11 +8,14 @@ Pipeline per batch of images (../shared/notes/owlv2-transformers-5.md):
    resize to the model's size, CLIP normalisation);
 3. vision tower + heads (``image_embedder``, ``class_predictor``, ``box_predictor``), optionally in fp16/bf16 on
    GPU, with ``torch.compile``, or with int8 dynamic quantisation of the linear layers (CPU fast mode);
-4. per class the score is the **max over its prompts** of the sigmoid logits; boxes (cxcywh normalised to the
-   padded square) are scaled by ``max(h, w)`` exactly once, clipped to the image, degenerate ones dropped;
-5. *auto labels*: the top-K boxes by best class score, with all per-class scores (soft labels);
-   *pseudo labels*: each box takes its best class (one label per box, as HF post-processing), per-class confidence
-   threshold (default 0.3), class-wise NMS; written as YOLO txt normalised to the original image.
+4. per class the score is the sigmoid of the **max over its prompts** of the logits (``mean``: the logits averaged,
+   as the OWL reference ensembles prompt templates); boxes (cxcywh normalised to the padded square) are scaled by
+   ``max(h, w)`` exactly once and clipped to the image; with ``zoom`` TTA, boxes cut by an inner crop edge are dropped;
+5. *auto labels*: boxes of at least 1 px (none squashed into the padding), TTA views fused by NMS, the top-K by best
+   class score, with all per-class scores (soft labels);
+   *pseudo labels*: per-class confidence thresholds on each class's own score (default 0.3), the best passing class,
+   class-wise NMS, then one label per object across classes (``agnostic_iou``, default 0.7); written as YOLO txt
+   normalised to the original image.
 
 Auto-label format (``auto_labels/<split>/<stem>.npz``, read with ``numpy.load``): ``boxes`` (K, 4) float32
 normalised ``cx cy w h`` of the original image; ``scores`` (K, C) float16 per-class scores (max over prompts);
@@ -69,28 +72,27 @@ def class_prompts(names: dict[int, str], prompts: dict | None = None, template: 
     return out
 
 
-def aggregate_class_scores(probs: torch.Tensor, query_class: torch.Tensor, nc: int, how: str = "max") -> torch.Tensor:
-    """Per-class scores from per-prompt scores.
+def aggregate_class_scores(logits: torch.Tensor, query_class: torch.Tensor, nc: int, how: str = "max") -> torch.Tensor:
+    """Per-class logits from per-prompt logits (apply the sigmoid afterwards).
 
     Args:
-        probs (torch.Tensor): (..., Q) sigmoid scores per prompt.
+        logits (torch.Tensor): (..., Q) class-predictor logits per prompt.
         query_class (torch.Tensor): (Q,) long, class of each prompt.
         nc (int): Number of classes.
-        how (str): ``max`` (synonyms: a box is a car if any car prompt fires) or ``mean`` (scenic's template average).
+        how (str): ``max`` (synonyms: a box is a car if any car prompt fires; the same as the max of the sigmoids) or
+            ``mean`` (the OWL reference's prompt-template ensemble: logits averaged, then the sigmoid).
 
     Returns:
-        (torch.Tensor): (..., nc).
+        (torch.Tensor): (..., nc) logits.
 
     Examples:
-        >>> aggregate_class_scores(torch.tensor([[0.1, 0.7, 0.2]]), torch.tensor([0, 0, 1]), 2)
-        tensor([[0.7000, 0.2000]])
+        >>> aggregate_class_scores(torch.tensor([[-2.0, 1.0, 0.5]]), torch.tensor([0, 0, 1]), 2, "mean")
+        tensor([[-0.5000,  0.5000]])
     """
-    out = probs.new_zeros(*probs.shape[:-1], nc)
-    idx = query_class.to(probs.device).expand_as(probs)
-    if how == "max":
-        return out.scatter_reduce(-1, idx, probs, reduce="amax", include_self=False)
-    if how == "mean":
-        return out.scatter_reduce(-1, idx, probs, reduce="mean", include_self=False)
+    out = logits.new_zeros(*logits.shape[:-1], nc)
+    idx = query_class.to(logits.device).expand_as(logits)
+    if how in ("max", "mean"):
+        return out.scatter_reduce(-1, idx, logits, reduce="amax" if how == "max" else "mean", include_self=False)
     raise ValueError(f"aggregate must be 'max' or 'mean', got {how!r}")
 
 
@@ -112,16 +114,23 @@ def boxes_to_pixels(cxcywh: torch.Tensor, w: int, h: int) -> torch.Tensor:
 
 
 def select_pseudo(boxes: torch.Tensor, class_scores: torch.Tensor, conf: torch.Tensor, iou: float,
-                  fuse: str = "nms", min_size: float = 1.0):
-    """Hard pseudo labels from scored boxes: best class per box, per-class threshold, class-wise NMS or WBF.
+                  fuse: str = "nms", min_size: float = 1.0, agnostic_iou: float | None = 0.7):
+    """Hard pseudo labels from scored boxes: per-class thresholds, best passing class, NMS per class, then one label
+    per object across classes.
+
+    Each class's own score is compared with that class's threshold first, and a box takes the best class among those
+    that pass (a box with car 0.35 against 0.5 and cyclist 0.25 against 0.2 is a cyclist). After class-wise NMS (or
+    WBF), boxes of *different* classes overlapping by more than ``agnostic_iou`` are one object labelled twice (car
+    0.60 and van 0.58 on the same car): only the higher-scoring one is kept. ``agnostic_iou=None`` turns that off.
 
     Args:
         boxes (torch.Tensor): (N, 4) pixel xyxy.
         class_scores (torch.Tensor): (N, C).
         conf (torch.Tensor): (C,) per-class confidence thresholds.
-        iou (float): IoU of NMS / fusion.
+        iou (float): IoU of NMS / fusion within a class.
         fuse (str): ``nms`` or ``wbf`` (weighted box fusion: overlapping same-class boxes averaged by score).
         min_size (float): Boxes narrower or shorter than this (pixels) are dropped.
+        agnostic_iou (float, optional): Cross-class duplicate suppression IoU.
 
     Returns:
         (tuple): boxes (M, 4), scores (M,), classes (M,) long, sorted by score.
@@ -129,9 +138,9 @@ def select_pseudo(boxes: torch.Tensor, class_scores: torch.Tensor, conf: torch.T
     import torchvision
 
     boxes, class_scores = boxes.float(), class_scores.float()
-    score, cls = class_scores.max(-1)
-    keep = (score >= conf.to(score.device)[cls]) & ((boxes[:, 2] - boxes[:, 0]) >= min_size) & (
-        (boxes[:, 3] - boxes[:, 1]) >= min_size)
+    passing = class_scores >= conf.to(class_scores.device)[None]
+    score, cls = torch.where(passing, class_scores, torch.full_like(class_scores, -1.0)).max(-1)
+    keep = passing.any(-1) & ((boxes[:, 2] - boxes[:, 0]) >= min_size) & ((boxes[:, 3] - boxes[:, 1]) >= min_size)
     boxes, score, cls = boxes[keep], score[keep], cls[keep]
     if fuse == "wbf":
         boxes, score, cls = weighted_box_fusion(boxes, score, cls, iou)
@@ -140,8 +149,36 @@ def select_pseudo(boxes: torch.Tensor, class_scores: torch.Tensor, conf: torch.T
         boxes, score, cls = boxes[k], score[k], cls[k]
     else:
         raise ValueError(f"fuse must be 'nms' or 'wbf', got {fuse!r}")
+    if agnostic_iou is not None and len(boxes):
+        k = torchvision.ops.nms(boxes, score, agnostic_iou)
+        boxes, score, cls = boxes[k], score[k], cls[k]
     order = score.argsort(descending=True)
     return boxes[order], score[order], cls[order]
+
+
+def auto_candidates(boxes: torch.Tensor, class_scores: torch.Tensor, topk: int, min_size: float = 1.0,
+                    fuse_iou: float | None = None) -> torch.Tensor:
+    """Indices of the auto labels kept for an image: sized boxes only, views fused, the top-K by best class score.
+
+    Args:
+        boxes (torch.Tensor): (N, 4) pixel xyxy (all views, mapped back).
+        class_scores (torch.Tensor): (N, C).
+        topk (int): Auto labels kept.
+        min_size (float): Boxes narrower or shorter than this (pixels) are dropped (e.g. clipped to zero height in the
+            padding below a wide image).
+        fuse_iou (float, optional): With several TTA views, near-duplicates across views are merged by class-agnostic
+            NMS at this IoU (the best-scoring box keeps its score vector) before the top-K is taken.
+
+    Returns:
+        (torch.Tensor): (K,) long indices, by descending best score.
+    """
+    import torchvision
+
+    best = class_scores.float().max(-1).values
+    ok = (((boxes[:, 2] - boxes[:, 0]) >= min_size) & ((boxes[:, 3] - boxes[:, 1]) >= min_size)).nonzero().view(-1)
+    if fuse_iou is not None and len(ok):
+        ok = ok[torchvision.ops.nms(boxes[ok].float(), best[ok], fuse_iou)]
+    return ok[best[ok].argsort(descending=True)][:topk]
 
 
 def weighted_box_fusion(boxes: torch.Tensor, score: torch.Tensor, cls: torch.Tensor, iou: float):
@@ -226,6 +263,52 @@ def map_back(boxes: torch.Tensor, view_w: int, how: tuple) -> torch.Tensor:
     return b
 
 
+def off_crop_edge(boxes: torch.Tensor, view_w: int, view_h: int, how: tuple, w: int, h: int, tol: float = 1.0):
+    """Bool mask of a view's boxes (view pixels) that do *not* touch an inner crop edge.
+
+    A zoom crop cuts objects at its edges inside the image; a box ending on such an edge is a piece of an object
+    whose full box comes from the neighbouring crop or the full view, so it is dropped. Edges on the image border
+    are not inner edges.
+
+    Examples:
+        >>> b = torch.tensor([[10.0, 5.0, 100.0, 40.0], [20.0, 5.0, 60.0, 40.0]])  # the first ends on x = 100
+        >>> off_crop_edge(b, 100, 100, (False, 50, 0), 300, 100)  # crop x 50..150 of a 300-wide image
+        tensor([False,  True])
+    """
+    flip, x0, y0 = how
+    if flip or (x0 == 0 and y0 == 0 and view_w == w and view_h == h):
+        return torch.ones(len(boxes), dtype=torch.bool)
+    bad = torch.zeros(len(boxes), dtype=torch.bool)
+    if x0 > 0:
+        bad |= boxes[:, 0] <= tol
+    if x0 + view_w < w:
+        bad |= boxes[:, 2] >= view_w - tol
+    if y0 > 0:
+        bad |= boxes[:, 1] <= tol
+    if y0 + view_h < h:
+        bad |= boxes[:, 3] >= view_h - tol
+    return ~bad
+
+
+def cpu_has_bf16(cpuinfo: str | None = None) -> bool:
+    """True when the CPU computes bf16 natively (``avx512_bf16`` or ``amx_bf16`` in its flags, Linux /proc/cpuinfo).
+
+    Examples:
+        >>> cpu_has_bf16("flags : fpu avx2 avx512f")
+        False
+    """
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:  # not Linux: let torch's oneDNN check answer
+            try:
+                return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+            except Exception:  # noqa: BLE001 - unknown: do not refuse
+                return True
+    flags = set(cpuinfo.replace(":", " ").split())
+    return bool(flags & {"avx512_bf16", "amx_bf16"})
+
+
 # ---------------------------------------------------------------- the model ---------------------------------------
 @dataclass
 class LabellerConfig:
@@ -239,6 +322,7 @@ class LabellerConfig:
     aggregate: str = "max"  # prompt aggregation per class: max | mean
     tta: tuple = ()  # flip, zoom
     fuse: str = "nms"  # nms | wbf, for TTA views and duplicates
+    agnostic_iou: float | None = 0.7  # one label per object: cross-class duplicates above this IoU suppressed (None: off)
     quantize: str = "none"  # none | int8 (dynamic, linear layers; CPU fast mode)
     dtype: str = "auto"  # auto (fp16 on CUDA, fp32 else) | fp32 | fp16 | bf16
 
@@ -275,6 +359,9 @@ class OwlLabeller:
             dtype = torch.float16 if self.device.type == "cuda" else torch.float32
         if dtype != torch.float32 and self.device.type == "cpu" and dtype == torch.float16:
             raise ValueError("fp16 is not supported on CPU; use fp32 or bf16")
+        if dtype == torch.bfloat16 and self.device.type == "cpu" and not cpu_has_bf16():
+            raise ValueError("--dtype bf16 refused: this CPU has no bf16 units (no avx512_bf16 / amx_bf16 flag), so "
+                             "bf16 would be emulated, about 10x slower than fp32; use --dtype fp32")
         self.dtype = dtype
         self.processor = Owlv2Processor.from_pretrained(cfg.model)
         model = Owlv2ForObjectDetection.from_pretrained(cfg.model, dtype=dtype).eval()
@@ -323,7 +410,7 @@ class OwlLabeller:
         logits, _ = self.model.class_predictor(feats, q, None)  # (B, P, Q)
         boxes = self.model.box_predictor(feats, fmap).float()  # (B, P, 4) cxcywh of the padded square
         obj = self.model.objectness_predictor(feats).float().sigmoid()  # (B, P)
-        scores = aggregate_class_scores(logits.float().sigmoid(), self.query_class, self.nc, self.cfg.aggregate)
+        scores = aggregate_class_scores(logits.float(), self.query_class, self.nc, self.cfg.aggregate).sigmoid()
         out = []
         for i, im in enumerate(images):
             h, w = im.shape[:2]
@@ -344,15 +431,17 @@ class OwlLabeller:
             raw += self.predict_raw([j[1] for j in jobs[s:s + batch_size]])
         per_image = [[] for _ in images]
         for (i, view, how), (b, sc, ob) in zip(jobs, raw):
-            per_image[i].append((map_back(b, view.shape[1], how), sc, ob))
+            h, w = images[i].shape[:2]
+            k = off_crop_edge(b, view.shape[1], view.shape[0], how, w, h)  # pieces cut by a zoom crop: dropped
+            per_image[i].append((map_back(b[k], view.shape[1], how), sc[k], ob[k]))
         results = []
         for im, parts in zip(images, per_image):
             h, w = im.shape[:2]
             b = torch.cat([p[0] for p in parts])
             sc = torch.cat([p[1] for p in parts])
             ob = torch.cat([p[2] for p in parts])
-            pb, ps, pc = select_pseudo(b, sc, self.conf, self.cfg.iou, self.cfg.fuse)
-            top = sc.max(-1).values.argsort(descending=True)[: self.cfg.topk]
+            pb, ps, pc = select_pseudo(b, sc, self.conf, self.cfg.iou, self.cfg.fuse, agnostic_iou=self.cfg.agnostic_iou)
+            top = auto_candidates(b, sc, self.cfg.topk, fuse_iou=self.cfg.iou if len(parts) > 1 else None)
             tb = b[top]
             auto = {
                 "boxes": np.stack([(tb[:, 0] + tb[:, 2]) / 2 / w, (tb[:, 1] + tb[:, 3]) / 2 / h,
@@ -379,5 +468,6 @@ def save_npz_atomic(path: Path, **arrays) -> None:
     os.replace(tmp, path)
 
 
-__all__ = ["LabellerConfig", "OwlLabeller", "class_prompts", "aggregate_class_scores", "boxes_to_pixels",
-           "select_pseudo", "weighted_box_fusion", "tta_views", "map_back", "to_yolo_lines"]
+__all__ = ["LabellerConfig", "OwlLabeller", "class_prompts", "aggregate_class_scores", "auto_candidates",
+           "boxes_to_pixels", "off_crop_edge", "select_pseudo", "weighted_box_fusion", "tta_views", "map_back",
+           "to_yolo_lines"]
