@@ -276,3 +276,23 @@ def test_same_file_names_in_two_folders_stay_apart(tiny_owlv2, tmp_path):
                  (tmp_path / "o" / "labels" / "train").rglob("*.txt"))
     assert got == ["a/000001.txt", "b/000001.txt"]
     assert label_dataset(a)["skipped_done"] == 2  # resume finds both
+
+
+def test_skip_padding_exact_on_square_and_boxes_in_place(tiny_owlv2):
+    from yolov5_coteach.labeller import LabellerConfig, OwlLabeller, image_patch_grid
+
+    assert image_patch_grid([(375, 1242)], 960, 16) == (19, 60)  # a KITTI frame: 41 of 60 patch rows are padding
+    assert image_patch_grid([(100, 100)], 64, 16) == (4, 4) and image_patch_grid([(30, 100), (100, 50)], 64, 16) == (4, 4)
+    names = {0: "car", 1: "person", 2: "sign"}
+    cfgs = [LabellerConfig(model=str(tiny_owlv2), prompts=class_prompts(names), skip_padding=s) for s in (False, True)]
+    full, skip = (OwlLabeller(c, names, "cpu") for c in cfgs)
+    rng = np.random.default_rng(0)
+    square = rng.integers(0, 255, (48, 48, 3), dtype=np.uint8)
+    (b0, s0, o0), = full.predict_raw([square])
+    (b1, s1, o1), = skip.predict_raw([square])
+    assert torch.allclose(b0, b1, atol=1e-4) and torch.allclose(s0, s1, atol=1e-5)  # nothing cropped: identical
+    wide = rng.integers(0, 255, (16, 64, 3), dtype=np.uint8)  # 64 px square, image in the top 16 px = 1 of 4 rows
+    (bf, _, _), = full.predict_raw([wide])
+    (bs, _, _), = skip.predict_raw([wide])
+    assert len(bs) == 4 and len(bf) == 16  # only the image's patch row is run
+    assert (bs[:, 3] <= 16).all() and (bs[:, 2] <= 64).all()  # pixel boxes of the image, clipped as always

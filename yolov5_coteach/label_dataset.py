@@ -212,7 +212,7 @@ def label_dataset(args) -> dict:
     prompts = class_prompts(names, meta["prompts"])
     cfg = LabellerConfig(model=args.model, prompts=prompts, conf=args.conf, iou=args.iou, topk=args.topk,
                          aggregate=args.aggregate, tta=tuple(args.tta), fuse=args.fuse, quantize=args.quantize,
-                         dtype=args.dtype, agnostic_iou=None if args.agnostic_iou >= 1.0 else args.agnostic_iou)
+                         dtype=args.dtype, skip_padding=args.skip_padding, agnostic_iou=None if args.agnostic_iou >= 1.0 else args.agnostic_iou)
     key = cfg.key()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -352,6 +352,9 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--compile", action="store_true", help="torch.compile the vision tower")
     p.add_argument("--shard", default=None, help="i/n: label the i-th of n disjoint shards")
     p.add_argument("--overwrite", action="store_true", help="relabel everything (settings changed)")
+    p.add_argument("--skip-padding", action="store_true",
+                   help="run the vision tower on the image's patch rows/columns only (wide frames: several times "
+                        "faster; exact for square images, approximate otherwise: measure with --eval both ways)")
     p.add_argument("--merge", action="store_true",
                    help="only join the per-shard manifests of --out into manifest.json (after all --shard runs)")
     p.add_argument("--agnostic-iou", type=float, default=0.7,

@@ -309,6 +309,54 @@ def cpu_has_bf16(cpuinfo: str | None = None) -> bool:
     return bool(flags & {"avx512_bf16", "amx_bf16"})
 
 
+def image_patch_grid(sizes: list[tuple[int, int]], side: int, patch: int) -> tuple[int, int]:
+    """Patch rows and columns that hold image (not padding) for a batch, in OWLv2's padded square of ``side`` pixels.
+
+    Each (h, w) image sits top-left in a square of side ``max(h, w)`` resized to ``side``; it covers
+    ``ceil(h·side/max / patch)`` patch rows (likewise columns). The batch takes the largest.
+
+    Examples:
+        >>> image_patch_grid([(375, 1242)], 960, 16)  # a KITTI frame: 19 of 60 rows hold image
+        (19, 60)
+    """
+    rows = cols = 1
+    for h, w in sizes:
+        s = side / max(h, w)
+        rows, cols = max(rows, math.ceil(h * s / patch - 1e-6)), max(cols, math.ceil(w * s / patch - 1e-6))
+    g = side // patch
+    return min(rows, g), min(cols, g)
+
+
+def image_features_cropped(model, pixel_values: torch.Tensor, rows: int, cols: int):
+    """OWLv2's image features and boxes computed on the top-left ``rows`` × ``cols`` patches only (``--skip-padding``).
+
+    Mirrors transformers 5.x ``Owlv2VisionTransformer.forward``, ``Owlv2ForObjectDetection.image_embedder`` and
+    ``box_predictor`` with the position-embedding grid and the box bias *cropped* (not interpolated: each kept patch
+    keeps its own position), so boxes stay normalised to the padded square. Identical to the full path when nothing
+    is cropped (square images); otherwise approximate, as the kept tokens no longer attend to padding tokens.
+
+    Returns:
+        feats (torch.Tensor): (B, rows·cols, D) image features.
+        boxes (torch.Tensor): (B, rows·cols, 4) cxcywh normalised to the padded square.
+    """
+    vm = model.owlv2.vision_model
+    emb = vm.embeddings
+    p = emb.patch_size
+    g = int(round((emb.position_embedding.weight.shape[0] - 1) ** 0.5))
+    x = emb.patch_embedding(pixel_values[:, :, : rows * p, : cols * p].to(emb.patch_embedding.weight.dtype))
+    x = x.flatten(2).transpose(1, 2)  # (B, rows*cols, D)
+    pos = emb.position_embedding.weight
+    d = pos.shape[-1]
+    x = x + pos[1:].view(g, g, d)[:rows, :cols].reshape(1, -1, d)
+    cls = (emb.class_embedding + pos[0]).expand(x.shape[0], 1, d)
+    x = vm.pre_layernorm(torch.cat([cls, x], 1))
+    x = vm.post_layernorm(vm.encoder(inputs_embeds=x).last_hidden_state)
+    feats = model.layer_norm(x[:, 1:] * x[:, :1])  # image tokens merged with the class token
+    bias = model.box_bias.view(g, g, 4)[:rows, :cols].reshape(-1, 4).to(feats.device)
+    boxes = torch.sigmoid(model.box_head(feats) + bias)
+    return feats, boxes
+
+
 # ---------------------------------------------------------------- the model ---------------------------------------
 @dataclass
 class LabellerConfig:
@@ -322,6 +370,7 @@ class LabellerConfig:
     aggregate: str = "max"  # prompt aggregation per class: max | mean
     tta: tuple = ()  # flip, zoom
     fuse: str = "nms"  # nms | wbf, for TTA views and duplicates
+    skip_padding: bool = False  # vision tower on the image's patch rows/columns only (exact for square images)
     agnostic_iou: float | None = 0.7  # one label per object: cross-class duplicates above this IoU suppressed (None: off)
     quantize: str = "none"  # none | int8 (dynamic, linear layers; CPU fast mode)
     dtype: str = "auto"  # auto (fp16 on CUDA, fp32 else) | fp32 | fp16 | bf16
@@ -404,11 +453,17 @@ class OwlLabeller:
         tens = [torch.from_numpy(np.ascontiguousarray(im)).permute(2, 0, 1).to(self.device) for im in images]
         pv = self.processor.image_processor(images=tens, return_tensors="pt", device=str(self.device))["pixel_values"]
         pv = pv.to(self.device, self.dtype)
-        fmap, _ = self.model.image_embedder(pixel_values=pv)
-        feats = fmap.flatten(1, 2)  # (B, P, D)
+        if self.cfg.skip_padding:
+            side, patch = pv.shape[-1], self.model.config.vision_config.patch_size
+            rows, cols = image_patch_grid([im.shape[:2] for im in images], side, patch)
+            feats, boxes = image_features_cropped(self.model, pv, rows, cols)
+        else:
+            fmap, _ = self.model.image_embedder(pixel_values=pv)
+            feats = fmap.flatten(1, 2)  # (B, P, D)
+            boxes = self.model.box_predictor(feats, fmap)  # (B, P, 4) cxcywh of the padded square
+        boxes = boxes.float()
         q = self.query_embeds.to(feats.dtype)[None].expand(len(images), -1, -1)
         logits, _ = self.model.class_predictor(feats, q, None)  # (B, P, Q)
-        boxes = self.model.box_predictor(feats, fmap).float()  # (B, P, 4) cxcywh of the padded square
         obj = self.model.objectness_predictor(feats).float().sigmoid()  # (B, P)
         scores = aggregate_class_scores(logits.float(), self.query_class, self.nc, self.cfg.aggregate).sigmoid()
         out = []
