@@ -296,3 +296,61 @@ def test_skip_padding_exact_on_square_and_boxes_in_place(tiny_owlv2):
     (bs, _, _), = skip.predict_raw([wide])
     assert len(bs) == 4 and len(bf) == 16  # only the image's patch row is run
     assert (bs[:, 3] <= 16).all() and (bs[:, 2] <= 64).all()  # pixel boxes of the image, clipped as always
+
+
+def _label_rank(rank, port, argv):
+    import os as _os
+
+    _os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE="2", MASTER_ADDR="127.0.0.1",
+                       MASTER_PORT=str(port))
+    label_dataset(get_args_parser().parse_args(argv))
+    import torch.distributed as dist
+
+    dist.destroy_process_group()
+
+
+def test_two_ranks_label_exactly_what_one_process_labels(tiny_owlv2, tmp_path):
+    import socket
+
+    import torch.multiprocessing as mp
+
+    src = tmp_path / "imgs"
+    src.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(5):
+        cv2.imwrite(str(src / f"{i}.png"), rng.integers(0, 255, (24, 48, 3), dtype=np.uint8))
+    base = ["--source", str(src), "--names", "car,person,sign", "--model", str(tiny_owlv2), "--device", "cpu",
+            "--workers", "0", "--conf", "0.0", "--batch-size", "1"]
+    label_dataset(get_args_parser().parse_args([*base, "--out", str(tmp_path / "one")]))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    mp.spawn(_label_rank, args=(port, [*base, "--out", str(tmp_path / "two")]), nprocs=2, join=True)
+    one, two = tmp_path / "one", tmp_path / "two"
+    labels = sorted(p.name for p in (one / "labels" / "train").glob("*.txt"))
+    assert labels == sorted(p.name for p in (two / "labels" / "train").glob("*.txt")) and len(labels) == 5
+    for n in labels:  # byte-identical pseudo labels
+        assert (one / "labels" / "train" / n).read_bytes() == (two / "labels" / "train" / n).read_bytes(), n
+        a, b = (np.load(d / "auto_labels" / "train" / n.replace(".txt", ".npz")) for d in (one, two))
+        assert all(np.array_equal(a[k], b[k]) for k in a.files)
+    merged = json.loads((two / "manifest.json").read_text())  # one manifest, joined by rank 0
+    assert merged["counts"]["labelled"] == 5 and merged["shards"] == [0, 1] and merged["missing_shards"] == []
+
+
+def test_cuda_oom_halves_the_batch():
+    from types import SimpleNamespace
+
+    from yolov5_coteach.label_dataset import label_with_oom_retry
+
+    seen = []
+
+    class Fake:
+        def label(self, images, batch_size):
+            seen.append(batch_size)
+            if batch_size > 2:
+                raise torch.cuda.OutOfMemoryError("CUDA out of memory (simulated)")
+            return ["ok"] * len(images)
+
+    args = SimpleNamespace(batch_size=8)
+    assert label_with_oom_retry(Fake(), [0, 1, 2], args) == ["ok"] * 3
+    assert seen == [8, 4, 2] and args.batch_size == 2  # halved twice, kept for the next batches

@@ -212,12 +212,22 @@ def label_dataset(args) -> dict:
     prompts = class_prompts(names, meta["prompts"])
     cfg = LabellerConfig(model=args.model, prompts=prompts, conf=args.conf, iou=args.iou, topk=args.topk,
                          aggregate=args.aggregate, tta=tuple(args.tta), fuse=args.fuse, quantize=args.quantize,
-                         dtype=args.dtype, skip_padding=args.skip_padding, agnostic_iou=None if args.agnostic_iou >= 1.0 else args.agnostic_iou)
+                         dtype=args.dtype, skip_padding=args.skip_padding,
+                         agnostic_iou=None if args.agnostic_iou >= 1.0 else args.agnostic_iou)
     key = cfg.key()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    check_manifest(out, key, args.overwrite)
+    dist_rank, world = distributed_rank()
+    if dist_rank == 0:
+        check_manifest(out, key, args.overwrite)
+    _barrier(world)
     shard_i, shard_n = parse_shard(args.shard)
+    if world > 1:  # torchrun: each rank one slice; with --shard i/n too (several nodes), slice i*world + rank of n*world
+        shard_i, shard_n = shard_i * world + dist_rank, shard_n * world
+        device = args.device
+        if str(device).startswith("cuda") and ":" not in str(device):
+            device = f"cuda:{int(os.environ.get('LOCAL_RANK', dist_rank))}"
+        args.device = device
     # val/test: linked with ground truth (never pseudo labels)
     for s in ("val", "test"):
         for f in splits.get(s, []) if shard_i == 0 else []:
@@ -247,7 +257,7 @@ def label_dataset(args) -> dict:
         for i, im, err in batch:
             if im is None:
                 corrupt.append(f"{todo[i][0]}: {err}")
-        res = lab_model.label([im for _, im in good], args.batch_size) if good else []
+        res = label_with_oom_retry(lab_model, [im for _, im in good], args) if good else []
         for (i, im), r in zip(good, res):
             f, rel, lab, auto = todo[i]
             h, w = im.shape[:2]
@@ -270,10 +280,46 @@ def label_dataset(args) -> dict:
             "prompts": {c: p for c, p in prompts.items()}}
     write_text_atomic(out / "data.yaml", yaml.safe_dump(data, sort_keys=False))
     write_text_atomic(manifest, json.dumps(_manifest(key, names, counts), indent=1))
-    if args.eval and splits.get("val"):
+    if world > 1:  # rank 0 joins the ranks' manifests once every rank has finished
+        _barrier(world)
+        if dist_rank == 0:
+            counts = merge_manifests(out)["counts"]
+    if args.eval and splits.get("val") and dist_rank == 0:
         counts["eval"] = evaluate_owlv2(lab_model or OwlLabeller(cfg, names, args.device), splits["val"], names, args)
         write_text_atomic(out / "eval.json", json.dumps(counts["eval"], indent=1))
     return counts
+
+
+def distributed_rank() -> tuple[int, int]:
+    """(rank, world size) under torchrun (``RANK``/``WORLD_SIZE``), initialising the process group once; (0, 1) else."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return dist.get_rank(), dist.get_world_size()
+
+
+def _barrier(world: int) -> None:
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.barrier()
+
+
+def label_with_oom_retry(lab_model, images: list, args) -> list:
+    """Label a batch; on CUDA out-of-memory halve ``args.batch_size`` (kept for the rest of the run) and go on."""
+    while True:
+        try:
+            return lab_model.label(images, args.batch_size)
+        except torch.cuda.OutOfMemoryError:
+            if args.batch_size <= 1:
+                raise
+            args.batch_size = max(1, args.batch_size // 2)
+            torch.cuda.empty_cache()
+            print(f"WARNING CUDA out of memory: batch size halved to {args.batch_size}", file=sys.stderr)
 
 
 def _manifest(key, names, counts) -> dict:
