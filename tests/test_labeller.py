@@ -354,3 +354,49 @@ def test_cuda_oom_halves_the_batch():
     args = SimpleNamespace(batch_size=8)
     assert label_with_oom_retry(Fake(), [0, 1, 2], args) == ["ok"] * 3
     assert seen == [8, 4, 2] and args.batch_size == 2  # halved twice, kept for the next batches
+
+
+@pytest.mark.parametrize("family", ["owlvit", "grounding-dino"])
+def test_other_teachers_label_a_dataset_offline(family, tiny_demo, tmp_path):
+    """OWL-ViT v1 and Grounding DINO, tiny random models saved here, through the same job: thresholds, NMS, TTA,
+    resume and the manifest work as for OWLv2."""
+    from yolov5_coteach.owl_offline import save_random_grounding_dino, save_random_owlvit
+    from yolov5_coteach.teachers import teacher_family
+
+    words = ["a", "photo", "of", "car", "person", "sign", "man"]
+    d = save_random_owlvit(tmp_path / "m") if family == "owlvit" else save_random_grounding_dino(tmp_path / "m", words)
+    assert teacher_family(str(d)) == family
+    out = tmp_path / "lab"
+    c = label_dataset(args_for(d, tiny_demo, out, "--conf", "0.05", "--tta", "flip"))
+    n = len(list((tiny_demo.parent / "demo" / "images" / "train").glob("*.jpg")))
+    assert c["labelled"] == n and c["corrupt"] == 0
+    for p in sorted((out / "labels" / "train").glob("*.txt"))[:5]:
+        for line in p.read_text().splitlines():  # valid YOLO lines of the 3 classes, inside the image
+            k, *xywh = line.split()
+            assert int(k) in (0, 1, 2) and all(0.0 <= float(v) <= 1.0 for v in xywh)
+    a = np.load(sorted((out / "auto_labels" / "train").glob("*.npz"))[0])
+    assert a["scores"].shape[1] == 3 and len(a["boxes"]) == len(a["objectness"])
+    assert json.loads((out / "manifest.json").read_text())["settings"]["model"] == str(d)
+    assert label_dataset(args_for(d, tiny_demo, out, "--conf", "0.05", "--tta", "flip"))["skipped_done"] == n
+    if family == "grounding-dino":
+        with pytest.raises(ValueError, match="skip-padding"):
+            label_dataset(args_for(d, tiny_demo, tmp_path / "x", "--skip-padding"))
+
+
+def test_grounding_dino_caption_tokens_map_to_their_prompts(tmp_path):
+    import torch as _t
+
+    from yolov5_coteach.owl_offline import save_random_grounding_dino
+    from yolov5_coteach.teachers import GroundingDinoTeacher, boxes_to_pixels
+
+    d = save_random_grounding_dino(tmp_path / "gd", ["a", "car", "traffic", "light"])
+    t = GroundingDinoTeacher(str(d), _t.device("cpu"), _t.float32)
+    t.encode_prompts(["a car", "a traffic light"])
+    assert t.caption == "a car . a traffic light ."
+    # [CLS] a car . a traffic light . [SEP]
+    assert t.token_prompt.tolist() == [-1, 0, 0, -1, 1, 1, 1, -1, -1]
+    with pytest.raises(ValueError, match="must not contain"):
+        t.encode_prompts(["a car. parked"])
+    # Grounding DINO / OWL-ViT boxes are normalised to the image itself, not to a padded square
+    got = boxes_to_pixels(_t.tensor([[0.5, 0.5, 0.2, 0.2]]), 200, 100, square=False)
+    assert _t.allclose(got, _t.tensor([[80.0, 40.0, 120.0, 60.0]]))

@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from .noise import format_yolo_line, write_text_atomic
+from .teachers import boxes_to_pixels, load_teacher
 
 DEFAULT_MODEL = "google/owlv2-base-patch16-ensemble"
 DEFAULT_TEMPLATE = "a photo of a {name}"  # prompt for a class that has none in the data yaml
@@ -94,23 +95,6 @@ def aggregate_class_scores(logits: torch.Tensor, query_class: torch.Tensor, nc: 
     if how in ("max", "mean"):
         return out.scatter_reduce(-1, idx, logits, reduce="amax" if how == "max" else "mean", include_self=False)
     raise ValueError(f"aggregate must be 'max' or 'mean', got {how!r}")
-
-
-def boxes_to_pixels(cxcywh: torch.Tensor, w: int, h: int) -> torch.Tensor:
-    """Map OWLv2 boxes (cxcywh normalised to the bottom/right-padded square) to clipped pixel xyxy of a w×h image.
-
-    The padded square has side ``max(w, h)`` and the image sits at its top-left, so the mapping is one scale by
-    ``max(w, h)`` (applied exactly once) and a clip to the image.
-
-    Examples:
-        >>> boxes_to_pixels(torch.tensor([[0.5, 0.25, 0.2, 0.1]]), 200, 100)  # square side 200
-        tensor([[ 80.,  40., 120.,  60.]])
-    """
-    s = float(max(w, h))
-    cx, cy, bw, bh = cxcywh.float().unbind(-1)
-    xyxy = torch.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], -1) * s
-    return torch.stack([xyxy[..., 0].clamp(0, w), xyxy[..., 1].clamp(0, h), xyxy[..., 2].clamp(0, w),
-                        xyxy[..., 3].clamp(0, h)], -1)
 
 
 def select_pseudo(boxes: torch.Tensor, class_scores: torch.Tensor, conf: torch.Tensor, iou: float,
@@ -384,7 +368,7 @@ class LabellerConfig:
 
 
 class OwlLabeller:
-    """OWLv2 with cached text queries and batched, on-device image processing.
+    """A teacher (OWLv2, OWL-ViT v1 or Grounding DINO: ``teachers.py``) with prompts, thresholds, TTA and fusion.
 
     Args:
         cfg (LabellerConfig): Model, prompts and thresholds.
@@ -398,9 +382,7 @@ class OwlLabeller:
     """
 
     def __init__(self, cfg: LabellerConfig, names: dict[int, str], device: str = "cpu", compile: bool = False):
-        """Load model and processor (``from_pretrained``) and encode the prompts once."""
-        from transformers import Owlv2ForObjectDetection, Owlv2Processor  # lazy: training never imports transformers
-
+        """Load the teacher (``from_pretrained``; the family from its config) and encode the prompts once."""
         self.cfg, self.names, self.nc = cfg, names, len(names)
         self.device = torch.device(device)
         dtype = {"fp32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}.get(cfg.dtype)
@@ -411,37 +393,29 @@ class OwlLabeller:
         if dtype == torch.bfloat16 and self.device.type == "cpu" and not cpu_has_bf16():
             raise ValueError("--dtype bf16 refused: this CPU has no bf16 units (no avx512_bf16 / amx_bf16 flag), so "
                              "bf16 would be emulated, about 10x slower than fp32; use --dtype fp32")
-        self.dtype = dtype
-        self.processor = Owlv2Processor.from_pretrained(cfg.model)
-        model = Owlv2ForObjectDetection.from_pretrained(cfg.model, dtype=dtype).eval()
-        if cfg.quantize == "int8":
-            if self.device.type != "cpu":
-                raise ValueError("int8 dynamic quantisation runs on CPU only")
-            model = torch.ao.quantization.quantize_dynamic(model, {torch.nn.Linear}, dtype=torch.qint8)
-        elif cfg.quantize != "none":
+        if cfg.quantize not in ("none", "int8"):
             raise ValueError(f"quantize must be 'none' or 'int8', got {cfg.quantize!r}")
-        self.model = model.to(self.device)
-        if compile:
-            self.model.owlv2.vision_model = torch.compile(self.model.owlv2.vision_model)
+        if cfg.quantize == "int8" and self.device.type != "cpu":
+            raise ValueError("int8 dynamic quantisation runs on CPU only")
+        self.dtype = dtype
         conf = list(cfg.conf)
         if len(conf) == 1:
             conf = conf * self.nc
         if len(conf) != self.nc:
             raise ValueError(f"--conf takes 1 or nc={self.nc} values, got {len(conf)}")
         self.conf = torch.tensor(conf, dtype=torch.float32)
-        self.query_embeds, self.query_class = self._encode_prompts(cfg.prompts)
-
-    @torch.no_grad()
-    def _encode_prompts(self, prompts: dict[int, list[str]]):
+        self.teacher = load_teacher(cfg.model, self.device, dtype, cfg.quantize, compile)
         texts, qc = [], []
-        for c, ps in sorted(prompts.items()):
+        for c, ps in sorted(cfg.prompts.items()):
             texts += ps
             qc += [int(c)] * len(ps)
-        tok = self.processor.tokenizer(texts, padding="max_length", truncation=True, return_tensors="pt")
-        out = self.model.owlv2.get_text_features(input_ids=tok["input_ids"].to(self.device),
-                                                 attention_mask=tok["attention_mask"].to(self.device))
-        q = getattr(out, "pooler_output", out)
-        return q, torch.tensor(qc, dtype=torch.long, device=self.device)
+        self.teacher.encode_prompts(texts)
+        self.query_class = torch.tensor(qc, dtype=torch.long)
+
+    @property
+    def model(self):
+        """The teacher's transformers model."""
+        return self.teacher.model
 
     @torch.no_grad()
     def predict_raw(self, images: list[np.ndarray]):
@@ -450,27 +424,9 @@ class OwlLabeller:
         Returns:
             (list): Per image ``(boxes (P, 4) pixel xyxy float32, class_scores (P, C) float32, objectness (P,))``.
         """
-        tens = [torch.from_numpy(np.ascontiguousarray(im)).permute(2, 0, 1).to(self.device) for im in images]
-        pv = self.processor.image_processor(images=tens, return_tensors="pt", device=str(self.device))["pixel_values"]
-        pv = pv.to(self.device, self.dtype)
-        if self.cfg.skip_padding:
-            side, patch = pv.shape[-1], self.model.config.vision_config.patch_size
-            rows, cols = image_patch_grid([im.shape[:2] for im in images], side, patch)
-            feats, boxes = image_features_cropped(self.model, pv, rows, cols)
-        else:
-            fmap, _ = self.model.image_embedder(pixel_values=pv)
-            feats = fmap.flatten(1, 2)  # (B, P, D)
-            boxes = self.model.box_predictor(feats, fmap)  # (B, P, 4) cxcywh of the padded square
-        boxes = boxes.float()
-        q = self.query_embeds.to(feats.dtype)[None].expand(len(images), -1, -1)
-        logits, _ = self.model.class_predictor(feats, q, None)  # (B, P, Q)
-        obj = self.model.objectness_predictor(feats).float().sigmoid()  # (B, P)
-        scores = aggregate_class_scores(logits.float(), self.query_class, self.nc, self.cfg.aggregate).sigmoid()
-        out = []
-        for i, im in enumerate(images):
-            h, w = im.shape[:2]
-            out.append((boxes_to_pixels(boxes[i], w, h).cpu(), scores[i].cpu(), obj[i].cpu()))
-        return out
+        raw = self.teacher.predict(images, self.cfg.skip_padding)
+        return [(b, aggregate_class_scores(lg, self.query_class, self.nc, self.cfg.aggregate).sigmoid(), ob)
+                for b, lg, ob in raw]
 
     def label(self, images: list[np.ndarray], batch_size: int = 8):
         """Pseudo and auto labels for a list of RGB images (TTA views are batched together).
