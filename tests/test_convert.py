@@ -93,9 +93,11 @@ def test_convert_bdd100k_tree(tmp_path):
         p.parent.mkdir(parents=True, exist_ok=True)
         p.write_text(json.dumps(frames))
     w = convert_bdd100k(src, tmp_path / "out")
-    # car: cx=320/1280, cy=180/720, w=0.5, h=0.5 ; old name 'person' -> pedestrian (0)
+    # BDD corners are inclusive pixels (the toolkit's width = x2 - x1 + 1): car x 0..641, y 0..361 ->
+    # cx 320.5/1280 = 0.250391, cy 180.5/720 = 0.250694, w 641/1280 = 0.500781, h 361/720 = 0.501389;
+    # old name 'person' -> pedestrian (0), x 640..1281 clipped to 1280
     assert (tmp_path / "out/labels/train/traina.txt").read_text() == (
-        "2 0.250000 0.250000 0.500000 0.500000\n0 0.750000 0.750000 0.500000 0.500000\n")
+        "2 0.250391 0.250694 0.500781 0.501389\n0 0.750000 0.750000 0.500000 0.500000\n")
     assert w.stats.dropped["missing image"] == 2
     assert json.loads((tmp_path / "out/meta.json").read_text())["train/traina"]["weather"] == "rainy"
 
@@ -120,7 +122,8 @@ def test_convert_acdc_tree(tmp_path):
     p.write_text(json.dumps(coco))
     w = convert_acdc(src, tmp_path / "out")
     assert (tmp_path / "out/labels/train" / f"{im.stem}.txt").read_text() == "2 0.250000 0.250000 0.500000 0.500000\n"
-    assert w.stats.dropped["crowd"] == 1 and w.stats.dropped["class road"] == 1
+    assert w.stats.ignored["crowd"] == 1 and w.stats.dropped["class road"] == 1  # a crowd is an ignore region
+    assert (tmp_path / "out/ignore/train" / f"{im.stem}.txt").read_text() == "0.625000 0.625000 0.250000 0.250000\n"
     assert json.loads((tmp_path / "out/meta.json").read_text())[f"train/{im.stem}"]["condition"] == "fog"
     assert condition_of("x/night/val/a.png") == "night" and condition_of("snowy") is None
 
@@ -185,3 +188,93 @@ def test_converted_kitti_trains(tmp_path):
         ["--data", str(tmp_path / "ky" / "data.yaml"), "--cfg", "yolov5n.yaml", "--imgsz", "64", "--epochs", "1",
          "--batch-size", "4", "--device", "cpu", "--workers", "0", "--no-plots", "--project", str(tmp_path / "runs")]))
     assert t.best.is_file()
+
+
+def test_kitti_dontcare_becomes_an_ignore_region(tmp_path):
+    src = tmp_path / "kitti" / "training"
+    img(src / "image_2" / "000000.png", 200, 50)
+    (src / "label_2").mkdir(parents=True)
+    (src / "label_2" / "000000.txt").write_text(KITTI_CAR + "\nDontCare -1 -1 -10 0.00 10.00 20.00 30.00 -1 -1 -1 "
+                                                "-1000 -1000 -1000 -10\n")
+    w = convert_kitti(tmp_path / "kitti", tmp_path / "out", val_fraction=0.0)
+    # DontCare x 0..20, y 10..30 of 200x50: cx 0.05, cy 0.4, w 0.1, h 0.4; not a label (before: dropped, so its
+    # far-away objects were counted as false positives)
+    assert (tmp_path / "out/labels/train/000000.txt").read_text() == "0 0.625000 0.600000 0.250000 0.400000\n"
+    assert (tmp_path / "out/ignore/train/000000.txt").read_text() == "0.050000 0.400000 0.100000 0.400000\n"
+    assert w.stats.ignored["DontCare"] == 1
+
+
+def test_bdd100k_ignore_classes_crowd_aliases_and_separate_roots(tmp_path):
+    """Layout as the official archives unpack (bdd100k_images_100k.zip -> bdd100k/images/100k/{train,val};
+    bdd100k_det_20_labels_trainval.zip -> bdd100k/labels/det_20/det_{train,val}.json), in two separate roots."""
+    ims, labs = tmp_path / "images_zip" / "bdd100k", tmp_path / "labels_zip" / "bdd100k"
+    for split in ("train", "val"):
+        img(ims / "images" / "100k" / split / f"{split}a.jpg", 1280, 720)
+        frames = [{"name": f"{split}a.jpg", "labels": [
+            {"category": "caravan", "box2d": {"x1": 0, "y1": 0, "x2": 127, "y2": 71}},
+            {"category": "other person", "box2d": {"x1": 200, "y1": 0, "x2": 327, "y2": 71}},
+            {"category": "trailer", "box2d": {"x1": 400, "y1": 0, "x2": 527, "y2": 71}},
+            {"category": "car", "attributes": {"crowd": True}, "box2d": {"x1": 600, "y1": 0, "x2": 727, "y2": 71}}]}]
+        p = labs / "labels" / "det_20" / f"det_{split}.json"
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(json.dumps(frames))
+    w = convert_bdd100k(None, tmp_path / "out", images=ims / "images", labels=labs / "labels")
+    # caravan -> car (2): x 0..128, y 0..72: cx 0.05, cy 0.05, w 0.1, h 0.1
+    assert (tmp_path / "out/labels/train/traina.txt").read_text() == "2 0.050000 0.050000 0.100000 0.100000\n"
+    ign = (tmp_path / "out/ignore/train/traina.txt").read_text().splitlines()
+    assert len(ign) == 3 and ign[0].startswith("0.206250 0.050000")  # other person x 200..328: cx 264/1280
+    assert w.stats.ignored == {"other person": 2, "trailer": 2, "crowd": 2}
+    with pytest.raises(ValueError, match="--images and --labels"):
+        convert_bdd100k(None, tmp_path / "o2", images=ims)
+
+
+def _acdc_fixture(src):
+    """The official ACDC layout (its gt_detection_trainval.zip and gt_detection_trainval_ref.zip unpacked in one
+    folder, rgb_anon_trainvaltest.zip beside): combined and per-condition annotation files that list the same images,
+    and the clear-weather reference files."""
+    def coco(names, cat="car"):
+        return {"images": [{"id": i, "file_name": n, "width": 192, "height": 108} for i, n in enumerate(names)],
+                "categories": [{"id": 26, "name": cat}],
+                "annotations": [{"image_id": i, "category_id": 26, "bbox": [0, 0, 96, 54]} for i in range(len(names))]}
+
+    det = src / "gt_detection"
+    files = {"train": {"fog": ["fog/train/GOPR0475/GOPR0475_frame_000041_rgb_anon.png"],
+                       "night": ["night/train/GOPR0351/GOPR0351_frame_000159_rgb_anon.png"]},
+             "val": {"fog": ["fog/val/GOPR0476/GOPR0476_frame_000854_rgb_anon.png"],
+                     "snow": ["snow/val/GOPR0122/GOPR0122_frame_000651_rgb_anon.png"]}}
+    for split, conds in files.items():
+        every = [n for ns in conds.values() for n in ns]
+        for n in every:
+            img(src / "rgb_anon" / n, 192, 108)
+        (det).mkdir(parents=True, exist_ok=True)
+        (det / f"instancesonly_{split}_gt_detection.json").write_text(json.dumps(coco(every)))
+        for cond, ns in conds.items():
+            (det / cond).mkdir(exist_ok=True)
+            (det / cond / f"instancesonly_{cond}_{split}_gt_detection.json").write_text(json.dumps(coco(ns)))
+        ref = [n.replace(f"/{split}/", f"/{split}_ref/").replace("_rgb_anon", "_rgb_ref_anon") for n in every]
+        for n in ref:
+            img(src / "rgb_anon" / n, 192, 108)
+        (det / f"instancesonly_{split}_gt_ref_detection.json").write_text(json.dumps(coco(ref)))
+
+
+def test_acdc_official_layout_each_image_once_no_reference_images(tmp_path):
+    from yolov5_coteach.convert.acdc import annotation_files
+
+    _acdc_fixture(tmp_path / "acdc")
+    det = tmp_path / "acdc" / "gt_detection"
+    assert [(s, p.name) for s, p in annotation_files(det)] == [
+        ("train", "instancesonly_train_gt_detection.json"), ("val", "instancesonly_val_gt_detection.json")]
+    w = convert_acdc(tmp_path / "acdc", tmp_path / "out")
+    # before: every JSON was read, so each image twice, and the reference images joined train and val
+    assert dict(w.stats.images) == {"train": 2, "val": 2} and w.stats.boxes["car"] == 4
+    assert not any("ref" in p.name for p in (tmp_path / "out/images").rglob("*.png"))
+    assert w.stats.groups == {"train/fog": 1, "train/night": 1, "val/fog": 1, "val/snow": 1}  # per condition
+    # the per-condition files alone (no combined file) give the same set
+    for p in det.glob("instancesonly_*_gt_detection.json"):
+        p.unlink()
+    assert dict(convert_acdc(tmp_path / "acdc", tmp_path / "out2").stats.images) == {"train": 2, "val": 2}
+    # --with-ref: the reference images as their own splits, never mixed into train/val
+    w = convert_acdc(tmp_path / "acdc", tmp_path / "out3", with_ref=True)
+    assert dict(w.stats.images) == {"train": 2, "train_ref": 2, "val": 2, "val_ref": 2}
+    data = yaml.safe_load((tmp_path / "out3" / "data.yaml").read_text())
+    assert data["train"] == "images/train" and data["val_ref"] == "images/val_ref"

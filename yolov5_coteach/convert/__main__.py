@@ -13,12 +13,18 @@ def get_args_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", required=True)
     for name in ("kitti", "bdd100k", "acdc", "coco"):
         s = sub.add_parser(name, help=f"{name} -> YOLO dataset")
-        s.add_argument("--src", required=True, help="dataset root in its native layout")
+        s.add_argument("--src", required=name != "bdd100k", help="dataset root in its native layout")
         s.add_argument("--out", required=True, help="output YOLO dataset root")
         s.add_argument("--copy", action="store_true", help="copy images instead of linking them")
         if name == "kitti":
             s.add_argument("--val-fraction", type=float, default=0.2, help="share of images in val (paper 80:20)")
             s.add_argument("--seed", type=int, default=0)
+        if name == "bdd100k":
+            s.add_argument("--images", default=None, help="root of the images archive (if apart from the labels)")
+            s.add_argument("--labels", default=None, help="root of the labels archive (if apart from the images)")
+        if name == "acdc":
+            s.add_argument("--with-ref", action="store_true", help="also the clear-weather reference images, as "
+                                                                   "their own splits train_ref / val_ref")
         if name == "coco":
             s.add_argument("--train-json", required=True)
             s.add_argument("--val-json", required=True)
@@ -64,11 +70,11 @@ def main(args: argparse.Namespace):
     elif args.cmd == "bdd100k":
         from .bdd100k import convert_bdd100k
 
-        w = convert_bdd100k(args.src, args.out, args.copy)
+        w = convert_bdd100k(args.src, args.out, args.copy, images=args.images, labels=args.labels)
     elif args.cmd == "acdc":
         from .acdc import convert_acdc
 
-        w = convert_acdc(args.src, args.out, args.copy)
+        w = convert_acdc(args.src, args.out, args.copy, with_ref=args.with_ref)
     else:
         from .coco import convert_coco
 

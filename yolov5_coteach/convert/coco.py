@@ -17,7 +17,7 @@ def load_json(path: str | Path):
         raise ValueError(f"{path}:{e.lineno}:{e.colno}: malformed JSON: {e.msg}") from e
 
 
-def coco_boxes_per_image(coco: dict, name_to_index: dict[str, int], where: str, stats):
+def coco_boxes_per_image(coco: dict, name_to_index: dict[str, int], where: str, stats, with_ignore: bool = False):
     """Group a COCO dict's annotations into YOLO boxes per image.
 
     Args:
@@ -28,13 +28,14 @@ def coco_boxes_per_image(coco: dict, name_to_index: dict[str, int], where: str, 
         stats (ConversionStats): Counts.
 
     Returns:
-        (dict): image id -> (image record, list of YOLO boxes).
+        (dict): image id -> (image record, list of YOLO boxes), or with ``with_ignore`` -> (record, boxes, ignore
+            regions): ``iscrowd`` boxes of our classes as normalised cx cy w h (not targets, not background).
     """
     for key in ("images", "annotations", "categories"):
         if key not in coco:
             raise ValueError(f"{where}: not a COCO detection file, missing key '{key}'")
     cats = {c["id"]: c["name"] for c in coco["categories"]}
-    out = {im["id"]: (im, []) for im in coco["images"]}
+    out = {im["id"]: (im, [], []) for im in coco["images"]}
     for n, a in enumerate(coco["annotations"]):
         rec = out.get(a.get("image_id"))
         if rec is None:
@@ -44,20 +45,24 @@ def coco_boxes_per_image(coco: dict, name_to_index: dict[str, int], where: str, 
         if name not in name_to_index:
             stats.dropped[f"class {name}"] += 1
             continue
-        if a.get("iscrowd"):
-            stats.dropped["crowd"] += 1
-            continue
         try:
             x, y, w, h = (float(v) for v in a["bbox"])
         except (KeyError, TypeError, ValueError):
             stats.problem(f"{where}: annotations[{n}] has no valid bbox", "bad annotation")
             continue
         b = xyxy_to_yolo(x, y, x + w, y + h, rec[0]["width"], rec[0]["height"])
+        if a.get("iscrowd"):
+            if with_ignore and b is not None:
+                rec[2].append(b)
+                stats.ignored["crowd"] += 1
+            else:
+                stats.dropped["crowd"] += 1
+            continue
         if b is None:
             stats.dropped["degenerate box"] += 1
             continue
         rec[1].append((name_to_index[name], *b))
-    return out
+    return out if with_ignore else {k: v[:2] for k, v in out.items()}
 
 
 def convert_coco(jsons: dict[str, Path], image_dir: Path, out: Path, names: dict | None = None, dataset=None,
@@ -82,11 +87,11 @@ def convert_coco(jsons: dict[str, Path], image_dir: Path, out: Path, names: dict
         index[src_name] = writer.index[ours]
     for split, path in jsons.items():
         coco = first if path == next(iter(jsons.values())) else load_json(path)
-        for im, boxes in coco_boxes_per_image(coco, index, str(path), writer.stats).values():
+        for im, boxes, ignore in coco_boxes_per_image(coco, index, str(path), writer.stats, True).values():
             img = Path(image_dir) / im["file_name"]
             if not img.exists():
                 writer.stats.problem(f"{path}: image {img} not found", "missing image")
                 continue
-            writer.add(split, img, boxes)
+            writer.add(split, img, boxes, ignore=ignore)
     writer.finish(tuple(jsons))
     return writer

@@ -70,6 +70,8 @@ class ConversionStats:
     images: Counter = field(default_factory=Counter)  # per split
     boxes: Counter = field(default_factory=Counter)  # per class name
     dropped: Counter = field(default_factory=Counter)  # per reason
+    ignored: Counter = field(default_factory=Counter)  # ignore regions written, per source (DontCare, crowd, ...)
+    groups: Counter = field(default_factory=Counter)  # images per split/group, e.g. 'val/fog' for ACDC
     problems: list = field(default_factory=list)  # 'file:line: message'
 
     def problem(self, msg: str, reason: str = "bad line") -> None:
@@ -80,6 +82,10 @@ class ConversionStats:
     def summary(self) -> str:
         """Human-readable summary."""
         lines = [f"images: {dict(self.images)}", f"boxes per class: {dict(self.boxes)}", f"dropped: {dict(self.dropped)}"]
+        if self.ignored:
+            lines.append(f"ignore regions: {dict(self.ignored)}")
+        if self.groups:
+            lines.append(f"images per group: {dict(sorted(self.groups.items()))}")
         lines += [f"WARNING {p}" for p in self.problems[:50]]
         if len(self.problems) > 50:
             lines.append(f"... and {len(self.problems) - 50} more problems")
@@ -106,8 +112,14 @@ class DatasetWriter:
         self.stats = ConversionStats()
         self.extra: dict = {}  # per-image metadata (e.g. ACDC condition), written to OUT/meta.json
 
-    def add(self, split: str, image: Path, boxes: list[tuple[int, float, float, float, float]], meta=None) -> None:
-        """Add one image of ``split`` with normalised YOLO boxes."""
+    def add(self, split: str, image: Path, boxes: list[tuple[int, float, float, float, float]], meta=None,
+            ignore: list[tuple[float, float, float, float]] | None = None) -> None:
+        """Add one image of ``split`` with normalised YOLO boxes and (optionally) its ignore regions.
+
+        Ignore regions (KITTI DontCare, BDD100K's ignored classes and crowds, COCO/ACDC ``iscrowd``) are written to the
+        sidecar ``OUT/ignore/{split}/<stem>.txt``, one normalised ``cx cy w h`` per line: never training targets, and
+        ``yolov5_coteach.evaluate`` does not count detections inside them as false positives.
+        """
         image = Path(image)
         dst = self.out / "images" / split / image.name
         dst.parent.mkdir(parents=True, exist_ok=True)
@@ -118,6 +130,11 @@ class DatasetWriter:
         else:
             os.symlink(image.resolve(), dst)
         write_text_atomic(self.out / "labels" / split / f"{image.stem}.txt", "".join(format_yolo_line(*b) + "\n" for b in boxes))
+        side = self.out / "ignore" / split / f"{image.stem}.txt"
+        if ignore:
+            write_text_atomic(side, "".join(" ".join(f"{v:.6f}" for v in r) + "\n" for r in ignore))
+        elif side.exists():
+            side.unlink()
         self.stats.images[split] += 1
         for b in boxes:
             self.stats.boxes[self.names[b[0]]] += 1

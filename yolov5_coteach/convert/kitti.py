@@ -1,7 +1,8 @@
 """KITTI 2D object detection (``training/label_2/*.txt`` + ``training/image_2/*.png``) -> YOLO.
 
 A KITTI label line has 15 fields: ``type truncated occluded alpha x1 y1 x2 y2 h w l x y z rotation_y``.
-The vague classes ``Misc`` and ``DontCare`` are dropped (a prompt cannot describe them, as in the paper).
+The vague class ``Misc`` is dropped (a prompt cannot describe it, as in the paper). ``DontCare`` regions are kept as
+ignore regions (``OUT/ignore/``): the official KITTI evaluation does not count detections inside them.
 """
 
 from __future__ import annotations
@@ -11,7 +12,8 @@ from pathlib import Path
 from .common import DatasetWriter, image_size, seeded_split, xyxy_to_yolo
 
 CLASS_MAP = {"Car": 0, "Van": 1, "Truck": 2, "Pedestrian": 3, "Person_sitting": 4, "Cyclist": 5, "Tram": 6}
-DROPPED = {"Misc", "DontCare"}
+DROPPED = {"Misc"}
+IGNORE = {"DontCare"}
 
 
 def parse_kitti_line(line: str, where: str = "") -> tuple[str, float, float, float, float]:
@@ -34,8 +36,9 @@ def parse_kitti_line(line: str, where: str = "") -> tuple[str, float, float, flo
     return parts[0], x1, y1, x2, y2
 
 
-def kitti_boxes(lines: list[str], w: int, h: int, where: str, stats) -> list[tuple]:
-    """Convert the lines of one KITTI label file to YOLO boxes; problems are counted in ``stats``."""
+def kitti_boxes(lines: list[str], w: int, h: int, where: str, stats, ignore: list | None = None) -> list[tuple]:
+    """Convert the lines of one KITTI label file to YOLO boxes; problems are counted in ``stats``; DontCare regions
+    are appended to ``ignore`` (normalised cx cy w h) when a list is given."""
     out = []
     for n, line in enumerate(lines, 1):
         if not line.strip():
@@ -47,6 +50,14 @@ def kitti_boxes(lines: list[str], w: int, h: int, where: str, stats) -> list[tup
             continue
         if typ in DROPPED:
             stats.dropped[f"vague class {typ}"] += 1
+            continue
+        if typ in IGNORE:
+            r = xyxy_to_yolo(x1, y1, x2, y2, w, h)
+            if ignore is not None and r is not None:
+                ignore.append(r)
+                stats.ignored[typ] += 1
+            elif ignore is None:
+                stats.dropped[f"vague class {typ}"] += 1
             continue
         if typ not in CLASS_MAP:
             stats.problem(f"{where}:{n}: unknown class {typ!r}", "unknown class")
@@ -87,7 +98,8 @@ def convert_kitti(src: str | Path, out: str | Path, val_fraction: float = 0.2, s
             writer.stats.problem(f"{f}: image {images / (f.stem + '.png')} not found", "missing image")
             continue
         w, h = image_size(img)
-        boxes = kitti_boxes(f.read_text().splitlines(), w, h, f"label_2/{f.name}", writer.stats)
-        writer.add("train" if f.stem in train else "val", img, boxes)
+        ignore = []
+        boxes = kitti_boxes(f.read_text().splitlines(), w, h, f"label_2/{f.name}", writer.stats, ignore)
+        writer.add("train" if f.stem in train else "val", img, boxes, ignore=ignore)
     writer.finish()
     return writer
