@@ -11,7 +11,8 @@ def test_private_symbols_import():
     for name in ("DEFAULT_CFG", "DEFAULT_CFG_DICT", "DEFAULT_CFG_KEYS", "BaseTrainer", "DetectionTrainer",
                  "DetectionValidator", "DetectionModel", "Ensemble", "load_checkpoint", "BboxLoss", "DFLoss", "E2ELoss",
                  "v8DetectionLoss", "bbox_iou", "bbox2dist", "make_anchors", "ModelEMA",
-                 "convert_optimizer_state_dict_to_fp16", "unwrap_model", "get_cfg", "cfg2dict"):
+                 "convert_optimizer_state_dict_to_fp16", "unwrap_model", "get_cfg", "cfg2dict", "Detect",
+                 "yaml_model_load"):
         assert getattr(compat, name) is not None, name
 
 
@@ -35,3 +36,13 @@ def test_version_check_names_the_range():
     with pytest.raises(compat.UnsupportedUltralyticsError):
         compat.check_ultralytics_version("8.5.0")
     assert compat.check_ultralytics_version("8.4.190") == "8.4.190"
+
+
+def test_anchor_head_relies_on_these_upstream_names():
+    # AnchorDetectionModel swaps Ultralytics' Detect after the build: it reads old.cv2[i][0].conv, old.i/.f/.stride
+    m = compat.DetectionModel("yolov5n.yaml", nc=3, verbose=False)
+    old = m.model[-1]
+    assert isinstance(old, compat.Detect) and hasattr(old, "i") and hasattr(old, "f")
+    assert all(hasattr(seq[0], "conv") for seq in old.cv2) and old.stride.tolist() == [8.0, 16.0, 32.0]
+    # the trainer and validator call the model's loss with (y, raw) in eval mode and read items as a dict
+    assert list(inspect.signature(compat.DetectionValidator.update_metrics).parameters) == ["self", "preds", "batch"]
