@@ -299,9 +299,12 @@ class AnchorLoss(ComputeLoss):
                     t = torch.zeros_like(psk[:, 5:])
                     t[range(int(kept.sum())), a.pos.tcls[i][kept]] = 1.0
                     lcls += self.BCEcls(psk[:, 5:], t)
-            bce = nn.functional.binary_cross_entropy_with_logits(
-                pi[..., 4], tobj, pos_weight=self.BCEobj.pos_weight, reduction="none")
-            lobj += (bce * weight).sum() / weight.sum().clamp(min=1) * self.balance[i]
+            if keep is None and ignore is None:  # nothing dropped: upstream's mean over all cells
+                lobj += self.BCEobj(pi[..., 4], tobj) * self.balance[i]
+            else:
+                bce = nn.functional.binary_cross_entropy_with_logits(
+                    pi[..., 4], tobj, pos_weight=self.BCEobj.pos_weight, reduction="none")
+                lobj += (bce * weight).sum() / weight.sum().clamp(min=1) * self.balance[i]
         lbox *= self.box_gain
         lobj *= self.obj_gain
         lcls *= self.cls_gain
