@@ -60,7 +60,8 @@ def ours(model_dir, images, prompts, device, batch, **kw):
 
 
 def agreement(ref, raw, w, h, index=None):
-    """Share of the reference top-100 boxes reproduced within 1 px and with IoU > 0.9, and the max score difference.
+    """Share of the reference top-100 boxes reproduced within 1 px and (of those at least 1 px in size) with IoU > 0.9,
+    and the max score difference.
 
     ``index`` (optional) maps each of our patches to the reference's patch (``skip``: the kept rows and columns).
     """
@@ -77,7 +78,9 @@ def agreement(ref, raw, w, h, index=None):
         # boxes are per patch in the same order in both paths: compare patch by patch
         diff = (rb[top] - b[top]).abs().max(-1).values
         shares.append(float((diff <= 1.0).float().mean()))
-        ious.append(float((torchvision.ops.box_iou(rb[top], b[top]).diagonal() > 0.9).float().mean()))
+        real = ((rb[top, 2:] - rb[top, :2]) >= 1.0).all(-1)  # IoU is undefined for boxes squashed into the padding
+        iou_pairs = torchvision.ops.box_iou(rb[top][real], b[top][real]).diagonal()
+        ious.append(float((iou_pairs > 0.9).float().mean()) if real.any() else float("nan"))
         dscore = max(dscore, float((rs[top] - sc.max(-1).values[top]).abs().max()))
     return float(np.mean(shares)), float(np.mean(ious)), dscore
 
