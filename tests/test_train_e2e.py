@@ -235,6 +235,11 @@ def test_anchor_head_end_to_end(tiny_demo, tmp_path):
     assert y.shape == tuple(eager.shape) and np.abs(y - eager.detach().numpy()).max() < 1e-3
     m = YOLO(t.best).val(data=str(tiny_demo), imgsz=64, batch=8, plots=False, verbose=False, project=str(tmp_path))
     assert 0.0 <= m.box.map <= 1.0
+    from yolov5_coteach.ensemble import load_ensemble, validate
+
+    for kind in ("mean", "nms"):  # the ensemble module takes the anchor head's (B, 4 + nc, N) output as it is
+        e = validate(load_ensemble([t.best, t.best_g], kind), str(tiny_demo), imgsz=64, batch=8)
+        assert 0.0 <= e["metrics/mAP50-95(B)"] <= 1.0
 
 
 def test_anchor_autoanchor_same_anchors_everywhere_and_not_on_resume(tmp_path):
