@@ -19,7 +19,7 @@ PY
 "$work/venv/bin/train-coteach" --data demo.yaml --cfg yolov5n.yaml --epochs 1 --imgsz 64 --batch-size 32 \
   --device cpu --workers 0 --no-plots --set fraction=0.25
 for f in best.pt best_g.pt last.pt; do test -f "runs/coteach/exp/weights/$f"; done
-ls datasets/coteach_demo/demo/images/train | head -1 >/dev/null  # the demo was generated here, not in site-packages
+test -n "$(find datasets/coteach_demo/demo/images/train -name "*.jpg" -print -quit)"  # the demo was generated here, not in site-packages
 "$py" - <<'PY'
 # the Python API as a user would call it: Ultralytics' own train() with our trainer, by config names
 from ultralytics import YOLO
@@ -37,6 +37,7 @@ test -f labelled/data.yaml && test -d labelled/labels/train
 if out=$("$work/venv/bin/train-coteach" --data kitti.yaml --epochs 1 --device cpu 2>&1); then
   echo "train-coteach --data kitti.yaml should fail offline without the dataset"; exit 1
 fi
-echo "$out" | tail -n 8
-echo "$out" | grep -q "KITTI is not at" && ! echo "$out" | grep -q "Traceback"
+tail -n 8 <<<"$out"
+# here-strings, not `echo | grep -q`: grep -q exits at the first match and, under pipefail, echo's SIGPIPE (141) fails CI
+grep -q "KITTI is not at" <<<"$out" && ! grep -q "Traceback" <<<"$out"
 echo "wheel smoke test passed"
