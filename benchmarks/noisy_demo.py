@@ -24,15 +24,31 @@ RUNS = {
     "per-image": ["--mode", "per-image"],
     "per-object/anchor": ["--mode", "per-object", "--select", "anchor"],
     "per-object/object": ["--mode", "per-object", "--select", "object"],
+    "per-object/split": ["--mode", "per-object", "--select", "object", "--drop-terms", "split"],
 }
-# noise profiles: the demo's default mix, and one noise type at a time (same images and clean labels). "miss" uses
-# the default mix's own rate: the part of its gap that no box selection can touch (nothing is there to drop).
+# noise profiles: the demo's default mix, one noise type at a time (same images and clean labels), and "harsh", a mix
+# like the independent benchmark of issue 15 (every box loose, many misses, random background boxes). "miss" uses the
+# default mix's own rate: the part of its gap that no box selection can touch (nothing is there to drop). The sweep
+# (benchmarks/noise_sweep.py) adds two levels of each knob.
+_OFF = {"miss": 0.0, "loose": 0.0, "wrong": 0.0, "halluc": 0.0, "background": 0.0}
 PROFILES = {
     "default": {},
-    "miss": {"miss": 0.15, "loose": 0.0, "wrong": 0.0, "halluc": 0.0},
-    "loose": {"miss": 0.0, "loose": 0.5, "wrong": 0.0, "halluc": 0.0},
-    "wrong": {"miss": 0.0, "loose": 0.0, "wrong": 0.3, "halluc": 0.0},
-    "halluc": {"miss": 0.0, "loose": 0.0, "wrong": 0.0, "halluc": 1.0},
+    "miss": {**_OFF, "miss": 0.15},
+    "loose": {**_OFF, "loose": 0.5},
+    "wrong": {**_OFF, "wrong": 0.3},
+    "halluc": {**_OFF, "halluc": 1.0},
+    "harsh": {"miss": 0.25, "loose": 1.0, "loose_scale": 0.2, "wrong": 0.15, "halluc": 0.5, "background": 1.0},
+    # the sweep: one knob at a time, two non-zero levels
+    "loose-all-0.15": {**_OFF, "loose": 1.0, "loose_scale": 0.15},
+    "loose-all-0.3": {**_OFF, "loose": 1.0, "loose_scale": 0.3},
+    "miss-0.15": {**_OFF, "miss": 0.15},
+    "miss-0.3": {**_OFF, "miss": 0.3},
+    "wrong-0.15": {**_OFF, "wrong": 0.15},
+    "wrong-0.3": {**_OFF, "wrong": 0.3},
+    "bg-0.5": {**_OFF, "background": 0.5},
+    "bg-1.5": {**_OFF, "background": 1.5},
+    "distractor-0.5": {**_OFF, "halluc": 0.5},
+    "distractor-1.0": {**_OFF, "halluc": 1.0},
 }
 
 
@@ -55,6 +71,7 @@ def profile_yaml(profile: str, clean: bool) -> str:
 def run_one(name: str, seed: int, args) -> dict:
     tag = "" if args.cfg == "yolov5n.yaml" else "_" + Path(args.cfg).stem  # every run of another model has its own
     tag += "" if args.profile == "default" or name == "clean" else f"_{args.profile}"
+    tag += f"_e{args.epochs}_i{args.imgsz}"  # a cached run is reused only for the same length and size
     if args.tag and name not in ("clean", "noisy"):
         tag += f"_{args.tag}"
     out = ROOT / "benchmarks" / "out" / "noisy_demo" / f"{name.replace('/', '_')}{tag}_s{seed}"

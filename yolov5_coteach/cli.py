@@ -49,6 +49,8 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="sum: paper's lambda-weighted l_sel; max-rank: each term ranked in the batch, worst rank counts")
     p.add_argument("--object-reduce", choices=("mean", "min", "max", "sum"), default=None,
                    help="aggregation of each l_sel term over an object's anchors")
+    p.add_argument("--drop-terms", choices=("all", "split"), default=None,
+                   help="per-object mode: a dropped object loses all terms (paper), or box and class are judged apart")
     p.add_argument("--noise-rate", type=float, default=None, help="estimated noise rate r_hat (paper 0.2)")
     p.add_argument("--ramp-epochs", type=int, default=None, help="T_k, forget-rate ramp (default: half the epochs)")
     p.add_argument("--drop-obj", choices=("ignore", "background", "positive"), default=None,
@@ -88,7 +90,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "coteach_mode": args.mode, "select": args.select, "select_loss": args.select_loss,
         "select_signal": args.select_signal, "select_combine": args.select_combine,
         "object_reduce": args.object_reduce, "noise_rate": args.noise_rate, "ramp_epochs": args.ramp_epochs,
-        "cpu_threads": args.threads, "drop_obj": args.drop_obj,
+        "cpu_threads": args.threads, "drop_obj": args.drop_obj, "drop_terms": args.drop_terms,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
     if args.exist_ok:

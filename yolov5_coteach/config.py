@@ -22,6 +22,9 @@ SIGNALS = ("hard", "weighted")
 REDUCES = ("mean", "min", "max", "sum")
 COMBINES = ("sum", "max-rank")
 DROP_OBJ = ("ignore", "background", "positive")
+DROP_TERMS = ("all", "split")
+BOX_TERMS = ("box", "dfl")  # where the object is: dropped together under drop_terms=split
+CLASS_TERMS = ("cls", "obj")  # what (and whether) it is
 
 
 @dataclass
@@ -40,6 +43,10 @@ class CoTeachConfig:
         select_combine: how the terms make one score: ``sum`` (the paper's λ-weighted l_sel) or ``max-rank`` (each
             term ranked among the batch's candidates, a candidate scored by its worst term; no λ needed).
         object_reduce: aggregation of each term over an object's anchors when ``select == "object"``.
+        drop_terms: what a dropped object loses (per-object mode): ``all`` (the paper: every term; the object is
+            ignored) or ``split`` (beyond the paper: the box terms (box, dfl) and the class terms (cls, obj) of l_sel
+            are ranked apart, and an object whose box the peer rejects keeps its class/objectness supervision and
+            vice versa; a loose box is then still taught as an object of its class).
         noise_rate: r̂, the estimated share of noisy positives (paper: 0.2).
         ramp_epochs: T_k, epochs over which the forget rate ramps from 0 to r̂; ``None`` (the default, for every
             entry point) means half of the run's epochs, the paper's 150 of 300 (``resolve_ramp``).
@@ -56,6 +63,7 @@ class CoTeachConfig:
     select_signal: str = "hard"  # hard (paper) | weighted (Ultralytics' assigner-weighted terms, ablation)
     select_combine: str = "sum"  # sum (paper: λ-weighted) | max-rank (worst per-term rank)
     object_reduce: str = "mean"  # mean | min | max | sum over an object's anchors
+    drop_terms: str = "all"  # all (paper) | split (box and class terms selected apart)
     noise_rate: float = 0.2  # r̂ (paper 0.2)
     ramp_epochs: int | None = None  # T_k; None = half of the epochs (paper: 150 of 300)
     sel_box: float = 0.05  # λ_box in l_sel (paper)
@@ -96,6 +104,7 @@ class CoTeachConfig:
         _in("select_combine", COMBINES)
         _in("object_reduce", REDUCES)
         _in("drop_obj", DROP_OBJ)
+        _in("drop_terms", DROP_TERMS)
         if float(self.anchor_t) <= 1.0:
             raise ValueError(f"coteach key 'anchor_t' must be > 1, got {self.anchor_t}")
         if float(self.obj) < 0:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from .config import CoTeachConfig
+from .config import BOX_TERMS, CLASS_TERMS, CoTeachConfig
 from .distributed import gather_candidates
 from .selection import aggregate_terms, candidate_scores, combine_terms, select_small_loss
 
@@ -66,16 +66,18 @@ class CoTeachCriterion:
         names = tuple(loss_f.loss_names)
         self.loss_names = names + (tuple(f"g_{n}" for n in names) + ("keep_f", "keep_g") if loss_g else ())
 
-    def keep_masks(self, peer_terms: dict[str, torch.Tensor], a) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Turn the peer's per-positive selection terms into (keep, ignore) masks over this model's anchors.
+    def keep_masks(self, peer_terms: dict[str, torch.Tensor], a):
+        """Turn the peer's per-positive selection terms into keep / ignore masks over this model's anchors.
 
         Args:
             peer_terms (dict[str, torch.Tensor]): The peer's l_sel terms at this model's positives, each (M,).
             a (Assignment): This model's assignment.
 
         Returns:
-            keep (torch.Tensor): (B, A) bool, positives to train on.
+            keep (torch.Tensor): (B, A) bool, positives to train on (with ``drop_terms=split``: their box terms).
             ignore (torch.Tensor | None): (B, A) bool, anchors removed from the classification term.
+            keep_cls (torch.Tensor | None): With ``drop_terms=split``, the positives whose class (and objectness)
+                terms are trained, selected on the class terms of l_sel alone; None otherwise (= ``keep``).
         """
         cfg, fg = self.cfg, a.fg
         keep = torch.zeros_like(fg)
@@ -84,14 +86,22 @@ class CoTeachCriterion:
             per_term, has = aggregate_terms(peer_terms, cfg.weights, a.fg_images, a.n_images, "mean")
             keep_img = select_over_batch(per_term, has, self.rate, cfg) | ~has  # images without positives kept
             keep[fg] = keep_img[a.fg_images]
-            return keep, a.expand_images(~keep_img)  # a dropped image is removed from the loss entirely
+            return keep, a.expand_images(~keep_img), None  # a dropped image is removed from the loss entirely
         if cfg.select == "object":
             per_term, has = aggregate_terms(peer_terms, cfg.weights, a.fg_rows, a.n_targets, cfg.object_reduce)
-            keep[fg] = select_over_batch(per_term, has, self.rate, cfg)[a.fg_rows]
+            spread = a.fg_rows
         else:
             per_term, has = aggregate_terms(peer_terms, cfg.weights)
-            keep[fg] = select_over_batch(per_term, has, self.rate, cfg)
-        return keep, None
+            spread = slice(None)
+        if cfg.drop_terms == "all":
+            keep[fg] = select_over_batch(per_term, has, self.rate, cfg)[spread]
+            return keep, None, None
+        keep_cls = torch.zeros_like(fg)
+        for mask, group in ((keep, BOX_TERMS), (keep_cls, CLASS_TERMS)):
+            sub = {t: v for t, v in per_term.items() if t in group}
+            # a group with no selection term (e.g. select_loss=cls for the box group) is never dropped
+            mask[fg] = (select_over_batch(sub, has, self.rate, cfg) if sub else torch.ones_like(has))[spread]
+        return keep, None, keep_cls
 
     def __call__(self, preds_f, preds_g, batch: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Loss of both models on one mini-batch.
@@ -115,19 +125,26 @@ class CoTeachCriterion:
             sig = self.cfg.select_signal
             peer_on_f = lg_fam.selection_terms(d_g, a_f, batch, sig)  # g judges f's positives
             peer_on_g = lf_fam.selection_terms(d_f, a_g, batch, sig)  # f judges g's positives
-            keep_f, ignore_f = self.keep_masks(peer_on_f, a_f)
-            keep_g, ignore_g = self.keep_masks(peer_on_g, a_g)
-        loss_f, items_f = lf_fam.masked_loss(d_f, a_f, keep_f, ignore_f)
-        loss_g, items_g = lg_fam.masked_loss(d_g, a_g, keep_g, ignore_g)
+            keep_f, ignore_f, cls_f = self.keep_masks(peer_on_f, a_f)
+            keep_g, ignore_g, cls_g = self.keep_masks(peer_on_g, a_g)
+        else:
+            cls_f = cls_g = None
+        # keep_cls only when split: a family without it (the interface before drop_terms) still works for "all"
+        loss_f, items_f = lf_fam.masked_loss(d_f, a_f, keep_f, ignore_f, *([cls_f] if cls_f is not None else []))
+        loss_g, items_g = lg_fam.masked_loss(d_g, a_g, keep_g, ignore_g, *([cls_g] if cls_g is not None else []))
         items = dict(items_f)
         items.update({f"g_{k}": v for k, v in items_g.items()})
-        items["keep_f"] = _kept_share(a_f.fg, keep_f)
-        items["keep_g"] = _kept_share(a_g.fg, keep_g)
+        # the kept share: of positives with every term kept (split: a positive losing only one group counts as half)
+        items["keep_f"] = _kept_share(a_f.fg, keep_f, cls_f)
+        items["keep_g"] = _kept_share(a_g.fg, keep_g, cls_g)
         return torch.cat([loss_f, loss_g]) * bs, items
 
 
-def _kept_share(fg: torch.Tensor, keep: torch.Tensor | None) -> torch.Tensor:
+def _kept_share(fg: torch.Tensor, keep: torch.Tensor | None, keep_cls: torch.Tensor | None = None) -> torch.Tensor:
     if keep is None:
         return torch.ones((), device=fg.device)
     n = fg.sum()
-    return ((fg & keep).sum() / n.clamp(min=1)).where(n > 0, torch.ones((), device=fg.device)).float()
+    kept = (fg & keep).sum().float()
+    if keep_cls is not None:
+        kept = (kept + (fg & keep_cls).sum().float()) / 2
+    return (kept / n.clamp(min=1)).where(n > 0, torch.ones((), device=fg.device)).float()

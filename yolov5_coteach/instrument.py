@@ -24,7 +24,7 @@ import torch
 
 from .criterion import object_scores
 
-TYPES = ("loose", "wrong", "halluc")
+TYPES = ("loose", "wrong", "halluc", "background")
 
 
 def is_noisy(tag: str) -> bool:

@@ -6,7 +6,8 @@ A *loss family* is the small interface the co-teaching criterion needs from a de
 - ``assign(decoded, batch) -> Assignment``: positives and their targets (from the model's own assigner);
 - ``selection_terms(decoded, assignment, batch, signal) -> dict``: per-positive terms ``box``, ``cls``, ``dfl``
   (``obj`` for heads with objectness) of ``decoded``'s model evaluated at ``assignment``'s positives;
-- ``masked_loss(decoded, assignment, keep, ignore) -> (loss, items)``: the training loss on kept positives only.
+- ``masked_loss(decoded, assignment, keep, ignore, keep_cls) -> (loss, items)``: the training loss on kept positives
+  only (``keep_cls``, when given, keeps the class/objectness terms separately from the box terms: ``drop_terms=split``).
 
 ``AnchorFreeLoss`` implements it for Ultralytics' anchor-free ``Detect`` head (YOLOv5u, v8, 11, 12). A head with
 objectness (the paper's anchor-based YOLOv5) plugs in as a second family with ``has_objectness = True``.
@@ -186,7 +187,12 @@ class AnchorFreeLoss(v8DetectionLoss):
         return {"box": box, "cls": cls, "dfl": dfl}
 
     def masked_loss(
-        self, d: Decoded, a: Assignment, keep: torch.Tensor | None = None, ignore: torch.Tensor | None = None
+        self,
+        d: Decoded,
+        a: Assignment,
+        keep: torch.Tensor | None = None,
+        ignore: torch.Tensor | None = None,
+        keep_cls: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Training loss (box, cls, dfl; gains applied, not multiplied by batch size) on kept positives only.
 
@@ -201,7 +207,10 @@ class AnchorFreeLoss(v8DetectionLoss):
             a (Assignment): This model's assignment.
             keep (torch.Tensor, optional): (B, A) bool, positives to train on; None keeps all (= upstream loss).
             ignore (torch.Tensor, optional): (B, A) bool, anchors removed from the BCE entirely (dropped positives;
-                every anchor of a dropped image in per-image mode). Defaults to ``fg & ~keep``.
+                every anchor of a dropped image in per-image mode). Defaults to ``fg & ~keep_cls``.
+            keep_cls (torch.Tensor, optional): (B, A) bool, positives whose classification is trained, when it is
+                judged apart from the box (``drop_terms=split``): then ``keep`` governs only the box and DFL terms,
+                each group normalised by its own kept target mass. Defaults to ``keep``.
 
         Returns:
             loss (torch.Tensor): (3,) box, cls, dfl.
@@ -210,20 +219,23 @@ class AnchorFreeLoss(v8DetectionLoss):
         loss = torch.zeros(3, device=self.device)
         dtype = d.pred_scores.dtype
         ts = a.target_scores
-        if keep is None:
+        keep_cls = keep if keep_cls is None else keep_cls
+        if keep is None and keep_cls is None:
             kept = a.fg
-            tss = ts.sum().clamp_(min=1)
+            tss = tss_cls = ts.sum().clamp_(min=1)
         else:
-            kept = a.fg & keep
+            kept = a.fg if keep is None else a.fg & keep
+            kept_cls = a.fg if keep_cls is None else a.fg & keep_cls
             if ignore is None:
-                ignore = a.fg & ~keep
+                ignore = a.fg & ~kept_cls
             tss = (ts * kept[..., None]).sum().clamp_(min=1)
+            tss_cls = (ts * kept_cls[..., None]).sum().clamp_(min=1)
         bce = self.bce(d.pred_scores, ts.to(dtype))  # (b, a, nc)
         if self.class_weights is not None:
             bce = bce * self.class_weights
         if ignore is not None:
             bce = bce * (~ignore)[..., None].to(bce.dtype)
-        loss[1] = bce.sum() / tss
+        loss[1] = bce.sum() / tss_cls
         loss[0], loss[2] = self.bbox_loss(
             d.pred_distri,
             d.pred_bboxes,

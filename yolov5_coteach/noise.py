@@ -9,6 +9,8 @@ Noise types (each with its own rate, applied independently per box):
   resembles. Only a generator that knows its distractors (``demo.py``) can place these; on a foreign dataset
   ``--halluc`` instead copies a real box of another image to a random place (weaker: such boxes usually land on
   background, and measured on the demo background hallucinations barely hurt training).
+- ``background``: random boxes on background, a Poisson number per image with this mean, random class and size
+  (a VLM firing on texture); tagged ``background``.
 
 Every output box is tagged (``clean``, ``loose``, ``wrong``, ``halluc``) and every removed object recorded, in a
 ``noise.json`` sidecar, so the selection can be scored against the truth.
@@ -37,11 +39,15 @@ class NoiseRates:
     loose_scale: float = 0.3  # max edge shift as a share of the box's width/height
     wrong: float = 0.1  # replace the class
     halluc: float = 0.7  # label a distractor (demo) / add a copied box (foreign datasets), per distractor or image
+    background: float = 0.0  # mean number of random background boxes per image (Poisson)
 
     def validate(self) -> NoiseRates:
-        """Raise ``ValueError`` naming the key for a rate outside [0, 1]."""
+        """Raise ``ValueError`` naming the key for a rate outside [0, 1] (``background``: [0, 20] boxes per image)."""
         for k, v in asdict(self).items():
-            if not 0.0 <= float(v) <= 1.0:
+            if k == "background":  # a mean count per image, not a probability
+                if not 0.0 <= float(v) <= 20.0:
+                    raise ValueError(f"noise rate 'background' (boxes per image) must be in [0, 20], got {v}")
+            elif not 0.0 <= float(v) <= 1.0:
                 raise ValueError(f"noise rate '{k}' must be in [0, 1], got {v}")
         return self
 
@@ -92,7 +98,7 @@ def corrupt_boxes(
 
     Returns:
         noisy: The noisy boxes.
-        tags: One tag per noisy box: ``clean``, ``loose``, ``wrong``, ``loose+wrong`` or ``halluc``.
+        tags: One tag per noisy box: ``clean``, ``loose``, ``wrong``, ``loose+wrong``, ``halluc`` or ``background``.
         missed: Indices into ``boxes`` of the removed objects.
     """
     noisy, tags, missed = [], [], []
@@ -117,6 +123,12 @@ def corrupt_boxes(
         if rng.random() < rates.halluc:
             noisy.append((int(c), cx, cy, w, h))
             tags.append("halluc")
+    if rates.background > 0:  # drawn only when asked, so the other profiles' random streams are unchanged
+        for _ in range(int(rng.poisson(rates.background))):
+            w, h = rng.uniform(0.08, 0.35, 2)
+            noisy.append((int(rng.integers(0, max(nc, 1))), rng.uniform(w / 2, 1 - w / 2), rng.uniform(h / 2, 1 - h / 2),
+                          float(w), float(h)))
+            tags.append("background")
     return noisy, tags, missed
 
 

@@ -255,8 +255,13 @@ class AnchorLoss(ComputeLoss):
                 cls.append(torch.zeros_like(ps[:, 4]))
         return {"box": torch.cat(box), "cls": torch.cat(cls), "obj": torch.cat(obj)}
 
-    def masked_loss(self, p, a: AnchorAssignment, keep: torch.Tensor | None = None, ignore: torch.Tensor | None = None):
+    def masked_loss(self, p, a: AnchorAssignment, keep: torch.Tensor | None = None, ignore: torch.Tensor | None = None,
+                    keep_cls: torch.Tensor | None = None):
         """``ComputeLoss`` on the kept positives; ``ignore`` (B,) drops whole images (per-image co-teaching).
+
+        ``keep_cls`` (M,), when given (``drop_terms=split``), keeps the class and objectness terms apart from the box
+        term: ``keep`` then governs only the box regression, and a positive with its class kept but its box dropped
+        is still taught as an object of its class (objectness target: its detached IoU, as upstream).
 
         Returns:
             loss (torch.Tensor): (3,) box, obj, cls (gains applied, not multiplied by batch size).
@@ -265,12 +270,16 @@ class AnchorLoss(ComputeLoss):
         dev = self.device
         lcls, lbox, lobj = (torch.zeros(1, device=dev) for _ in range(3))
         sizes = [ix[0].shape[0] for ix in a.pos.indices]
-        kept_all = torch.ones(sum(sizes), dtype=torch.bool, device=dev) if keep is None else keep.bool()
+        every = torch.ones(sum(sizes), dtype=torch.bool, device=dev)
+        box_all = every if keep is None else keep.bool()
+        kept_all = box_all if keep_cls is None else keep_cls.bool()  # class + objectness
         if ignore is not None:
             kept_all = kept_all & ~ignore[a.fg_images]
+            box_all = box_all & ~ignore[a.fg_images]
         for i, pi, ps in self._level_preds(p, a):
             b, an, gj, gi = a.pos.indices[i]
-            kept = kept_all[sum(sizes[:i]): sum(sizes[: i + 1])]
+            lo, hi = sum(sizes[:i]), sum(sizes[: i + 1])
+            kept, kept_box = kept_all[lo:hi], box_all[lo:hi]
             tobj = torch.zeros(pi.shape[:4], dtype=pi.dtype, device=dev)
             weight = torch.ones(pi.shape[:4], dtype=pi.dtype, device=dev)
             if ignore is not None:
@@ -285,11 +294,14 @@ class AnchorLoss(ComputeLoss):
                         iou_d = self.pred_iou(ps[drop], a.pos.anchors[i][drop], a.pos.tbox[i][drop])
                     tobj[cells] = iou_d.clamp(0).type(tobj.dtype)
                 # "background": the cell keeps weight 1 and target 0, i.e. taught as no object
+            if kept_box.any():
+                iou_b = self.pred_iou(ps[kept_box], a.pos.anchors[i][kept_box], a.pos.tbox[i][kept_box])
+                lbox += (1.0 - iou_b).mean()
             if kept.any():
                 bk, ak, gjk, gik = b[kept], an[kept], gj[kept], gi[kept]
                 psk = ps[kept]
-                iou = self.pred_iou(psk, a.pos.anchors[i][kept], a.pos.tbox[i][kept])
-                lbox += (1.0 - iou).mean()
+                with torch.no_grad():
+                    iou = self.pred_iou(psk, a.pos.anchors[i][kept], a.pos.tbox[i][kept])
                 iou = iou.detach().clamp(0).type(tobj.dtype)
                 if self.gr < 1:
                     iou = (1.0 - self.gr) + self.gr * iou
@@ -299,7 +311,7 @@ class AnchorLoss(ComputeLoss):
                     t = torch.zeros_like(psk[:, 5:])
                     t[range(int(kept.sum())), a.pos.tcls[i][kept]] = 1.0
                     lcls += self.BCEcls(psk[:, 5:], t)
-            if keep is None and ignore is None:  # nothing dropped: upstream's mean over all cells
+            if keep is None and keep_cls is None and ignore is None:  # nothing dropped: upstream's mean over all cells
                 lobj += self.BCEobj(pi[..., 4], tobj) * self.balance[i]
             else:
                 bce = nn.functional.binary_cross_entropy_with_logits(
