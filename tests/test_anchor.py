@@ -219,3 +219,26 @@ def test_autoanchor_refits_deterministically():
     assert any(f"BPR {off['bpr']:.3f} < 0.98" in w for w in warned)  # the figure is in the warning
     assert not off["changed"] and off["bpr"] == res[0]["bpr"]  # autoanchor off: reported (warned), not changed
     assert anchor_metric(torch.tensor([[3.0, 55.0]]), res[0]["anchors"].view(-1, 2))[0] == 1.0
+
+
+def test_split_keep_in_the_anchor_head():
+    from yolov5_coteach.anchor.loss import AnchorLoss
+
+    model = _model(3)
+    batch = _batch(3)
+    fam = AnchorLoss(model)
+    p = [t.detach().requires_grad_(True) for t in model(batch["img"])]
+    a = fam.assign(p, batch)
+    box_keep = a.fg_rows != 4  # image 2's box: box dropped, class and objectness kept
+    loss, _ = fam.masked_loss(p, a, box_keep, None, torch.ones_like(box_keep))
+    loss.sum().backward()
+    sizes = [len(ix[0]) for ix in a.pos.indices]
+    j = int((~box_keep).nonzero()[0, 0])
+    lvl = next(i for i in range(3) if j < sum(sizes[: i + 1]))
+    b, an, gj, gi = (a.pos.indices[lvl][k][j - sum(sizes[:lvl])] for k in range(4))
+    g = p[lvl].grad[b, an, gj, gi]
+    assert torch.count_nonzero(g[:4]) == 0  # no box regression
+    assert g[4] != 0 and torch.count_nonzero(g[5:]) > 0  # still an object of its class
+    # equal masks: exactly the joint drop
+    q = [t.detach() for t in p]
+    assert torch.allclose(fam.masked_loss(q, a, box_keep)[0], fam.masked_loss(q, a, box_keep, None, box_keep)[0])

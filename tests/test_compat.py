@@ -12,7 +12,7 @@ def test_private_symbols_import():
                  "DetectionValidator", "DetectionModel", "Ensemble", "load_checkpoint", "BboxLoss", "DFLoss", "E2ELoss",
                  "v8DetectionLoss", "bbox_iou", "bbox2dist", "make_anchors", "ModelEMA",
                  "convert_optimizer_state_dict_to_fp16", "unwrap_model", "get_cfg", "cfg2dict", "Detect",
-                 "yaml_model_load"):
+                 "yaml_model_load", "YOLODataset", "build_yolo_dataset"):
         assert getattr(compat, name) is not None, name
 
 
@@ -46,3 +46,11 @@ def test_anchor_head_relies_on_these_upstream_names():
     assert all(hasattr(seq[0], "conv") for seq in old.cv2) and old.stride.tolist() == [8.0, 16.0, 32.0]
     # the trainer and validator call the model's loss with (y, raw) in eval mode and read items as a dict
     assert list(inspect.signature(compat.DetectionValidator.update_metrics).parameters) == ["self", "preds", "batch"]
+
+
+def test_ignore_region_dataset_relies_on_these_upstream_names():
+    # IgnoreRegionDataset hooks update_labels_info (run for every sample, mosaic partners included) and is built with
+    # build_yolo_dataset's keyword arguments
+    assert list(inspect.signature(compat.YOLODataset.update_labels_info).parameters) == ["self", "label"]
+    params = inspect.signature(compat.build_yolo_dataset).parameters
+    assert all(k in params for k in ("cfg", "img_path", "batch", "data", "mode", "rect", "stride"))

@@ -84,3 +84,43 @@ def test_max_rank_drops_box_and_class_outliers_where_the_lambda_sum_keeps_one():
     crit.rate = 0.5
     crit(None, None, {})
     assert f.seen[0].tolist() == [[True, True, False, False], [False, False, False, False]]
+
+
+class SplitFamily(FakeFamily):
+    """A family that takes a separate class keep mask (drop_terms=split)."""
+
+    def masked_loss(self, d, a, keep=None, ignore=None, keep_cls=None):
+        self.seen = (keep, ignore, keep_cls)
+        return torch.zeros(3), dict(zip(self.loss_names, torch.zeros(3)))
+
+
+def test_split_drop_judges_box_and_class_apart():
+    # g's view of f's 4 objects: object 1 has a loose box (class fine), object 3 a wrong class (box fine)
+    box = torch.tensor([0.1, 0.9, 0.2, 0.1])
+    cls = torch.tensor([0.1, 0.1, 0.2, 2.0])
+    f, g = SplitFamily(torch.zeros(4)), SplitFamily(cls, box)
+    crit = CoTeachCriterion(f, g, CoTeachConfig(drop_terms="split"))
+    crit.rate = 0.25  # keep 3 of 4 per group
+    _, items = crit(None, None, {})
+    keep_box, ignore, keep_cls = f.seen
+    # positives in fg order: (0,0)=obj 0, (0,1)=obj 1, (1,0)=obj 2, (1,2)=obj 3
+    assert keep_box.tolist() == [[True, False, False, False], [True, False, True, False]]  # obj 1's box dropped
+    assert keep_cls.tolist() == [[True, True, False, False], [True, False, False, False]]  # obj 3's class dropped
+    assert ignore is None
+    assert abs(float(items["keep_f"]) - 0.75) < 1e-6  # (3 + 3) / 2 of 4 positives
+    # the paper's joint drop would remove obj 1 or obj 3 entirely and keep the other whole
+    f2, g2 = SplitFamily(torch.zeros(4)), SplitFamily(cls, box)
+    crit2 = CoTeachCriterion(f2, g2, CoTeachConfig())
+    crit2.rate = 0.25
+    crit2(None, None, {})
+    assert f2.seen[2] is None and int(f2.seen[0].sum()) == 3
+
+
+def test_split_drop_never_drops_a_group_without_selection_terms():
+    f, g = SplitFamily(torch.zeros(4)), SplitFamily(torch.tensor([0.0, 0.0, 0.0, 3.0]), torch.tensor([9.0, 0, 0, 0]))
+    crit = CoTeachCriterion(f, g, CoTeachConfig(drop_terms="split", select_loss="cls"))
+    crit.rate = 0.25
+    crit(None, None, {})
+    keep_box, _, keep_cls = f.seen
+    assert keep_box.sum() == 4  # box is no selection term: no box is judged, none dropped
+    assert keep_cls.tolist() == [[True, True, False, False], [True, False, False, False]]

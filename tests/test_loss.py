@@ -135,3 +135,25 @@ def test_selection_loss_weights():
     # 0.05 * 1.0 + 0.3 * 2.0 = 0.65 ; 0.05 * 0.5 + 0 = 0.025 (dfl not selected)
     assert torch.allclose(candidate_scores(terms, CoTeachConfig().weights)[0], torch.tensor([0.65, 0.025]))
     assert torch.allclose(candidate_scores(terms, CoTeachConfig(select_loss="box").weights)[0], torch.tensor([0.05, 0.025]))
+
+
+def test_split_keep_masks_box_and_class_terms_apart(model):
+    # a positive whose box is dropped but class kept gets class gradient and no box/DFL gradient, and vice versa
+    batch = make_batch()
+    fam = AnchorFreeLoss(model)
+    d = fam.decode(model(batch["img"]))
+    d.pred_scores.retain_grad()
+    d.pred_distri.retain_grad()
+    a = fam.assign(d, batch)
+    box_keep = a.fg & (a.rows != 0)  # object 0: box dropped, class kept
+    cls_keep = a.fg & (a.rows != 1)  # object 1: class dropped, box kept
+    loss, _ = fam.masked_loss(d, a, box_keep, None, cls_keep)
+    loss.sum().backward()
+    o0, o1 = a.rows == 0, a.rows == 1
+    assert o0.any() and o1.any()
+    assert torch.count_nonzero(d.pred_distri.grad[o0]) == 0 and torch.count_nonzero(d.pred_scores.grad[o0]) > 0
+    assert torch.count_nonzero(d.pred_scores.grad[o1]) == 0 and torch.count_nonzero(d.pred_distri.grad[o1]) > 0
+    # both masks equal: the same loss as the joint drop
+    joint, _ = fam.masked_loss(d, a, box_keep & cls_keep)
+    same, _ = fam.masked_loss(d, a, box_keep & cls_keep, None, box_keep & cls_keep)
+    assert torch.allclose(joint, same)

@@ -49,6 +49,8 @@ ULTRALYTICS_VERSION = check_ultralytics_version()
 
 # Private / semi-private Ultralytics symbols the plugin uses. Keep this list complete.
 from ultralytics.cfg import cfg2dict, get_cfg
+from ultralytics.data.build import build_yolo_dataset  # noqa: E402
+from ultralytics.data.dataset import YOLODataset  # noqa: E402
 from ultralytics.utils import DEFAULT_CFG, DEFAULT_CFG_DICT, DEFAULT_CFG_KEYS  # noqa: E402
 from ultralytics.engine.trainer import BaseTrainer  # noqa: E402
 from ultralytics.models.yolo.detect import DetectionTrainer, DetectionValidator  # noqa: E402

@@ -13,33 +13,12 @@ neither a true nor a false positive: it is removed before Ultralytics' metrics s
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 import torch
 
 from .compat import DetectionValidator
-
-
-def ignore_path_of(im_file: str | Path) -> Path:
-    """The ignore sidecar of an image: the last ``/images/`` becomes ``/ignore/``, suffix ``.txt``."""
-    s = str(im_file)
-    a, b = f"{os.sep}images{os.sep}", f"{os.sep}ignore{os.sep}"
-    return Path(b.join(s.rsplit(a, 1)) if a in s else s).with_suffix(".txt")
-
-
-def read_ignore_regions(path: Path) -> torch.Tensor:
-    """(K, 4) normalised cx cy w h of a sidecar file; empty when there is none. Bad lines raise naming file:line."""
-    if not path.is_file():
-        return torch.zeros(0, 4)
-    rows = []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
-        if line.strip():
-            v = line.split()
-            if len(v) != 4:
-                raise ValueError(f"{path}:{n}: an ignore region is 'cx cy w h', got {line.strip()!r}")
-            rows.append([float(x) for x in v])
-    return torch.tensor(rows).view(-1, 4)
+from .ignore_regions import ignore_path_of, read_ignore_regions  # noqa: F401 (re-exported)
 
 
 def kept_predictions(pred: torch.Tensor, gt: torch.Tensor, ignore: torch.Tensor, ioa: float = 0.5,

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from .ignore_regions import points_in_regions, regions_to_pixels
 from .compat import DFLoss, bbox2dist, bbox_iou, is_end2end_head, make_anchors, v8DetectionLoss
 
 
@@ -44,6 +45,7 @@ class Assignment:
     target_bboxes: torch.Tensor  # (B, A, 4) xyxy pixels
     target_scores: torch.Tensor  # (B, A, nc) one-hot x normalised alignment (0 off fg)
     n_targets: int  # rows in the batch's targets
+    region: torch.Tensor | None = None  # (B, A) bool, background anchors inside an ignore region (never background)
 
     @property
     def fg_rows(self) -> torch.Tensor:
@@ -141,7 +143,11 @@ class AnchorFreeLoss(v8DetectionLoss):
         )
         fg = fg.bool()
         rows = target_rows(batch["batch_idx"].to(self.device), target_gt_idx, fg)
-        return Assignment(fg, rows, target_bboxes, target_scores, int(batch["cls"].shape[0]))
+        region = None
+        boxes, images = regions_to_pixels(batch, d.imgsz)
+        if len(boxes):
+            region = points_in_regions(d.anchor_points * d.stride_tensor, boxes, images, batch_size) & ~fg
+        return Assignment(fg, rows, target_bboxes, target_scores, int(batch["cls"].shape[0]), region)
 
     @torch.no_grad()
     def selection_terms(self, d: Decoded, a: Assignment, batch: dict, signal: str = "hard") -> dict[str, torch.Tensor]:
@@ -207,7 +213,8 @@ class AnchorFreeLoss(v8DetectionLoss):
             a (Assignment): This model's assignment.
             keep (torch.Tensor, optional): (B, A) bool, positives to train on; None keeps all (= upstream loss).
             ignore (torch.Tensor, optional): (B, A) bool, anchors removed from the BCE entirely (dropped positives;
-                every anchor of a dropped image in per-image mode). Defaults to ``fg & ~keep_cls``.
+                every anchor of a dropped image in per-image mode). Defaults to ``fg & ~keep_cls``. Background anchors
+                inside the batch's ignore regions (``a.region``) are always added.
             keep_cls (torch.Tensor, optional): (B, A) bool, positives whose classification is trained, when it is
                 judged apart from the box (``drop_terms=split``): then ``keep`` governs only the box and DFL terms,
                 each group normalised by its own kept target mass. Defaults to ``keep``.
@@ -230,6 +237,8 @@ class AnchorFreeLoss(v8DetectionLoss):
                 ignore = a.fg & ~kept_cls
             tss = (ts * kept[..., None]).sum().clamp_(min=1)
             tss_cls = (ts * kept_cls[..., None]).sum().clamp_(min=1)
+        if a.region is not None:  # background inside an ignore region: not taught as background
+            ignore = a.region if ignore is None else ignore | a.region
         bce = self.bce(d.pred_scores, ts.to(dtype))  # (b, a, nc)
         if self.class_weights is not None:
             bce = bce * self.class_weights

@@ -32,6 +32,7 @@ from .compat import (
 )
 from .config import CoTeachConfig, split_overrides
 from .anchor.upstream import is_upstream_checkpoint, load_upstream_checkpoint
+from .ignore_regions import IgnoreRegionDataset, split_ignore_rows
 from .resources import find_config
 from .instrument import NoiseProbe, find_noise_log, selection_quality
 from .pair import CoTeachPair, models_identical
@@ -304,6 +305,18 @@ class CoTeachTrainer(DetectionTrainer):
         self.optimizer.zero_grad()
         if self.ema:
             self.ema.update(self.model)
+
+    # ---- data ----------------------------------------------------------------------------------------------
+    def build_dataset(self, img_path, mode="train", batch=None):
+        """Upstream's dataset; for training, one that also carries the images' ignore regions (``ignore_regions``)."""
+        ds = super().build_dataset(img_path, mode, batch)
+        if mode == "train":
+            ds = IgnoreRegionDataset.from_dataset(ds)
+        return ds
+
+    def preprocess_batch(self, batch: dict) -> dict:
+        """Upstream's preprocessing, then the ignore regions leave the targets (``batch["ignore_bboxes"]``)."""
+        return split_ignore_rows(super().preprocess_batch(batch))
 
     # ---- validation ----------------------------------------------------------------------------------------
     def get_validator(self):

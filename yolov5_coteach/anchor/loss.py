@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from ..compat import bbox_iou
+from ..ignore_regions import points_in_regions, regions_to_pixels
 
 UPSTREAM_HYP = {"obj": 0.7, "anchor_t": 4.0, "obj_pw": 1.0, "cls_pw": 1.0}  # hyp.scratch-high values not in Ultralytics
 BALANCE = {3: [4.0, 1.0, 0.4]}  # objectness weight per level (P3-P5); upstream's default for other level counts below
@@ -197,6 +198,7 @@ class AnchorAssignment:
     fg_images: torch.Tensor  # (M,) image of each positive
     n_targets: int
     n_images: int
+    regions: list | None = None  # per level (B, 1, ny, nx) bool: cells centred in an ignore region (never background)
 
     def expand_images(self, drop: torch.Tensor) -> torch.Tensor:
         """Dropped images stay a (B,) mask: ``masked_loss`` removes their positives and all their cells."""
@@ -229,7 +231,22 @@ class AnchorLoss(ComputeLoss):
         rows = torch.cat(pos.rows)
         images = torch.cat([ix[0] for ix in pos.indices])
         fg = torch.ones(rows.shape[0], dtype=torch.bool, device=self.device)
-        return AnchorAssignment(pos, fg, rows, images, int(batch["cls"].shape[0]), int(p[0].shape[0]))
+        return AnchorAssignment(pos, fg, rows, images, int(batch["cls"].shape[0]), int(p[0].shape[0]),
+                                self.region_cells(p, batch))
+
+    def region_cells(self, p: list[torch.Tensor], batch: dict) -> list[torch.Tensor] | None:
+        """Per level, the (B, 1, ny, nx) cells whose centre lies in one of the image's ignore regions; None if none."""
+        boxes, images = regions_to_pixels(batch, (1.0, 1.0))  # normalised xyxy
+        if not len(boxes):
+            return None
+        out = []
+        for pi in p:
+            b, _, ny, nx = pi.shape[:4]
+            gy, gx = torch.meshgrid(torch.arange(ny, device=self.device), torch.arange(nx, device=self.device),
+                                    indexing="ij")
+            pts = torch.stack([(gx.reshape(-1) + 0.5) / nx, (gy.reshape(-1) + 0.5) / ny], 1)
+            out.append(points_in_regions(pts, boxes.to(self.device), images, b).view(b, 1, ny, nx))
+        return out
 
     def _level_preds(self, p, a: AnchorAssignment):
         for i, pi in enumerate(p):
@@ -282,6 +299,8 @@ class AnchorLoss(ComputeLoss):
             kept, kept_box = kept_all[lo:hi], box_all[lo:hi]
             tobj = torch.zeros(pi.shape[:4], dtype=pi.dtype, device=dev)
             weight = torch.ones(pi.shape[:4], dtype=pi.dtype, device=dev)
+            if a.regions is not None:
+                weight[a.regions[i].expand_as(weight)] = 0.0  # background in an ignore region (positives reset below)
             if ignore is not None:
                 weight[ignore] = 0.0  # every cell of a dropped image
             drop = ~kept if ignore is None else ~kept & ~ignore[b]  # dropped by selection (not with its image)
@@ -311,7 +330,7 @@ class AnchorLoss(ComputeLoss):
                     t = torch.zeros_like(psk[:, 5:])
                     t[range(int(kept.sum())), a.pos.tcls[i][kept]] = 1.0
                     lcls += self.BCEcls(psk[:, 5:], t)
-            if keep is None and keep_cls is None and ignore is None:  # nothing dropped: upstream's mean over all cells
+            if keep is None and keep_cls is None and ignore is None and a.regions is None:  # upstream's mean
                 lobj += self.BCEobj(pi[..., 4], tobj) * self.balance[i]
             else:
                 bce = nn.functional.binary_cross_entropy_with_logits(

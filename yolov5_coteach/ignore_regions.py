@@ -1,0 +1,168 @@
+"""Ignore regions in training: KITTI DontCare, BDD100K ignored classes and crowds, COCO/ACDC ``iscrowd`` (issue 16).
+
+The converters write each image's ignore regions to a sidecar next to its labels (``<root>/ignore/<split>/<stem>.txt``,
+one normalised ``cx cy w h`` per line). Such a region holds objects nobody boxed, so teaching it as background would
+punish the detector for finding them. In training:
+
+1. ``IgnoreRegionDataset`` (a ``YOLODataset``) appends the regions to an image's labels as rows of class ``-1``, so
+   mosaic, mixup, affine, flips and crops move, clip and drop them exactly like boxes;
+2. ``split_ignore_rows`` (called by the trainer's ``preprocess_batch``) takes them out of the batch's targets into
+   ``batch["ignore_bboxes"]`` / ``batch["ignore_batch_idx"]``, so no loss, plot or assigner ever sees class ``-1``;
+3. the loss families remove every background anchor (anchor-free head) or cell (anchor head, objectness) whose
+   centre lies inside a region from the background term (``points_in_regions``); positives are untouched.
+
+Evaluation honours the same sidecars (``evaluate.IgnoreRegionValidator``).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .compat import LOGGER, YOLODataset
+
+IGNORE_CLASS = -1
+
+
+def ignore_path_of(im_file: str | Path) -> Path:
+    """The ignore sidecar of an image: the last ``/images/`` becomes ``/ignore/``, suffix ``.txt``."""
+    s = str(im_file)
+    a, b = f"{os.sep}images{os.sep}", f"{os.sep}ignore{os.sep}"
+    return Path(b.join(s.rsplit(a, 1)) if a in s else s).with_suffix(".txt")
+
+
+def read_ignore_regions(path: Path) -> torch.Tensor:
+    """(K, 4) normalised cx cy w h of a sidecar file; empty when there is none. Bad lines raise naming file:line."""
+    path = Path(path)
+    if not path.is_file():
+        return torch.zeros(0, 4)
+    rows = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if line.strip():
+            v = line.split()
+            if len(v) != 4:
+                raise ValueError(f"{path}:{n}: an ignore region is 'cx cy w h', got {line.strip()!r}")
+            try:
+                rows.append([float(x) for x in v])
+            except ValueError as e:
+                raise ValueError(f"{path}:{n}: non-numeric ignore region {line.strip()!r}") from e
+    return torch.tensor(rows).view(-1, 4)
+
+
+def split_ignore_rows(batch: dict) -> dict:
+    """Move the class ``-1`` rows of a collated batch into ``ignore_bboxes`` (K, 4) and ``ignore_batch_idx`` (K,).
+
+    The remaining ``cls`` / ``bboxes`` / ``batch_idx`` keep their order (Ultralytics' collate sorts by image, and a
+    boolean mask preserves it). A batch without such rows gets empty ``ignore_*`` tensors, so the keys always exist.
+
+    Examples:
+        >>> b = {"cls": torch.tensor([[0.0], [-1.0]]), "bboxes": torch.rand(2, 4), "batch_idx": torch.tensor([0.0, 1.0])}
+        >>> b = split_ignore_rows(b)
+        >>> b["cls"].shape[0], b["ignore_batch_idx"].tolist()
+        (1, [1.0])
+    """
+    cls = batch["cls"].view(-1)
+    region = cls < 0
+    batch["ignore_bboxes"] = batch["bboxes"][region]
+    batch["ignore_batch_idx"] = batch["batch_idx"].view(-1)[region]
+    if region.any():
+        keep = ~region
+        batch["cls"] = batch["cls"][keep]
+        batch["bboxes"] = batch["bboxes"][keep]
+        batch["batch_idx"] = batch["batch_idx"][keep]
+    return batch
+
+
+def points_in_regions(points: torch.Tensor, regions: torch.Tensor, region_image: torch.Tensor, n_images: int):
+    """Which points of each image lie inside one of that image's regions.
+
+    Args:
+        points (torch.Tensor): (A, 2) x, y of the anchor (or grid cell) centres, in pixels.
+        regions (torch.Tensor): (K, 4) xyxy regions in pixels (``regions_to_pixels``).
+        region_image (torch.Tensor): (K,) image index of each region.
+        n_images (int): B.
+
+    Returns:
+        (torch.Tensor): (B, A) bool.
+
+    Examples:
+        >>> pts = torch.tensor([[4.0, 4.0], [12.0, 4.0]])
+        >>> points_in_regions(pts, torch.tensor([[0.0, 0.0, 8.0, 8.0]]), torch.tensor([1]), 2)
+        tensor([[False, False],
+                [ True, False]])
+    """
+    out = torch.zeros(n_images, points.shape[0], dtype=torch.bool, device=points.device)
+    if not len(regions):
+        return out
+    x, y = points[None, :, 0], points[None, :, 1]
+    r = regions.to(points.device, points.dtype)
+    inside = (x >= r[:, None, 0]) & (x <= r[:, None, 2]) & (y >= r[:, None, 1]) & (y <= r[:, None, 3])  # (K, A)
+    img = region_image.to(points.device).long()
+    counts = torch.zeros(out.shape, dtype=torch.int32, device=out.device).index_add_(0, img, inside.int())
+    return counts > 0
+
+
+def regions_to_pixels(batch: dict, imgsz_hw) -> tuple[torch.Tensor, torch.Tensor]:
+    """The batch's ignore regions as (K, 4) xyxy pixels of the network input, and their (K,) image index."""
+    boxes = batch.get("ignore_bboxes")
+    if boxes is None or not len(boxes):
+        return torch.zeros(0, 4), torch.zeros(0, dtype=torch.long)
+    h, w = float(imgsz_hw[0]), float(imgsz_hw[1])
+    b = boxes.float()
+    xyxy = torch.stack([(b[:, 0] - b[:, 2] / 2) * w, (b[:, 1] - b[:, 3] / 2) * h,
+                        (b[:, 0] + b[:, 2] / 2) * w, (b[:, 1] + b[:, 3] / 2) * h], 1)
+    return xyxy, batch["ignore_batch_idx"].view(-1).long()
+
+
+class IgnoreRegionDataset(YOLODataset):
+    """``YOLODataset`` whose training samples carry the image's ignore regions as class ``-1`` rows (module docstring).
+
+    A sidecar with a bad line is skipped with one warning naming the file and line (its image still trains, without
+    regions), and counted in ``bad_sidecars``; a missing sidecar means no regions. Images with polygon segments get
+    no regions (their rows must pair with segments).
+    """
+
+    def __init__(self, *args, **kwargs):
+        """Upstream set-up, then every image's sidecar is read once."""
+        super().__init__(*args, **kwargs)
+        self.load_regions()
+
+    @classmethod
+    def from_dataset(cls, ds):
+        """Turn a built ``YOLODataset`` into this class in place (the trainer builds datasets the upstream way, with
+        its split fractions, caching and rect shapes, and only adds the regions). Other dataset classes (multi-modal,
+        segmentation) are returned unchanged, with a warning if they have sidecars."""
+        if type(ds) is YOLODataset:
+            ds.__class__ = cls
+            ds.load_regions()
+        elif any(ignore_path_of(lb["im_file"]).is_file() for lb in ds.labels[:100]):
+            LOGGER.warning(f"ignore regions are used only with detection datasets, not {type(ds).__name__}")
+        return ds
+
+    def load_regions(self) -> None:
+        """Read the sidecars into ``regions`` (im_file → (K, 4) normalised cx cy w h); bad ones skipped and counted."""
+        self.regions, self.bad_sidecars = {}, 0
+        for lb in self.labels:
+            f = lb["im_file"]
+            try:
+                r = read_ignore_regions(ignore_path_of(f)).numpy().astype(np.float32)
+            except ValueError as e:
+                self.bad_sidecars += 1
+                LOGGER.warning(f"{self.prefix}skipping ignore regions: {e}")
+                continue
+            if len(r):
+                self.regions[f] = np.clip(r, 0.0, 1.0)
+        n = sum(len(r) for r in self.regions.values())
+        if n:
+            LOGGER.info(f"{self.prefix}{n} ignore regions in {len(self.regions)} images (not taught as background)")
+
+    def update_labels_info(self, label: dict) -> dict:
+        """Append the image's regions as class ``-1`` rows before upstream builds its ``Instances``."""
+        r = self.regions.get(label.get("im_file"))
+        if r is not None and len(r) and not len(label.get("segments", [])) and label.get("keypoints") is None:
+            label["cls"] = np.concatenate([label["cls"].reshape(-1, 1), np.full((len(r), 1), IGNORE_CLASS, np.float32)])
+            label["bboxes"] = np.concatenate([label["bboxes"].reshape(-1, 4), r]).astype(np.float32)
+        return super().update_labels_info(label)
