@@ -278,3 +278,24 @@ def test_acdc_official_layout_each_image_once_no_reference_images(tmp_path):
     assert dict(w.stats.images) == {"train": 2, "train_ref": 2, "val": 2, "val_ref": 2}
     data = yaml.safe_load((tmp_path / "out3" / "data.yaml").read_text())
     assert data["train"] == "images/train" and data["val_ref"] == "images/val_ref"
+
+
+# KITTI object detection (data_object_image_2.zip + data_object_label_2.zip, devkit_object readme): images are
+# training/image_2/NNNNNN.png and labels training/label_2/NNNNNN.txt, and the camera images come in several sizes
+# (the raw recordings were rectified per calibration day): 1242x375, 1241x376, 1224x370 and 1238x374 all occur.
+KITTI_SIZES = [(1242, 375), (1241, 376), (1224, 370), (1238, 374)]
+
+
+def test_kitti_several_image_sizes_each_normalised_by_its_own(tmp_path):
+    src = tmp_path / "kitti" / "training"
+    (src / "label_2").mkdir(parents=True)
+    box = "Pedestrian 0.00 0 -0.20 712.40 143.00 810.73 307.92 1.89 0.48 1.20 1.84 1.47 8.41 0.01"
+    for i, (w, h) in enumerate(KITTI_SIZES):
+        img(src / "image_2" / f"{i:06d}.png", w, h)
+        (src / "label_2" / f"{i:06d}.txt").write_text(box + "\n")
+    convert_kitti(tmp_path / "kitti", tmp_path / "out", val_fraction=0.0)
+    for i, (w, h) in enumerate(KITTI_SIZES):
+        c, cx, cy, bw, bh = (float(x) for x in (tmp_path / f"out/labels/train/{i:06d}.txt").read_text().split())
+        assert c == 3  # Pedestrian
+        assert cx == pytest.approx((712.40 + 810.73) / 2 / w, abs=1e-6) and bw == pytest.approx(98.33 / w, abs=1e-6)
+        assert cy == pytest.approx((143.00 + 307.92) / 2 / h, abs=1e-6) and bh == pytest.approx(164.92 / h, abs=1e-6)
