@@ -38,8 +38,9 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--offline", action="store_true",
                    help="no downloads, update checks or network probes (YOLO_OFFLINE=1 etc. for this process only)")
     # co-teaching
-    p.add_argument("--mode", choices=("per-object", "per-image", "none"), default=None,
-                   help="per-object (paper), per-image (standard co-teaching), none (plain training, one model)")
+    p.add_argument("--mode", choices=("per-object", "per-image", "none", "soft"), default=None,
+                   help="per-object (paper), per-image (standard co-teaching), none (plain training, one model), "
+                        "soft (one model distilled from the auto labels' per-class scores)")
     p.add_argument("--select", choices=("object", "anchor"), default=None,
                    help="per-object mode: rank whole ground-truth boxes (object) or positive anchors (anchor)")
     p.add_argument("--select-loss", default=None, help="l_sel terms joined by '+': box, cls, dfl (default box+cls)")

@@ -15,7 +15,7 @@ from typing import Any
 
 import yaml
 
-MODES = ("per-object", "per-image", "none")
+MODES = ("per-object", "per-image", "none", "soft")
 SELECTS = ("object", "anchor")
 TERMS = ("box", "cls", "dfl", "obj")
 SIGNALS = ("hard", "weighted")
@@ -32,8 +32,9 @@ class CoTeachConfig:
     """Settings of per-object co-teaching (../shared/method.md, Algorithm 1).
 
     Attributes:
-        coteach_mode: ``per-object`` (the paper), ``per-image`` (standard co-teaching, Han et al. 2018) or ``none`` (plain
-            training of one model: the paper's "Base").
+        coteach_mode: ``per-object`` (the paper), ``per-image`` (standard co-teaching, Han et al. 2018), ``none`` (plain
+            training of one model: the paper's "Base") or ``soft`` (one model on the teacher's auto labels with its
+            per-class scores as soft targets: the paper's "Soft Distillation", ``soft.py``).
         select: ``object`` ranks ground-truth boxes (the peer's loss aggregated over the anchors assigned to each box,
             whole boxes kept or dropped); ``anchor`` ranks positive anchors one by one.
         select_loss: terms of l_sel joined by ``+``: ``box`` (1 − CIoU), ``cls`` (BCE vs the hard one-hot label),
@@ -57,7 +58,7 @@ class CoTeachConfig:
             BCE), ``background`` (taught as no object) or ``positive`` (still an object; only box and class dropped).
     """
 
-    coteach_mode: str = "per-object"  # per-object | per-image | none
+    coteach_mode: str = "per-object"  # per-object | per-image | none | soft
     select: str = "object"  # object | anchor (per-object mode only)
     select_loss: str = "box+cls"  # l_sel terms, '+'-joined from box, cls, dfl, obj
     select_signal: str = "hard"  # hard (paper) | weighted (Ultralytics' assigner-weighted terms, ablation)
@@ -76,6 +77,7 @@ class CoTeachConfig:
     anchor_t: float = 4.0  # anchor head: anchor-target wh ratio limit (upstream)
     autoanchor: bool = True  # anchor head: re-fit anchors when the best possible recall < 0.98 (never on resume)
     drop_obj: str = "ignore"  # anchor head: a dropped positive's objectness: ignore | background | positive
+    soft_min_score: float = 0.1  # soft mode: auto labels whose best class score is below this are not targets
     noise_log: str = "auto"  # noise.json of injected noise: 'auto' (found next to the train images), 'none', or a path
 
     def __post_init__(self):
@@ -116,6 +118,8 @@ class CoTeachConfig:
             raise ValueError(f"coteach key 'noise_rate' must be in [0, 1), got {self.noise_rate}")
         if self.ramp_epochs is not None and int(self.ramp_epochs) < 0:
             raise ValueError(f"coteach key 'ramp_epochs' must be >= 0, got {self.ramp_epochs}")
+        if not 0.0 <= float(self.soft_min_score) < 1.0:
+            raise ValueError(f"coteach key 'soft_min_score' must be in [0, 1), got {self.soft_min_score}")
         if self.cpu_threads is not None and int(self.cpu_threads) < 1:
             raise ValueError(f"coteach key 'cpu_threads' must be >= 1, got {self.cpu_threads}")
         for k in ("sel_box", "sel_cls", "sel_dfl", "sel_obj"):

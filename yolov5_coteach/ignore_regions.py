@@ -64,8 +64,8 @@ def split_ignore_rows(batch: dict) -> dict:
         >>> b["cls"].shape[0], b["ignore_batch_idx"].tolist()
         (1, [1.0])
     """
-    cls = batch["cls"].view(-1)
-    region = cls < 0
+    cls = batch["cls"]
+    region = (cls[:, 0] if cls.ndim == 2 else cls.view(-1)) < 0
     batch["ignore_bboxes"] = batch["bboxes"][region]
     batch["ignore_batch_idx"] = batch["batch_idx"].view(-1)[region]
     if region.any():
@@ -131,12 +131,14 @@ class IgnoreRegionDataset(YOLODataset):
         self.load_regions()
 
     @classmethod
-    def from_dataset(cls, ds):
+    def from_dataset(cls, ds, **attrs):
         """Turn a built ``YOLODataset`` into this class in place (the trainer builds datasets the upstream way, with
         its split fractions, caching and rect shapes, and only adds the regions). Other dataset classes (multi-modal,
         segmentation) are returned unchanged, with a warning if they have sidecars."""
         if type(ds) is YOLODataset:
             ds.__class__ = cls
+            for k, v in attrs.items():  # settings a subclass reads while loading (e.g. soft_min_score)
+                setattr(ds, k, v)
             ds.load_regions()
         elif any(ignore_path_of(lb["im_file"]).is_file() for lb in ds.labels[:100]):
             LOGGER.warning(f"ignore regions are used only with detection datasets, not {type(ds).__name__}")
@@ -163,6 +165,9 @@ class IgnoreRegionDataset(YOLODataset):
         """Append the image's regions as class ``-1`` rows before upstream builds its ``Instances``."""
         r = self.regions.get(label.get("im_file"))
         if r is not None and len(r) and not len(label.get("segments", [])) and label.get("keypoints") is None:
-            label["cls"] = np.concatenate([label["cls"].reshape(-1, 1), np.full((len(r), 1), IGNORE_CLASS, np.float32)])
+            c0 = label["cls"]
+            cls = c0.reshape(-1, c0.shape[-1]) if c0.ndim == 2 else c0.reshape(-1, 1)
+            width = cls.shape[1]  # 1, or 1 + C with soft scores (soft.py): every column of a region row is -1
+            label["cls"] = np.concatenate([cls, np.full((len(r), width), IGNORE_CLASS, np.float32)]).astype(np.float32)
             label["bboxes"] = np.concatenate([label["bboxes"].reshape(-1, 4), r]).astype(np.float32)
         return super().update_labels_info(label)

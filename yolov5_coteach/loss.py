@@ -143,6 +143,10 @@ class AnchorFreeLoss(v8DetectionLoss):
         )
         fg = fg.bool()
         rows = target_rows(batch["batch_idx"].to(self.device), target_gt_idx, fg)
+        soft = batch.get("soft_scores")
+        if soft is not None and len(soft):  # soft distillation: the teacher's scores replace the one-hot label
+            align = target_scores.sum(-1, keepdim=True)  # one-hot x normalised alignment -> the alignment
+            target_scores = align * soft.to(self.device, target_scores.dtype)[rows.clamp(min=0)] * fg[..., None]
         region = None
         boxes, images = regions_to_pixels(batch, d.imgsz)
         if len(boxes):

@@ -33,6 +33,7 @@ from .compat import (
 from .config import CoTeachConfig, split_overrides
 from .anchor.upstream import is_upstream_checkpoint, load_upstream_checkpoint
 from .ignore_regions import IgnoreRegionDataset, split_ignore_rows
+from .soft import SoftLabelDataset, split_soft_scores
 from .resources import find_config
 from .instrument import NoiseProbe, find_noise_log, selection_quality
 from .pair import CoTeachPair, models_identical
@@ -188,7 +189,7 @@ class CoTeachTrainer(DetectionTrainer):
     @property
     def has_peer(self) -> bool:
         """True unless training one model plainly (mode ``none``)."""
-        return self.coteach.coteach_mode != "none"
+        return self.coteach.coteach_mode not in ("none", "soft")
 
     # ---- model ---------------------------------------------------------------------------------------------
     def setup_model(self):
@@ -311,12 +312,21 @@ class CoTeachTrainer(DetectionTrainer):
         """Upstream's dataset; for training, one that also carries the images' ignore regions (``ignore_regions``)."""
         ds = super().build_dataset(img_path, mode, batch)
         if mode == "train":
-            ds = IgnoreRegionDataset.from_dataset(ds)
+            if self.coteach.coteach_mode == "soft":  # the auto labels with their scores (soft.py)
+                ds = SoftLabelDataset.from_dataset(ds, soft_min_score=float(self.coteach.soft_min_score))
+                if not isinstance(ds, SoftLabelDataset):
+                    raise ValueError(f"--mode soft needs a detection dataset, got {type(ds).__name__}")
+            else:
+                ds = IgnoreRegionDataset.from_dataset(ds)
         return ds
 
     def preprocess_batch(self, batch: dict) -> dict:
-        """Upstream's preprocessing, then the ignore regions leave the targets (``batch["ignore_bboxes"]``)."""
-        return split_ignore_rows(super().preprocess_batch(batch))
+        """Upstream's preprocessing, then the ignore regions leave the targets (``batch["ignore_bboxes"]``) and, in
+        soft mode, the teacher's scores leave the class column (``batch["soft_scores"]``)."""
+        batch = split_ignore_rows(super().preprocess_batch(batch))
+        if self.coteach.coteach_mode == "soft":
+            batch = split_soft_scores(batch, len(self.data["names"]))
+        return batch
 
     # ---- validation ----------------------------------------------------------------------------------------
     def get_validator(self):
@@ -600,7 +610,7 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
     """``on_train_epoch_start``: set r_e for this epoch (the paper counts epochs from 1)."""
     pair = unwrap_model(trainer.model)
     cfg = trainer.coteach
-    pair.rate = forget_rate(trainer.epoch + 1, cfg.noise_rate, cfg.ramp_epochs) if cfg.coteach_mode != "none" else 0.0
+    pair.rate = forget_rate(trainer.epoch + 1, cfg.noise_rate, cfg.ramp_epochs) if trainer.has_peer else 0.0
 
 
 __all__ = ["CoTeachTrainer", "CoTeachValidator", "atomic_write_bytes"]

@@ -199,6 +199,7 @@ class AnchorAssignment:
     n_targets: int
     n_images: int
     regions: list | None = None  # per level (B, 1, ny, nx) bool: cells centred in an ignore region (never background)
+    soft: torch.Tensor | None = None  # (N, nc) soft class targets per target row (soft distillation)
 
     def expand_images(self, drop: torch.Tensor) -> torch.Tensor:
         """Dropped images stay a (B,) mask: ``masked_loss`` removes their positives and all their cells."""
@@ -231,8 +232,9 @@ class AnchorLoss(ComputeLoss):
         rows = torch.cat(pos.rows)
         images = torch.cat([ix[0] for ix in pos.indices])
         fg = torch.ones(rows.shape[0], dtype=torch.bool, device=self.device)
+        soft = batch.get("soft_scores")
         return AnchorAssignment(pos, fg, rows, images, int(batch["cls"].shape[0]), int(p[0].shape[0]),
-                                self.region_cells(p, batch))
+                                self.region_cells(p, batch), None if soft is None else soft.to(self.device).float())
 
     def region_cells(self, p: list[torch.Tensor], batch: dict) -> list[torch.Tensor] | None:
         """Per level, the (B, 1, ny, nx) cells whose centre lies in one of the image's ignore regions; None if none."""
@@ -324,11 +326,16 @@ class AnchorLoss(ComputeLoss):
                 iou = iou.detach().clamp(0).type(tobj.dtype)
                 if self.gr < 1:
                     iou = (1.0 - self.gr) + self.gr * iou
+                if a.soft is not None:  # soft distillation: objectness target scaled by the teacher's confidence
+                    iou = iou * a.soft[a.pos.rows[i][kept]].amax(-1).type(iou.dtype)
                 weight[bk, ak, gjk, gik] = 1.0  # ... unless a kept positive shares it
                 tobj[bk, ak, gjk, gik] = iou
                 if self.nc > 1:
-                    t = torch.zeros_like(psk[:, 5:])
-                    t[range(int(kept.sum())), a.pos.tcls[i][kept]] = 1.0
+                    if a.soft is not None:  # soft distillation: the teacher's scores of the positive's target row
+                        t = a.soft[a.pos.rows[i][kept]].type(psk.dtype)
+                    else:
+                        t = torch.zeros_like(psk[:, 5:])
+                        t[range(int(kept.sum())), a.pos.tcls[i][kept]] = 1.0
                     lcls += self.BCEcls(psk[:, 5:], t)
             if keep is None and keep_cls is None and ignore is None and a.regions is None:  # upstream's mean
                 lobj += self.BCEobj(pi[..., 4], tobj) * self.balance[i]
