@@ -187,3 +187,62 @@ def make_demo(
     write_text_atomic(marker, json.dumps({"spec": spec, "counts": counts}, indent=1))
     return root
 
+
+
+def simulated_auto_labels(demo_root: str | Path, out: str | Path, seed: int = 0) -> Path:
+    """A demo dataset with *simulated* teacher auto labels (``auto_labels/train/*.npz``) for soft distillation.
+
+    The demo has no real teacher (the offline OWLv2 is random), so the experiment runner's demo preset simulates the
+    scores a VLM gives its boxes, as an assumption stated here: every noisy train box keeps its label class on top,
+    with a score in U(0.5, 0.95) for a correct class (clean or loose box), U(0.3, 0.6) for a wrong class (the true
+    class then gets U(0.15, 0.45)), U(0.3, 0.5) for a box on a distractor or on background; each missed object
+    becomes an auto label of its class scored U(0.05, 0.3), below the 0.3 pseudo-label threshold (what a VLM saw but
+    pseudo labelling threw away). Other classes get U(0, 0.1). Images are linked, labels copied (the pseudo labels
+    are the demo's noisy ones). Returns the new dataset's yaml.
+    """
+    from .labeller import save_npz_atomic
+
+    demo_root, out = Path(demo_root), Path(out)
+    log = json.loads((demo_root / "noise.json").read_text())["images"]
+    rng = np.random.default_rng(seed)
+    nc = len(NAMES)
+    for split in ("train", "val"):
+        for im in sorted((demo_root / "images" / split).glob("*.jpg")):
+            _link(im, out / "images" / split / im.name)
+            lab = demo_root / "labels" / split / f"{im.stem}.txt"
+            write_text_atomic(out / "labels" / split / lab.name, lab.read_text() if lab.exists() else "")
+    for stem, rec in log.items():
+        noisy = [tuple(float(x) for x in ln.split()) for ln in
+                 (demo_root / "labels" / "train" / f"{stem}.txt").read_text().splitlines() if ln.strip()]
+        clean = [tuple(float(x) for x in ln.split()) for ln in
+                 (demo_root / "clean" / "labels" / "train" / f"{stem}.txt").read_text().splitlines() if ln.strip()]
+        missed = [tuple(m) for m in rec["missed"]]
+        kept_clean = [c for c in clean if not any(np.allclose(c, m) for m in missed)]  # noisy boxes follow these
+        boxes, scores = [], []
+        for i, (b, tag) in enumerate(zip(noisy, rec["tags"])):
+            s = rng.uniform(0.0, 0.1, nc)
+            c = int(b[0])
+            if tag in ("halluc", "background"):
+                s[c] = rng.uniform(0.3, 0.5)
+            elif "wrong" in tag:
+                s[c] = rng.uniform(0.3, 0.6)
+                if i < len(kept_clean):
+                    s[int(kept_clean[i][0])] = rng.uniform(0.15, 0.45)
+            else:
+                s[c] = rng.uniform(0.5, 0.95)
+            boxes.append(b[1:])
+            scores.append(s)
+        for m in missed:
+            s = rng.uniform(0.0, 0.05, nc)
+            s[int(m[0])] = rng.uniform(0.05, 0.3)
+            boxes.append(m[1:])
+            scores.append(s)
+        save_npz_atomic(out / "auto_labels" / "train" / f"{stem}.npz",
+                        boxes=np.array(boxes, np.float32).reshape(-1, 4), scores=np.array(scores, np.float16).reshape(-1, nc),
+                        objectness=np.array([max(s) for s in scores], np.float16), image_size=np.array([0, 0], np.int32))
+    import yaml
+
+    y = out / "data.yaml"
+    write_text_atomic(y, yaml.safe_dump({"path": str(out.resolve()), "train": "images/train", "val": "images/val",
+                                         "names": NAMES, "teacher": "simulated (yolov5_coteach.demo.simulated_auto_labels)"}))
+    return y
