@@ -242,3 +242,34 @@ def test_split_keep_in_the_anchor_head():
     # equal masks: exactly the joint drop
     q = [t.detach() for t in p]
     assert torch.allclose(fam.masked_loss(q, a, box_keep)[0], fam.masked_loss(q, a, box_keep, None, box_keep)[0])
+
+
+def test_missed_objects_in_the_anchor_head():
+    from yolov5_coteach.anchor.loss import AnchorLoss
+    from yolov5_coteach.config import CoTeachConfig
+    from yolov5_coteach.criterion import CoTeachCriterion
+
+    f, g = _model(3), _model(3)
+    batch = _batch(3)
+    p = [t.detach().requires_grad_(True) for t in f(batch["img"])]
+    with torch.no_grad():
+        q = [t.detach().clone() for t in g(batch["img"])]
+    for t in q:
+        t[..., 4:] = 5.0  # g is sure of an object everywhere
+    fam = AnchorLoss(f)
+    conf = fam.confidence([t.detach() for t in p])
+    tau = float(max(c.max() for c in conf)) * 0.99  # f is "confident" only at its single most confident cell
+    crit = CoTeachCriterion(fam, AnchorLoss(g), CoTeachConfig(missed_conf=tau))
+    crit.rate = 0.2
+    loss, _ = crit(p, q, batch)
+    loss[:3].sum().backward()
+    top = [(c > tau).view(c.shape[0], c.shape[2], c.shape[3]) for c in conf]
+    n_top = sum(int(t.sum()) for t in top)
+    assert n_top >= 1
+    for lvl, t in enumerate(top):
+        grads = p[lvl].grad[..., 4].permute(0, 2, 3, 1)[t]  # (cells, na)
+        a = fam.assign(p, batch)
+        b, an, gj, gi = a.pos.indices[lvl]
+        is_pos = torch.zeros_like(t)
+        is_pos[b, gj, gi] = True
+        assert torch.count_nonzero(grads[~is_pos[t]]) == 0  # both see an object there: no background gradient

@@ -157,3 +157,28 @@ def test_split_keep_masks_box_and_class_terms_apart(model):
     joint, _ = fam.masked_loss(d, a, box_keep & cls_keep)
     same, _ = fam.masked_loss(d, a, box_keep & cls_keep, None, box_keep & cls_keep)
     assert torch.allclose(joint, same)
+
+
+@pytest.mark.parametrize("tau, ignored", [(0.5, True), (0.999, False)])
+def test_missed_objects_seen_by_both_models_are_not_background(tau, ignored):
+    # both models' class biases at +3 (sigmoid 0.95): they "see" an object at every anchor. With missed_conf 0.5 no
+    # background anchor is taught as background; with 0.999 nothing changes.
+    f, g = make_model(0), make_model(1)
+    for m in (f, g):
+        for seq in m.model[-1].cv3:
+            seq[-1].bias.data.fill_(3.0)
+    batch = make_batch()
+    crit = CoTeachCriterion(AnchorFreeLoss(f), AnchorFreeLoss(g), CoTeachConfig(missed_conf=tau))
+    crit.rate = 0.2
+    lf, lg = crit.loss_f, crit.loss_g
+    d_f = lf.decode(f(batch["img"]))
+    d_f.pred_scores.retain_grad()
+    decode = lf.decode
+    lf.decode = lambda preds: d_f  # hand the criterion this decoded output, to read its gradient
+    loss, _ = crit(None, g(batch["img"]), batch)
+    lf.decode = decode
+    loss[:3].sum().backward()
+    a = lf.assign(d_f, batch)
+    bg_grad = d_f.pred_scores.grad[~a.fg]
+    assert (torch.count_nonzero(bg_grad) == 0) == ignored
+    assert torch.count_nonzero(d_f.pred_scores.grad[a.fg]) > 0  # positives are taught either way

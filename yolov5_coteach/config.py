@@ -48,6 +48,9 @@ class CoTeachConfig:
             ignored) or ``split`` (beyond the paper: the box terms (box, dfl) and the class terms (cls, obj) of l_sel
             are ranked apart, and an object whose box the peer rejects keeps its class/objectness supervision and
             vice versa; a loose box is then still taught as an object of its class).
+        missed_conf: beyond the paper (issue 12): background anchors (anchor head: cells) where *both* models
+            predict an object with confidence above this are left out of the background term, as a missed object
+            there would be (never taught as background); ``None`` turns it off. Active once the forget rate is > 0.
         noise_rate: r̂, the estimated share of noisy positives (paper: 0.2).
         ramp_epochs: T_k, epochs over which the forget rate ramps from 0 to r̂; ``None`` (the default, for every
             entry point) means half of the run's epochs, the paper's 150 of 300 (``resolve_ramp``).
@@ -77,6 +80,7 @@ class CoTeachConfig:
     anchor_t: float = 4.0  # anchor head: anchor-target wh ratio limit (upstream)
     autoanchor: bool = True  # anchor head: re-fit anchors when the best possible recall < 0.98 (never on resume)
     drop_obj: str = "ignore"  # anchor head: a dropped positive's objectness: ignore | background | positive
+    missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
     soft_min_score: float = 0.1  # soft mode: auto labels whose best class score is below this are not targets
     noise_log: str = "auto"  # noise.json of injected noise: 'auto' (found next to the train images), 'none', or a path
 
@@ -118,6 +122,8 @@ class CoTeachConfig:
             raise ValueError(f"coteach key 'noise_rate' must be in [0, 1), got {self.noise_rate}")
         if self.ramp_epochs is not None and int(self.ramp_epochs) < 0:
             raise ValueError(f"coteach key 'ramp_epochs' must be >= 0, got {self.ramp_epochs}")
+        if self.missed_conf is not None and not 0.0 < float(self.missed_conf) < 1.0:
+            raise ValueError(f"coteach key 'missed_conf' must be in (0, 1) or None, got {self.missed_conf}")
         if not 0.0 <= float(self.soft_min_score) < 1.0:
             raise ValueError(f"coteach key 'soft_min_score' must be in [0, 1), got {self.soft_min_score}")
         if self.cpu_threads is not None and int(self.cpu_threads) < 1:

@@ -121,6 +121,12 @@ class CoTeachCriterion:
         d_g = lg_fam.decode(preds_g)
         a_g = lg_fam.assign(d_g, batch)
         keep_f = keep_g = ignore_f = ignore_g = None
+        if self.rate > 0 and self.cfg.missed_conf is not None:  # both see an object no label covers: not background
+            tau = float(self.cfg.missed_conf)
+            seen = [c_f > tau for c_f in _as_list(lf_fam.confidence(d_f))]
+            seen = [s_f & (c_g > tau) for s_f, c_g in zip(seen, _as_list(lg_fam.confidence(d_g)))]
+            a_f = lf_fam.with_background_ignored(a_f, seen)
+            a_g = lg_fam.with_background_ignored(a_g, seen)
         if self.rate > 0:
             sig = self.cfg.select_signal
             peer_on_f = lg_fam.selection_terms(d_g, a_f, batch, sig)  # g judges f's positives
@@ -138,6 +144,10 @@ class CoTeachCriterion:
         items["keep_f"] = _kept_share(a_f.fg, keep_f, cls_f)
         items["keep_g"] = _kept_share(a_g.fg, keep_g, cls_g)
         return torch.cat([loss_f, loss_g]) * bs, items
+
+
+def _as_list(x):
+    return list(x) if isinstance(x, (list, tuple)) else [x]
 
 
 def _kept_share(fg: torch.Tensor, keep: torch.Tensor | None, keep_cls: torch.Tensor | None = None) -> torch.Tensor:

@@ -154,6 +154,18 @@ class AnchorFreeLoss(v8DetectionLoss):
         return Assignment(fg, rows, target_bboxes, target_scores, int(batch["cls"].shape[0]), region)
 
     @torch.no_grad()
+    def confidence(self, d: Decoded) -> torch.Tensor:
+        """(B, A) the model's best class probability at every anchor (its detection confidence)."""
+        return d.pred_scores.detach().sigmoid().amax(-1)
+
+    @staticmethod
+    def with_background_ignored(a: Assignment, masks: list[torch.Tensor]) -> Assignment:
+        """``a`` with the background anchors of ``masks`` ((B, A) bool, one entry) added to its ignore regions."""
+        extra = masks[0] & ~a.fg
+        a.region = extra if a.region is None else a.region | extra
+        return a
+
+    @torch.no_grad()
     def selection_terms(self, d: Decoded, a: Assignment, batch: dict, signal: str = "hard") -> dict[str, torch.Tensor]:
         """Per-positive loss terms of the model that produced ``d``, at the positives and targets of ``a``.
 

@@ -256,6 +256,24 @@ class AnchorLoss(ComputeLoss):
             yield i, pi, pi[b, an, gj, gi]
 
     @torch.no_grad()
+    def confidence(self, p) -> list[torch.Tensor]:
+        """Per level (B, 1, ny, nx): the best objectness × class probability over the cell's anchors."""
+        out = []
+        for pi in p:
+            conf = pi[..., 4].detach().sigmoid()
+            if self.nc > 1:
+                conf = conf * pi[..., 5:].detach().sigmoid().amax(-1)
+            out.append(conf.amax(1, keepdim=True))
+        return out
+
+    @staticmethod
+    def with_background_ignored(a: AnchorAssignment, masks: list[torch.Tensor]) -> AnchorAssignment:
+        """``a`` with the cells of ``masks`` (per level (B, 1, ny, nx) bool) out of the background BCE (kept positives
+        there are still taught, as for ignore regions)."""
+        a.regions = list(masks) if a.regions is None else [r | m for r, m in zip(a.regions, masks)]
+        return a
+
+    @torch.no_grad()
     def selection_terms(self, p, a: AnchorAssignment, batch: dict, signal: str = "hard") -> dict[str, torch.Tensor]:
         """The judging model's terms at ``a``'s positives: ``box`` 1 − CIoU, ``cls`` mean BCE vs the hard one-hot label
         (0 for nc = 1), ``obj`` BCE of objectness vs 1; each (M,) in ``a``'s order."""
