@@ -38,3 +38,14 @@ def tiny_owlv2(tmp_path_factory):
     from yolov5_coteach.owl_offline import save_random_owlv2
 
     return save_random_owlv2(tmp_path_factory.mktemp("owlv2"), image_size=64, tiny=True)
+
+
+@pytest.fixture(scope="session")
+def coteach_run(tiny_demo, tmp_path_factory):
+    """One 2-epoch co-teaching run on the tiny demo (shared: treat the trainer as read-only)."""
+    from yolov5_coteach.cli import get_args_parser, main
+
+    args = ["--data", str(tiny_demo), "--project", str(tmp_path_factory.mktemp("runs")), "--cfg", "yolov5n.yaml",
+            "--imgsz", "64", "--batch-size", "8", "--device", "cpu", "--workers", "0", "--no-plots", "--exist-ok",
+            "--noise-rate", "0.3", "--ramp-epochs", "1", "--epochs", "2", "--name", "co"]
+    return main(get_args_parser().parse_args(args))

@@ -22,11 +22,6 @@ def run(tmp_path, data, *extra):
     return main(args)
 
 
-@pytest.fixture(scope="module")
-def coteach_run(tiny_demo, tmp_path_factory):
-    return run(tmp_path_factory.mktemp("runs"), tiny_demo, "--epochs", "2", "--name", "co")
-
-
 def test_writes_both_models_and_metrics(coteach_run):
     t = coteach_run
     w = t.save_dir / "weights"

@@ -81,6 +81,8 @@ class CoTeachConfig:
     autoanchor: bool = True  # anchor head: re-fit anchors when the best possible recall < 0.98 (never on resume)
     drop_obj: str = "ignore"  # anchor head: a dropped positive's objectness: ignore | background | positive
     missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
+    review: bool = True  # pairs: write review.csv (every train box's verdict, confident unlabelled detections) at the end
+    review_conf: float = 0.5  # review queue: confidence both models need for an unlabelled detection to be listed
     soft_min_score: float = 0.1  # soft mode: auto labels whose best class score is below this are not targets
     noise_log: str = "auto"  # noise.json of injected noise: 'auto' (found next to the train images), 'none', or a path
 
@@ -124,6 +126,8 @@ class CoTeachConfig:
             raise ValueError(f"coteach key 'ramp_epochs' must be >= 0, got {self.ramp_epochs}")
         if self.missed_conf is not None and not 0.0 < float(self.missed_conf) < 1.0:
             raise ValueError(f"coteach key 'missed_conf' must be in (0, 1) or None, got {self.missed_conf}")
+        if not 0.0 < float(self.review_conf) < 1.0:
+            raise ValueError(f"coteach key 'review_conf' must be in (0, 1), got {self.review_conf}")
         if not 0.0 <= float(self.soft_min_score) < 1.0:
             raise ValueError(f"coteach key 'soft_min_score' must be in [0, 1), got {self.soft_min_score}")
         if self.cpu_threads is not None and int(self.cpu_threads) < 1:

@@ -35,6 +35,7 @@ from .anchor.upstream import is_upstream_checkpoint, load_upstream_checkpoint
 from .ignore_regions import IgnoreRegionDataset, split_ignore_rows
 from .soft import SoftLabelDataset, split_soft_scores
 from .resources import find_config
+from .review import build_review
 from .instrument import NoiseProbe, find_noise_log, selection_quality
 from .pair import CoTeachPair, models_identical
 from .schedule import forget_rate
@@ -405,6 +406,12 @@ class CoTeachTrainer(DetectionTrainer):
             self._final_metrics_g = self.metrics_g
         super().final_eval()
         self._final_metrics_g = None
+        if self.has_peer and self.coteach.review and RANK in {-1, 0} and self.ema is not None:
+            try:  # the run's weights are saved already: a failure here only costs the queue, never the run
+                path = build_review(self, conf=float(self.coteach.review_conf))
+                LOGGER.info(f"review queue: {path} (python -m yolov5_coteach.review {path} renders the worst)")
+            except Exception as e:  # noqa: BLE001
+                LOGGER.warning(f"review queue not written: {type(e).__name__}: {e}")
 
     def run_callbacks(self, event: str):
         """Upstream callbacks; the final ``on_fit_epoch_end`` gets g's final metrics next to f's (loggers log both)."""

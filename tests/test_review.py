@@ -1,0 +1,44 @@
+"""The review queue: one row per train box in the label files' own coordinates, unlabelled detections, the sheet."""
+
+import copy
+
+import numpy as np
+import pytest
+
+from yolov5_coteach.review import build_review, contact_sheet, rank01
+
+pytestmark = pytest.mark.slow
+
+
+def test_rank01_by_hand():
+    assert rank01(np.array([0.3, np.nan, 0.1, 0.2])).tolist() == [2 / 3, 1.0, 0.0, 1 / 3]
+
+
+def test_review_queue_after_a_run(coteach_run, tiny_demo, tmp_path):
+    import pandas as pd
+
+    t = coteach_run
+    df = pd.read_csv(t.save_dir / "review.csv")  # written at the end of every pair's run
+    labels = df[df.kind == "label"]
+    root = tiny_demo.parent / "demo"
+    files = sorted((root / "labels" / "train").glob("*.txt"))
+    n_boxes = sum(len([ln for ln in f.read_text().splitlines() if ln.strip()]) for f in files)
+    assert len(labels) == n_boxes  # every train box, once
+    assert labels["image"].str.startswith("images/train/").all()  # relative to the dataset root
+    for _, r in labels.head(10).iterrows():  # the label files' own coordinates
+        lines = (root / "labels" / "train" / (r["image"].split("/")[-1][:-4] + ".txt")).read_text().splitlines()
+        c, cx, cy, w, h = (float(x) for x in lines[int(r["box"])].split())
+        assert int(r["cls"]) == int(c) and abs(r["cx"] - cx) < 2e-3 and abs(r["w"] - w) < 2e-3
+    assert list(df["suspect"]) == sorted(df["suspect"], reverse=True)
+    # models that see an object everywhere: confident detections no label covers are listed as unlabelled
+    t = copy.copy(t)  # the run is shared with other tests: change a copy of its EMA only
+    t.ema = copy.deepcopy(t.ema)
+    for seq in t.ema.ema.model_f.model[-1].cv3:
+        seq[-1].bias.data.fill_(6.0)
+    t.ema.ema.model_g = copy.deepcopy(t.ema.ema.model_f)  # and agree with each other box for box
+    out = build_review(t, tmp_path / "r.csv", conf=0.5)
+    df2 = pd.read_csv(out)
+    un = df2[df2.kind == "unlabelled"]
+    assert len(un) > 0 and (un[["det_conf_f", "det_conf_g"]] >= 0.5).all().all()
+    sheet = contact_sheet(out, root, tmp_path / "sheet.jpg", top=12)
+    assert sheet.is_file() and sheet.stat().st_size > 0

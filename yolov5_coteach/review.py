@@ -1,0 +1,238 @@
+"""The review queue (issue 12): what the pair decided about every train box, worst first, for a person to fix.
+
+At the end of a co-teaching run (``review: true``, the default for pairs) both EMA models score every train image
+without augmentation. For each labelled box the queue holds each model's selection score as judged by its peer
+(``l_sel`` of the peer at the model's own positives, as in training), whether that score falls in the final forget
+rate's top share over the whole train set (``dropped_f`` / ``dropped_g``: the global reading of the per-batch
+selection), and each model's best-overlapping detection (class, confidence, IoU with the label, box): a suggested
+correction. It also lists every *confident unlabelled detection*: both models detect the same class there
+(confidence ≥ ``review_conf``, IoU ≥ 0.5 between them) and no label overlaps it (IoU < 0.3): a likely missed object.
+
+``review.csv`` (pandas-readable, image paths relative to the dataset root, boxes normalised ``cx cy w h`` of the
+original image) is sorted by ``suspect`` (the mean of both peer-score ranks for labels; the pair's mean confidence for
+unlabelled detections, which come first when confident). Render the worst as a contact sheet::
+
+    python -m yolov5_coteach.review runs/coteach/exp/review.csv --top 48 --out review.jpg
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+COLUMNS = ("kind", "image", "box", "cls", "cx", "cy", "w", "h", "score_f", "score_g", "dropped_f", "dropped_g",
+           "det_cls_f", "det_conf_f", "det_iou_f", "det_cls_g", "det_conf_g", "det_iou_g",
+           "det_cx", "det_cy", "det_w", "det_h", "suspect")
+
+
+def _xywh2xyxy(b: torch.Tensor) -> torch.Tensor:
+    return torch.cat([b[:, :2] - b[:, 2:] / 2, b[:, :2] + b[:, 2:] / 2], 1)
+
+
+def _xyxy2xywh(b: torch.Tensor) -> torch.Tensor:
+    return torch.cat([(b[:, :2] + b[:, 2:]) / 2, b[:, 2:] - b[:, :2]], 1)
+
+
+def _to_original(xyxy: torch.Tensor, img_hw, ori_hw, ratio_pad) -> torch.Tensor:
+    """Letterboxed-pixel xyxy → normalised xyxy of the original image."""
+    from ultralytics.utils import ops
+
+    b = ops.scale_boxes(tuple(img_hw), xyxy.clone().float(), tuple(ori_hw), ratio_pad=ratio_pad)
+    h, w = ori_hw
+    return b / torch.tensor([w, h, w, h], dtype=b.dtype, device=b.device)
+
+
+def rank01(x: np.ndarray) -> np.ndarray:
+    """Ranks scaled to [0, 1] (NaN → 1: unrankable counts as most suspect).
+
+    Examples:
+        >>> rank01(np.array([0.3, np.nan, 0.1])).tolist()
+        [0.5, 1.0, 0.0]
+    """
+    x = np.where(np.isnan(x), np.inf, x)
+    r = np.empty(len(x))
+    r[np.argsort(x, kind="stable")] = np.arange(len(x))
+    return r / max(len(x) - 1, 1)
+
+
+@torch.no_grad()
+def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
+    """Score every train box with both EMA models and write ``review.csv`` (see the module docstring)."""
+    import torchvision
+    from ultralytics.data import build_dataloader
+    from ultralytics.utils.nms import non_max_suppression
+
+    from .criterion import object_scores
+
+    pair = trainer.ema.ema
+    crit = trainer.model.criterion if hasattr(trainer.model, "criterion") else None
+    if crit is None or crit.loss_g is None:
+        raise ValueError("the review queue needs a co-teaching pair (not mode none/soft)")
+    root = Path(trainer.data.get("path") or ".")
+    ds = trainer.build_dataset(trainer.data["train"], mode="val", batch=trainer.batch_size)
+    loader = build_dataloader(ds, trainer.batch_size, 0, shuffle=False, rank=-1)
+    models = {"f": pair.model_f, "g": pair.model_g}
+    recs = []
+    for batch in loader:
+        batch = trainer.preprocess_batch(batch)
+        img = batch["img"]
+        hw = img.shape[2:]
+        preds = {r: m(img) for r, m in models.items()}
+        dec = {r: crit.loss_f.decode(preds[r]) for r in models}
+        scores = {}
+        for me, peer in (("f", "g"), ("g", "f")):
+            a = crit.loss_f.assign(dec[me], batch)
+            terms = crit.loss_f.selection_terms(dec[peer], a, batch, crit.cfg.select_signal)
+            s, has = object_scores(terms, a, crit.cfg)
+            scores[me] = torch.where(has, s, torch.full_like(s, float("nan"))).cpu()
+        dets = {r: non_max_suppression(preds[r], conf_thres=0.05, iou_thres=0.6, nc=len(trainer.data["names"]))
+                for r in models}
+        bidx = batch["batch_idx"].long().cpu()
+        wh = torch.tensor([hw[1], hw[0], hw[1], hw[0]], dtype=torch.float32)
+        for b in range(img.shape[0]):
+            im_file = batch["im_file"][b]
+            rel = os.path.relpath(im_file, root) if root.is_dir() else im_file
+            ori, rp = batch["ori_shape"][b], batch["ratio_pad"][b]
+            rows = (bidx == b).nonzero().view(-1)
+            lab = _xywh2xyxy(batch["bboxes"][rows].float().cpu()) * wh  # letterboxed pixels
+            cls = batch["cls"][rows].view(-1).long().cpu()
+            d = {r: dets[r][b].float().cpu() for r in models}  # (n, 6) xyxy conf cls
+            lab_n = _xyxy2xywh(_to_original(lab, hw, ori, rp)) if len(lab) else lab
+            for j in range(len(rows)):
+                rec = {"kind": "label", "image": rel, "box": j, "cls": int(cls[j]),
+                       **dict(zip(("cx", "cy", "w", "h"), lab_n[j].tolist())),
+                       "score_f": float(scores["f"][rows[j]]), "score_g": float(scores["g"][rows[j]])}
+                best_box = None
+                for r in ("f", "g"):
+                    if len(d[r]):
+                        iou = torchvision.ops.box_iou(lab[j:j + 1], d[r][:, :4])[0]
+                        k = int(iou.argmax())
+                        rec.update({f"det_cls_{r}": int(d[r][k, 5]), f"det_conf_{r}": float(d[r][k, 4]),
+                                    f"det_iou_{r}": float(iou[k])})
+                        if best_box is None or float(d[r][k, 4]) > best_box[0]:
+                            best_box = (float(d[r][k, 4]), d[r][k:k + 1, :4])
+                if best_box is not None:
+                    bx = _xyxy2xywh(_to_original(best_box[1], hw, ori, rp))[0].tolist()
+                    rec.update(dict(zip(("det_cx", "det_cy", "det_w", "det_h"), bx)))
+                recs.append(rec)
+            # confident unlabelled detections: both models agree on an object no label covers
+            df, dg = d["f"][d["f"][:, 4] >= conf], d["g"][d["g"][:, 4] >= conf]
+            if len(df) and len(dg):
+                iou_fg = torchvision.ops.box_iou(df[:, :4], dg[:, :4])
+                iou_fg[df[:, 5:6] != dg[:, 5].view(1, -1)] = 0.0  # same class only
+                best = iou_fg.max(1)
+                for k in (best.values >= 0.5).nonzero().view(-1).tolist():
+                    if len(lab) and float(torchvision.ops.box_iou(df[k:k + 1, :4], lab).max()) >= 0.3:
+                        continue
+                    gk = int(best.indices[k])
+                    bx = _xyxy2xywh(_to_original(df[k:k + 1, :4], hw, ori, rp))[0].tolist()
+                    recs.append({"kind": "unlabelled", "image": rel, "box": -1, "cls": int(df[k, 5]),
+                                 **dict(zip(("cx", "cy", "w", "h"), bx)),
+                                 "det_cls_f": int(df[k, 5]), "det_conf_f": float(df[k, 4]),
+                                 "det_cls_g": int(dg[gk, 5]), "det_conf_g": float(dg[gk, 4]),
+                                 "suspect": (float(df[k, 4]) + float(dg[gk, 4])) / 2})
+    labels = [r for r in recs if r["kind"] == "label"]
+    rate = float(crit.rate)
+    for role in ("f", "g"):
+        s = np.array([r[f"score_{role}"] for r in labels], float)
+        if len(s):
+            thr = np.nanquantile(s, 1 - rate) if rate > 0 and (~np.isnan(s)).any() else np.inf
+            for r, v in zip(labels, s):
+                r[f"dropped_{role}"] = bool(v > thr) if not np.isnan(v) else True
+    if labels:
+        rk = (rank01(np.array([r["score_f"] for r in labels])) + rank01(np.array([r["score_g"] for r in labels]))) / 2
+        for r, v in zip(labels, rk):
+            r["suspect"] = float(v)
+    recs.sort(key=lambda r: -r.get("suspect", 0.0))
+    out = Path(out or trainer.save_dir / "review.csv")
+    tmp = out.with_name(f".{out.name}.tmp")
+    with open(tmp, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(COLUMNS))
+        w.writeheader()
+        for r in recs:
+            w.writerow({k: (round(v, 5) if isinstance(v, float) else v) for k, v in r.items()})
+    os.replace(tmp, out)
+    return out
+
+
+def contact_sheet(csv_path: str | Path, root: str | Path, out: str | Path, top: int = 48, tile: int = 160,
+                  names: dict | None = None) -> Path:
+    """Draw the ``top`` rows of a review queue as image crops (label in red, the pair's best detection in green)."""
+    import cv2
+    import pandas as pd
+
+    df = pd.read_csv(csv_path).head(top)
+    root = Path(root)
+    tiles = []
+    for _, r in df.iterrows():
+        im = cv2.imread(str(root / r["image"]))
+        if im is None:
+            continue
+        h, w = im.shape[:2]
+
+        def xyxy(cx, cy, bw, bh):
+            return int((cx - bw / 2) * w), int((cy - bh / 2) * h), int((cx + bw / 2) * w), int((cy + bh / 2) * h)
+
+        x1, y1, x2, y2 = xyxy(r["cx"], r["cy"], r["w"], r["h"])
+        cv2.rectangle(im, (x1, y1), (x2, y2), (0, 0, 255), 1)
+        if not pd.isna(r.get("det_cx")):
+            d = xyxy(r["det_cx"], r["det_cy"], r["det_w"], r["det_h"])
+            cv2.rectangle(im, d[:2], d[2:], (0, 200, 0), 1)
+        m = max(x2 - x1, y2 - y1)  # a crop around the box, twice its size
+        cx, cy = (x1 + x2) // 2, (y1 + y2) // 2
+        crop = im[max(0, cy - m): cy + m, max(0, cx - m): cx + m]
+        crop = cv2.resize(crop if crop.size else im, (tile, tile))
+        name = (names or {}).get(int(r["cls"]), str(int(r["cls"])))
+        cv2.putText(crop, f"{r['kind'][:5]} {name} {r['suspect']:.2f}", (2, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
+                    (255, 255, 255), 1)
+        tiles.append(crop)
+    if not tiles:
+        raise ValueError(f"no readable images for the rows of {csv_path} under {root}")
+    cols = min(8, len(tiles))
+    while len(tiles) % cols:
+        tiles.append(np.zeros_like(tiles[0]))
+    sheet = np.vstack([np.hstack(tiles[i:i + cols]) for i in range(0, len(tiles), cols)])
+    out = Path(out)
+    tmp = out.with_name(f".tmp{os.getpid()}{out.suffix}")
+    cv2.imwrite(str(tmp), sheet)
+    os.replace(tmp, out)
+    return out
+
+
+def get_args_parser() -> argparse.ArgumentParser:
+    """Arguments of ``python -m yolov5_coteach.review``."""
+    p = argparse.ArgumentParser(description="Render the worst rows of a review queue as a contact sheet.")
+    p.add_argument("csv", help="review.csv of a run")
+    p.add_argument("--root", default=None, help="dataset root the image paths are relative to (default: from the "
+                                                "run's args.yaml)")
+    p.add_argument("--top", type=int, default=48)
+    p.add_argument("--out", default=None, help="output image (default: review.jpg next to the csv)")
+    return p
+
+
+def main(args: argparse.Namespace) -> Path:
+    """Render the sheet and print its path."""
+    import yaml
+
+    csv_path = Path(args.csv)
+    root, names = args.root, None
+    if root is None:
+        run_args = csv_path.parent / "args.yaml"
+        if not run_args.is_file():
+            raise SystemExit(f"--root is needed: {run_args} not found")
+        from ultralytics.data.utils import check_det_dataset
+
+        data = check_det_dataset(yaml.safe_load(run_args.read_text())["data"])
+        root, names = data["path"], data["names"]
+    out = contact_sheet(csv_path, root, args.out or csv_path.with_name("review.jpg"), args.top, names=names)
+    print(out)
+    return out
+
+
+if __name__ == "__main__":
+    main(get_args_parser().parse_args())
