@@ -48,6 +48,9 @@ class CoTeachConfig:
             ignored) or ``split`` (beyond the paper: the box terms (box, dfl) and the class terms (cls, obj) of l_sel
             are ranked apart, and an object whose box the peer rejects keeps its class/objectness supervision and
             vice versa; a loose box is then still taught as an object of its class).
+        box_correct, correct_conf: beyond the paper (issue 12): a box target moves toward the peer's box of the
+            object by ``box_correct · ramp · c`` where the peer's confidence ``c`` in its class is ≥ ``correct_conf``
+            and its box overlaps the label (IoU ≥ 0.5); ``ramp = r_e / r̂`` (``correction.py``). 0 turns it off.
         missed_conf: beyond the paper (issue 12): background anchors (anchor head: cells) where *both* models
             predict an object with confidence above this are left out of the background term, as a missed object
             there would be (never taught as background); ``None`` turns it off. Active once the forget rate is > 0.
@@ -80,6 +83,8 @@ class CoTeachConfig:
     anchor_t: float = 4.0  # anchor head: anchor-target wh ratio limit (upstream)
     autoanchor: bool = True  # anchor head: re-fit anchors when the best possible recall < 0.98 (never on resume)
     drop_obj: str = "ignore"  # anchor head: a dropped positive's objectness: ignore | background | positive
+    box_correct: float = 0.0  # box correction by the peer: blend strength at full ramp and confidence (0 = off)
+    correct_conf: float = 0.5  # box correction: the peer's class confidence needed to move a box
     missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
     review: bool = True  # pairs: write review.csv (every train box's verdict, confident unlabelled detections) at the end
     review_conf: float = 0.5  # review queue: confidence both models need for an unlabelled detection to be listed
@@ -124,6 +129,9 @@ class CoTeachConfig:
             raise ValueError(f"coteach key 'noise_rate' must be in [0, 1), got {self.noise_rate}")
         if self.ramp_epochs is not None and int(self.ramp_epochs) < 0:
             raise ValueError(f"coteach key 'ramp_epochs' must be >= 0, got {self.ramp_epochs}")
+        for k in ("box_correct", "correct_conf"):
+            if not 0.0 <= float(getattr(self, k)) <= 1.0:
+                raise ValueError(f"coteach key '{k}' must be in [0, 1], got {getattr(self, k)}")
         if self.missed_conf is not None and not 0.0 < float(self.missed_conf) < 1.0:
             raise ValueError(f"coteach key 'missed_conf' must be in (0, 1) or None, got {self.missed_conf}")
         if not 0.0 < float(self.review_conf) < 1.0:

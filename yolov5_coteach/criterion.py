@@ -9,6 +9,7 @@ from __future__ import annotations
 import torch
 
 from .config import BOX_TERMS, CLASS_TERMS, CoTeachConfig
+from .correction import corrected_targets, object_boxes
 from .distributed import gather_candidates
 from .selection import aggregate_terms, candidate_scores, combine_terms, select_small_loss
 
@@ -103,6 +104,20 @@ class CoTeachCriterion:
             mask[fg] = (select_over_batch(sub, has, self.rate, cfg) if sub else torch.ones_like(has))[spread]
         return keep, None, keep_cls
 
+    def correct_boxes(self, batch: dict, *sides) -> None:
+        """Move each model's box targets toward its peer's boxes where the peer sees the object (``correction.py``);
+        the strength ramps with the forget rate (``r_e / r̂``)."""
+        cfg = self.cfg
+        ramp = min(1.0, self.rate / cfg.noise_rate) if cfg.noise_rate > 0 else 1.0
+        xywh = batch["bboxes"].float()
+        label = torch.cat([xywh[:, :2] - xywh[:, 2:] / 2, xywh[:, :2] + xywh[:, 2:] / 2], 1)
+        for fam, d, a, peer_fam, d_peer in sides:
+            pb, pc = peer_fam.peer_boxes(d_peer, a, batch)
+            ob, oc = object_boxes(pb, pc, a.fg_rows, a.n_targets)
+            new, moved = corrected_targets(label.to(ob.device), ob, oc, cfg.box_correct * ramp, cfg.correct_conf)
+            fam.set_target_boxes(d, a, new, moved)
+            self.moved_share = float(moved.float().mean()) if len(moved) else 0.0
+
     def __call__(self, preds_f, preds_g, batch: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Loss of both models on one mini-batch.
 
@@ -135,6 +150,8 @@ class CoTeachCriterion:
             keep_g, ignore_g, cls_g = self.keep_masks(peer_on_g, a_g)
         else:
             cls_f = cls_g = None
+        if self.rate > 0 and self.cfg.box_correct > 0:  # after the selection, which judges the labels as given
+            self.correct_boxes(batch, (lf_fam, d_f, a_f, lg_fam, d_g), (lg_fam, d_g, a_g, lf_fam, d_f))
         # keep_cls only when split: a family without it (the interface before drop_terms) still works for "all"
         loss_f, items_f = lf_fam.masked_loss(d_f, a_f, keep_f, ignore_f, *([cls_f] if cls_f is not None else []))
         loss_g, items_g = lg_fam.masked_loss(d_g, a_g, keep_g, ignore_g, *([cls_g] if cls_g is not None else []))

@@ -154,6 +154,27 @@ class AnchorFreeLoss(v8DetectionLoss):
         return Assignment(fg, rows, target_bboxes, target_scores, int(batch["cls"].shape[0]), region)
 
     @torch.no_grad()
+    def peer_boxes(self, d: Decoded, a: Assignment, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """``d``'s predicted boxes at ``a``'s positives, normalised xyxy (M, 4), and its probability of each positive's
+        labelled class (M,): the peer's view of this model's objects (box correction, ``correction.py``)."""
+        wh = d.imgsz[[1, 0, 1, 0]]
+        boxes = (d.pred_bboxes.detach() * d.stride_tensor)[a.fg].float() / wh
+        labels = batch["cls"].view(-1).to(self.device).long()[a.fg_rows]
+        prob = d.pred_scores.detach()[a.fg].float().sigmoid().gather(1, labels[:, None]).view(-1)
+        return boxes, prob
+
+    @staticmethod
+    def set_target_boxes(d: Decoded, a: Assignment, boxes: torch.Tensor, moved: torch.Tensor) -> Assignment:
+        """Replace the regression target of every positive of a ``moved`` object by its new box (normalised xyxy)."""
+        m = moved[a.fg_rows]
+        if m.any():
+            new = boxes[a.fg_rows].to(a.target_bboxes.dtype) * d.imgsz[[1, 0, 1, 0]].to(a.target_bboxes.dtype)
+            tb = a.target_bboxes.clone()
+            tb[a.fg] = torch.where(m[:, None], new, tb[a.fg])
+            a.target_bboxes = tb
+        return a
+
+    @torch.no_grad()
     def confidence(self, d: Decoded) -> torch.Tensor:
         """(B, A) the model's best class probability at every anchor (its detection confidence)."""
         return d.pred_scores.detach().sigmoid().amax(-1)

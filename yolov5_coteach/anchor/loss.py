@@ -256,6 +256,45 @@ class AnchorLoss(ComputeLoss):
             yield i, pi, pi[b, an, gj, gi]
 
     @torch.no_grad()
+    def peer_boxes(self, p, a: AnchorAssignment, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """The judging model's decoded boxes at ``a``'s positives as normalised xyxy of the input (M, 4), and its
+        objectness × probability of each positive's labelled class (M,) (box correction, ``correction.py``)."""
+        boxes, prob = [], []
+        for i, pi, ps in self._level_preds(p, a):
+            b, an, gj, gi = a.pos.indices[i]
+            ny, nx = pi.shape[2:4]
+            ps = ps.detach().float()
+            pxy = ps[:, :2].sigmoid() * 2 - 0.5
+            pwh = (ps[:, 2:4].sigmoid() * 2) ** 2 * a.pos.anchors[i]
+            cx, cy = (gi + pxy[:, 0]) / nx, (gj + pxy[:, 1]) / ny
+            w, h = pwh[:, 0] / nx, pwh[:, 1] / ny
+            boxes.append(torch.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], 1))
+            c = ps[:, 4].sigmoid()
+            if self.nc > 1:
+                c = c * ps[:, 5:].sigmoid().gather(1, a.pos.tcls[i][:, None]).view(-1)
+            prob.append(c)
+        return torch.cat(boxes), torch.cat(prob)
+
+    @staticmethod
+    def set_target_boxes(p, a: AnchorAssignment, boxes: torch.Tensor, moved: torch.Tensor) -> AnchorAssignment:
+        """Replace the box target of every positive of a ``moved`` object (new boxes: normalised xyxy), in each
+        positive's own frame (centre relative to its cell, size in grid units of its level)."""
+        for i, pi in enumerate(p):
+            rows = a.pos.rows[i]
+            m = moved[rows]
+            if not m.any():
+                continue
+            b, an, gj, gi = a.pos.indices[i]
+            ny, nx = pi.shape[2:4]
+            nb = boxes[rows[m]].to(a.pos.tbox[i].dtype)
+            cx, cy = (nb[:, 0] + nb[:, 2]) / 2 * nx, (nb[:, 1] + nb[:, 3]) / 2 * ny
+            w, h = (nb[:, 2] - nb[:, 0]) * nx, (nb[:, 3] - nb[:, 1]) * ny
+            tb = a.pos.tbox[i].clone()
+            tb[m] = torch.stack([cx - gi[m], cy - gj[m], w, h], 1)
+            a.pos.tbox[i] = tb
+        return a
+
+    @torch.no_grad()
     def confidence(self, p) -> list[torch.Tensor]:
         """Per level (B, 1, ny, nx): the best objectness × class probability over the cell's anchors."""
         out = []

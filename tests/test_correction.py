@@ -1,0 +1,106 @@
+"""Box correction by the peer: pure blending by hand, the two families' frames round-trip, the criterion's gate."""
+
+import torch
+
+from yolov5_coteach.correction import box_iou_pairs, corrected_targets, object_boxes
+
+
+def test_blend_and_gates_by_hand():
+    t = torch.tensor([[0.0, 0.0, 10.0, 10.0], [0.0, 0.0, 10.0, 10.0], [0.0, 0.0, 10.0, 10.0]])
+    p = torch.tensor([[2.0, 0.0, 12.0, 10.0], [2.0, 0.0, 12.0, 10.0], [30.0, 30.0, 40.0, 40.0]])
+    new, moved = corrected_targets(t, p, torch.tensor([1.0, 0.4, 0.9]), strength=0.5)
+    assert moved.tolist() == [True, False, False]  # confident and overlapping / not confident / elsewhere
+    assert new[0].tolist() == [1.0, 0.0, 11.0, 10.0] and torch.equal(new[1:], t[1:])
+    box, conf = object_boxes(torch.tensor([[0.0, 0, 2, 2], [0.0, 0, 4, 4], [1.0, 1, 2, 2]]),
+                             torch.tensor([1.0, 1.0, 0.5]), torch.tensor([0, 0, 2]), 3)
+    assert box[0].tolist() == [0.0, 0.0, 3.0, 3.0] and conf.tolist() == [1.0, 0.0, 0.5]
+    assert abs(float(box_iou_pairs(t[:1], p[:1])) - 80 / 120) < 1e-6
+
+
+def test_anchor_free_targets_round_trip_through_normalised_boxes():
+    from tests.test_loss import make_batch, make_model
+    from yolov5_coteach.loss import AnchorFreeLoss
+
+    model = make_model(0)
+    fam = AnchorFreeLoss(model)
+    batch = make_batch()
+    d = fam.decode(model(batch["img"]))
+    a = fam.assign(d, batch)
+    before = a.target_bboxes.clone()
+    xywh = batch["bboxes"]
+    label = torch.cat([xywh[:, :2] - xywh[:, 2:] / 2, xywh[:, :2] + xywh[:, 2:] / 2], 1)
+    fam.set_target_boxes(d, a, label, torch.ones(len(label), dtype=torch.bool))
+    assert torch.allclose(a.target_bboxes[a.fg], before[a.fg], atol=1e-4)  # the label itself: nothing changes
+    boxes, prob = fam.peer_boxes(d, a, batch)  # the model's own boxes as targets: its box loss there vanishes
+    ob = torch.zeros(a.n_targets, 4)
+    ob[a.fg_rows] = boxes  # one positive per object is enough for the check below
+    fam.set_target_boxes(d, a, ob, torch.ones(a.n_targets, dtype=torch.bool))
+    last = {int(r): i for i, r in enumerate(a.fg_rows.tolist())}
+    k = torch.tensor(sorted(last.values()))
+    assert torch.allclose(a.target_bboxes[a.fg][k], (d.pred_bboxes * d.stride_tensor)[a.fg][k], atol=1e-3)
+    assert ((prob > 0) & (prob < 1)).all()
+
+
+def test_anchor_head_targets_round_trip_in_each_positive_frame():
+    from tests.test_anchor import _batch, _model
+    from yolov5_coteach.anchor.loss import AnchorLoss
+
+    model = _model(3)
+    batch = _batch(3)
+    p = model(batch["img"])
+    fam = AnchorLoss(model)
+    a = fam.assign(p, batch)
+    before = [t.clone() for t in a.pos.tbox]
+    xywh = batch["bboxes"]
+    label = torch.cat([xywh[:, :2] - xywh[:, 2:] / 2, xywh[:, :2] + xywh[:, 2:] / 2], 1)
+    fam.set_target_boxes(p, a, label, torch.ones(len(label), dtype=torch.bool))
+    for t0, t1 in zip(before, a.pos.tbox):
+        assert torch.allclose(t0, t1, atol=1e-4)  # the label in every positive's own frame: unchanged
+    # the peer's decoded boxes as the targets of a single-positive check: 1 - IoU(pred, target) = 0 there
+    boxes, prob = fam.peer_boxes(p, a, batch)
+    j = 0
+    row = int(a.fg_rows[j])
+    ob = label.clone()
+    ob[row] = boxes[j]
+    fam.set_target_boxes(p, a, ob, torch.arange(len(label)) == row)
+    ps = p[0][a.pos.indices[0][0][:1], a.pos.indices[0][1][:1], a.pos.indices[0][2][:1], a.pos.indices[0][3][:1]]
+    iou = fam.pred_iou(ps.float(), a.pos.anchors[0][:1], a.pos.tbox[0][:1])
+    assert abs(float(iou) - 1.0) < 1e-3 and ((prob > 0) & (prob < 1)).all()
+
+
+def test_criterion_moves_boxes_only_where_the_peer_sees_them():
+    from tests.test_loss import make_batch, make_model
+    from yolov5_coteach.config import CoTeachConfig
+    from yolov5_coteach.criterion import CoTeachCriterion
+    from yolov5_coteach.loss import AnchorFreeLoss
+
+    f, g = make_model(0), make_model(1)
+    batch = make_batch()
+    crit = CoTeachCriterion(AnchorFreeLoss(f), AnchorFreeLoss(g), CoTeachConfig(box_correct=1.0, correct_conf=0.99))
+    crit.rate = 0.2
+    crit(f(batch["img"]), g(batch["img"]), batch)
+    assert crit.moved_share == 0.0  # a random peer is never that confident: nothing moves
+    # a peer that sees every object 0.02 to the right with confidence 0.9: at rate = r_hat (full ramp) and strength 1
+    # each target of f moves 0.9 of the way; g's targets are judged by f (random, not confident): they stay
+    crit = CoTeachCriterion(AnchorFreeLoss(f), AnchorFreeLoss(g), CoTeachConfig(box_correct=1.0, noise_rate=0.2))
+    crit.rate = 0.2
+    xywh = batch["bboxes"]
+    label = torch.cat([xywh[:, :2] - xywh[:, 2:] / 2, xywh[:, :2] + xywh[:, 2:] / 2], 1)
+    shifted = label + torch.tensor([0.02, 0.0, 0.02, 0.0])
+
+    def g_sees(d, a, b):
+        return shifted[a.fg_rows], torch.full((int(a.fg.sum()),), 0.9)
+
+    crit.loss_g.peer_boxes = g_sees  # g judging f's objects
+    captured = {}
+    orig = crit.loss_f.masked_loss
+
+    def spy(d, a, *rest):
+        captured["a"] = a
+        return orig(d, a, *rest)
+
+    crit.loss_f.masked_loss = spy
+    crit(f(batch["img"]), g(batch["img"]), batch)
+    a = captured["a"]
+    want = (label + 0.9 * (shifted - label))[a.fg_rows] * 64
+    assert torch.allclose(a.target_bboxes[a.fg], want, atol=1e-3)

@@ -1,0 +1,79 @@
+"""Box correction by the peer (issue 12, beyond the paper), as pure tensor functions.
+
+A loose box is mostly right: rather than only dropping it, its regression target moves toward where the *peer* sees
+the object. For each labelled object the peer's predicted boxes at the object's positives are averaged (weighted by
+the peer's probability of the labelled class there), and the target becomes
+
+    t' = t + w · (b_peer − t),   w = strength · ramp · c_peer
+
+only where the peer sees the object (``c_peer ≥ min_conf``, its mean class probability) at the labelled place
+(``IoU(b_peer, t) ≥ min_iou``): a box the peer does not see is never moved. ``ramp`` follows the forget rate
+(``r_e / r̂``), so an untrained peer is not listened to. Boxes are normalised xyxy of the network input.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def object_boxes(boxes: torch.Tensor, weight: torch.Tensor, index: torch.Tensor, n: int):
+    """Weighted mean box and mean weight per object over its positives.
+
+    Args:
+        boxes (torch.Tensor): (M, 4) the peer's predicted box at each positive.
+        weight (torch.Tensor): (M,) the peer's probability of the positive's labelled class.
+        index (torch.Tensor): (M,) long, object of each positive.
+        n (int): Number of objects.
+
+    Returns:
+        box (torch.Tensor): (n, 4); zeros for objects without positives.
+        conf (torch.Tensor): (n,) mean weight; 0 without positives.
+
+    Examples:
+        >>> b = torch.tensor([[0.0, 0.0, 2.0, 2.0], [0.0, 0.0, 4.0, 4.0]])
+        >>> object_boxes(b, torch.tensor([1.0, 3.0]), torch.tensor([0, 0]), 2)[0][0].tolist()
+        [0.0, 0.0, 3.5, 3.5]
+    """
+    boxes, weight = boxes.detach().float(), weight.detach().float()
+    wsum = torch.zeros(n, device=boxes.device).index_add_(0, index, weight)
+    cnt = torch.zeros(n, device=boxes.device).index_add_(0, index, torch.ones_like(weight))
+    acc = torch.zeros(n, 4, device=boxes.device).index_add_(0, index, boxes * weight[:, None])
+    return acc / wsum.clamp(min=1e-9)[:, None], wsum / cnt.clamp(min=1)
+
+
+def box_iou_pairs(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """IoU of row i of ``a`` with row i of ``b`` (xyxy).
+
+    Examples:
+        >>> box_iou_pairs(torch.tensor([[0.0, 0.0, 2.0, 2.0]]), torch.tensor([[1.0, 0.0, 3.0, 2.0]])).tolist()
+        [0.3333333432674408]
+    """
+    lt, rb = torch.max(a[:, :2], b[:, :2]), torch.min(a[:, 2:], b[:, 2:])
+    inter = (rb - lt).clamp(min=0).prod(1)
+    area = lambda x: (x[:, 2:] - x[:, :2]).clamp(min=0).prod(1)  # noqa: E731
+    return inter / (area(a) + area(b) - inter).clamp(min=1e-9)
+
+
+def corrected_targets(target: torch.Tensor, peer: torch.Tensor, conf: torch.Tensor, strength: float,
+                      min_conf: float = 0.5, min_iou: float = 0.5) -> tuple[torch.Tensor, torch.Tensor]:
+    """Blend each target box toward the peer's box where the peer sees it (module docstring).
+
+    Args:
+        target (torch.Tensor): (n, 4) labelled boxes, xyxy.
+        peer (torch.Tensor): (n, 4) the peer's boxes (``object_boxes``).
+        conf (torch.Tensor): (n,) the peer's confidence in each object's labelled class.
+        strength (float): Blend weight at full confidence and full ramp (``strength · ramp``), in [0, 1].
+        min_conf, min_iou: Gates: below either, the box is not moved.
+
+    Returns:
+        boxes (torch.Tensor): (n, 4) the new targets.
+        moved (torch.Tensor): (n,) bool, the objects whose target moved.
+
+    Examples:
+        >>> t, p = torch.tensor([[0.0, 0.0, 10.0, 10.0]]), torch.tensor([[0.0, 0.0, 12.0, 10.0]])
+        >>> corrected_targets(t, p, torch.tensor([0.8]), 0.5)[0].tolist()
+        [[0.0, 0.0, 10.800000190734863, 10.0]]
+    """
+    moved = (conf >= min_conf) & (box_iou_pairs(target, peer) >= min_iou)
+    w = (float(strength) * conf).clamp(0, 1) * moved
+    return target + w[:, None] * (peer - target), moved
