@@ -4,7 +4,8 @@ At the end of a co-teaching run (``review: true``, the default for pairs) both E
 without augmentation. For each labelled box the queue holds each model's selection score as judged by its peer
 (``l_sel`` of the peer at the model's own positives, as in training), whether that score falls in the final forget
 rate's top share over the whole train set (``dropped_f`` / ``dropped_g``: the global reading of the per-batch
-selection), and each model's best-overlapping detection (class, confidence, IoU with the label, box): a suggested
+selection; a box with no positive anchor has no score, is never trained on and is not counted as dropped, but ranks
+as most suspect), and each model's best-overlapping detection (class, confidence, IoU with the label, box): a suggested
 correction. It also lists every *confident unlabelled detection*: both models detect the same class there
 (confidence ≥ ``review_conf``, IoU ≥ 0.5 between them) and no label overlaps it (IoU < 0.3): a likely missed object.
 
@@ -143,7 +144,7 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
         if len(s):
             thr = np.nanquantile(s, 1 - rate) if rate > 0 and (~np.isnan(s)).any() else np.inf
             for r, v in zip(labels, s):
-                r[f"dropped_{role}"] = bool(v > thr) if not np.isnan(v) else True
+                r[f"dropped_{role}"] = bool(v > thr) if not np.isnan(v) else False  # no positive: nothing to drop
     if labels:
         rk = (rank01(np.array([r["score_f"] for r in labels])) + rank01(np.array([r["score_g"] for r in labels]))) / 2
         for r, v in zip(labels, rk):

@@ -1,0 +1,77 @@
+"""Why does dropping help or hurt on a noise profile? Reads a run's review queue against the demo's noise record.
+
+For every train box of a demo-generated dataset the injector knows its noise tag and (unless hallucinated) its clean
+twin. Joined with ``review.csv`` (what the pair dropped at the final forget rate), this prints per tag the share of
+boxes dropped by f and g, and for loose boxes the mean IoU with their clean box among the dropped and the kept (does
+the selection pick the loosest?), plus the share of confident unlabelled detections that are real missed objects.
+
+    python benchmarks/why_dropped.py RUN_DIR DATASET_ROOT
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+
+def iou_xywh(a, b) -> float:
+    """IoU of two normalised ``cx cy w h`` boxes."""
+    ax1, ay1, ax2, ay2 = a[0] - a[2] / 2, a[1] - a[3] / 2, a[0] + a[2] / 2, a[1] + a[3] / 2
+    bx1, by1, bx2, by2 = b[0] - b[2] / 2, b[1] - b[3] / 2, b[0] + b[2] / 2, b[1] + b[3] / 2
+    iw, ih = max(0.0, min(ax2, bx2) - max(ax1, bx1)), max(0.0, min(ay2, by2) - max(ay1, by1))
+    inter = iw * ih
+    return inter / (a[2] * a[3] + b[2] * b[3] - inter + 1e-12)
+
+
+def read_boxes(p: Path) -> list[tuple[float, ...]]:
+    return [tuple(float(x) for x in ln.split()) for ln in p.read_text().splitlines() if ln.strip()] if p.exists() else []
+
+
+def analyse(run: Path, root: Path) -> dict:
+    """Per-tag drop shares, IoU-to-clean of dropped vs kept loose boxes, and what the unlabelled detections are."""
+    df = pd.read_csv(run / "review.csv")
+    log = json.loads((root / "noise.json").read_text())["images"]
+    rows = []
+    for _, r in df[df.kind == "label"].iterrows():
+        stem = Path(r["image"]).stem
+        rec = log.get(stem)
+        if rec is None:
+            continue
+        tags = rec["tags"]
+        j = int(r["box"])
+        noisy = read_boxes(root / "labels" / "train" / f"{stem}.txt")
+        clean = read_boxes(root / "clean" / "labels" / "train" / f"{stem}.txt")
+        missed = [tuple(m) for m in rec["missed"]]
+        kept_clean = [c for c in clean if not any(np.allclose(c, m) for m in missed)]
+        iou = iou_xywh(noisy[j][1:], kept_clean[j][1:]) if j < len(kept_clean) and j < len(noisy) else float("nan")
+        rows.append({"tag": tags[j] if j < len(tags) else "?", "dropped_f": bool(r["dropped_f"]),
+                     "dropped_g": bool(r["dropped_g"]), "iou_clean": iou})
+    t = pd.DataFrame(rows)
+    out = {"boxes": len(t), "by_tag": {}}
+    for tag, g in t.groupby("tag"):
+        out["by_tag"][tag] = {"n": len(g), "dropped_f": round(g.dropped_f.mean(), 3), "dropped_g": round(g.dropped_g.mean(), 3)}
+    loose = t[t.tag.str.contains("loose")]
+    if len(loose):
+        out["loose_iou_dropped"] = round(loose[loose.dropped_f].iou_clean.mean(), 3)
+        out["loose_iou_kept"] = round(loose[~loose.dropped_f].iou_clean.mean(), 3)
+    un = df[df.kind == "unlabelled"]
+    if len(un):  # is a confident unlabelled detection one of the missed objects?
+        hit = 0
+        for _, r in un.iterrows():
+            m = log.get(Path(r["image"]).stem, {}).get("missed", [])
+            box = (r["cx"], r["cy"], r["w"], r["h"])
+            hit += any(iou_xywh(box, mm[1:]) >= 0.5 and int(mm[0]) == int(r["cls"]) for mm in m)
+        out["unlabelled"] = {"n": len(un), "are_missed_objects": round(hit / len(un), 3)}
+    return out
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser()
+    p.add_argument("run", type=Path)
+    p.add_argument("root", type=Path)
+    a = p.parse_args()
+    print(json.dumps(analyse(a.run, a.root), indent=1))
