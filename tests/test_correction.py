@@ -104,3 +104,64 @@ def test_criterion_moves_boxes_only_where_the_peer_sees_them():
     a = captured["a"]
     want = (label + 0.9 * (shifted - label))[a.fg_rows] * 64
     assert torch.allclose(a.target_bboxes[a.fg], want, atol=1e-3)
+
+
+def test_class_correction_in_both_families():
+    from tests.test_anchor import _batch, _model
+    from tests.test_loss import make_batch, make_model
+    from yolov5_coteach.anchor.loss import AnchorLoss
+    from yolov5_coteach.correction import corrected_classes
+    from yolov5_coteach.loss import AnchorFreeLoss
+
+    # anchor-free: moved objects' positives get alignment x the mixed target, the others keep alignment x one-hot
+    model = make_model(0)
+    fam = AnchorFreeLoss(model)
+    batch = make_batch()
+    d = fam.decode(model(batch["img"]))
+    a = fam.assign(d, batch)
+    align = a.target_scores[a.fg].sum(-1, keepdim=True)
+    before = a.target_scores[a.fg].clone()
+    mixed = torch.tensor([[0.2, 0.8, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [0.0, 1.0, 0.0]])
+    moved = torch.tensor([True, False, False, False])
+    fam.set_class_targets(a, mixed, moved)
+    m = (a.fg_rows == 0)[:, None]
+    assert torch.allclose(a.target_scores[a.fg], torch.where(m, align * mixed[a.fg_rows], before))
+    # anchor head: a.soft per row; objectness targets are untouched by a class correction
+    model = _model(3)
+    batch = _batch(3)
+    p = model(batch["img"])
+    fam = AnchorLoss(model)
+    a = fam.assign(p, batch)
+    plain = fam.masked_loss(p, a)[0]
+    labels = batch["cls"].view(-1).long()
+    t, mv = corrected_classes(labels, torch.nn.functional.one_hot((labels + 1) % 3, 3).float() * 0.9, 1.0)
+    assert mv.all()
+    fam.set_class_targets(a, t, mv)
+    out = fam.masked_loss(p, a)[0]
+    assert out[0] == plain[0] and torch.allclose(out[1], plain[1]) and out[2] != plain[2]  # only the class term
+
+
+def test_criterion_relabels_where_the_peer_is_sure_of_another_class():
+    from tests.test_loss import make_batch, make_model
+    from yolov5_coteach.config import CoTeachConfig
+    from yolov5_coteach.criterion import CoTeachCriterion
+    from yolov5_coteach.loss import AnchorFreeLoss
+
+    f, g = make_model(0), make_model(1)
+    batch = make_batch()
+    crit = CoTeachCriterion(AnchorFreeLoss(f), AnchorFreeLoss(g), CoTeachConfig(class_correct=1.0, noise_rate=0.2))
+    crit.rate = 0.1  # half the ramp: w = 1.0 * 0.5 * 0.9
+    labels = batch["cls"].view(-1).long()
+    peer = torch.nn.functional.one_hot((labels + 1) % 3, 3).float() * 0.9  # sure of the next class
+
+    crit.loss_g.peer_class_probs = lambda d, a: peer[a.fg_rows]
+    captured = {}
+    orig = crit.loss_f.masked_loss
+    crit.loss_f.masked_loss = lambda d, a, *r: captured.setdefault("a", a) and orig(d, a, *r)
+    crit(f(batch["img"]), g(batch["img"]), batch)
+    a = captured["a"]
+    ts = a.target_scores[a.fg]
+    onehot = torch.nn.functional.one_hot(labels, 3).float()
+    want_dir = onehot + 0.45 * (peer - onehot)  # then times each positive's alignment
+    assert torch.allclose(ts / ts.sum(-1, keepdim=True), (want_dir / want_dir.sum(-1, keepdim=True))[a.fg_rows],
+                          atol=1e-5)

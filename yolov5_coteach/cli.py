@@ -55,6 +55,9 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--box-correct", type=float, default=None,
                    help="beyond the paper: move box targets toward the peer's box where it sees the object, with this "
                         "strength (0 = off, the default; 0.5 = halfway at full confidence)")
+    p.add_argument("--class-correct", type=float, default=None,
+                   help="beyond the paper: where the peer is confident a box is another class, train it on a soft "
+                        "target mixing the label with the peer's class distribution, with this strength (0 = off)")
     p.add_argument("--missed-conf", type=float, default=None,
                    help="beyond the paper: background where both models see an object above this confidence is not "
                         "taught as background (missed objects); off by default")
@@ -99,6 +102,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "object_reduce": args.object_reduce, "noise_rate": args.noise_rate, "ramp_epochs": args.ramp_epochs,
         "cpu_threads": args.threads, "drop_obj": args.drop_obj, "drop_terms": args.drop_terms,
         "missed_conf": args.missed_conf, "box_correct": args.box_correct,
+        "class_correct": args.class_correct,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
     if args.exist_ok:

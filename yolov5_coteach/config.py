@@ -51,6 +51,8 @@ class CoTeachConfig:
         box_correct, correct_conf: beyond the paper (issue 12): a box target moves toward the peer's box of the
             object by ``box_correct · ramp · c`` where the peer's confidence ``c`` in its class is ≥ ``correct_conf``
             and its box overlaps the label (IoU ≥ 0.5); ``ramp = r_e / r̂`` (``correction.py``). 0 turns it off.
+        class_correct: beyond the paper (issue 12): where the peer is confident (≥ ``correct_conf``) an object is
+            another class, its class target becomes ``(1 − w)·onehot + w·p_peer``, ``w = class_correct · ramp · conf``.
         missed_conf: beyond the paper (issue 12): background anchors (anchor head: cells) where *both* models
             predict an object with confidence above this are left out of the background term, as a missed object
             there would be (never taught as background); ``None`` turns it off. Active once the forget rate is > 0.
@@ -84,7 +86,8 @@ class CoTeachConfig:
     autoanchor: bool = True  # anchor head: re-fit anchors when the best possible recall < 0.98 (never on resume)
     drop_obj: str = "ignore"  # anchor head: a dropped positive's objectness: ignore | background | positive
     box_correct: float = 0.0  # box correction by the peer: blend strength at full ramp and confidence (0 = off)
-    correct_conf: float = 0.5  # box correction: the peer's class confidence needed to move a box
+    class_correct: float = 0.0  # class correction by the peer: soft-target strength (0 = off)
+    correct_conf: float = 0.5  # box / class correction: the peer's confidence needed to change a target
     missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
     review: bool = True  # pairs: write review.csv (every train box's verdict, confident unlabelled detections) at the end
     review_conf: float = 0.5  # review queue: confidence both models need for an unlabelled detection to be listed
@@ -129,7 +132,7 @@ class CoTeachConfig:
             raise ValueError(f"coteach key 'noise_rate' must be in [0, 1), got {self.noise_rate}")
         if self.ramp_epochs is not None and int(self.ramp_epochs) < 0:
             raise ValueError(f"coteach key 'ramp_epochs' must be >= 0, got {self.ramp_epochs}")
-        for k in ("box_correct", "correct_conf"):
+        for k in ("box_correct", "class_correct", "correct_conf"):
             if not 0.0 <= float(getattr(self, k)) <= 1.0:
                 raise ValueError(f"coteach key '{k}' must be in [0, 1], got {getattr(self, k)}")
         if self.missed_conf is not None and not 0.0 < float(self.missed_conf) < 1.0:

@@ -1,4 +1,4 @@
-"""Box correction by the peer (issue 12, beyond the paper), as pure tensor functions.
+"""Box and class correction by the peer (issue 12, beyond the paper), as pure tensor functions.
 
 A loose box is mostly right: rather than only dropping it, its regression target moves toward where the *peer* sees
 the object. For each labelled object the peer's predicted boxes at the object's positives are averaged (weighted by
@@ -77,3 +77,32 @@ def corrected_targets(target: torch.Tensor, peer: torch.Tensor, conf: torch.Tens
     moved = (conf >= min_conf) & (box_iou_pairs(target, peer) >= min_iou)
     w = (float(strength) * conf).clamp(0, 1) * moved
     return target + w[:, None] * (peer - target), moved
+
+
+def object_class_probs(probs: torch.Tensor, index: torch.Tensor, n: int) -> torch.Tensor:
+    """(n, C) mean of the peer's class probabilities over each object's positives (zeros without positives)."""
+    probs = probs.detach().float()
+    cnt = torch.zeros(n, device=probs.device).index_add_(0, index, torch.ones(len(index), device=probs.device))
+    acc = torch.zeros(n, probs.shape[1], device=probs.device).index_add_(0, index, probs)
+    return acc / cnt.clamp(min=1)[:, None]
+
+
+def corrected_classes(labels: torch.Tensor, peer_probs: torch.Tensor, strength: float, min_conf: float = 0.5):
+    """Soft class targets: where the peer is confident (``max prob ≥ min_conf``) that an object is *another* class,
+    its one-hot label is mixed with the peer's distribution, ``(1 − w)·onehot + w·p_peer`` with
+    ``w = strength · max prob``; elsewhere the one-hot label.
+
+    Returns:
+        targets (torch.Tensor): (n, C).
+        moved (torch.Tensor): (n,) bool, the objects whose class target changed.
+
+    Examples:
+        >>> t, m = corrected_classes(torch.tensor([0, 1]), torch.tensor([[0.1, 0.9], [0.2, 0.7]]), 1.0)
+        >>> [[round(v, 2) for v in r] for r in t.tolist()], m.tolist()
+        ([[0.19, 0.81], [0.0, 1.0]], [True, False])
+    """
+    onehot = torch.nn.functional.one_hot(labels.long(), peer_probs.shape[1]).to(peer_probs.dtype)
+    conf, top = peer_probs.max(1)
+    moved = (conf >= min_conf) & (top != labels.long())
+    w = (float(strength) * conf).clamp(0, 1) * moved
+    return onehot + w[:, None] * (peer_probs - onehot), moved

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 
 from .config import BOX_TERMS, CLASS_TERMS, CoTeachConfig
-from .correction import corrected_targets, object_boxes
+from .correction import corrected_classes, corrected_targets, object_boxes, object_class_probs
 from .distributed import gather_candidates
 from .selection import aggregate_terms, candidate_scores, combine_terms, select_small_loss
 
@@ -118,6 +118,19 @@ class CoTeachCriterion:
             fam.set_target_boxes(d, a, new, moved)
             self.moved_share = float(moved.float().mean()) if len(moved) else 0.0
 
+    def correct_classes(self, batch: dict, *sides) -> None:
+        """Soft class targets where the peer is confident an object is another class (``correction.py``), with the
+        strength ramped like the forget rate."""
+        cfg = self.cfg
+        ramp = min(1.0, self.rate / cfg.noise_rate) if cfg.noise_rate > 0 else 1.0
+        labels = batch["cls"].view(-1).long()
+        for fam, a, peer_fam, d_peer in sides:
+            probs = object_class_probs(peer_fam.peer_class_probs(d_peer, a), a.fg_rows, a.n_targets)
+            targets, moved = corrected_classes(labels.to(probs.device), probs, cfg.class_correct * ramp,
+                                               cfg.correct_conf)
+            fam.set_class_targets(a, targets, moved)
+            self.relabelled_share = float(moved.float().mean()) if len(moved) else 0.0
+
     def __call__(self, preds_f, preds_g, batch: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Loss of both models on one mini-batch.
 
@@ -152,6 +165,8 @@ class CoTeachCriterion:
             cls_f = cls_g = None
         if self.rate > 0 and self.cfg.box_correct > 0:  # after the selection, which judges the labels as given
             self.correct_boxes(batch, (lf_fam, d_f, a_f, lg_fam, d_g), (lg_fam, d_g, a_g, lf_fam, d_f))
+        if self.rate > 0 and self.cfg.class_correct > 0:
+            self.correct_classes(batch, (lf_fam, a_f, lg_fam, d_g), (lg_fam, a_g, lf_fam, d_f))
         # keep_cls only when split: a family without it (the interface before drop_terms) still works for "all"
         loss_f, items_f = lf_fam.masked_loss(d_f, a_f, keep_f, ignore_f, *([cls_f] if cls_f is not None else []))
         loss_g, items_g = lg_fam.masked_loss(d_g, a_g, keep_g, ignore_g, *([cls_g] if cls_g is not None else []))

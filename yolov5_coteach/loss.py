@@ -175,6 +175,23 @@ class AnchorFreeLoss(v8DetectionLoss):
         return a
 
     @torch.no_grad()
+    def peer_class_probs(self, d: Decoded, a: Assignment) -> torch.Tensor:
+        """(M, C) ``d``'s class probabilities at ``a``'s positives (class correction)."""
+        return d.pred_scores.detach()[a.fg].float().sigmoid()
+
+    @staticmethod
+    def set_class_targets(a: Assignment, targets: torch.Tensor, moved: torch.Tensor) -> Assignment:
+        """Class targets of the positives of ``moved`` objects become ``alignment × targets[row]`` (soft)."""
+        m = moved[a.fg_rows]
+        if m.any():
+            ts = a.target_scores.clone()
+            cur = ts[a.fg]
+            new = cur.sum(-1, keepdim=True) * targets[a.fg_rows].to(ts.dtype)
+            ts[a.fg] = torch.where(m[:, None], new, cur)
+            a.target_scores = ts
+        return a
+
+    @torch.no_grad()
     def confidence(self, d: Decoded) -> torch.Tensor:
         """(B, A) the model's best class probability at every anchor (its detection confidence)."""
         return d.pred_scores.detach().sigmoid().amax(-1)

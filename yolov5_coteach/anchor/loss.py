@@ -199,7 +199,8 @@ class AnchorAssignment:
     n_targets: int
     n_images: int
     regions: list | None = None  # per level (B, 1, ny, nx) bool: cells centred in an ignore region (never background)
-    soft: torch.Tensor | None = None  # (N, nc) soft class targets per target row (soft distillation)
+    soft: torch.Tensor | None = None  # (N, nc) soft class targets per target row (soft distillation, class correction)
+    soft_obj: bool = False  # soft distillation: objectness targets scaled by the teacher's best score too
 
     def expand_images(self, drop: torch.Tensor) -> torch.Tensor:
         """Dropped images stay a (B,) mask: ``masked_loss`` removes their positives and all their cells."""
@@ -234,7 +235,8 @@ class AnchorLoss(ComputeLoss):
         fg = torch.ones(rows.shape[0], dtype=torch.bool, device=self.device)
         soft = batch.get("soft_scores")
         return AnchorAssignment(pos, fg, rows, images, int(batch["cls"].shape[0]), int(p[0].shape[0]),
-                                self.region_cells(p, batch), None if soft is None else soft.to(self.device).float())
+                                self.region_cells(p, batch), None if soft is None else soft.to(self.device).float(),
+                                soft is not None)
 
     def region_cells(self, p: list[torch.Tensor], batch: dict) -> list[torch.Tensor] | None:
         """Per level, the (B, 1, ny, nx) cells whose centre lies in one of the image's ignore regions; None if none."""
@@ -293,6 +295,27 @@ class AnchorLoss(ComputeLoss):
             tb[m] = torch.stack([cx - gi[m], cy - gj[m], w, h], 1)
             a.pos.tbox[i] = tb
         return a
+
+    @torch.no_grad()
+    def peer_class_probs(self, p, a: AnchorAssignment) -> torch.Tensor:
+        """(M, C) the judging model's class probabilities at ``a``'s positives (class correction)."""
+        return torch.cat([ps.detach().float()[:, 5:].sigmoid() for _, _, ps in self._level_preds(p, a)])
+
+    def set_class_targets(self, a: AnchorAssignment, targets: torch.Tensor, moved: torch.Tensor) -> AnchorAssignment:
+        """Per target row soft class targets (``a.soft``): ``targets`` for ``moved`` objects, one-hot elsewhere (or
+        the soft-distillation scores already there)."""
+        if moved.any():
+            base = a.soft if a.soft is not None else torch.nn.functional.one_hot(
+                self._row_classes(a), self.nc).float()
+            a.soft = torch.where(moved[:, None].to(base.device), targets.to(base), base)
+        return a
+
+    @staticmethod
+    def _row_classes(a: AnchorAssignment) -> torch.Tensor:
+        """(N,) class of every target row, from the positives (rows without positives: class 0, never used)."""
+        cls = torch.zeros(a.n_targets, dtype=torch.long, device=a.fg_rows.device)
+        cls[torch.cat(a.pos.rows)] = torch.cat(a.pos.tcls)
+        return cls
 
     @torch.no_grad()
     def confidence(self, p) -> list[torch.Tensor]:
@@ -383,7 +406,7 @@ class AnchorLoss(ComputeLoss):
                 iou = iou.detach().clamp(0).type(tobj.dtype)
                 if self.gr < 1:
                     iou = (1.0 - self.gr) + self.gr * iou
-                if a.soft is not None:  # soft distillation: objectness target scaled by the teacher's confidence
+                if a.soft is not None and a.soft_obj:  # soft distillation: objectness × the teacher's confidence
                     iou = iou * a.soft[a.pos.rows[i][kept]].amax(-1).type(iou.dtype)
                 weight[bk, ak, gjk, gik] = 1.0  # ... unless a kept positive shares it
                 tobj[bk, ak, gjk, gik] = iou
