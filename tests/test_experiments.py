@@ -59,3 +59,22 @@ def test_demo_preset_end_to_end_and_resumes(tmp_path):
     assert len(auto) == 400  # the simulated teacher's auto labels of every demo train image
     main(args)  # resumed: every finished row is kept, nothing retrained
     assert (tmp_path / "exp" / "commands.sh").read_text().splitlines() == commands
+
+
+@pytest.mark.slow
+def test_teacher_path_labels_twice_and_fills_the_teacher_row(tmp_path, tiny_demo, tiny_owlv2):
+    # the real path with a local (tiny, random) OWLv2: plain labels + the teacher's own val mAP, TTA labels for data
+    # distillation, each row trained on its own labels
+    args = get_args_parser().parse_args(
+        ["--data", str(tiny_demo), "--teacher", str(tiny_owlv2), "--out", str(tmp_path / "exp"), "--epochs", "1",
+         "--imgsz", "64", "--batch", "8", "--workers", "0", "--cfg", "yolov5n.yaml", "--paper", "kitti",
+         "--rows", "OWLv2", "Data distillation", "--train-args", "--set", "fraction=0.5"])
+    out = main(args)
+    s = {r["row"]: r for r in out["summary"]}
+    assert s["OWLv2"]["runs"] == 1 and s["Data distillation"]["runs"] == 1
+    for kind in ("plain", "tta"):
+        assert (tmp_path / "exp" / "labels" / kind / "data.yaml").is_file()
+    assert (tmp_path / "exp" / "labels" / "plain" / "eval.json").is_file()
+    cmds = (tmp_path / "exp" / "commands.sh").read_text()
+    assert "--tta flip zoom" in cmds and "labels/tta/data.yaml" in cmds
+    assert "| OWLv2 | teacher |" in (tmp_path / "exp" / "table.md").read_text()

@@ -143,7 +143,7 @@ def prepare_labels(args, out: Path) -> dict[str, str | None]:
                "--out", str(dst), "--device", args.device, *extra, *(["--offline"] if args.offline else [])]
         if not (dst / "data.yaml").is_file() or (kind == "plain" and not (dst / "eval.json").is_file()):
             res = _run(cmd, out / "logs" / f"label_{kind}.log", commands)
-            if res.returncode:
+            if res.returncode or not (dst / "data.yaml").is_file():
                 raise RuntimeError(f"labelling ({kind}) failed, see {out / 'logs' / f'label_{kind}.log'}")
         srcs["tta" if kind == "tta" else "pseudo"] = str(dst / "data.yaml")
     srcs["auto"] = srcs["pseudo"]

@@ -431,3 +431,7 @@ def cli(argv=None):
 
         offline_env()
     main(args)
+
+
+if __name__ == "__main__":
+    cli()
