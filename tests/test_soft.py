@@ -176,3 +176,12 @@ def test_soft_mode_trains_one_model_on_the_auto_labels(tmp_path):
     scores = torch.cat(seen)
     assert ((scores > 0.2) & (scores < 1.0)).any()  # real soft scores reached the loss, not only one-hot rows
     shutil.rmtree(tmp_path / "d")
+
+
+def test_soft_mode_without_any_auto_labels_names_the_folder(tmp_path, tiny_demo):
+    from yolov5_coteach.compat import build_yolo_dataset, get_cfg
+
+    ds = build_yolo_dataset(get_cfg(overrides={"imgsz": 64}), str(tiny_demo.parent / "demo" / "images" / "train"), 4,
+                            {"names": NAMES, "nc": 3, "channels": 3}, mode="train")
+    with pytest.raises(FileNotFoundError, match="auto_labels"):
+        SoftLabelDataset.from_dataset(ds)

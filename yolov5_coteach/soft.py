@@ -104,6 +104,11 @@ class SoftLabelDataset(IgnoreRegionDataset):
                 bad += 1
                 LOGGER.warning(f"{self.prefix}skipping auto labels (trained on its pseudo labels instead): {p}: {e}")
         self.auto_missing, self.auto_bad = missing, bad
+        if self.labels and not self.auto:
+            raise FileNotFoundError(
+                f"--mode soft: no auto labels for any train image (looked for e.g. "
+                f"{auto_label_path_of(self.labels[0]['im_file'])}); label the dataset with label_owlv2.py, which writes "
+                f"auto_labels/ next to labels/")
         LOGGER.info(f"{self.prefix}soft distillation: auto labels for {len(self.auto)} of {len(self.labels)} images"
                     f"{f', {missing} without an auto-label file (pseudo labels, one-hot)' if missing else ''}")
 
