@@ -30,6 +30,10 @@ from yolov5_coteach.selection import candidate_scores  # noqa: E402
 # l_sel variants: name -> (λ per term, combine); the paper's mix first. Scored per mini-batch, as in training.
 VARIANTS = {
     "box+cls (paper λ)": ({"box": 0.05, "cls": 0.3}, "sum"),
+    # the paper's λ after YOLOv5 train.py's gain scaling (cls × nc/80, both × 3/nl): what l_sel would weigh if the
+    # paper's code took the model's loss gains (issue 13); demo nc = 3, and KITTI's nc = 7 for comparison
+    "box+cls (λ scaled, nc=3)": ({"box": 0.05, "cls": 0.3 * 3 / 80}, "sum"),
+    "box+cls (λ scaled, nc=7)": ({"box": 0.05, "cls": 0.3 * 7 / 80}, "sum"),
     "box": ({"box": 1.0}, "sum"),
     "cls": ({"cls": 1.0}, "sum"),
     "dfl": ({"dfl": 1.0}, "sum"),
