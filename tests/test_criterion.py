@@ -124,3 +124,16 @@ def test_split_drop_never_drops_a_group_without_selection_terms():
     keep_box, _, keep_cls = f.seen
     assert keep_box.sum() == 4  # box is no selection term: no box is judged, none dropped
     assert keep_cls.tolist() == [[True, True, False, False], [True, False, False, False]]
+
+
+def test_rate_cap_collects_scores_even_at_rate_zero():
+    f = FakeFamily(torch.tensor([0.0, 0.0, 0.0, 0.0]))
+    g = FakeFamily(torch.tensor([1.0, 2.0, 3.0, 4.0]))  # g's class loss on f's objects 0..3
+    crit = CoTeachCriterion(f, g, CoTeachConfig(rate_cap="mixture"))
+    crit.rate = 0.0
+    crit(None, None, {})
+    assert f.seen == (None, None)  # nothing dropped at rate 0 ...
+    seen = crit.pop_scores()
+    # ... but both models' candidate scores were recorded: f's 4 objects as judged by g (0.3 x cls), then g's by f
+    assert torch.allclose(seen[:4], 0.3 * torch.tensor([1.0, 2.0, 3.0, 4.0])) and len(seen) == 8
+    assert len(crit.pop_scores()) == 0  # popped once

@@ -53,3 +53,17 @@ def test_estimate_noise_rate_two_modes():
     assert abs(estimate_noise_rate(np.r_[x, [np.nan] * 50]) - 0.3) < 0.02  # NaN (unrankable boxes) ignored
     assert estimate_noise_rate(np.full(100, 0.5)) == 0.0  # one mode: nothing to drop
     assert estimate_noise_rate([0.1, 2.0]) == 0.0  # too few to say
+
+
+def test_mixture_cap_drops_only_a_separated_high_loss_mode():
+    import numpy as np
+
+    from yolov5_coteach.schedule import mixture_cap
+
+    rng = np.random.default_rng(0)
+    two = np.r_[rng.lognormal(-4, 0.3, 800), rng.lognormal(0, 0.3, 200)]  # log-modes 4 apart, 20 % high
+    assert abs(mixture_cap(two) - 0.2) < 0.02
+    assert mixture_cap(rng.lognormal(-2, 0.5, 1000)) == 0.0  # one mode: nothing looks different, drop nothing
+    close = np.r_[rng.lognormal(-1, 0.5, 800), rng.lognormal(-0.5, 0.5, 200)]  # modes 1 sd apart: not separated
+    assert mixture_cap(close) == 0.0
+    assert mixture_cap([0.1, 0.2]) == 0.0 and mixture_cap(np.r_[two, [np.nan, np.inf]]) == mixture_cap(two)

@@ -270,3 +270,14 @@ def test_anchor_autoanchor_same_anchors_everywhere_and_not_on_resume(tmp_path):
     r.train()  # resume: no second AutoAnchor, the checkpoint's anchors kept
     assert r.autoanchor_result is None and r.args.box == 0.05
     assert torch.allclose(r.model.model_g.model[-1].anchor_wh, ref, rtol=1e-3)
+
+
+def test_rate_cap_limits_the_forget_rate(tiny_demo, tmp_path):
+    from yolov5_coteach.schedule import forget_rate
+
+    t = run(tmp_path, tiny_demo, "--epochs", "3", "--name", "cap", "--rate-cap", "mixture")
+    rows = list(csv.DictReader(open(t.save_dir / "results.csv")))
+    get = lambda r, k: float(next(v for c, v in r.items() if c.strip() == k))  # noqa: E731
+    for e, r in enumerate(rows, 1):
+        assert get(r, "train/rate") == pytest.approx(min(forget_rate(e, 0.3, 1), get(r, "train/rate_cap")), abs=1e-5)
+    assert get(rows[0], "train/rate_cap") == 0.0  # nothing seen before the first epoch: nothing dropped

@@ -61,6 +61,9 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--missed-conf", type=float, default=None,
                    help="beyond the paper: background where both models see an object above this confidence is not "
                         "taught as background (missed objects); off by default")
+    p.add_argument("--rate-cap", choices=("none", "mixture"), default=None,
+                   help="beyond the paper: 'mixture' caps each epoch's forget rate by the share of a separated "
+                        "high-loss mode of the previous epoch's selection scores (0 without one); default none")
     p.add_argument("--noise-rate", type=float, default=None, help="estimated noise rate r_hat (paper 0.2)")
     p.add_argument("--ramp-epochs", type=int, default=None, help="T_k, forget-rate ramp (default: half the epochs)")
     p.add_argument("--drop-obj", choices=("ignore", "background", "positive"), default=None,
@@ -102,7 +105,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "object_reduce": args.object_reduce, "noise_rate": args.noise_rate, "ramp_epochs": args.ramp_epochs,
         "cpu_threads": args.threads, "drop_obj": args.drop_obj, "drop_terms": args.drop_terms,
         "missed_conf": args.missed_conf, "box_correct": args.box_correct,
-        "class_correct": args.class_correct,
+        "class_correct": args.class_correct, "rate_cap": args.rate_cap,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
     if args.exist_ok:

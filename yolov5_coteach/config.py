@@ -23,6 +23,7 @@ REDUCES = ("mean", "min", "max", "sum")
 COMBINES = ("sum", "max-rank")
 DROP_OBJ = ("ignore", "background", "positive")
 DROP_TERMS = ("all", "split")
+RATE_CAPS = ("none", "mixture")
 BOX_TERMS = ("box", "dfl")  # where the object is: dropped together under drop_terms=split
 CLASS_TERMS = ("cls", "obj")  # what (and whether) it is
 
@@ -57,6 +58,10 @@ class CoTeachConfig:
             predict an object with confidence above this are left out of the background term, as a missed object
             there would be (never taught as background); ``None`` turns it off. Active once the forget rate is > 0.
         noise_rate: r̂, the estimated share of noisy positives (paper: 0.2).
+        rate_cap: beyond the paper (issue 15): ``mixture`` caps each epoch's forget rate by the share of the high-loss
+            mode of a 2-Gaussian mixture on the previous epoch's selection scores, and at 0 when the scores have no
+            separated second mode (``schedule.mixture_cap``): nothing is dropped when the boxes the peer would drop
+            do not look different from the kept ones. ``none``: the paper's schedule.
         ramp_epochs: T_k, epochs over which the forget rate ramps from 0 to r̂; ``None`` (the default, for every
             entry point) means half of the run's epochs, the paper's 150 of 300 (``resolve_ramp``).
         sel_box, sel_cls, sel_dfl, sel_obj: λ weights of l_sel (paper: λ_box 0.05, λ_cls 0.3, λ_obj 0.7).
@@ -74,6 +79,7 @@ class CoTeachConfig:
     object_reduce: str = "mean"  # mean | min | max | sum over an object's anchors
     drop_terms: str = "all"  # all (paper) | split (box and class terms selected apart)
     noise_rate: float = 0.2  # r̂ (paper 0.2)
+    rate_cap: str = "none"  # none (paper) | mixture (cap r_e by the high-loss mode's share, 0 without one)
     ramp_epochs: int | None = None  # T_k; None = half of the epochs (paper: 150 of 300)
     sel_box: float = 0.05  # λ_box in l_sel (paper)
     sel_cls: float = 0.3  # λ_cls in l_sel (paper)
@@ -121,6 +127,7 @@ class CoTeachConfig:
         _in("object_reduce", REDUCES)
         _in("drop_obj", DROP_OBJ)
         _in("drop_terms", DROP_TERMS)
+        _in("rate_cap", RATE_CAPS)
         if float(self.anchor_t) <= 1.0:
             raise ValueError(f"coteach key 'anchor_t' must be > 1, got {self.anchor_t}")
         if float(self.obj) < 0:

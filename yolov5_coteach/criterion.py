@@ -104,6 +104,29 @@ class CoTeachCriterion:
             mask[fg] = (select_over_batch(sub, has, self.rate, cfg) if sub else torch.ones_like(has))[spread]
         return keep, None, keep_cls
 
+    def candidate_scores(self, peer_terms: dict[str, torch.Tensor], a) -> torch.Tensor:
+        """The peer's one score per candidate (object, anchor or image, as the selection ranks them), valid ones."""
+        cfg = self.cfg
+        if cfg.coteach_mode == "per-image":
+            per_term, has = aggregate_terms(peer_terms, cfg.weights, a.fg_images, a.n_images, "mean")
+        elif cfg.select == "object":
+            per_term, has = aggregate_terms(peer_terms, cfg.weights, a.fg_rows, a.n_targets, cfg.object_reduce)
+        else:
+            per_term, has = aggregate_terms(peer_terms, cfg.weights)
+        return combine_terms(per_term, cfg.weights, has, cfg.select_combine)[has]
+
+    def record_scores(self, peer_terms: dict[str, torch.Tensor], a) -> None:
+        """Keep this batch's candidate scores for the epoch's forget-rate cap (``rate_cap``)."""
+        _check_terms(peer_terms, self.cfg)
+        if not hasattr(self, "_seen"):
+            self._seen = []
+        self._seen.append(self.candidate_scores(peer_terms, a).detach().float().cpu())
+
+    def pop_scores(self) -> torch.Tensor:
+        """All candidate scores recorded since the last call (then forgotten)."""
+        seen, self._seen = getattr(self, "_seen", []), []
+        return torch.cat(seen) if seen else torch.zeros(0)
+
     def correct_boxes(self, batch: dict, *sides) -> None:
         """Move each model's box targets toward its peer's boxes where the peer sees the object (``correction.py``);
         the strength ramps with the forget rate (``r_e / r̂``)."""
@@ -155,14 +178,18 @@ class CoTeachCriterion:
             seen = [s_f & (c_g > tau) for s_f, c_g in zip(seen, _as_list(lg_fam.confidence(d_g)))]
             a_f = lf_fam.with_background_ignored(a_f, seen)
             a_g = lg_fam.with_background_ignored(a_g, seen)
-        if self.rate > 0:
+        cls_f = cls_g = None
+        collect = self.cfg.rate_cap != "none"  # the scores are needed even at rate 0, to set the next epoch's cap
+        if self.rate > 0 or collect:
             sig = self.cfg.select_signal
             peer_on_f = lg_fam.selection_terms(d_g, a_f, batch, sig)  # g judges f's positives
             peer_on_g = lf_fam.selection_terms(d_f, a_g, batch, sig)  # f judges g's positives
-            keep_f, ignore_f, cls_f = self.keep_masks(peer_on_f, a_f)
-            keep_g, ignore_g, cls_g = self.keep_masks(peer_on_g, a_g)
-        else:
-            cls_f = cls_g = None
+            if collect:
+                self.record_scores(peer_on_f, a_f)
+                self.record_scores(peer_on_g, a_g)
+            if self.rate > 0:
+                keep_f, ignore_f, cls_f = self.keep_masks(peer_on_f, a_f)
+                keep_g, ignore_g, cls_g = self.keep_masks(peer_on_g, a_g)
         if self.rate > 0 and self.cfg.box_correct > 0:  # after the selection, which judges the labels as given
             self.correct_boxes(batch, (lf_fam, d_f, a_f, lg_fam, d_g), (lg_fam, d_g, a_g, lf_fam, d_f))
         if self.rate > 0 and self.cfg.class_correct > 0:

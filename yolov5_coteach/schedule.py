@@ -97,3 +97,56 @@ def estimate_noise_rate(loss, iters: int = 200, eps: float = 1e-6) -> float:
         mu = (resp * x[:, None]).sum(0) / nk
         var = np.maximum((resp * (x[:, None] - mu) ** 2).sum(0) / nk, 1e-6)
     return float(pi[int(np.argmax(mu))])
+
+
+def fit_two_gaussians(x, iters: int = 200):
+    """EM for a 2-component 1-D Gaussian mixture: ``(weights, means, variances)``, each (2,), or None (< 10 values or
+    no spread)."""
+    import numpy as np
+
+    x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)]
+    if x.size < 10:
+        return None
+    mu = np.quantile(x, [0.25, 0.75])
+    if mu[1] - mu[0] < 1e-12:
+        return None
+    var = np.full(2, max(x.var(), 1e-6))
+    pi = np.array([0.5, 0.5])
+    for _ in range(iters):
+        logp = -0.5 * ((x[:, None] - mu) ** 2 / var + np.log(2 * np.pi * var)) + np.log(pi)
+        logp -= logp.max(1, keepdims=True)
+        resp = np.exp(logp)
+        resp /= resp.sum(1, keepdims=True)
+        nk = resp.sum(0) + 1e-12
+        pi = nk / nk.sum()
+        mu = (resp * x[:, None]).sum(0) / nk
+        var = np.maximum((resp * (x[:, None] - mu) ** 2).sum(0) / nk, 1e-6)
+    return pi, mu, var
+
+
+def mixture_cap(loss, min_separation: float = 2.0, eps: float = 1e-6) -> float:
+    """Forget-rate cap from one epoch's selection scores: the share of the high-loss mode, if there is one.
+
+    A 2-Gaussian mixture is fitted to ``log(loss)``; when its modes are separated (Ashman's
+    ``D = |μ1 − μ2| / sqrt((σ1² + σ2²) / 2) ≥ min_separation``; D > 2 is the usual bimodality bar) the cap is the
+    high mode's weight, else 0: when the boxes the peer would drop do not look different from the kept ones, dropping
+    them removes supervision and buys nothing (issue 15), so nothing is dropped. Beyond the paper (r̂ is set by hand
+    there).
+
+    Examples:
+        >>> import numpy as np
+        >>> rng = np.random.default_rng(0)
+        >>> two = np.r_[rng.lognormal(-4, 0.3, 800), rng.lognormal(0, 0.3, 200)]
+        >>> round(mixture_cap(two), 2), mixture_cap(rng.lognormal(-2, 0.5, 1000))
+        (0.2, 0.0)
+    """
+    import numpy as np
+
+    x = np.asarray(loss, dtype=float)
+    fit = fit_two_gaussians(np.log(x[np.isfinite(x)] + eps))
+    if fit is None:
+        return 0.0
+    pi, mu, var = fit
+    d = abs(mu[1] - mu[0]) / np.sqrt((var[0] + var[1]) / 2)
+    return float(pi[int(np.argmax(mu))]) if d >= min_separation else 0.0

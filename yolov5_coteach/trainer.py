@@ -38,7 +38,8 @@ from .resources import find_config
 from .review import build_review
 from .instrument import NoiseProbe, find_noise_log, selection_quality
 from .pair import CoTeachPair, models_identical
-from .schedule import forget_rate
+from .distributed import world_size
+from .schedule import forget_rate, mixture_cap
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file and ``os.replace``, so a crash never leaves half a file."""
@@ -392,6 +393,8 @@ class CoTeachTrainer(DetectionTrainer):
         out = super().label_loss_items(loss_items, prefix)
         if loss_items is not None and prefix == "train" and self.has_peer:
             out[f"{prefix}/rate"] = round(float(unwrap_model(self.model).rate), 5)
+            if self.coteach.rate_cap != "none":
+                out[f"{prefix}/rate_cap"] = round(float(getattr(self, "rate_cap", 0.0)), 5)
         return out
 
     def final_eval(self):
@@ -617,7 +620,16 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
     """``on_train_epoch_start``: set r_e for this epoch (the paper counts epochs from 1)."""
     pair = unwrap_model(trainer.model)
     cfg = trainer.coteach
-    pair.rate = forget_rate(trainer.epoch + 1, cfg.noise_rate, cfg.ramp_epochs) if trainer.has_peer else 0.0
+    rate = forget_rate(trainer.epoch + 1, cfg.noise_rate, cfg.ramp_epochs) if trainer.has_peer else 0.0
+    if trainer.has_peer and cfg.rate_cap == "mixture":  # beyond the paper: follow the previous epoch's scores
+        seen = pair.criterion.pop_scores() if pair.criterion is not None else torch.zeros(0)
+        cap = torch.tensor([mixture_cap(seen.numpy()) if len(seen) else 0.0])
+        if world_size() > 1:  # every rank the same rate (the selection is global over ranks)
+            torch.distributed.all_reduce(cap.to(trainer.device))
+            cap = cap / world_size()
+        trainer.rate_cap = float(cap)
+        rate = min(rate, trainer.rate_cap)
+    pair.rate = rate
 
 
 __all__ = ["CoTeachTrainer", "CoTeachValidator", "atomic_write_bytes"]
