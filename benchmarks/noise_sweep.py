@@ -93,6 +93,7 @@ def main():
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--force", action="store_true")
+    p.add_argument("--cached-only", action="store_true", help="only tabulate finished runs, train nothing")
     p.add_argument("--tag", default="", help="name suffix of the co-teaching runs (use with --extra)")
     p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more train_coteach.py flags (co-teaching runs)")
     args = p.parse_args()
@@ -108,9 +109,10 @@ def main():
     from noisy_demo import profile_yaml
     from ultralytics.data.utils import check_det_dataset
 
-    check_det_dataset(str(ROOT / "data" / "demo.yaml"))  # the built-in demo, generated once before runs race for it
-    for prof in dict.fromkeys(j[1] for j in jobs):  # and each profile's data
-        profile_yaml(prof, clean=False)
+    if not args.cached_only:
+        check_det_dataset(str(ROOT / "data" / "demo.yaml"))  # the built-in demo, generated once before runs race
+        for prof in dict.fromkeys(j[1] for j in jobs):  # and each profile's data
+            profile_yaml(prof, clean=False)
     with ThreadPoolExecutor(max(1, args.jobs)) as pool:
         futs = {j: pool.submit(one, j) for j in jobs}
         for j, f in futs.items():

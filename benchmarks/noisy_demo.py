@@ -78,6 +78,8 @@ def run_one(name: str, seed: int, args) -> dict:
     done = out / "metrics.json"
     if done.exists() and not args.force:  # resumable: a finished run is not redone
         return json.loads(done.read_text())
+    if getattr(args, "cached_only", False):
+        raise RuntimeError(f"{name} seed {seed}: not run yet ({out.name})")
     code = (
         "import json,sys; from yolov5_coteach.cli import get_args_parser, main, summary;"
         "t = main(get_args_parser().parse_args(sys.argv[1:])); print('@@' + json.dumps(summary(t)))"
