@@ -79,23 +79,10 @@ def estimate_noise_rate(loss, iters: int = 200, eps: float = 1e-6) -> float:
     import numpy as np
 
     x = np.asarray(loss, dtype=float)
-    x = np.log(x[~np.isnan(x)] + eps)
-    if x.size < 10:
+    fit = fit_two_gaussians(np.log(x[~np.isnan(x)] + eps), iters)
+    if fit is None:  # too few losses, or no spread at all (one mode: nothing stands out as noise)
         return 0.0
-    mu = np.quantile(x, [0.25, 0.75])
-    if mu[1] - mu[0] < 1e-12:  # no spread at all: one mode, nothing stands out as noise
-        return 0.0
-    var = np.full(2, max(x.var(), 1e-6))
-    pi = np.array([0.5, 0.5])
-    for _ in range(iters):
-        logp = -0.5 * ((x[:, None] - mu) ** 2 / var + np.log(2 * np.pi * var)) + np.log(pi)
-        logp -= logp.max(1, keepdims=True)
-        resp = np.exp(logp)
-        resp /= resp.sum(1, keepdims=True)
-        nk = resp.sum(0) + 1e-12
-        pi = nk / nk.sum()
-        mu = (resp * x[:, None]).sum(0) / nk
-        var = np.maximum((resp * (x[:, None] - mu) ** 2).sum(0) / nk, 1e-6)
+    pi, mu, _ = fit
     return float(pi[int(np.argmax(mu))])
 
 
