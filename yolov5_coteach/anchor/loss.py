@@ -395,14 +395,18 @@ class AnchorLoss(ComputeLoss):
                         iou_d = self.pred_iou(ps[drop], a.pos.anchors[i][drop], a.pos.tbox[i][drop])
                     tobj[cells] = iou_d.clamp(0).type(tobj.dtype)
                 # "background": the cell keeps weight 1 and target 0, i.e. taught as no object
+            iou_b = None
             if kept_box.any():
                 iou_b = self.pred_iou(ps[kept_box], a.pos.anchors[i][kept_box], a.pos.tbox[i][kept_box])
                 lbox += (1.0 - iou_b).mean()
             if kept.any():
                 bk, ak, gjk, gik = b[kept], an[kept], gj[kept], gi[kept]
                 psk = ps[kept]
-                with torch.no_grad():
-                    iou = self.pred_iou(psk, a.pos.anchors[i][kept], a.pos.tbox[i][kept])
+                if iou_b is not None and (keep_cls is None or torch.equal(kept, kept_box)):
+                    iou = iou_b  # the same positives (always, unless drop_terms=split): one IoU, as upstream
+                else:
+                    with torch.no_grad():
+                        iou = self.pred_iou(psk, a.pos.anchors[i][kept], a.pos.tbox[i][kept])
                 iou = iou.detach().clamp(0).type(tobj.dtype)
                 if self.gr < 1:
                     iou = (1.0 - self.gr) + self.gr * iou
