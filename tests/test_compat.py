@@ -12,7 +12,7 @@ def test_private_symbols_import():
                  "DetectionValidator", "DetectionModel", "Ensemble", "load_checkpoint", "BboxLoss", "DFLoss", "E2ELoss",
                  "v8DetectionLoss", "bbox_iou", "bbox2dist", "make_anchors", "ModelEMA",
                  "convert_optimizer_state_dict_to_fp16", "unwrap_model", "get_cfg", "cfg2dict", "Detect",
-                 "yaml_model_load", "YOLODataset", "build_yolo_dataset"):
+                 "yaml_model_load", "YOLODataset", "build_yolo_dataset", "xywh2xyxy", "xyxy2xywh"):
         assert getattr(compat, name) is not None, name
 
 

@@ -2,7 +2,8 @@
 
 import torch
 
-from yolov5_coteach.correction import box_iou_pairs, corrected_targets, object_boxes
+from yolov5_coteach.compat import bbox_iou
+from yolov5_coteach.correction import corrected_targets, object_boxes
 
 
 def test_blend_and_gates_by_hand():
@@ -14,7 +15,7 @@ def test_blend_and_gates_by_hand():
     box, conf = object_boxes(torch.tensor([[0.0, 0, 2, 2], [0.0, 0, 4, 4], [1.0, 1, 2, 2]]),
                              torch.tensor([1.0, 1.0, 0.5]), torch.tensor([0, 0, 2]), 3)
     assert box[0].tolist() == [0.0, 0.0, 3.0, 3.0] and conf.tolist() == [1.0, 0.0, 0.5]
-    assert abs(float(box_iou_pairs(t[:1], p[:1])) - 80 / 120) < 1e-6
+    assert abs(float(bbox_iou(t[:1], p[:1], xywh=False)) - 80 / 120) < 1e-6  # the gate's IoU (Ultralytics')
 
 
 def test_anchor_free_targets_round_trip_through_normalised_boxes():

@@ -59,6 +59,7 @@ from ultralytics.nn.tasks import DetectionModel, Ensemble, load_checkpoint, yaml
 from ultralytics.utils import LOGGER, RANK, __version__  # noqa: E402
 from ultralytics.utils.loss import BboxLoss, DFLoss, E2ELoss, v8DetectionLoss  # noqa: E402
 from ultralytics.utils.metrics import bbox_iou  # noqa: E402
+from ultralytics.utils.ops import xywh2xyxy, xyxy2xywh  # noqa: E402
 from ultralytics.utils.tal import bbox2dist, make_anchors  # noqa: E402
 from ultralytics.utils.torch_utils import (  # noqa: E402
     ModelEMA,

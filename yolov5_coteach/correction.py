@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import torch
 
+from .compat import bbox_iou
+
 
 def object_boxes(boxes: torch.Tensor, weight: torch.Tensor, index: torch.Tensor, n: int):
     """Weighted mean box and mean weight per object over its positives.
@@ -41,19 +43,6 @@ def object_boxes(boxes: torch.Tensor, weight: torch.Tensor, index: torch.Tensor,
     return acc / wsum.clamp(min=1e-9)[:, None], wsum / cnt.clamp(min=1)
 
 
-def box_iou_pairs(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """IoU of row i of ``a`` with row i of ``b`` (xyxy).
-
-    Examples:
-        >>> box_iou_pairs(torch.tensor([[0.0, 0.0, 2.0, 2.0]]), torch.tensor([[1.0, 0.0, 3.0, 2.0]])).tolist()
-        [0.3333333432674408]
-    """
-    lt, rb = torch.max(a[:, :2], b[:, :2]), torch.min(a[:, 2:], b[:, 2:])
-    inter = (rb - lt).clamp(min=0).prod(1)
-    area = lambda x: (x[:, 2:] - x[:, :2]).clamp(min=0).prod(1)  # noqa: E731
-    return inter / (area(a) + area(b) - inter).clamp(min=1e-9)
-
-
 def corrected_targets(target: torch.Tensor, peer: torch.Tensor, conf: torch.Tensor, strength: float,
                       min_conf: float = 0.5, min_iou: float = 0.5) -> tuple[torch.Tensor, torch.Tensor]:
     """Blend each target box toward the peer's box where the peer sees it (module docstring).
@@ -74,7 +63,7 @@ def corrected_targets(target: torch.Tensor, peer: torch.Tensor, conf: torch.Tens
         >>> corrected_targets(t, p, torch.tensor([0.8]), 0.5)[0].tolist()
         [[0.0, 0.0, 10.800000190734863, 10.0]]
     """
-    moved = (conf >= min_conf) & (box_iou_pairs(target, peer) >= min_iou)
+    moved = (conf >= min_conf) & (bbox_iou(target, peer, xywh=False).view(-1) >= min_iou)  # row i with row i
     w = (float(strength) * conf).clamp(0, 1) * moved
     return target + w[:, None] * (peer - target), moved
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import torch
 
+from .compat import xywh2xyxy
 from .config import BOX_TERMS, CLASS_TERMS, CoTeachConfig
 from .correction import corrected_classes, corrected_targets, object_boxes, object_class_probs
 from .distributed import gather_candidates
@@ -132,8 +133,7 @@ class CoTeachCriterion:
         the strength ramps with the forget rate (``r_e / r̂``)."""
         cfg = self.cfg
         ramp = min(1.0, self.rate / cfg.noise_rate) if cfg.noise_rate > 0 else 1.0
-        xywh = batch["bboxes"].float()
-        label = torch.cat([xywh[:, :2] - xywh[:, 2:] / 2, xywh[:, :2] + xywh[:, 2:] / 2], 1)
+        label = xywh2xyxy(batch["bboxes"].float())
         for fam, d, a, peer_fam, d_peer in sides:
             pb, pc = peer_fam.peer_boxes(d_peer, a, batch)
             ob, oc = object_boxes(pb, pc, a.fg_rows, a.n_targets)

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .compat import LOGGER, YOLODataset
+from .compat import LOGGER, YOLODataset, xywh2xyxy
 
 IGNORE_CLASS = -1
 
@@ -111,9 +111,7 @@ def regions_to_pixels(batch: dict, imgsz_hw) -> tuple[torch.Tensor, torch.Tensor
     if boxes is None or not len(boxes):
         return torch.zeros(0, 4), torch.zeros(0, dtype=torch.long)
     h, w = float(imgsz_hw[0]), float(imgsz_hw[1])
-    b = boxes.float()
-    xyxy = torch.stack([(b[:, 0] - b[:, 2] / 2) * w, (b[:, 1] - b[:, 3] / 2) * h,
-                        (b[:, 0] + b[:, 2] / 2) * w, (b[:, 1] + b[:, 3] / 2) * h], 1)
+    xyxy = xywh2xyxy(boxes.float()) * torch.tensor([w, h, w, h], device=boxes.device)
     return xyxy, batch["ignore_batch_idx"].view(-1).long()
 
 

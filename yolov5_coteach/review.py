@@ -26,17 +26,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .compat import xywh2xyxy, xyxy2xywh
+
 COLUMNS = ("kind", "image", "box", "cls", "cx", "cy", "w", "h", "score_f", "score_g", "dropped_f", "dropped_g",
            "det_cls_f", "det_conf_f", "det_iou_f", "det_cls_g", "det_conf_g", "det_iou_g",
            "det_cx", "det_cy", "det_w", "det_h", "suspect")
-
-
-def _xywh2xyxy(b: torch.Tensor) -> torch.Tensor:
-    return torch.cat([b[:, :2] - b[:, 2:] / 2, b[:, :2] + b[:, 2:] / 2], 1)
-
-
-def _xyxy2xywh(b: torch.Tensor) -> torch.Tensor:
-    return torch.cat([(b[:, :2] + b[:, 2:]) / 2, b[:, 2:] - b[:, :2]], 1)
 
 
 def _to_original(xyxy: torch.Tensor, img_hw, ori_hw, ratio_pad) -> torch.Tensor:
@@ -100,10 +94,10 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
             rel = os.path.relpath(im_file, root) if root.is_dir() else im_file
             ori, rp = batch["ori_shape"][b], batch["ratio_pad"][b]
             rows = (bidx == b).nonzero().view(-1)
-            lab = _xywh2xyxy(batch["bboxes"][rows].float().cpu()) * wh  # letterboxed pixels
+            lab = xywh2xyxy(batch["bboxes"][rows].float().cpu()) * wh  # letterboxed pixels
             cls = batch["cls"][rows].view(-1).long().cpu()
             d = {r: dets[r][b].float().cpu() for r in models}  # (n, 6) xyxy conf cls
-            lab_n = _xyxy2xywh(_to_original(lab, hw, ori, rp)) if len(lab) else lab
+            lab_n = xyxy2xywh(_to_original(lab, hw, ori, rp)) if len(lab) else lab
             for j in range(len(rows)):
                 rec = {"kind": "label", "image": rel, "box": j, "cls": int(cls[j]),
                        **dict(zip(("cx", "cy", "w", "h"), lab_n[j].tolist())),
@@ -118,7 +112,7 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
                         if best_box is None or float(d[r][k, 4]) > best_box[0]:
                             best_box = (float(d[r][k, 4]), d[r][k:k + 1, :4])
                 if best_box is not None:
-                    bx = _xyxy2xywh(_to_original(best_box[1], hw, ori, rp))[0].tolist()
+                    bx = xyxy2xywh(_to_original(best_box[1], hw, ori, rp))[0].tolist()
                     rec.update(dict(zip(("det_cx", "det_cy", "det_w", "det_h"), bx)))
                 recs.append(rec)
             # confident unlabelled detections: both models agree on an object no label covers
@@ -131,7 +125,7 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
                     if len(lab) and float(torchvision.ops.box_iou(df[k:k + 1, :4], lab).max()) >= 0.3:
                         continue
                     gk = int(best.indices[k])
-                    bx = _xyxy2xywh(_to_original(df[k:k + 1, :4], hw, ori, rp))[0].tolist()
+                    bx = xyxy2xywh(_to_original(df[k:k + 1, :4], hw, ori, rp))[0].tolist()
                     recs.append({"kind": "unlabelled", "image": rel, "box": -1, "cls": int(df[k, 5]),
                                  **dict(zip(("cx", "cy", "w", "h"), bx)),
                                  "det_cls_f": int(df[k, 5]), "det_conf_f": float(df[k, 4]),

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .compat import LOGGER
+from .compat import LOGGER, xywh2xyxy, xyxy2xywh
 from .ignore_regions import IgnoreRegionDataset
 
 
@@ -51,8 +51,7 @@ def read_auto_labels(path: Path, nc: int, min_score: float = 0.1) -> tuple[np.nd
     keep = scores.max(1, initial=0.0) >= min_score if len(boxes) else np.zeros(0, bool)
     b = boxes[keep]
     # clip to the image as the label cache does for txt labels (a box partly outside would break the transforms)
-    xyxy = np.clip(np.concatenate([b[:, :2] - b[:, 2:] / 2, b[:, :2] + b[:, 2:] / 2], 1), 0.0, 1.0)
-    b = np.concatenate([(xyxy[:, :2] + xyxy[:, 2:]) / 2, xyxy[:, 2:] - xyxy[:, :2]], 1).astype(np.float32)
+    b = xyxy2xywh(np.clip(xywh2xyxy(b), 0.0, 1.0)).astype(np.float32)
     ok = (b[:, 2] > 0) & (b[:, 3] > 0)
     return b[ok], np.clip(scores[keep][ok], 0.0, 1.0)
 
