@@ -273,3 +273,27 @@ def test_missed_objects_in_the_anchor_head():
         is_pos = torch.zeros_like(t)
         is_pos[b, gj, gi] = True
         assert torch.count_nonzero(grads[~is_pos[t]]) == 0  # both see an object there: no background gradient
+
+
+def test_class_balance_in_the_anchor_head():
+    # objects 0, 2, 4 are class 0 with the peer's class loss 10, 11, 12 at each of their positives; object 1 (class 2)
+    # 0.1; object 3 (the sliver) has no positive. Rate 0.5 over the 4 objects with positives: one ranking keeps
+    # ceil(2) = 2 (objects 1 and 0), per class class 0 keeps ceil(1.5) = 2 of its 3 (0 and 2) and class 2 its one.
+    from yolov5_coteach.anchor.loss import AnchorLoss
+    from yolov5_coteach.config import CoTeachConfig
+    from yolov5_coteach.criterion import CoTeachCriterion
+
+    model = _model(3)
+    batch = _batch(3)
+    fam = AnchorLoss(model)
+    a = fam.assign([t.detach() for t in model(batch["img"])], batch)
+    per_object = torch.tensor([10.0, 0.1, 11.0, 0.0, 12.0])
+    terms = {"box": torch.zeros(len(a.fg_rows)), "cls": per_object[a.fg_rows]}
+    kept = {}
+    for balance in ("none", "class"):
+        crit = CoTeachCriterion(fam, fam, CoTeachConfig(select_balance=balance))
+        crit.rate = 0.5
+        keep, _, _ = crit.keep_masks(terms, a, batch["cls"])
+        kept[balance] = sorted(set(a.fg_rows[keep[a.fg]].tolist()))
+    assert 3 not in a.fg_rows.tolist()
+    assert kept == {"none": [0, 1], "class": [0, 1, 2]}

@@ -62,6 +62,33 @@ def test_per_image_mode_ignores_whole_images():
     assert keep_f.tolist() == [[False] * 4, [True, False, True, False]]
 
 
+def test_class_balance_ranks_each_labelled_class_apart():
+    # objects 0, 1 are class 0 (easy: g's loss 0.1, 0.2); objects 2, 3 class 1 (hard: 5, 6). Rate 0.5.
+    # One ranking keeps ceil(0.5 * 4) = 2, the two easy ones, so class 1 loses every box;
+    # per class each keeps ceil(0.5 * 2) = 1: objects 0 and 2.
+    batch = {"cls": torch.tensor([[0.0], [0.0], [1.0], [1.0]])}
+    keeps = {}
+    for balance in ("none", "class"):
+        f, g = FakeFamily(torch.zeros(4)), FakeFamily(torch.tensor([0.1, 0.2, 5.0, 6.0]))
+        crit = CoTeachCriterion(f, g, CoTeachConfig(select_balance=balance))
+        crit.rate = 0.5
+        crit(None, None, batch)
+        keeps[balance] = f.seen[0].tolist()
+    # anchors: image 0 holds objects 0, 1; image 1 objects 2, 3
+    assert keeps["none"] == [[True, True, False, False], [False, False, False, False]]
+    assert keeps["class"] == [[True, False, False, False], [True, False, False, False]]
+
+
+def test_class_balance_by_anchor_uses_each_positives_object_class():
+    # anchor selection: a positive's group is its object's class (here every object one positive, same result)
+    batch = {"cls": torch.tensor([[0.0], [0.0], [1.0], [1.0]])}
+    f, g = FakeFamily(torch.zeros(4)), FakeFamily(torch.tensor([0.1, 0.2, 5.0, 6.0]))
+    crit = CoTeachCriterion(f, g, CoTeachConfig(select="anchor", select_balance="class"))
+    crit.rate = 0.5
+    crit(None, None, batch)
+    assert f.seen[0].tolist() == [[True, False, False, False], [True, False, False, False]]
+
+
 def test_rate_zero_drops_nothing():
     f, g = FakeFamily(torch.rand(4)), FakeFamily(torch.rand(4))
     crit = CoTeachCriterion(f, g, CoTeachConfig())

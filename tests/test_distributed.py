@@ -15,7 +15,12 @@ BOX = torch.tensor([0.10, 0.90, 0.30, 0.20, 0.80, 0.05, 0.60, 0.40, 0.70])
 CLS = torch.tensor([0.50, 0.10, 0.20, 0.90, 0.30, 0.40, 0.05, 0.10, 0.15])
 VALID = torch.tensor([True, True, True, True, False, True, True, True, True])
 SPLIT = 4
-CFGS = [CoTeachConfig(), CoTeachConfig(select_combine="max-rank")]
+GROUPS = torch.tensor([0, 1, 1, 0, 1, 1, 0, 1, 0])  # labelled classes (select_balance=class)
+CFGS = [CoTeachConfig(), CoTeachConfig(select_combine="max-rank"), CoTeachConfig(select_balance="class")]
+
+
+def _groups(cfg, sl=slice(None)):
+    return GROUPS[sl] if cfg.select_balance == "class" else None
 
 
 def _free_port() -> int:
@@ -29,7 +34,7 @@ def _worker(rank, port, out):
     sl = slice(0, SPLIT) if rank == 0 else slice(SPLIT, None)
     for i, cfg in enumerate(CFGS):
         out[rank, i, sl.start or 0: (sl.start or 0) + len(BOX[sl])] = select_over_batch(
-            {"box": BOX[sl], "cls": CLS[sl]}, VALID[sl], 0.3, cfg
+            {"box": BOX[sl], "cls": CLS[sl]}, VALID[sl], 0.3, cfg, _groups(cfg, sl)
         ).to(torch.uint8)
     dist.barrier()
     dist.destroy_process_group()
@@ -41,6 +46,10 @@ def test_single_process_reference_by_hand():
     # Rank 0 alone would drop only 3 (k = ceil(0.7 * 4) = 3) and rank 1 alone its largest, 5 (0.1225).
     keep = select_over_batch({"box": BOX, "cls": CLS}, VALID, 0.3, CFGS[0])
     assert keep.tolist() == [False, True, True, False, False, True, True, True, True]
+    # per class: class 0 = candidates 0, 3, 6, 8 (0.155, 0.28, 0.045, 0.08) keeps ceil(0.7 * 4) = 3, dropping 3;
+    # class 1 = 1, 2, 5, 7 valid (0.075, 0.075, 0.1225, 0.05) keeps 3, dropping 5 — candidate 0 is kept now
+    keep = select_over_batch({"box": BOX, "cls": CLS}, VALID, 0.3, CFGS[2], GROUPS)
+    assert keep.tolist() == [True, True, True, False, False, False, True, True, True]
 
 
 @pytest.mark.parametrize("i", range(len(CFGS)))
@@ -48,9 +57,11 @@ def test_two_gloo_ranks_select_what_one_process_selects(i):
     out = torch.zeros(2, len(CFGS), len(BOX), dtype=torch.uint8).share_memory_()
     mp.spawn(_worker, args=(_free_port(), out), nprocs=2, join=True)
     got = torch.cat([out[0, i, :SPLIT], out[1, i, SPLIT:]]).bool()
-    ref = select_over_batch({"box": BOX, "cls": CLS}, VALID, 0.3, CFGS[i])
+    cfg = CFGS[i]
+    ref = select_over_batch({"box": BOX, "cls": CLS}, VALID, 0.3, cfg, _groups(cfg))
     assert got.tolist() == ref.tolist()
     # ... and differs from ranking each rank's share alone (what the result would be without the gather)
-    alone = torch.cat([select_over_batch({"box": BOX[:SPLIT], "cls": CLS[:SPLIT]}, VALID[:SPLIT], 0.3, CFGS[i]),
-                       select_over_batch({"box": BOX[SPLIT:], "cls": CLS[SPLIT:]}, VALID[SPLIT:], 0.3, CFGS[i])])
+    a, b = slice(None, SPLIT), slice(SPLIT, None)
+    alone = torch.cat([select_over_batch({"box": BOX[a], "cls": CLS[a]}, VALID[a], 0.3, cfg, _groups(cfg, a)),
+                       select_over_batch({"box": BOX[b], "cls": CLS[b]}, VALID[b], 0.3, cfg, _groups(cfg, b))])
     assert alone.tolist() != ref.tolist()

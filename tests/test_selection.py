@@ -1,7 +1,13 @@
 import pytest
 import torch
 
-from yolov5_coteach.selection import aggregate_per_object, candidate_scores, normalized_rank, select_small_loss
+from yolov5_coteach.selection import (
+    aggregate_per_object,
+    candidate_scores,
+    normalized_rank,
+    select_small_loss,
+    select_small_loss_per_group,
+)
 
 
 def test_select_small_loss_global_over_batch():
@@ -26,6 +32,19 @@ def test_select_small_loss_nan_is_dropped_first():
 
 def test_select_small_loss_empty():
     assert select_small_loss(torch.zeros(0), 0.5).numel() == 0
+
+
+def test_select_small_loss_per_group_by_hand():
+    # group 0: valid losses 0.1, 0.9, 0.5 -> keep ceil(0.6 * 3) = 2 (0.1, 0.5); group 1: 3.0, 4.0 -> keep
+    # ceil(0.6 * 2) = 2 (both); group 2: one entry -> kept (a candidate is always kept); entry 3 invalid.
+    # One global ranking (k = ceil(0.6 * 6 valid) = 4) would drop both of group 1 instead.
+    loss = torch.tensor([0.1, 0.9, 0.5, 0.0, 3.0, 4.0, 0.2])
+    valid = torch.tensor([True, True, True, False, True, True, True])
+    groups = torch.tensor([0, 0, 0, 0, 1, 1, 2])
+    keep = select_small_loss_per_group(loss, 0.4, valid, groups)
+    assert keep.tolist() == [True, False, True, False, True, True, True]
+    assert select_small_loss(loss, 0.4, valid).tolist() == [True, True, True, False, False, False, True]
+    assert torch.equal(select_small_loss_per_group(loss, 0.4, valid, None), select_small_loss(loss, 0.4, valid))
 
 
 def test_aggregate_per_object():

@@ -52,6 +52,9 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="aggregation of each l_sel term over an object's anchors")
     p.add_argument("--drop-terms", choices=("all", "split"), default=None,
                    help="per-object mode: a dropped object loses all terms (paper), or box and class are judged apart")
+    p.add_argument("--select-balance", choices=("none", "class"), default=None,
+                   help="beyond the paper: 'class' ranks each labelled class's boxes apart, so every class loses the "
+                        "forget rate of its own boxes (none: one ranking over the mini-batch, the paper)")
     p.add_argument("--box-correct", type=float, default=None,
                    help="beyond the paper: move box targets toward the peer's box where it sees the object, with this "
                         "strength (0 = off, the default; 0.5 = halfway at full confidence)")
@@ -106,6 +109,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "cpu_threads": args.threads, "drop_obj": args.drop_obj, "drop_terms": args.drop_terms,
         "missed_conf": args.missed_conf, "box_correct": args.box_correct,
         "class_correct": args.class_correct, "rate_cap": args.rate_cap,
+        "select_balance": args.select_balance,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
     if args.exist_ok:

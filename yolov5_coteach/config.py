@@ -24,6 +24,7 @@ COMBINES = ("sum", "max-rank")
 DROP_OBJ = ("ignore", "background", "positive")
 DROP_TERMS = ("all", "split")
 RATE_CAPS = ("none", "mixture")
+BALANCES = ("none", "class")
 BOX_TERMS = ("box", "dfl")  # where the object is: dropped together under drop_terms=split
 CLASS_TERMS = ("cls", "obj")  # what (and whether) it is
 
@@ -57,6 +58,10 @@ class CoTeachConfig:
         missed_conf: beyond the paper (issue 12): background anchors (anchor head: cells) where *both* models
             predict an object with confidence above this are left out of the background term, as a missed object
             there would be (never taught as background); ``None`` turns it off. Active once the forget rate is > 0.
+        select_balance: beyond the paper (issue 15): ``class`` ranks the candidates (objects or anchors) of each
+            labelled class apart, so every class of the mini-batch loses ``r_e`` of its own positives; ``none`` (the
+            paper) ranks the whole mini-batch at once, which on the demo drops most boxes of its hardest (smallest)
+            class even when no box is noisy. Per-image mode ranks images and ignores it.
         noise_rate: r̂, the estimated share of noisy positives (paper: 0.2).
         rate_cap: beyond the paper (issue 15): ``mixture`` caps each epoch's forget rate by the share of the high-loss
             mode of a 2-Gaussian mixture on the previous epoch's selection scores, and at 0 when the scores have no
@@ -78,6 +83,7 @@ class CoTeachConfig:
     select_combine: str = "sum"  # sum (paper: λ-weighted) | max-rank (worst per-term rank)
     object_reduce: str = "mean"  # mean | min | max | sum over an object's anchors
     drop_terms: str = "all"  # all (paper) | split (box and class terms selected apart)
+    select_balance: str = "none"  # none (paper: one ranking per mini-batch) | class (each labelled class ranked apart)
     noise_rate: float = 0.2  # r̂ (paper 0.2)
     rate_cap: str = "none"  # none (paper) | mixture (cap r_e by the high-loss mode's share, 0 without one)
     ramp_epochs: int | None = None  # T_k; None = half of the epochs (paper: 150 of 300)
@@ -128,6 +134,7 @@ class CoTeachConfig:
         _in("drop_obj", DROP_OBJ)
         _in("drop_terms", DROP_TERMS)
         _in("rate_cap", RATE_CAPS)
+        _in("select_balance", BALANCES)
         if float(self.anchor_t) <= 1.0:
             raise ValueError(f"coteach key 'anchor_t' must be > 1, got {self.anchor_t}")
         if float(self.obj) < 0:

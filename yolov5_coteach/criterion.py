@@ -12,7 +12,7 @@ from .compat import xywh2xyxy
 from .config import BOX_TERMS, CLASS_TERMS, CoTeachConfig
 from .correction import corrected_classes, corrected_targets, object_boxes, object_class_probs
 from .distributed import gather_candidates
-from .selection import aggregate_terms, candidate_scores, combine_terms, select_small_loss
+from .selection import aggregate_terms, candidate_scores, combine_terms, select_small_loss_per_group
 
 
 def object_scores(terms: dict[str, torch.Tensor], a, cfg: CoTeachConfig) -> tuple[torch.Tensor, torch.Tensor]:
@@ -20,7 +20,8 @@ def object_scores(terms: dict[str, torch.Tensor], a, cfg: CoTeachConfig) -> tupl
     return candidate_scores(terms, cfg.weights, a.fg_rows, a.n_targets, cfg.object_reduce, cfg.select_combine)
 
 
-def select_over_batch(per_term: dict[str, torch.Tensor], valid: torch.Tensor, rate: float, cfg: CoTeachConfig):
+def select_over_batch(per_term: dict[str, torch.Tensor], valid: torch.Tensor, rate: float, cfg: CoTeachConfig,
+                      groups: torch.Tensor | None = None):
     """Keep mask of this process's candidates, ranked among the whole mini-batch's (all DDP ranks' candidates).
 
     Args:
@@ -28,14 +29,18 @@ def select_over_batch(per_term: dict[str, torch.Tensor], valid: torch.Tensor, ra
         valid (torch.Tensor): (n,) bool, candidates with at least one positive.
         rate (float): Forget rate r_e.
         cfg (CoTeachConfig): ``weights`` and ``select_combine``.
+        groups (torch.Tensor, optional): (n,) the candidates' labelled classes: each class is ranked apart
+            (``select_balance=class``); None ranks them all together.
 
     Returns:
         (torch.Tensor): (n,) bool, the candidates to train on.
     """
     names = list(per_term)
-    values, valid_all, mine = gather_candidates(torch.stack([per_term[t] for t in names], 1), valid)
+    cols = [per_term[t] for t in names] + ([groups.to(valid.device).float()] if groups is not None else [])
+    values, valid_all, mine = gather_candidates(torch.stack(cols, 1), valid)
     score = combine_terms({t: values[:, i] for i, t in enumerate(names)}, cfg.weights, valid_all, cfg.select_combine)
-    return select_small_loss(score, rate, valid=valid_all)[mine]
+    g = values[:, -1].long() if groups is not None else None
+    return select_small_loss_per_group(score, rate, valid=valid_all, groups=g)[mine]
 
 
 def _check_terms(terms, cfg):
@@ -68,12 +73,14 @@ class CoTeachCriterion:
         names = tuple(loss_f.loss_names)
         self.loss_names = names + (tuple(f"g_{n}" for n in names) + ("keep_f", "keep_g") if loss_g else ())
 
-    def keep_masks(self, peer_terms: dict[str, torch.Tensor], a):
+    def keep_masks(self, peer_terms: dict[str, torch.Tensor], a, classes: torch.Tensor | None = None):
         """Turn the peer's per-positive selection terms into keep / ignore masks over this model's anchors.
 
         Args:
             peer_terms (dict[str, torch.Tensor]): The peer's l_sel terms at this model's positives, each (M,).
             a (Assignment): This model's assignment.
+            classes (torch.Tensor, optional): (n_targets,) the batch's labelled classes; with
+                ``select_balance=class`` each class's candidates are ranked apart (required then).
 
         Returns:
             keep (torch.Tensor): (B, A) bool, positives to train on (with ``drop_terms=split``: their box terms).
@@ -89,20 +96,27 @@ class CoTeachCriterion:
             keep_img = select_over_batch(per_term, has, self.rate, cfg) | ~has  # images without positives kept
             keep[fg] = keep_img[a.fg_images]
             return keep, a.expand_images(~keep_img), None  # a dropped image is removed from the loss entirely
+        groups = None
+        if cfg.select_balance == "class":
+            if classes is None:
+                raise ValueError("select_balance=class needs the batch's classes")
+            classes = classes.reshape(classes.shape[0], -1)[:, 0].long().to(fg.device)  # (soft rows: class first)
         if cfg.select == "object":
             per_term, has = aggregate_terms(peer_terms, cfg.weights, a.fg_rows, a.n_targets, cfg.object_reduce)
             spread = a.fg_rows
+            groups = classes if cfg.select_balance == "class" else None
         else:
             per_term, has = aggregate_terms(peer_terms, cfg.weights)
             spread = slice(None)
+            groups = classes[a.fg_rows] if cfg.select_balance == "class" else None
         if cfg.drop_terms == "all":
-            keep[fg] = select_over_batch(per_term, has, self.rate, cfg)[spread]
+            keep[fg] = select_over_batch(per_term, has, self.rate, cfg, groups)[spread]
             return keep, None, None
         keep_cls = torch.zeros_like(fg)
         for mask, group in ((keep, BOX_TERMS), (keep_cls, CLASS_TERMS)):
             sub = {t: v for t, v in per_term.items() if t in group}
             # a group with no selection term (e.g. select_loss=cls for the box group) is never dropped
-            mask[fg] = (select_over_batch(sub, has, self.rate, cfg) if sub else torch.ones_like(has))[spread]
+            mask[fg] = (select_over_batch(sub, has, self.rate, cfg, groups) if sub else torch.ones_like(has))[spread]
         return keep, None, keep_cls
 
     def candidate_scores(self, peer_terms: dict[str, torch.Tensor], a) -> torch.Tensor:
@@ -188,8 +202,8 @@ class CoTeachCriterion:
                 self.record_scores(peer_on_f, a_f)
                 self.record_scores(peer_on_g, a_g)
             if self.rate > 0:
-                keep_f, ignore_f, cls_f = self.keep_masks(peer_on_f, a_f)
-                keep_g, ignore_g, cls_g = self.keep_masks(peer_on_g, a_g)
+                keep_f, ignore_f, cls_f = self.keep_masks(peer_on_f, a_f, batch.get("cls"))
+                keep_g, ignore_g, cls_g = self.keep_masks(peer_on_g, a_g, batch.get("cls"))
         if self.rate > 0 and self.cfg.box_correct > 0:  # after the selection, which judges the labels as given
             self.correct_boxes(batch, (lf_fam, d_f, a_f, lg_fam, d_g), (lg_fam, d_g, a_g, lf_fam, d_f))
         if self.rate > 0 and self.cfg.class_correct > 0:

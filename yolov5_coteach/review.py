@@ -4,8 +4,8 @@ At the end of a co-teaching run (``review: true``, the default for pairs) both E
 without augmentation. For each labelled box the queue holds each model's selection score as judged by its peer
 (``l_sel`` of the peer at the model's own positives, as in training), whether that score falls in the final forget
 rate's top share over the whole train set (``dropped_f`` / ``dropped_g``: the global reading of the per-batch
-selection; a box with no positive anchor has no score, is never trained on and is not counted as dropped, but ranks
-as most suspect), and each model's best-overlapping detection (class, confidence, IoU with the label, box): a suggested
+selection, per labelled class under ``select_balance=class``; a box with no positive anchor has no score, is never
+trained on and is not counted as dropped, but ranks as most suspect), and each model's best-overlapping detection (class, confidence, IoU with the label, box): a suggested
 correction. It also lists every *confident unlabelled detection*: both models detect the same class there
 (confidence ≥ ``review_conf``, IoU ≥ 0.5 between them) and no label overlaps it (IoU < 0.3): a likely missed object.
 
@@ -133,12 +133,17 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
                                  "suspect": (float(df[k, 4]) + float(dg[gk, 4])) / 2})
     labels = [r for r in recs if r["kind"] == "label"]
     rate = float(crit.rate)
+    cls = np.array([r["cls"] for r in labels])
+    # the selection's groups: one per labelled class under select_balance=class, else the whole train set
+    groups = [cls == c for c in np.unique(cls)] if crit.cfg.select_balance == "class" else [np.ones(len(labels), bool)]
     for role in ("f", "g"):
         s = np.array([r[f"score_{role}"] for r in labels], float)
-        if len(s):
-            thr = np.nanquantile(s, 1 - rate) if rate > 0 and (~np.isnan(s)).any() else np.inf
-            for r, v in zip(labels, s):
-                r[f"dropped_{role}"] = bool(v > thr) if not np.isnan(v) else False  # no positive: nothing to drop
+        dropped = np.zeros(len(s), bool)
+        for m in groups:
+            if rate > 0 and (~np.isnan(s[m])).any():
+                dropped[m] = s[m] > np.nanquantile(s[m], 1 - rate)  # NaN (no positive): nothing to drop
+        for r, v in zip(labels, dropped):
+            r[f"dropped_{role}"] = bool(v)
     if labels:
         rk = (rank01(np.array([r["score_f"] for r in labels])) + rank01(np.array([r["score_g"] for r in labels]))) / 2
         for r, v in zip(labels, rk):

@@ -43,6 +43,43 @@ def select_small_loss(loss: torch.Tensor, rate: float, valid: torch.Tensor | Non
     return keep.view(loss.shape)
 
 
+def select_small_loss_per_group(
+    loss: torch.Tensor, rate: float, valid: torch.Tensor | None = None, groups: torch.Tensor | None = None
+) -> torch.Tensor:
+    """``select_small_loss`` within each group (e.g. each labelled class) instead of over the whole tensor.
+
+    Every group keeps ``ceil((1 − rate)·N_g)`` of its own valid entries, so a group whose clean entries have larger
+    losses than the others' (a small, hard class) loses no more than the forget rate of them; a global ranking can drop
+    most of such a group and none of the rest (issue 15: 60 % of one class, 1 % of the others, on labels with no
+    noisy box at all). ``groups`` None is the global ranking.
+
+    Args:
+        loss (torch.Tensor): Selection loss of any shape.
+        rate (float): Forget rate r_e in [0, 1).
+        valid (torch.Tensor, optional): Bool mask of the candidates.
+        groups (torch.Tensor, optional): Integer group of every entry, ``loss``'s shape.
+
+    Returns:
+        (torch.Tensor): Bool keep mask of ``loss``'s shape.
+
+    Examples:
+        >>> loss = torch.tensor([0.1, 0.2, 0.3, 0.4, 5.0, 6.0, 7.0, 8.0])
+        >>> select_small_loss(loss, 0.25).tolist()
+        [True, True, True, True, True, True, False, False]
+        >>> select_small_loss_per_group(loss, 0.25, groups=torch.tensor([0, 0, 0, 0, 1, 1, 1, 1])).tolist()
+        [True, True, True, False, True, True, True, False]
+    """
+    if groups is None:
+        return select_small_loss(loss, rate, valid)
+    flat = loss.reshape(-1)
+    g = groups.reshape(-1)
+    v = torch.ones_like(flat, dtype=torch.bool) if valid is None else valid.reshape(-1).bool()
+    keep = torch.zeros_like(v)
+    for c in torch.unique(g[v]).tolist():
+        keep |= select_small_loss(flat, rate, v & (g == c))
+    return keep.view(loss.shape)
+
+
 def aggregate_per_object(anchor_loss: torch.Tensor, gt_index: torch.Tensor, n_objects: int, reduce: str = "mean"):
     """Aggregate per-anchor losses into one loss per ground-truth object.
 
