@@ -281,3 +281,16 @@ def test_rate_cap_limits_the_forget_rate(tiny_demo, tmp_path):
     for e, r in enumerate(rows, 1):
         assert get(r, "train/rate") == pytest.approx(min(forget_rate(e, 0.3, 1), get(r, "train/rate_cap")), abs=1e-5)
     assert get(rows[0], "train/rate_cap") == 0.0  # nothing seen before the first epoch: nothing dropped
+
+
+@pytest.mark.parametrize("cfg", ["yolov5n.yaml", "yolov5n-anchor.yaml"])
+def test_class_balance_and_mining_train(tiny_demo, tmp_path, cfg):
+    # a near-zero mining confidence makes the random models agree somewhere: mined boxes flow through assignment,
+    # class-balanced selection and the loss of both heads for a whole epoch without breaking anything
+    t = run(tmp_path, tiny_demo, "--epochs", "1", "--name", "mine", "--cfg", cfg, "--select-balance", "class",
+            "--mine-conf", "0.001")
+    rows = list(csv.DictReader(open(t.save_dir / "results.csv")))
+    get = lambda r, k: float(next(v for c, v in r.items() if c.strip() == k))  # noqa: E731
+    assert get(rows[0], "train/rate") > 0 and get(rows[0], "train/mined") > 0
+    assert np.isfinite(get(rows[0], "train/box_loss"))
+    assert (t.save_dir / "review.csv").is_file()

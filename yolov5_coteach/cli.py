@@ -64,6 +64,9 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--missed-conf", type=float, default=None,
                    help="beyond the paper: background where both models see an object above this confidence is not "
                         "taught as background (missed objects); off by default")
+    p.add_argument("--mine-conf", type=float, default=None,
+                   help="beyond the paper: objects both models detect above this confidence and no label covers are "
+                        "added as boxes (mining missed objects); off by default")
     p.add_argument("--rate-cap", choices=("none", "mixture"), default=None,
                    help="beyond the paper: 'mixture' caps each epoch's forget rate by the share of a separated "
                         "high-loss mode of the previous epoch's selection scores (0 without one); default none")
@@ -109,7 +112,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "cpu_threads": args.threads, "drop_obj": args.drop_obj, "drop_terms": args.drop_terms,
         "missed_conf": args.missed_conf, "box_correct": args.box_correct,
         "class_correct": args.class_correct, "rate_cap": args.rate_cap,
-        "select_balance": args.select_balance,
+        "select_balance": args.select_balance, "mine_conf": args.mine_conf,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
     if args.exist_ok:

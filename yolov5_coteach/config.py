@@ -62,6 +62,9 @@ class CoTeachConfig:
             labelled class apart, so every class of the mini-batch loses ``r_e`` of its own positives; ``none`` (the
             paper) ranks the whole mini-batch at once, which on the demo drops most boxes of its hardest (smallest)
             class even when no box is noisy. Per-image mode ranks images and ignores it.
+        mine_conf: beyond the paper (issue 12): once the forget rate is > 0, objects that *both* models detect above
+            this confidence (same class, IoU ≥ 0.5 between them) and no label overlaps (IoU < 0.3) are added to the
+            mini-batch's targets as boxes (co-mining of missed objects, ``mining.py``); ``None`` turns it off.
         noise_rate: r̂, the estimated share of noisy positives (paper: 0.2).
         rate_cap: beyond the paper (issue 15): ``mixture`` caps each epoch's forget rate by the share of the high-loss
             mode of a 2-Gaussian mixture on the previous epoch's selection scores, and at 0 when the scores have no
@@ -101,6 +104,7 @@ class CoTeachConfig:
     class_correct: float = 0.0  # class correction by the peer: soft-target strength (0 = off)
     correct_conf: float = 0.5  # box / class correction: the peer's confidence needed to change a target
     missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
+    mine_conf: float | None = None  # add boxes both models detect above this and no label covers (off: None)
     review: bool = True  # pairs: write review.csv (every train box's verdict, confident unlabelled detections) at the end
     review_conf: float = 0.5  # review queue: confidence both models need for an unlabelled detection to be listed
     soft_min_score: float = 0.1  # soft mode: auto labels whose best class score is below this are not targets
@@ -149,8 +153,10 @@ class CoTeachConfig:
         for k in ("box_correct", "class_correct", "correct_conf"):
             if not 0.0 <= float(getattr(self, k)) <= 1.0:
                 raise ValueError(f"coteach key '{k}' must be in [0, 1], got {getattr(self, k)}")
-        if self.missed_conf is not None and not 0.0 < float(self.missed_conf) < 1.0:
-            raise ValueError(f"coteach key 'missed_conf' must be in (0, 1) or None, got {self.missed_conf}")
+        for key in ("missed_conf", "mine_conf"):
+            v = getattr(self, key)
+            if v is not None and not 0.0 < float(v) < 1.0:
+                raise ValueError(f"coteach key '{key}' must be in (0, 1) or None, got {v}")
         if not 0.0 < float(self.review_conf) < 1.0:
             raise ValueError(f"coteach key 'review_conf' must be in (0, 1), got {self.review_conf}")
         if not 0.0 <= float(self.soft_min_score) < 1.0:

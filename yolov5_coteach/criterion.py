@@ -12,6 +12,7 @@ from .compat import xywh2xyxy
 from .config import BOX_TERMS, CLASS_TERMS, CoTeachConfig
 from .correction import corrected_classes, corrected_targets, object_boxes, object_class_probs
 from .distributed import gather_candidates
+from .mining import mine_batch
 from .selection import aggregate_terms, candidate_scores, combine_terms, select_small_loss_per_group
 
 
@@ -178,13 +179,17 @@ class CoTeachCriterion:
         """
         lf_fam, lg_fam = self.loss_f, self.loss_g
         d_f = lf_fam.decode(preds_f)
-        a_f = lf_fam.assign(d_f, batch)
-        bs = a_f.n_images
         if lg_fam is None:
+            a_f = lf_fam.assign(d_f, batch)
             loss, items = lf_fam.masked_loss(d_f, a_f)
-            return loss * bs, items
+            return loss * a_f.n_images, items
         d_g = lg_fam.decode(preds_g)
+        if self.rate > 0 and self.cfg.mine_conf is not None:  # objects both see and no label covers become labels
+            batch, n = mine_batch(batch, lf_fam.detections(d_f), lg_fam.detections(d_g), float(self.cfg.mine_conf))
+            self.mined = getattr(self, "mined", 0) + n
+        a_f = lf_fam.assign(d_f, batch)
         a_g = lg_fam.assign(d_g, batch)
+        bs = a_f.n_images
         keep_f = keep_g = ignore_f = ignore_g = None
         if self.rate > 0 and self.cfg.missed_conf is not None:  # both see an object no label covers: not background
             tau = float(self.cfg.missed_conf)

@@ -192,6 +192,12 @@ class AnchorFreeLoss(v8DetectionLoss):
         return a
 
     @torch.no_grad()
+    def detections(self, d: Decoded) -> torch.Tensor:
+        """(B, A, 4 + nc) every anchor's box (normalised xyxy of the input) and class probabilities (box mining)."""
+        boxes = (d.pred_bboxes.detach() * d.stride_tensor).float() / d.imgsz[[1, 0, 1, 0]]
+        return torch.cat([boxes, d.pred_scores.detach().float().sigmoid()], -1)
+
+    @torch.no_grad()
     def confidence(self, d: Decoded) -> torch.Tensor:
         """(B, A) the model's best class probability at every anchor (its detection confidence)."""
         return d.pred_scores.detach().sigmoid().amax(-1)

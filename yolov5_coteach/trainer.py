@@ -395,6 +395,8 @@ class CoTeachTrainer(DetectionTrainer):
             out[f"{prefix}/rate"] = round(float(unwrap_model(self.model).rate), 5)
             if self.coteach.rate_cap != "none":
                 out[f"{prefix}/rate_cap"] = round(float(getattr(self, "rate_cap", 0.0)), 5)
+            if self.coteach.mine_conf is not None:  # boxes mined so far this epoch
+                out[f"{prefix}/mined"] = int(getattr(unwrap_model(self.model).criterion, "mined", 0))
         return out
 
     def final_eval(self):
@@ -630,6 +632,8 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
         trainer.rate_cap = float(cap)
         rate = min(rate, trainer.rate_cap)
     pair.rate = rate
+    if pair.criterion is not None:
+        pair.criterion.mined = 0  # mined boxes are counted per epoch
 
 
 __all__ = ["CoTeachTrainer", "CoTeachValidator", "atomic_write_bytes"]

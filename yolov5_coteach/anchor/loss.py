@@ -318,6 +318,24 @@ class AnchorLoss(ComputeLoss):
         return cls
 
     @torch.no_grad()
+    def detections(self, p) -> torch.Tensor:
+        """(B, N, 4 + nc) every cell-anchor's box (normalised xyxy of the input, decoded as upstream's ``Detect``) and
+        class probability × objectness (objectness alone with one class, as ``confidence``) (box mining)."""
+        out = []
+        for i, pi in enumerate(p):
+            bs, na, ny, nx, _ = pi.shape
+            ps = pi.detach().float().sigmoid()
+            yv, xv = torch.meshgrid(torch.arange(ny, device=ps.device, dtype=ps.dtype),
+                                    torch.arange(nx, device=ps.device, dtype=ps.dtype), indexing="ij")
+            cx, cy = (xv + ps[..., 0] * 2 - 0.5) / nx, (yv + ps[..., 1] * 2 - 0.5) / ny
+            anchors = self.anchors[i].to(ps).view(1, na, 1, 1, 2)  # grid units
+            w, h = (ps[..., 2] * 2) ** 2 * anchors[..., 0] / nx, (ps[..., 3] * 2) ** 2 * anchors[..., 1] / ny
+            box = torch.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], -1)
+            score = ps[..., 5:] * ps[..., 4:5] if self.nc > 1 else ps[..., 4:5]
+            out.append(torch.cat([box, score], -1).view(bs, -1, 4 + self.nc))
+        return torch.cat(out, 1)
+
+    @torch.no_grad()
     def confidence(self, p) -> list[torch.Tensor]:
         """Per level (B, 1, ny, nx): the best objectness × class probability over the cell's anchors."""
         out = []
