@@ -124,7 +124,7 @@ def test_criterion_mines_for_both_models_once_the_rate_is_on():
     crit = CoTeachCriterion(f, g, CoTeachConfig(mine_conf=0.5))
     crit.rate = 0.0
     crit(None, None, batch)
-    assert f.batches[-1]["cls"].shape[0] == 1 and getattr(crit, "mined", 0) == 0  # rate 0: nothing mined yet
+    assert f.batches[-1]["cls"].shape[0] == 1 and crit.mined == 0  # rate 0: nothing mined yet
     crit.rate = 0.1
     crit(None, None, batch)
     assert f.batches[-1]["cls"].shape[0] == 2 and g.batches[-1]["cls"].shape[0] == 2 and crit.mined == 1

@@ -71,6 +71,7 @@ class CoTeachCriterion:
             raise ValueError("select_loss term 'obj' needs a head with objectness; this head has none")
         self.loss_f, self.loss_g, self.cfg = loss_f, loss_g, cfg
         self.rate = 0.0
+        self.mined = 0  # boxes added by mining (mine_conf) since the trainer last reset it (each epoch)
         names = tuple(loss_f.loss_names)
         self.loss_names = names + (tuple(f"g_{n}" for n in names) + ("keep_f", "keep_g") if loss_g else ())
 
@@ -186,7 +187,7 @@ class CoTeachCriterion:
         d_g = lg_fam.decode(preds_g)
         if self.rate > 0 and self.cfg.mine_conf is not None:  # objects both see and no label covers become labels
             batch, n = mine_batch(batch, lf_fam.detections(d_f), lg_fam.detections(d_g), float(self.cfg.mine_conf))
-            self.mined = getattr(self, "mined", 0) + n
+            self.mined += n
         a_f = lf_fam.assign(d_f, batch)
         a_g = lg_fam.assign(d_g, batch)
         bs = a_f.n_images
