@@ -20,6 +20,17 @@ def test_agreement_label_overlap_and_one_g_box_per_mined_box():
     assert agreed_unlabelled(f[:1], g2[:1], labels).shape == (0, 5)
 
 
+def test_nothing_is_mined_inside_an_ignore_region():
+    f = torch.tensor([[0.1, 0.1, 0.3, 0.3, 0.9, 0.0]])
+    batch = {"batch_idx": torch.zeros(0), "cls": torch.zeros(0, 1), "bboxes": torch.zeros(0, 4),
+             "ignore_bboxes": torch.tensor([[0.2, 0.2, 0.3, 0.3]]), "ignore_batch_idx": torch.tensor([0.0])}
+    det = torch.zeros(2, 1, 5)
+    det[:, 0] = torch.tensor([0.1, 0.1, 0.3, 0.3, 0.9])  # the same object in both images; image 0 has the region
+    out, n = mine_batch(batch, det, det.clone(), 0.5)
+    assert n == 1 and out["batch_idx"].tolist() == [1.0]
+    assert agreed_unlabelled(f, f, torch.zeros(0, 4), regions=torch.tensor([[0.5, 0.5, 0.9, 0.9]])).shape == (1, 5)
+
+
 def test_top_detections_threshold_and_nms():
     boxes = torch.tensor([[0.0, 0.0, 0.2, 0.2], [0.0, 0.0, 0.2, 0.21], [0.0, 0.0, 0.2, 0.2], [0.5, 0.5, 0.6, 0.6]])
     scores = torch.tensor([[0.9, 0.1], [0.8, 0.1], [0.1, 0.7], [0.3, 0.2]])

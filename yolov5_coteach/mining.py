@@ -4,8 +4,8 @@ A missed object is taught as background, and no selection can drop a box that is
 AAAI 2021) uses two detectors' agreement to recover such objects. Here, once the forget rate is above 0, each model's
 detections of the current mini-batch (the live models, on the augmented images: the same views they are trained on)
 are taken above ``mine_conf`` after per-class NMS; a detection of f and one of g of the same class that overlap
-(IoU ≥ ``iou_agree``) and overlap no label (IoU < ``iou_label`` with every labelled box of the image, any class) make
-one mined box (the mean of the two boxes, class the agreed one), appended to the batch's targets for both models'
+(IoU ≥ ``iou_agree``) and overlap no label (IoU < ``iou_label`` with every labelled box of the image, any class) nor
+sit in an ignore region make one mined box (the mean of the two boxes, class the agreed one), appended to the batch's targets for both models'
 assignment. Mined boxes then take part in the selection like any label.
 
 Pure tensor functions; the loss families only supply their detections (``detections``: ``(B, N, 4 + nc)``,
@@ -39,12 +39,14 @@ def top_detections(boxes: torch.Tensor, scores: torch.Tensor, conf: float, iou: 
 
 
 def agreed_unlabelled(det_f: torch.Tensor, det_g: torch.Tensor, labels: torch.Tensor, iou_agree: float = 0.5,
-                      iou_label: float = 0.3) -> torch.Tensor:
+                      iou_label: float = 0.3, regions: torch.Tensor | None = None) -> torch.Tensor:
     """Objects both models detect and no label covers, in one image: ``(m, 5)`` class, then the mean xyxy box.
 
     Each of f's detections is paired with g's best-overlapping detection of the same class; a pair counts when it
     overlaps by at least ``iou_agree`` and the mean box overlaps every label (``labels``: (L, 4) xyxy, any class) by
-    less than ``iou_label``. One g detection backs at most one mined box (f's detections in confidence order).
+    less than ``iou_label``, and its centre is in none of the image's ignore ``regions`` ((R, 4) xyxy: what the
+    annotation leaves undecided stays undecided). One g detection backs at most one mined box (f's detections in
+    confidence order).
 
     Examples:
         >>> f = torch.tensor([[0.1, 0.1, 0.3, 0.3, 0.9, 1.0], [0.5, 0.5, 0.7, 0.7, 0.8, 0.0]])
@@ -65,6 +67,10 @@ def agreed_unlabelled(det_f: torch.Tensor, det_g: torch.Tensor, labels: torch.Te
         box = (det_f[i, :4] + det_g[j, :4]) / 2
         if len(labels) and float(torchvision.ops.box_iou(box[None], labels.to(box)).max()) >= iou_label:
             continue
+        if regions is not None and len(regions):
+            cx, cy, r = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2, regions.to(box)
+            if bool(((cx >= r[:, 0]) & (cx <= r[:, 2]) & (cy >= r[:, 1]) & (cy <= r[:, 3])).any()):
+                continue
         used[j] = True
         out.append(torch.cat([det_f[i, 5:6], box]))
     return torch.stack(out) if out else det_f.new_zeros((0, 5))
@@ -109,11 +115,16 @@ def mine_batch(batch: dict, det_f: torch.Tensor, det_g: torch.Tensor, conf: floa
         det_f, det_g (torch.Tensor): (B, N, 4 + nc) each model's detections, normalised xyxy and class scores.
         conf (float): Confidence each model needs (``mine_conf``).
     """
-    bidx = batch["batch_idx"].view(-1).long().to(det_f.device)
-    labels = xywh2xyxy(batch["bboxes"].float().to(det_f.device))
+    dev = det_f.device
+    bidx = batch["batch_idx"].view(-1).long().to(dev)
+    labels = xywh2xyxy(batch["bboxes"].float().to(dev))
+    regions = batch.get("ignore_bboxes")  # ignore regions (ignore_regions.split_ignore_rows), normalised xywh
+    regions = xywh2xyxy(regions.float().to(dev)) if regions is not None and len(regions) else None
+    ridx = batch["ignore_batch_idx"].view(-1).long().to(dev) if regions is not None else None
     mined = []
     for b in range(det_f.shape[0]):
         df = top_detections(det_f[b, :, :4], det_f[b, :, 4:], conf)
         dg = top_detections(det_g[b, :, :4], det_g[b, :, 4:], conf)
-        mined.append(agreed_unlabelled(df, dg, labels[bidx == b], iou_agree, iou_label))
+        reg = regions[ridx == b] if regions is not None else None
+        mined.append(agreed_unlabelled(df, dg, labels[bidx == b], iou_agree, iou_label, reg))
     return append_targets(batch, mined), int(sum(len(m) for m in mined))
