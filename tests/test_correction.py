@@ -19,14 +19,9 @@ def test_blend_and_gates_by_hand():
 
 
 def test_anchor_free_targets_round_trip_through_normalised_boxes():
-    from tests.test_loss import make_batch, make_model
-    from yolov5_coteach.loss import AnchorFreeLoss
+    from tests.test_loss import decoded_and_assigned
 
-    model = make_model(0)
-    fam = AnchorFreeLoss(model)
-    batch = make_batch()
-    d = fam.decode(model(batch["img"]))
-    a = fam.assign(d, batch)
+    _, fam, batch, d, a = decoded_and_assigned()
     before = a.target_bboxes.clone()
     xywh = batch["bboxes"]
     label = torch.cat([xywh[:, :2] - xywh[:, 2:] / 2, xywh[:, :2] + xywh[:, 2:] / 2], 1)

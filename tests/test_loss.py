@@ -28,6 +28,17 @@ def make_batch(bs=2):
     }
 
 
+def decoded_and_assigned(seed=0):
+    """A tiny anchor-free model on ``make_batch()``: (model, family, batch, decoded output, assignment)."""
+    from yolov5_coteach.loss import AnchorFreeLoss
+
+    model = make_model(seed)
+    fam = AnchorFreeLoss(model)
+    batch = make_batch()
+    d = fam.decode(model(batch["img"]))
+    return model, fam, batch, d, fam.assign(d, batch)
+
+
 @pytest.fixture(scope="module")
 def model():
     return make_model(0)

@@ -63,14 +63,9 @@ def test_mine_batch_counts_and_adds():
 
 
 def test_anchor_free_detections_are_its_decoded_boxes():
-    from tests.test_loss import make_batch, make_model
-    from yolov5_coteach.loss import AnchorFreeLoss
+    from tests.test_loss import decoded_and_assigned
 
-    model = make_model(0)
-    fam = AnchorFreeLoss(model)
-    batch = make_batch()
-    d = fam.decode(model(batch["img"]))
-    a = fam.assign(d, batch)
+    _, fam, batch, d, a = decoded_and_assigned()
     det = fam.detections(d)
     boxes, prob = fam.peer_boxes(d, a, batch)
     assert torch.allclose(det[a.fg][:, :4], boxes)

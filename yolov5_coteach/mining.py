@@ -18,6 +18,7 @@ import torch
 import torchvision
 
 from .compat import xywh2xyxy, xyxy2xywh
+from .ignore_regions import points_in_regions
 
 
 def top_detections(boxes: torch.Tensor, scores: torch.Tensor, conf: float, iou: float = 0.6) -> torch.Tensor:
@@ -68,8 +69,8 @@ def agreed_unlabelled(det_f: torch.Tensor, det_g: torch.Tensor, labels: torch.Te
         if len(labels) and float(torchvision.ops.box_iou(box[None], labels.to(box)).max()) >= iou_label:
             continue
         if regions is not None and len(regions):
-            cx, cy, r = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2, regions.to(box)
-            if bool(((cx >= r[:, 0]) & (cx <= r[:, 2]) & (cy >= r[:, 1]) & (cy <= r[:, 3])).any()):
+            centre = ((box[:2] + box[2:]) / 2)[None]
+            if bool(points_in_regions(centre, regions, torch.zeros(len(regions), dtype=torch.long), 1).any()):
                 continue
         used[j] = True
         out.append(torch.cat([det_f[i, 5:6], box]))
