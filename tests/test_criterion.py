@@ -89,6 +89,37 @@ def test_class_balance_by_anchor_uses_each_positives_object_class():
     assert f.seen[0].tolist() == [[True, False, False, False], [True, False, False, False]]
 
 
+def test_median_balance_drops_what_is_bad_for_its_class_without_a_quota():
+    # 16 boxes, rate 0.125 -> keep ceil(14) = 14, drop 2. Class 0 (easy): six boxes at 1 and two outliers at 9;
+    # class 1 (hard, clean): eight boxes at 10. One ranking drops two clean class-1 boxes (the largest raw losses);
+    # a quota per class drops one class-0 outlier and one clean class-1 box; centring on the class median (1 and 10)
+    # drops exactly the two outliers (9 / 1 = 9 against 10 / 10 = 1).
+    from yolov5_coteach.criterion import select_over_batch
+
+    cls_loss = torch.tensor([1.0] * 6 + [9.0, 9.0] + [10.0] * 8)
+    groups = torch.tensor([0] * 8 + [1] * 8)
+    valid = torch.ones(16, dtype=torch.bool)
+    dropped = {}
+    for balance in ("none", "class", "median"):
+        cfg = CoTeachConfig(select_balance=balance)
+        keep = select_over_batch({"box": torch.zeros(16), "cls": cls_loss}, valid, 0.125, cfg,
+                                 None if balance == "none" else groups)
+        dropped[balance] = (~keep).nonzero().view(-1).tolist()
+    assert dropped == {"none": [14, 15], "class": [7, 15], "median": [6, 7]}
+
+
+def test_median_balance_needs_the_classes():
+    f, g = FakeFamily(torch.zeros(4)), FakeFamily(torch.ones(4))
+    crit = CoTeachCriterion(f, g, CoTeachConfig(select_balance="median"))
+    crit.rate = 0.5
+    try:
+        crit(None, None, {})
+    except ValueError as e:
+        assert "select_balance=median needs the batch's classes" in str(e)
+    else:
+        raise AssertionError("no error without classes")
+
+
 def test_rate_zero_drops_nothing():
     f, g = FakeFamily(torch.rand(4)), FakeFamily(torch.rand(4))
     crit = CoTeachCriterion(f, g, CoTeachConfig())

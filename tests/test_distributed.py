@@ -16,11 +16,12 @@ CLS = torch.tensor([0.50, 0.10, 0.20, 0.90, 0.30, 0.40, 0.05, 0.10, 0.15])
 VALID = torch.tensor([True, True, True, True, False, True, True, True, True])
 SPLIT = 4
 GROUPS = torch.tensor([0, 1, 1, 0, 1, 1, 0, 1, 0])  # labelled classes (select_balance=class)
-CFGS = [CoTeachConfig(), CoTeachConfig(select_combine="max-rank"), CoTeachConfig(select_balance="class")]
+CFGS = [CoTeachConfig(), CoTeachConfig(select_combine="max-rank"), CoTeachConfig(select_balance="class"),
+        CoTeachConfig(select_balance="median")]
 
 
 def _groups(cfg, sl=slice(None)):
-    return GROUPS[sl] if cfg.select_balance == "class" else None
+    return GROUPS[sl] if cfg.select_balance != "none" else None
 
 
 def _free_port() -> int:

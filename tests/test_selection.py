@@ -7,6 +7,7 @@ from yolov5_coteach.selection import (
     normalized_rank,
     select_small_loss,
     select_small_loss_per_group,
+    center_per_group,
 )
 
 
@@ -45,6 +46,21 @@ def test_select_small_loss_per_group_by_hand():
     assert keep.tolist() == [True, False, True, False, True, True, True]
     assert select_small_loss(loss, 0.4, valid).tolist() == [True, True, True, False, False, False, True]
     assert torch.equal(select_small_loss_per_group(loss, 0.4, valid, None), select_small_loss(loss, 0.4, valid))
+
+
+def test_center_per_group_by_hand():
+    # group 0 (4 valid): 1, 2, 4, 8 -> torch's median is the lower middle value, 2 -> 0.5, 1, 2, 4;
+    # group 1 has 2 valid entries (< min_count 3): divided by the median of all valid ones (1, 2, 4, 4, 6, 8 -> 4);
+    # entry 6 is not valid (unchanged), entry 7 NaN (stays NaN, ranked noisiest by select_small_loss)
+    loss = torch.tensor([1.0, 2.0, 4.0, 8.0, 6.0, 4.0, 7.0, float("nan")])
+    valid = torch.tensor([True, True, True, True, True, True, False, True])
+    groups = torch.tensor([0, 0, 0, 0, 1, 1, 1, 1])
+    out = center_per_group(loss, valid, groups, min_count=3)
+    assert out[:6].tolist() == [0.5, 1.0, 2.0, 4.0, 1.5, 1.0]
+    assert out[6] == 7.0 and out[7].isnan()
+    # no groups: everything over the overall median
+    assert center_per_group(loss, valid)[:6].tolist() == [0.25, 0.5, 1.0, 2.0, 1.5, 1.0]
+    assert center_per_group(torch.zeros(0)).numel() == 0
 
 
 def test_aggregate_per_object():

@@ -52,9 +52,10 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="aggregation of each l_sel term over an object's anchors")
     p.add_argument("--drop-terms", choices=("all", "split"), default=None,
                    help="per-object mode: a dropped object loses all terms (paper), or box and class are judged apart")
-    p.add_argument("--select-balance", choices=("none", "class"), default=None,
+    p.add_argument("--select-balance", choices=("none", "class", "median"), default=None,
                    help="beyond the paper: 'class' ranks each labelled class's boxes apart, so every class loses the "
-                        "forget rate of its own boxes (none: one ranking over the mini-batch, the paper)")
+                        "forget rate of its own boxes; 'median' ranks the mini-batch on scores divided by their class's "
+                        "median (none: one ranking over the mini-batch, the paper)")
     p.add_argument("--box-correct", type=float, default=None,
                    help="beyond the paper: move box targets toward the peer's box where it sees the object, with this "
                         "strength (0 = off, the default; 0.5 = halfway at full confidence)")

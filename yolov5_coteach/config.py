@@ -24,7 +24,7 @@ COMBINES = ("sum", "max-rank")
 DROP_OBJ = ("ignore", "background", "positive")
 DROP_TERMS = ("all", "split")
 RATE_CAPS = ("none", "mixture")
-BALANCES = ("none", "class")
+BALANCES = ("none", "class", "median")
 BOX_TERMS = ("box", "dfl")  # where the object is: dropped together under drop_terms=split
 CLASS_TERMS = ("cls", "obj")  # what (and whether) it is
 
@@ -61,7 +61,9 @@ class CoTeachConfig:
         select_balance: beyond the paper (issue 15): ``class`` ranks the candidates (objects or anchors) of each
             labelled class apart, so every class of the mini-batch loses ``r_e`` of its own positives; ``none`` (the
             paper) ranks the whole mini-batch at once, which on the demo drops most boxes of its hardest (smallest)
-            class even when no box is noisy. Per-image mode ranks images and ignores it.
+            class even when no box is noisy; ``median`` ranks the whole mini-batch on each candidate's score divided
+            by its class's median score (``selection.center_per_group``): what is unusually bad for its class goes,
+            with no quota per class. Per-image mode ranks images and ignores it.
         mine_conf: beyond the paper (issue 12): once the forget rate is > 0, objects that *both* models detect above
             this confidence (same class, IoU ≥ 0.5 between them) and no label overlaps (IoU < 0.3) are added to the
             mini-batch's targets as boxes (co-mining of missed objects, ``mining.py``); ``None`` turns it off.
@@ -86,7 +88,7 @@ class CoTeachConfig:
     select_combine: str = "sum"  # sum (paper: λ-weighted) | max-rank (worst per-term rank)
     object_reduce: str = "mean"  # mean | min | max | sum over an object's anchors
     drop_terms: str = "all"  # all (paper) | split (box and class terms selected apart)
-    select_balance: str = "none"  # none (paper: one ranking per mini-batch) | class (each labelled class ranked apart)
+    select_balance: str = "none"  # none (paper: one ranking per mini-batch) | class (each class ranked apart) | median
     noise_rate: float = 0.2  # r̂ (paper 0.2)
     rate_cap: str = "none"  # none (paper) | mixture (cap r_e by the high-loss mode's share, 0 without one)
     ramp_epochs: int | None = None  # T_k; None = half of the epochs (paper: 150 of 300)

@@ -13,7 +13,7 @@ from .config import BOX_TERMS, CLASS_TERMS, CoTeachConfig
 from .correction import corrected_classes, corrected_targets, object_boxes, object_class_probs
 from .distributed import gather_candidates
 from .mining import mine_batch
-from .selection import aggregate_terms, candidate_scores, combine_terms, select_small_loss_per_group
+from .selection import aggregate_terms, candidate_scores, center_per_group, combine_terms, select_small_loss_per_group
 
 
 def object_scores(terms: dict[str, torch.Tensor], a, cfg: CoTeachConfig) -> tuple[torch.Tensor, torch.Tensor]:
@@ -31,7 +31,8 @@ def select_over_batch(per_term: dict[str, torch.Tensor], valid: torch.Tensor, ra
         rate (float): Forget rate r_e.
         cfg (CoTeachConfig): ``weights`` and ``select_combine``.
         groups (torch.Tensor, optional): (n,) the candidates' labelled classes: each class is ranked apart
-            (``select_balance=class``); None ranks them all together.
+            (``select_balance=class``) or its scores divided by the class's median before one ranking
+            (``select_balance=median``); None ranks them all together.
 
     Returns:
         (torch.Tensor): (n,) bool, the candidates to train on.
@@ -41,6 +42,8 @@ def select_over_batch(per_term: dict[str, torch.Tensor], valid: torch.Tensor, ra
     values, valid_all, mine = gather_candidates(torch.stack(cols, 1), valid)
     score = combine_terms({t: values[:, i] for i, t in enumerate(names)}, cfg.weights, valid_all, cfg.select_combine)
     g = values[:, -1].long() if groups is not None else None
+    if cfg.select_balance == "median":
+        score, g = center_per_group(score, valid_all, g), None
     return select_small_loss_per_group(score, rate, valid=valid_all, groups=g)[mine]
 
 
@@ -82,7 +85,8 @@ class CoTeachCriterion:
             peer_terms (dict[str, torch.Tensor]): The peer's l_sel terms at this model's positives, each (M,).
             a (Assignment): This model's assignment.
             classes (torch.Tensor, optional): (n_targets,) the batch's labelled classes; with
-                ``select_balance=class`` each class's candidates are ranked apart (required then).
+                ``select_balance=class`` each class's candidates are ranked apart, with ``median`` each class's scores are
+                centred on its median (required for both).
 
         Returns:
             keep (torch.Tensor): (B, A) bool, positives to train on (with ``drop_terms=split``: their box terms).
@@ -99,18 +103,19 @@ class CoTeachCriterion:
             keep[fg] = keep_img[a.fg_images]
             return keep, a.expand_images(~keep_img), None  # a dropped image is removed from the loss entirely
         groups = None
-        if cfg.select_balance == "class":
+        balanced = cfg.select_balance != "none"
+        if balanced:
             if classes is None:
-                raise ValueError("select_balance=class needs the batch's classes")
+                raise ValueError(f"select_balance={cfg.select_balance} needs the batch's classes")
             classes = classes.reshape(classes.shape[0], -1)[:, 0].long().to(fg.device)  # (soft rows: class first)
         if cfg.select == "object":
             per_term, has = aggregate_terms(peer_terms, cfg.weights, a.fg_rows, a.n_targets, cfg.object_reduce)
             spread = a.fg_rows
-            groups = classes if cfg.select_balance == "class" else None
+            groups = classes if balanced else None
         else:
             per_term, has = aggregate_terms(peer_terms, cfg.weights)
             spread = slice(None)
-            groups = classes[a.fg_rows] if cfg.select_balance == "class" else None
+            groups = classes[a.fg_rows] if balanced else None
         if cfg.drop_terms == "all":
             keep[fg] = select_over_batch(per_term, has, self.rate, cfg, groups)[spread]
             return keep, None, None

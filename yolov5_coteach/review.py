@@ -4,7 +4,8 @@ At the end of a co-teaching run (``review: true``, the default for pairs) both E
 without augmentation. For each labelled box the queue holds each model's selection score as judged by its peer
 (``l_sel`` of the peer at the model's own positives, as in training), whether that score falls in the final forget
 rate's top share over the whole train set (``dropped_f`` / ``dropped_g``: the global reading of the per-batch
-selection, per labelled class under ``select_balance=class``; a box with no positive anchor has no score, is never
+selection, per labelled class under ``select_balance=class``, on scores divided by their class's median under
+``select_balance=median``; a box with no positive anchor has no score, is never
 trained on and is not counted as dropped, but ranks as most suspect), and each model's best-overlapping detection (class, confidence, IoU with the label, box): a suggested
 correction. It also lists every *confident unlabelled detection*: both models detect the same class there
 (confidence ≥ ``review_conf``, IoU ≥ 0.5 between them) and no label overlaps it (IoU < 0.3): a likely missed object.
@@ -27,6 +28,7 @@ import numpy as np
 import torch
 
 from .compat import xywh2xyxy, xyxy2xywh
+from .selection import center_per_group
 
 COLUMNS = ("kind", "image", "box", "cls", "cx", "cy", "w", "h", "score_f", "score_g", "dropped_f", "dropped_g",
            "det_cls_f", "det_conf_f", "det_iou_f", "det_cls_g", "det_conf_g", "det_iou_g",
@@ -135,9 +137,12 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
     rate = float(crit.rate)
     cls = np.array([r["cls"] for r in labels])
     # the selection's groups: one per labelled class under select_balance=class, else the whole train set
-    groups = [cls == c for c in np.unique(cls)] if crit.cfg.select_balance == "class" else [np.ones(len(labels), bool)]
+    balance = crit.cfg.select_balance
+    groups = [cls == c for c in np.unique(cls)] if balance == "class" else [np.ones(len(labels), bool)]
     for role in ("f", "g"):
         s = np.array([r[f"score_{role}"] for r in labels], float)
+        if balance == "median" and len(s):  # the same centring as training's ranking (selection.center_per_group)
+            s = center_per_group(torch.from_numpy(s), groups=torch.from_numpy(cls)).double().numpy()
         dropped = np.zeros(len(s), bool)
         for m in groups:
             if rate > 0 and (~np.isnan(s[m])).any():

@@ -80,6 +80,56 @@ def select_small_loss_per_group(
     return keep.view(loss.shape)
 
 
+def center_per_group(
+    loss: torch.Tensor, valid: torch.Tensor | None = None, groups: torch.Tensor | None = None, min_count: int = 8
+) -> torch.Tensor:
+    """Each entry's loss divided by the median of its group's valid losses (a class's typical loss becomes 1).
+
+    Ranking the centred losses over the whole batch (``select_small_loss``) drops what is unusually bad *for its
+    class*: a hard class whose clean boxes all have large losses is no longer the first to go, yet a class with more
+    noisy boxes than the others still loses more of them (unlike a quota per class, ``select_small_loss_per_group``).
+    A group with fewer than ``min_count`` valid entries, too few for a median, is divided by the median of all valid
+    entries instead. A NaN loss stays NaN (it ranks as the noisiest).
+
+    Args:
+        loss (torch.Tensor): Non-negative selection loss of any shape.
+        valid (torch.Tensor, optional): Bool mask of the candidates.
+        groups (torch.Tensor, optional): Integer group of every entry, ``loss``'s shape; None: one group.
+        min_count (int): Fewest valid entries for a group to use its own median.
+
+    Returns:
+        (torch.Tensor): Float tensor of ``loss``'s shape (entries that are not valid: unchanged).
+
+    Examples:
+        >>> loss = torch.tensor([1.0, 2.0, 3.0, 10.0, 20.0, 90.0])
+        >>> groups = torch.tensor([0, 0, 0, 1, 1, 1])
+        >>> select_small_loss(loss, 1 / 3).tolist()  # the global ranking drops the class with larger losses
+        [True, True, True, True, False, False]
+        >>> center_per_group(loss, groups=groups, min_count=3).tolist()
+        [0.5, 1.0, 1.5, 0.5, 1.0, 4.5]
+        >>> select_small_loss(center_per_group(loss, groups=groups, min_count=3), 1 / 3).tolist()
+        [True, True, False, True, True, False]
+    """
+    flat = loss.detach().reshape(-1).float()
+    v = torch.ones_like(flat, dtype=torch.bool) if valid is None else valid.reshape(-1).bool()
+    v = v & ~flat.isnan()
+    out = flat.clone()
+    if not v.any():
+        return out.view(loss.shape)
+    eps = 1e-12
+    overall = flat[v].median().clamp(min=eps)
+    if groups is None:
+        out[v] = flat[v] / overall
+        return out.view(loss.shape)
+    g = groups.reshape(-1)
+    for c in torch.unique(g[v]).tolist():
+        m = v & (g == c)
+        n = int(m.sum())
+        med = flat[m].median().clamp(min=eps) if n >= min_count else overall
+        out[m] = flat[m] / med
+    return out.view(loss.shape)
+
+
 def aggregate_per_object(anchor_loss: torch.Tensor, gt_index: torch.Tensor, n_objects: int, reduce: str = "mean"):
     """Aggregate per-anchor losses into one loss per ground-truth object.
 
