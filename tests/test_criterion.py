@@ -195,3 +195,14 @@ def test_rate_cap_collects_scores_even_at_rate_zero():
     # ... but both models' candidate scores were recorded: f's 4 objects as judged by g (0.3 x cls), then g's by f
     assert torch.allclose(seen[:4], 0.3 * torch.tensor([1.0, 2.0, 3.0, 4.0])) and len(seen) == 8
     assert len(crit.pop_scores()) == 0  # popped once
+
+
+def test_rate_cap_records_the_centred_scores_under_median_balance():
+    # the cap must read the scores the selection ranks: under select_balance=median, each over its class's median
+    # (2 boxes per class here, under the 8 a class needs for its own median: all over the batch's, 0.6)
+    f = FakeFamily(torch.tensor([0.0, 0.0, 0.0, 0.0]))
+    g = FakeFamily(torch.tensor([1.0, 2.0, 3.0, 4.0]))
+    crit = CoTeachCriterion(f, g, CoTeachConfig(rate_cap="mixture", select_balance="median"))
+    crit.rate = 0.0
+    crit(None, None, {"cls": torch.tensor([[0.0], [0.0], [1.0], [1.0]])})
+    assert torch.allclose(crit.pop_scores()[:4], torch.tensor([0.5, 1.0, 1.5, 2.0]))

@@ -126,23 +126,35 @@ class CoTeachCriterion:
             mask[fg] = (select_over_batch(sub, has, self.rate, cfg, groups) if sub else torch.ones_like(has))[spread]
         return keep, None, keep_cls
 
-    def candidate_scores(self, peer_terms: dict[str, torch.Tensor], a) -> torch.Tensor:
-        """The peer's one score per candidate (object, anchor or image, as the selection ranks them), valid ones."""
+    def candidate_scores(self, peer_terms: dict[str, torch.Tensor], a, classes: torch.Tensor | None = None):
+        """The peer's one score per candidate (object, anchor or image, as the selection ranks them), valid ones.
+
+        With ``select_balance=median`` and the batch's ``classes``, each score is divided by its class's median in
+        the batch (this process's part of it under DDP), as the selection ranks them (per-image mode: images have no
+        class, scores as they are).
+        """
         cfg = self.cfg
+        groups = None
+        if classes is not None and cfg.select_balance == "median" and cfg.coteach_mode != "per-image":
+            classes = classes.reshape(classes.shape[0], -1)[:, 0].long().to(a.fg.device)
+            groups = classes if cfg.select == "object" else classes[a.fg_rows]
         if cfg.coteach_mode == "per-image":
             per_term, has = aggregate_terms(peer_terms, cfg.weights, a.fg_images, a.n_images, "mean")
         elif cfg.select == "object":
             per_term, has = aggregate_terms(peer_terms, cfg.weights, a.fg_rows, a.n_targets, cfg.object_reduce)
         else:
             per_term, has = aggregate_terms(peer_terms, cfg.weights)
-        return combine_terms(per_term, cfg.weights, has, cfg.select_combine)[has]
+        score = combine_terms(per_term, cfg.weights, has, cfg.select_combine)
+        if groups is not None:
+            score = center_per_group(score, has, groups)
+        return score[has]
 
-    def record_scores(self, peer_terms: dict[str, torch.Tensor], a) -> None:
-        """Keep this batch's candidate scores for the epoch's forget-rate cap (``rate_cap``)."""
+    def record_scores(self, peer_terms: dict[str, torch.Tensor], a, classes: torch.Tensor | None = None) -> None:
+        """Keep this batch's candidate scores (as the selection ranks them) for the epoch's forget-rate cap."""
         _check_terms(peer_terms, self.cfg)
         if not hasattr(self, "_seen"):
             self._seen = []
-        self._seen.append(self.candidate_scores(peer_terms, a).detach().float().cpu())
+        self._seen.append(self.candidate_scores(peer_terms, a, classes).detach().float().cpu())
 
     def pop_scores(self) -> torch.Tensor:
         """All candidate scores recorded since the last call (then forgotten)."""
@@ -210,8 +222,8 @@ class CoTeachCriterion:
             peer_on_f = lg_fam.selection_terms(d_g, a_f, batch, sig)  # g judges f's positives
             peer_on_g = lf_fam.selection_terms(d_f, a_g, batch, sig)  # f judges g's positives
             if collect:
-                self.record_scores(peer_on_f, a_f)
-                self.record_scores(peer_on_g, a_g)
+                self.record_scores(peer_on_f, a_f, batch.get("cls"))
+                self.record_scores(peer_on_g, a_g, batch.get("cls"))
             if self.rate > 0:
                 keep_f, ignore_f, cls_f = self.keep_masks(peer_on_f, a_f, batch.get("cls"))
                 keep_g, ignore_g, cls_g = self.keep_masks(peer_on_g, a_g, batch.get("cls"))
