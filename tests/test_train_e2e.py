@@ -283,11 +283,12 @@ def test_rate_cap_limits_the_forget_rate(tiny_demo, tmp_path):
     assert get(rows[0], "train/rate_cap") == 0.0  # nothing seen before the first epoch: nothing dropped
 
 
-@pytest.mark.parametrize("cfg", ["yolov5n.yaml", "yolov5n-anchor.yaml"])
-def test_class_balance_and_mining_train(tiny_demo, tmp_path, cfg):
+@pytest.mark.parametrize("cfg,balance", [("yolov5n.yaml", "class"), ("yolov5n-anchor.yaml", "median")])
+def test_class_balance_and_mining_train(tiny_demo, tmp_path, cfg, balance):
     # a near-zero mining confidence makes the random models agree somewhere: mined boxes flow through assignment,
-    # class-balanced selection and the loss of both heads for a whole epoch without breaking anything
-    t = run(tmp_path, tiny_demo, "--epochs", "1", "--name", "mine", "--cfg", cfg, "--select-balance", "class",
+    # class-balanced selection (a quota per class on one head, class-median centring on the other) and the loss of
+    # both heads for a whole epoch without breaking anything
+    t = run(tmp_path, tiny_demo, "--epochs", "1", "--name", "mine", "--cfg", cfg, "--select-balance", balance,
             "--mine-conf", "0.001")
     rows = list(csv.DictReader(open(t.save_dir / "results.csv")))
     get = lambda r, k: float(next(v for c, v in r.items() if c.strip() == k))  # noqa: E731
