@@ -42,3 +42,19 @@ def test_review_queue_after_a_run(coteach_run, tiny_demo, tmp_path):
     assert len(un) > 0 and (un[["det_conf_f", "det_conf_g"]] >= 0.5).all().all()
     sheet = contact_sheet(out, root, tmp_path / "sheet.jpg", top=12)
     assert sheet.is_file() and sheet.stat().st_size > 0
+
+
+def test_drop_verdicts_follow_the_selection_balance():
+    from yolov5_coteach.review import drop_verdicts
+
+    # class 1 (hard, clean) has the larger scores; class 0 two outliers (9, 9.5 against 1, 1.1). Rate 0.25 of 8.
+    s = np.array([1.0, 1.1, 9.0, 9.5, 10.0, 10.5, 11.0, 11.5])
+    c = np.array([0, 0, 0, 0, 1, 1, 1, 1])
+    assert drop_verdicts(s, c, 0.25).nonzero()[0].tolist() == [6, 7]  # above 10.625, the global 75 % quantile
+    assert drop_verdicts(s, c, 0.25, "class").nonzero()[0].tolist() == [3, 7]  # above 9.125 / 11.125 per class
+    # over the class medians (torch's lower middle value: 1.1 and 10.5) both outliers stand out (8.2, 8.6 against
+    # at most 1.1): no quota per class
+    assert drop_verdicts(s, c, 0.25, "median").nonzero()[0].tolist() == [2, 3]
+    assert not drop_verdicts(s, c, 0.0).any()
+    s[3] = np.nan  # no positive: never dropped, and out of the medians and the quantile
+    assert drop_verdicts(s, c, 0.25, "median").nonzero()[0].tolist() == [2, 7]

@@ -58,6 +58,36 @@ def rank01(x: np.ndarray) -> np.ndarray:
 
 
 @torch.no_grad()
+def drop_verdicts(scores: np.ndarray, cls: np.ndarray, rate: float, balance: str = "none") -> np.ndarray:
+    """Which boxes the forget rate drops when the whole train set is one mini-batch (the review's global reading).
+
+    The boxes whose score is above the ``1 − rate`` quantile: of all boxes (``balance="none"``, the paper), of each
+    labelled class apart (``"class"``), or of all boxes on scores divided by their class's median (``"median"``,
+    ``selection.center_per_group``; every class its own median, however few its boxes), as the selection ranks them
+    in training. A NaN score (a box with no positive) is never dropped.
+
+    Examples:
+        >>> s, c = np.array([1.0, 2.0, 7.0, 8.0, 10.0, 11.0, 12.0, 13.0]), np.array([0, 0, 0, 0, 1, 1, 1, 1])
+        >>> drop_verdicts(s, c, 0.25).nonzero()[0].tolist()  # the class with larger scores
+        [6, 7]
+        >>> drop_verdicts(s, c, 0.25, "class").nonzero()[0].tolist()  # the worst of each class
+        [3, 7]
+        >>> drop_verdicts(s, c, 0.25, "median").nonzero()[0].tolist()  # 7 / 2 and 8 / 2 stand out in their class
+        [2, 3]
+    """
+    s = np.asarray(scores, float)
+    dropped = np.zeros(len(s), bool)
+    if rate <= 0 or not len(s):
+        return dropped
+    if balance == "median":
+        s = center_per_group(torch.from_numpy(s), groups=torch.from_numpy(np.asarray(cls)), min_count=1).double().numpy()
+    groups = [cls == c for c in np.unique(cls)] if balance == "class" else [np.ones(len(s), bool)]
+    for m in groups:
+        if (~np.isnan(s[m])).any():
+            dropped[m] = s[m] > np.nanquantile(s[m], 1 - rate)
+    return dropped
+
+
 def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
     """Score every train box with both EMA models and write ``review.csv`` (see the module docstring)."""
     import torchvision
@@ -136,17 +166,9 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
     labels = [r for r in recs if r["kind"] == "label"]
     rate = float(crit.rate)
     cls = np.array([r["cls"] for r in labels])
-    # the selection's groups: one per labelled class under select_balance=class, else the whole train set
-    balance = crit.cfg.select_balance
-    groups = [cls == c for c in np.unique(cls)] if balance == "class" else [np.ones(len(labels), bool)]
     for role in ("f", "g"):
-        s = np.array([r[f"score_{role}"] for r in labels], float)
-        if balance == "median" and len(s):  # the same centring as training's ranking (selection.center_per_group)
-            s = center_per_group(torch.from_numpy(s), groups=torch.from_numpy(cls)).double().numpy()
-        dropped = np.zeros(len(s), bool)
-        for m in groups:
-            if rate > 0 and (~np.isnan(s[m])).any():
-                dropped[m] = s[m] > np.nanquantile(s[m], 1 - rate)  # NaN (no positive): nothing to drop
+        dropped = drop_verdicts(np.array([r[f"score_{role}"] for r in labels], float), cls, rate,
+                                crit.cfg.select_balance)
         for r, v in zip(labels, dropped):
             r[f"dropped_{role}"] = bool(v)
     if labels:
