@@ -21,10 +21,13 @@ ROOT = Path(__file__).resolve().parent.parent
 RUNS = {
     "clean": ["--mode", "none"],
     "noisy": ["--mode", "none"],
+    # the paper's methods: its raw ranking pinned (the package's default is the class-median ranking, issue 15;
+    # --extra --select-balance median, appended after these, measures it)
     "per-image": ["--mode", "per-image"],
-    "per-object/anchor": ["--mode", "per-object", "--select", "anchor"],
-    "per-object/object": ["--mode", "per-object", "--select", "object"],
-    "per-object/split": ["--mode", "per-object", "--select", "object", "--drop-terms", "split"],
+    "per-object/anchor": ["--mode", "per-object", "--select", "anchor", "--select-balance", "none"],
+    "per-object/object": ["--mode", "per-object", "--select", "object", "--select-balance", "none"],
+    "per-object/split": ["--mode", "per-object", "--select", "object", "--drop-terms", "split",
+                         "--select-balance", "none"],
 }
 # noise profiles: the demo's default mix, one noise type at a time (same images and clean labels), and "harsh", a mix
 # like the independent benchmark of issue 15 (every box loose, many misses, random background boxes). "miss" uses the

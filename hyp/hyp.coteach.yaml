@@ -28,6 +28,10 @@ select_signal: hard # paper's definitions; noise-probe AUROC 0.73 vs 0.52 for 'w
 # better (probe AUROC 0.80 vs 0.72) but did not train better models (README "Why these defaults"), so it stays opt-in.
 select_combine: sum # sum (paper) | max-rank
 object_reduce: mean # mean (paper) | min | max | sum
+# Beyond the paper (issue 15): the batch is ranked on each box's score over its class's median score, so the hardest
+# class is not the first to go (the paper's raw ranking, 'none', dropped 60 % of the demo's person boxes on labels with
+# no noisy box); README "Why these defaults".
+select_balance: median # median | none (paper) | class
 noise_rate: 0.2 # r_hat
 # ramp_epochs: T_k. Unset here so it defaults to half of --epochs (the paper's 150 of 300).
 sel_box: 0.05 # lambda_box in l_sel (select_combine: sum; max-rank needs no lambda)

@@ -108,14 +108,21 @@ def test_median_balance_drops_what_is_bad_for_its_class_without_a_quota():
     assert dropped == {"none": [14, 15], "class": [7, 15], "median": [6, 7]}
 
 
-def test_median_balance_needs_the_classes():
-    f, g = FakeFamily(torch.zeros(4)), FakeFamily(torch.ones(4))
-    crit = CoTeachCriterion(f, g, CoTeachConfig(select_balance="median"))
+def test_median_balance_without_classes_is_the_papers_ranking_and_class_balance_needs_them():
+    keeps = {}
+    for balance in ("none", "median"):
+        f, g = FakeFamily(torch.zeros(4)), FakeFamily(torch.tensor([0.1, 5.0, 0.2, 6.0]))
+        crit = CoTeachCriterion(f, g, CoTeachConfig(select_balance=balance))
+        crit.rate = 0.5
+        crit(None, None, {})
+        keeps[balance] = f.seen[0].tolist()
+    assert keeps["median"] == keeps["none"] == [[True, False, False, False], [True, False, False, False]]
+    crit = CoTeachCriterion(FakeFamily(torch.zeros(4)), FakeFamily(torch.ones(4)), CoTeachConfig(select_balance="class"))
     crit.rate = 0.5
     try:
         crit(None, None, {})
     except ValueError as e:
-        assert "select_balance=median needs the batch's classes" in str(e)
+        assert "select_balance=class needs the batch's classes" in str(e)
     else:
         raise AssertionError("no error without classes")
 

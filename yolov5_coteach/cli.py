@@ -53,9 +53,9 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--drop-terms", choices=("all", "split"), default=None,
                    help="per-object mode: a dropped object loses all terms (paper), or box and class are judged apart")
     p.add_argument("--select-balance", choices=("none", "class", "median"), default=None,
-                   help="beyond the paper: 'class' ranks each labelled class's boxes apart, so every class loses the "
-                        "forget rate of its own boxes; 'median' ranks the mini-batch on scores divided by their class's "
-                        "median (none: one ranking over the mini-batch, the paper)")
+                   help="beyond the paper: 'median' (default) ranks the mini-batch on scores divided by their class's "
+                        "median; 'class' ranks each labelled class's boxes apart, so every class loses the forget rate of "
+                        "its own boxes; 'none': the paper's one raw ranking over the mini-batch")
     p.add_argument("--box-correct", type=float, default=None,
                    help="beyond the paper: move box targets toward the peer's box where it sees the object, with this "
                         "strength (0 = off, the default; 0.5 = halfway at full confidence)")

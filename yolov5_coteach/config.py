@@ -58,12 +58,12 @@ class CoTeachConfig:
         missed_conf: beyond the paper (issue 12): background anchors (anchor head: cells) where *both* models
             predict an object with confidence above this are left out of the background term, as a missed object
             there would be (never taught as background); ``None`` turns it off. Active once the forget rate is > 0.
-        select_balance: beyond the paper (issue 15): ``class`` ranks the candidates (objects or anchors) of each
-            labelled class apart, so every class of the mini-batch loses ``r_e`` of its own positives; ``none`` (the
-            paper) ranks the whole mini-batch at once, which on the demo drops most boxes of its hardest (smallest)
-            class even when no box is noisy; ``median`` ranks the whole mini-batch on each candidate's score divided
-            by its class's median score (``selection.center_per_group``): what is unusually bad for its class goes,
-            with no quota per class. Per-image mode ranks images and ignores it.
+        select_balance: beyond the paper (issue 15), default ``median``: the whole mini-batch is ranked at once on each
+            candidate's score divided by its class's median score in the batch (``selection.center_per_group``), so
+            what is unusually bad *for its class* goes, with no quota per class; ``none`` (the paper) ranks the raw
+            scores, which on the demo drops most boxes of its hardest (smallest) class even when no box is noisy;
+            ``class`` ranks each labelled class apart (every class loses ``r_e`` of its own). Per-image mode ranks
+            images and ignores it. Without the batch's classes ``median`` is the paper's ranking (one class).
         mine_conf: beyond the paper (issue 12): once the forget rate is > 0, objects that *both* models detect above
             this confidence (same class, IoU ≥ 0.5 between them) and no label overlaps (IoU < 0.3) are added to the
             mini-batch's targets as boxes (co-mining of missed objects, ``mining.py``); ``None`` turns it off.
@@ -88,7 +88,7 @@ class CoTeachConfig:
     select_combine: str = "sum"  # sum (paper: λ-weighted) | max-rank (worst per-term rank)
     object_reduce: str = "mean"  # mean | min | max | sum over an object's anchors
     drop_terms: str = "all"  # all (paper) | split (box and class terms selected apart)
-    select_balance: str = "none"  # none (paper: one ranking per mini-batch) | class (each class ranked apart) | median
+    select_balance: str = "median"  # median (beyond the paper, issue 15) | none (paper: one raw ranking) | class
     noise_rate: float = 0.2  # r̂ (paper 0.2)
     rate_cap: str = "none"  # none (paper) | mixture (cap r_e by the high-loss mode's share, 0 without one)
     ramp_epochs: int | None = None  # T_k; None = half of the epochs (paper: 150 of 300)

@@ -85,8 +85,8 @@ class CoTeachCriterion:
             peer_terms (dict[str, torch.Tensor]): The peer's l_sel terms at this model's positives, each (M,).
             a (Assignment): This model's assignment.
             classes (torch.Tensor, optional): (n_targets,) the batch's labelled classes; with
-                ``select_balance=class`` each class's candidates are ranked apart, with ``median`` each class's scores are
-                centred on its median (required for both).
+                ``select_balance=class`` each class's candidates are ranked apart (required then), with ``median`` each
+                class's scores are centred on its median (without them: one class, the paper's ranking).
 
         Returns:
             keep (torch.Tensor): (B, A) bool, positives to train on (with ``drop_terms=split``: their box terms).
@@ -103,7 +103,8 @@ class CoTeachCriterion:
             keep[fg] = keep_img[a.fg_images]
             return keep, a.expand_images(~keep_img), None  # a dropped image is removed from the loss entirely
         groups = None
-        balanced = cfg.select_balance != "none"
+        # without the batch's classes, median centring is over one class: the paper's ranking
+        balanced = cfg.select_balance == "class" or (cfg.select_balance == "median" and classes is not None)
         if balanced:
             if classes is None:
                 raise ValueError(f"select_balance={cfg.select_balance} needs the batch's classes")
