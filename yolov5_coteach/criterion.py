@@ -108,7 +108,7 @@ class CoTeachCriterion:
         if balanced:
             if classes is None:
                 raise ValueError(f"select_balance={cfg.select_balance} needs the batch's classes")
-            classes = classes.reshape(classes.shape[0], -1)[:, 0].long().to(fg.device)  # (soft rows: class first)
+            classes = (classes[:, 0] if classes.dim() > 1 else classes).long().to(fg.device)  # (soft rows: class first)
         if cfg.select == "object":
             per_term, has = aggregate_terms(peer_terms, cfg.weights, a.fg_rows, a.n_targets, cfg.object_reduce)
             spread = a.fg_rows
@@ -137,7 +137,7 @@ class CoTeachCriterion:
         cfg = self.cfg
         groups = None
         if classes is not None and cfg.select_balance == "median" and cfg.coteach_mode != "per-image":
-            classes = classes.reshape(classes.shape[0], -1)[:, 0].long().to(a.fg.device)
+            classes = (classes[:, 0] if classes.dim() > 1 else classes).long().to(a.fg.device)
             groups = classes if cfg.select == "object" else classes[a.fg_rows]
         if cfg.coteach_mode == "per-image":
             per_term, has = aggregate_terms(peer_terms, cfg.weights, a.fg_images, a.n_images, "mean")
