@@ -102,9 +102,10 @@ def test_dropped_positives_get_no_gradient_and_are_not_background(model):
     assert gs[bg[0], bg[1]].abs().sum() > 0
 
 
-def test_batch_without_targets_is_finite(model):
+@pytest.mark.parametrize("balance", ["median", "class", "none"])
+def test_batch_without_targets_is_finite(model, balance):
     batch = {"img": torch.rand(2, 3, 64, 64), "batch_idx": torch.zeros(0), "cls": torch.zeros(0, 1), "bboxes": torch.zeros(0, 4)}
-    pair = CoTeachPair(model, make_model(1), CoTeachConfig())
+    pair = CoTeachPair(model, make_model(1), CoTeachConfig(select_balance=balance))
     pair.rate = 0.2
     loss, items = pair(batch)
     assert torch.isfinite(loss).all() and float(items["keep_f"]) == 1.0
