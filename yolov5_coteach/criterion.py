@@ -108,7 +108,7 @@ class CoTeachCriterion:
         if balanced:
             if classes is None:
                 raise ValueError(f"select_balance={cfg.select_balance} needs the batch's classes")
-            classes = (classes[:, 0] if classes.dim() > 1 else classes).long().to(fg.device)  # (soft rows: class first)
+            classes = _box_classes(classes, fg.device)
         if cfg.select == "object":
             per_term, has = aggregate_terms(peer_terms, cfg.weights, a.fg_rows, a.n_targets, cfg.object_reduce)
             spread = a.fg_rows
@@ -137,7 +137,7 @@ class CoTeachCriterion:
         cfg = self.cfg
         groups = None
         if classes is not None and cfg.select_balance == "median" and cfg.coteach_mode != "per-image":
-            classes = (classes[:, 0] if classes.dim() > 1 else classes).long().to(a.fg.device)
+            classes = _box_classes(classes, a.fg.device)
             groups = classes if cfg.select == "object" else classes[a.fg_rows]
         if cfg.coteach_mode == "per-image":
             per_term, has = aggregate_terms(peer_terms, cfg.weights, a.fg_images, a.n_images, "mean")
@@ -241,6 +241,11 @@ class CoTeachCriterion:
         items["keep_f"] = _kept_share(a_f.fg, keep_f, cls_f)
         items["keep_g"] = _kept_share(a_g.fg, keep_g, cls_g)
         return torch.cat([loss_f, loss_g]) * bs, items
+
+
+def _box_classes(classes: torch.Tensor, device) -> torch.Tensor:
+    """(n,) long labelled class of each target row (``batch["cls"]`` is (n, 1), soft rows (n, 1 + nc): class first)."""
+    return (classes[:, 0] if classes.dim() > 1 else classes).long().to(device)
 
 
 def _as_list(x):
