@@ -42,7 +42,7 @@ def select_over_batch(per_term: dict[str, torch.Tensor], valid: torch.Tensor, ra
     values, valid_all, mine = gather_candidates(torch.stack(cols, 1), valid)
     score = combine_terms({t: values[:, i] for i, t in enumerate(names)}, cfg.weights, valid_all, cfg.select_combine)
     g = values[:, -1].long() if groups is not None else None
-    if cfg.select_balance == "median":
+    if cfg.select_balance == "median" and g is not None:  # one overall median cannot change the ranking
         score, g = center_per_group(score, valid_all, g), None
     return select_small_loss_per_group(score, rate, valid=valid_all, groups=g)[mine]
 
