@@ -32,6 +32,7 @@ object_reduce: mean # mean (paper) | min | max | sum
 # class is not the first to go (the paper's raw ranking, 'none', dropped 60 % of the demo's person boxes on labels with
 # no noisy box); README "Why these defaults".
 select_balance: median # median | none (paper) | class
+drop_rule: peer # peer (paper: the peer's ranking drops a box) | both (only a box both models rank worst is dropped)
 noise_rate: 0.2 # r_hat
 # ramp_epochs: T_k. Unset here so it defaults to half of --epochs (the paper's 150 of 300).
 sel_box: 0.05 # lambda_box in l_sel (select_combine: sum; max-rank needs no lambda)

@@ -127,6 +127,52 @@ def test_median_balance_without_classes_is_the_papers_ranking_and_class_balance_
         raise AssertionError("no error without classes")
 
 
+def test_drop_rule_both_drops_only_what_both_rankings_drop():
+    # rate 0.5: each ranking drops 2 of the 4 objects. g ranks objects 0 and 3 worst, f ranks 2 and 3 worst.
+    # The paper's rule: f loses 0 and 3 (g's verdict), g loses 2 and 3 (f's). 'both': only object 3, for both models.
+    seen = {}
+    for rule in ("peer", "both"):
+        f, g = FakeFamily(torch.tensor([0.0, 0.0, 5.0, 6.0])), FakeFamily(torch.tensor([5.0, 0.0, 0.0, 6.0]))
+        crit = CoTeachCriterion(f, g, CoTeachConfig(drop_rule=rule))
+        crit.rate = 0.5
+        _, items = crit(None, None, {"cls": torch.zeros(4, 1)})
+        seen[rule] = (f.seen[0].tolist(), g.seen[0].tolist(), float(items["keep_f"]))
+    # anchors: image 0 holds objects 0, 1 (anchors 0, 1); image 1 objects 2, 3 (anchors 0, 2)
+    assert seen["peer"] == ([[False, True, False, False], [True, False, False, False]],
+                            [[True, True, False, False], [False, False, False, False]], 0.5)
+    assert seen["both"][:2] == ([[True, True, False, False], [True, False, False, False]],) * 2
+    assert seen["both"][2] == 0.75
+
+
+def test_drop_rule_both_with_split_terms_joins_each_group_apart():
+    # box terms: g ranks object 1 worst, f ranks 1 too -> its box is dropped; class terms: g ranks 0, f ranks 2
+    # -> no class term is dropped. Rate 0.25: each ranking drops 1 of 4.
+    class SplitFamily(FakeFamily):
+        def masked_loss(self, d, a, keep=None, ignore=None, keep_cls=None):
+            self.seen = (keep, ignore, keep_cls)
+            return torch.zeros(3), dict(zip(self.loss_names, torch.zeros(3)))
+
+    f = SplitFamily(torch.tensor([0.0, 0.0, 5.0, 0.0]), box=torch.tensor([0.0, 9.0, 0.0, 0.0]))
+    g = SplitFamily(torch.tensor([5.0, 0.0, 0.0, 0.0]), box=torch.tensor([0.0, 9.0, 0.0, 0.0]))
+    crit = CoTeachCriterion(f, g, CoTeachConfig(drop_rule="both", drop_terms="split", select_balance="none"))
+    crit.rate = 0.25
+    crit(None, None, {})
+    for fam in (f, g):
+        keep_box, _, keep_cls = fam.seen
+        assert keep_box.tolist() == [[True, False, False, False], [True, False, True, False]]
+        assert keep_cls.tolist() == [[True, True, False, False], [True, False, True, False]]
+
+
+def test_drop_rule_both_needs_object_selection():
+    try:
+        CoTeachConfig(drop_rule="both", select="anchor").validate()
+    except ValueError as e:
+        assert "drop_rule: both" in str(e) and "select: anchor" in str(e)
+    else:
+        raise AssertionError("anchor selection accepted")
+    CoTeachConfig(drop_rule="both", coteach_mode="none").validate()  # other modes ignore it (Base runs share a hyp)
+
+
 def test_rate_zero_drops_nothing():
     f, g = FakeFamily(torch.rand(4)), FakeFamily(torch.rand(4))
     crit = CoTeachCriterion(f, g, CoTeachConfig())

@@ -56,6 +56,9 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="beyond the paper: 'median' (default) ranks the mini-batch on scores divided by their class's "
                         "median; 'class' ranks each labelled class's boxes apart, so every class loses the forget rate of "
                         "its own boxes; 'none': the paper's one raw ranking over the mini-batch")
+    p.add_argument("--drop-rule", choices=("peer", "both"), default=None,
+                   help="per-object, object selection: 'peer' (paper) drops what the peer ranks worst; 'both' (beyond "
+                        "the paper) drops a box only when both models rank it among the worst")
     p.add_argument("--box-correct", type=float, default=None,
                    help="beyond the paper: move box targets toward the peer's box where it sees the object, with this "
                         "strength (0 = off, the default; 0.5 = halfway at full confidence)")
@@ -114,6 +117,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "missed_conf": args.missed_conf, "box_correct": args.box_correct,
         "class_correct": args.class_correct, "rate_cap": args.rate_cap,
         "select_balance": args.select_balance, "mine_conf": args.mine_conf,
+        "drop_rule": args.drop_rule,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
     if args.exist_ok:

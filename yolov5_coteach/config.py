@@ -25,6 +25,7 @@ DROP_OBJ = ("ignore", "background", "positive")
 DROP_TERMS = ("all", "split")
 RATE_CAPS = ("none", "mixture")
 BALANCES = ("none", "class", "median")
+DROP_RULES = ("peer", "both")
 BOX_TERMS = ("box", "dfl")  # where the object is: dropped together under drop_terms=split
 CLASS_TERMS = ("cls", "obj")  # what (and whether) it is
 
@@ -64,6 +65,11 @@ class CoTeachConfig:
             scores, which on the demo drops most boxes of its hardest (smallest) class even when no box is noisy;
             ``class`` ranks each labelled class apart (every class loses ``r_e`` of its own). Per-image mode ranks
             images and ignores it. Without the batch's classes ``median`` is the paper's ranking (one class).
+        drop_rule: who decides that an object is dropped (per-object mode, ``select=object``): ``peer`` (the paper:
+            each model loses what its peer ranks among the worst) or ``both`` (beyond the paper, issue 15: an object is
+            dropped, for both models, only when each model ranks it among the worst; where one model has no positive
+            on it, it is kept). On labels with nothing wrong the two rankings overlap little, so little is dropped;
+            boxes that are plainly wrong are ranked high by both. Other modes ignore it.
         mine_conf: beyond the paper (issue 12): once the forget rate is > 0, objects that *both* models detect above
             this confidence (same class, IoU ≥ 0.5 between them) and no label overlaps (IoU < 0.3) are added to the
             mini-batch's targets as boxes (co-mining of missed objects, ``mining.py``); ``None`` turns it off.
@@ -89,6 +95,7 @@ class CoTeachConfig:
     object_reduce: str = "mean"  # mean | min | max | sum over an object's anchors
     drop_terms: str = "all"  # all (paper) | split (box and class terms selected apart)
     select_balance: str = "median"  # median (beyond the paper, issue 15) | none (paper: one raw ranking) | class
+    drop_rule: str = "peer"  # peer (paper: the peer's ranking drops) | both (dropped only if both models rank it worst)
     noise_rate: float = 0.2  # r̂ (paper 0.2)
     rate_cap: str = "none"  # none (paper) | mixture (cap r_e by the high-loss mode's share, 0 without one)
     ramp_epochs: int | None = None  # T_k; None = half of the epochs (paper: 150 of 300)
@@ -141,6 +148,10 @@ class CoTeachConfig:
         _in("drop_terms", DROP_TERMS)
         _in("rate_cap", RATE_CAPS)
         _in("select_balance", BALANCES)
+        _in("drop_rule", DROP_RULES)
+        if self.drop_rule == "both" and self.coteach_mode == "per-object" and self.select != "object":
+            raise ValueError("coteach key 'drop_rule: both' needs select: object (the two models must rank the same "
+                             f"candidates, ground-truth boxes; their positive anchors differ), got select: {self.select}")
         if float(self.anchor_t) <= 1.0:
             raise ValueError(f"coteach key 'anchor_t' must be > 1, got {self.anchor_t}")
         if float(self.obj) < 0:

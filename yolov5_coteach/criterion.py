@@ -13,7 +13,14 @@ from .config import BOX_TERMS, CLASS_TERMS, CoTeachConfig
 from .correction import corrected_classes, corrected_targets, object_boxes, object_class_probs
 from .distributed import gather_candidates
 from .mining import mine_batch
-from .selection import aggregate_terms, candidate_scores, center_per_group, combine_terms, select_small_loss_per_group
+from .selection import (
+    aggregate_terms,
+    candidate_scores,
+    center_per_group,
+    combine_terms,
+    keep_unless_both_drop,
+    select_small_loss_per_group,
+)
 
 
 def object_scores(terms: dict[str, torch.Tensor], a, cfg: CoTeachConfig) -> tuple[torch.Tensor, torch.Tensor]:
@@ -95,13 +102,26 @@ class CoTeachCriterion:
                 terms are trained, selected on the class terms of l_sel alone; None otherwise (= ``keep``).
         """
         cfg, fg = self.cfg, a.fg
-        keep = torch.zeros_like(fg)
-        _check_terms(peer_terms, cfg)
         if cfg.coteach_mode == "per-image":  # standard co-teaching: an image's score is the mean over its positives
+            keep = torch.zeros_like(fg)
             per_term, has = aggregate_terms(peer_terms, cfg.weights, a.fg_images, a.n_images, "mean")
             keep_img = select_over_batch(per_term, has, self.rate, cfg) | ~has  # images without positives kept
             keep[fg] = keep_img[a.fg_images]
             return keep, a.expand_images(~keep_img), None  # a dropped image is removed from the loss entirely
+        keeps, has, spread = self.candidate_keeps(peer_terms, a, classes)
+        return _spread_keeps(keeps, spread, fg)
+
+    def candidate_keeps(self, peer_terms: dict[str, torch.Tensor], a, classes: torch.Tensor | None = None):
+        """The peer's verdict per candidate in per-object mode, before it is spread over this model's anchors.
+
+        Returns:
+            keeps (dict[str, torch.Tensor]): ``{"all": keep}``, or with ``drop_terms=split`` ``{"box": …, "cls": …}``;
+                each (n,) bool over the candidates (objects: target rows; anchors: this model's positives).
+            has (torch.Tensor): (n,) bool, the candidates the peer could rank (with at least one positive).
+            spread: Index from this model's positives to their candidate (``a.fg_rows`` for objects).
+        """
+        cfg, fg = self.cfg, a.fg
+        _check_terms(peer_terms, cfg)
         groups = None
         # without the batch's classes, median centring is over one class: the paper's ranking
         balanced = cfg.select_balance == "class" or (cfg.select_balance == "median" and classes is not None)
@@ -118,14 +138,24 @@ class CoTeachCriterion:
             spread = slice(None)
             groups = classes[a.fg_rows] if balanced else None
         if cfg.drop_terms == "all":
-            keep[fg] = select_over_batch(per_term, has, self.rate, cfg, groups)[spread]
-            return keep, None, None
-        keep_cls = torch.zeros_like(fg)
-        for mask, group in ((keep, BOX_TERMS), (keep_cls, CLASS_TERMS)):
+            return {"all": select_over_batch(per_term, has, self.rate, cfg, groups)}, has, spread
+        keeps = {}
+        for name, group in (("box", BOX_TERMS), ("cls", CLASS_TERMS)):
             sub = {t: v for t, v in per_term.items() if t in group}
             # a group with no selection term (e.g. select_loss=cls for the box group) is never dropped
-            mask[fg] = (select_over_batch(sub, has, self.rate, cfg, groups) if sub else torch.ones_like(has))[spread]
-        return keep, None, keep_cls
+            keeps[name] = select_over_batch(sub, has, self.rate, cfg, groups) if sub else torch.ones_like(has)
+        return keeps, has, spread
+
+    def joint_keep_masks(self, peer_on_f, a_f, peer_on_g, a_g, classes: torch.Tensor | None = None):
+        """``drop_rule=both``: each object is dropped for both models only when each model's ranking drops it.
+
+        g's ranking of the objects (on f's positives) and f's (on g's positives) are joined per object
+        (``selection.keep_unless_both_drop``), then spread over each model's own positives.
+        """
+        by_g, has_g, spread_f = self.candidate_keeps(peer_on_f, a_f, classes)
+        by_f, has_f, spread_g = self.candidate_keeps(peer_on_g, a_g, classes)
+        joint = {k: keep_unless_both_drop(by_g[k], has_g, by_f[k], has_f) for k in by_g}
+        return _spread_keeps(joint, spread_f, a_f.fg), _spread_keeps(joint, spread_g, a_g.fg)
 
     def candidate_scores(self, peer_terms: dict[str, torch.Tensor], a, classes: torch.Tensor | None = None):
         """The peer's one score per candidate (object, anchor or image, as the selection ranks them), valid ones.
@@ -225,7 +255,10 @@ class CoTeachCriterion:
             if collect:
                 self.record_scores(peer_on_f, a_f, batch.get("cls"))
                 self.record_scores(peer_on_g, a_g, batch.get("cls"))
-            if self.rate > 0:
+            if self.rate > 0 and self.cfg.drop_rule == "both" and self.cfg.coteach_mode == "per-object":
+                (keep_f, ignore_f, cls_f), (keep_g, ignore_g, cls_g) = self.joint_keep_masks(
+                    peer_on_f, a_f, peer_on_g, a_g, batch.get("cls"))
+            elif self.rate > 0:
                 keep_f, ignore_f, cls_f = self.keep_masks(peer_on_f, a_f, batch.get("cls"))
                 keep_g, ignore_g, cls_g = self.keep_masks(peer_on_g, a_g, batch.get("cls"))
         if self.rate > 0 and self.cfg.box_correct > 0:  # after the selection, which judges the labels as given
@@ -246,6 +279,18 @@ class CoTeachCriterion:
 def _box_classes(classes: torch.Tensor, device) -> torch.Tensor:
     """(n,) long labelled class of each target row (``batch["cls"]`` is (n, 1), soft rows (n, 1 + nc): class first)."""
     return (classes[:, 0] if classes.dim() > 1 else classes).long().to(device)
+
+
+def _spread_keeps(keeps: dict[str, torch.Tensor], spread, fg: torch.Tensor):
+    """Per-candidate verdicts (``candidate_keeps``) as ``keep_masks``' (keep, ignore, keep_cls) over the anchors."""
+    out = {}
+    for name, k in keeps.items():
+        mask = torch.zeros_like(fg)
+        mask[fg] = k[spread]
+        out[name] = mask
+    if "all" in out:
+        return out["all"], None, None
+    return out["box"], None, out["cls"]
 
 
 def _as_list(x):

@@ -5,7 +5,8 @@ without augmentation. For each labelled box the queue holds each model's selecti
 (``l_sel`` of the peer at the model's own positives, as in training), whether that score falls in the final forget
 rate's top share over the whole train set (``dropped_f`` / ``dropped_g``: the global reading of the per-batch
 selection, per labelled class under ``select_balance=class``, on scores divided by their class's median under
-``select_balance=median``; a box with no positive anchor has no score, is never
+``select_balance=median``; under ``drop_rule=both`` a box counts as dropped by both only where both readings drop
+it; a box with no positive anchor has no score, is never
 trained on and is not counted as dropped, but ranks as most suspect), and each model's best-overlapping detection (class, confidence, IoU with the label, box): a suggested
 correction. It also lists every *confident unlabelled detection*: both models detect the same class there
 (confidence ≥ ``review_conf``, IoU ≥ 0.5 between them) and no label overlaps it (IoU < 0.3): a likely missed object.
@@ -166,10 +167,12 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
     labels = [r for r in recs if r["kind"] == "label"]
     rate = float(crit.rate)
     cls = np.array([r["cls"] for r in labels])
+    dropped = {role: drop_verdicts(np.array([r[f"score_{role}"] for r in labels], float), cls, rate,
+                                   crit.cfg.select_balance) for role in ("f", "g")}
+    if crit.cfg.drop_rule == "both" and crit.cfg.coteach_mode == "per-object":  # dropped only where both rankings drop
+        dropped["f"] = dropped["g"] = dropped["f"] & dropped["g"]
     for role in ("f", "g"):
-        dropped = drop_verdicts(np.array([r[f"score_{role}"] for r in labels], float), cls, rate,
-                                crit.cfg.select_balance)
-        for r, v in zip(labels, dropped):
+        for r, v in zip(labels, dropped[role]):
             r[f"dropped_{role}"] = bool(v)
     if labels:
         rk = (rank01(np.array([r["score_f"] for r in labels])) + rank01(np.array([r["score_g"] for r in labels]))) / 2

@@ -130,6 +130,28 @@ def center_per_group(
     return out.view(loss.shape)
 
 
+def keep_unless_both_drop(keep_a: torch.Tensor, valid_a: torch.Tensor, keep_b: torch.Tensor,
+                          valid_b: torch.Tensor) -> torch.Tensor:
+    """Joint verdict of two judges on the same candidates: a candidate is dropped only when *both* drop it.
+
+    Judge ``a`` drops a candidate it ranked (``valid_a``) and did not keep; a candidate a judge could not rank (no
+    positive anchor in that model) counts as not dropped by it, so it is kept. With two independent rankings of
+    clean labels at forget rate r, about r² of the candidates are dropped instead of r; a box both models find
+    wrong still goes (``drop_rule=both``, issue 15).
+
+    Examples:
+        >>> k_a, k_b = torch.tensor([True, False, False, True]), torch.tensor([False, False, True, True])
+        >>> valid = torch.tensor([True, True, True, True])
+        >>> keep_unless_both_drop(k_a, valid, k_b, valid).tolist()
+        [True, False, True, True]
+        >>> keep_unless_both_drop(k_a, valid, k_b, torch.tensor([True, False, True, True])).tolist()  # b can't rank 2
+        [True, True, True, True]
+    """
+    drop_a = valid_a.bool() & ~keep_a.bool()
+    drop_b = valid_b.bool() & ~keep_b.bool()
+    return ~(drop_a & drop_b)
+
+
 def aggregate_per_object(anchor_loss: torch.Tensor, gt_index: torch.Tensor, n_objects: int, reduce: str = "mean"):
     """Aggregate per-anchor losses into one loss per ground-truth object.
 
