@@ -112,6 +112,31 @@ def test_batch_without_targets_is_finite(model, balance):
     loss.sum().backward()
 
 
+def test_drop_rule_both_on_a_real_pair_drops_the_intersection_for_both_models():
+    f, g = make_model(0), make_model(1)
+    batch = make_batch()
+    fam_f, fam_g = AnchorFreeLoss(f), AnchorFreeLoss(g)
+    d_f, d_g = fam_f.decode(f(batch["img"])), fam_g.decode(g(batch["img"]))
+    a_f, a_g = fam_f.assign(d_f, batch), fam_g.assign(d_g, batch)
+    on_f, on_g = fam_g.selection_terms(d_g, a_f, batch, "hard"), fam_f.selection_terms(d_f, a_g, batch, "hard")
+    crit = CoTeachCriterion(fam_f, fam_g, CoTeachConfig(drop_rule="both"))
+    crit.rate = 0.5
+
+    def dropped_objects(keep, a):  # target rows with a positive in this model, none of them kept
+        rows = a.fg_rows
+        return {int(r) for r in rows.unique() if not keep[a.fg][rows == r].any()}
+
+    peer_f = dropped_objects(crit.keep_masks(on_f, a_f, batch["cls"])[0], a_f)  # the paper: g's verdict for f
+    peer_g = dropped_objects(crit.keep_masks(on_g, a_g, batch["cls"])[0], a_g)
+    (keep_f, _, _), (keep_g, _, _) = crit.joint_keep_masks(on_f, a_f, on_g, a_g, batch["cls"])
+    both_f, both_g = dropped_objects(keep_f, a_f), dropped_objects(keep_g, a_g)
+    assert len(peer_f) == len(peer_g) == 2  # 4 objects, each with positives in both models, half dropped
+    assert peer_f != peer_g  # the two rankings disagree here, so the rule has something to decide
+    assert both_f == both_g == peer_f & peer_g
+    kept = keep_f[a_f.fg]  # every positive of a kept object is kept
+    assert all(bool(kept[a_f.fg_rows == r].all()) for r in set(range(4)) - both_f)
+
+
 def test_hard_signal_definitions(model):
     # box = 1 - CIoU and cls = mean_c BCE(logit, one-hot) at each positive: recompute by hand for the first one
     batch = make_batch()
