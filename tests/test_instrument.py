@@ -26,3 +26,14 @@ def test_find_noise_log(tmp_path):
     assert find_noise_log(tmp_path / "images" / "train") is None
     (tmp_path / "noise.json").write_text("{}")
     assert find_noise_log(tmp_path / "images" / "train") == tmp_path / "noise.json"
+
+
+def test_selection_quality_of_a_given_verdict():
+    # the selection's own verdict (e.g. class-median ranking or drop_rule=both) replaces the top-rate share
+    loss = np.array([0.1, 0.9, 0.8, 0.2, np.nan, 0.7])
+    tags = ["clean", "halluc", "clean", "loose+wrong", "wrong", "wrong"]
+    dropped = np.array([False, False, False, True, False, True])  # boxes 3 and 5: both noisy
+    q = selection_quality(loss, tags, 0.4, dropped)
+    assert q["precision"] == 1.0 and q["recall"] == 0.5  # 2 of the 4 noisy boxes
+    assert q["recall_wrong"] == pytest.approx(2 / 3) and q["recall_halluc"] == 0.0 and q["recall_loose"] == 1.0
+    assert q["auroc"] == selection_quality(loss, tags, 0.4)["auroc"]  # the ranking's AUROC does not depend on it

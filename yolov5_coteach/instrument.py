@@ -4,7 +4,9 @@ When the train labels were made by the noise injector (``noise.json``: a tag per
 ``loose``, ``wrong``, ``loose+wrong``, ``halluc``), each epoch the probe scores every train box without
 augmentation: for model f, the score its peer g gives the box (each ``l_sel`` term reduced over f's anchors of the
 box, then combined, exactly as training scores objects), and vice versa. At the target rate r̂ it "drops" the
-highest-scoring share and reports, per model:
+highest-scoring share — as the selection ranks them: divided by each class's median under ``select_balance=median``,
+per class under ``class``, and only where both models' readings drop a box under ``drop_rule=both``
+(``review.drop_verdicts``) — and reports, per model:
 
 - ``precision``: of the dropped boxes, the share truly noisy; ``recall``: of the noisy boxes, the share dropped;
 - ``recall_<type>``: the share of each noise type dropped; ``auroc``: P(a noisy box outranks a clean one);
@@ -23,6 +25,7 @@ import numpy as np
 import torch
 
 from .criterion import object_scores
+from .selection import center_per_group
 
 TYPES = ("loose", "wrong", "halluc", "background")
 
@@ -56,13 +59,16 @@ def auroc(scores: np.ndarray, positive: np.ndarray) -> float:
     return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
-def selection_quality(loss: np.ndarray, tags: list[str], rate: float) -> dict[str, float]:
+def selection_quality(loss: np.ndarray, tags: list[str], rate: float,
+                      dropped: np.ndarray | None = None) -> dict[str, float]:
     """Quality of dropping the ``rate`` share of highest-loss boxes, against the true noise tags.
 
     Args:
         loss: (N,) the peer's loss per box (NaN: the box had no positive anchor and cannot be ranked).
         tags: N noise tags.
         rate: Share of rankable boxes dropped.
+        dropped: (N,) bool, the boxes the selection drops, when it is not the plain top ``rate`` share of ``loss``
+            (e.g. ``review.drop_verdicts`` under a class-aware ranking or ``drop_rule=both``).
 
     Returns:
         (dict): precision, recall, recall per noise type, auroc.
@@ -75,8 +81,8 @@ def selection_quality(loss: np.ndarray, tags: list[str], rate: float) -> dict[st
     loss = np.asarray(loss, float)
     noisy = np.array([is_noisy(t) for t in tags])
     ok = ~np.isnan(loss)
-    k = int(round(rate * ok.sum()))
-    dropped = np.zeros(len(loss), bool)
+    k = int(round(rate * ok.sum())) if dropped is None else 0
+    dropped = np.zeros(len(loss), bool) if dropped is None else np.asarray(dropped, bool)
     if k:
         idx = np.flatnonzero(ok)
         dropped[idx[np.argsort(-loss[idx], kind="mergesort")[:k]]] = True
@@ -124,7 +130,7 @@ class NoiseProbe:
         losses = {"f": [], "g": []}
         other = "weighted" if crit.cfg.select_signal == "hard" else "hard"
         losses_other = {"f": [], "g": []}  # the other signal, for its AUROC only (ablation for free)
-        tags = []
+        tags, classes = [], []
         for batch in self.loader:
             batch = trainer.preprocess_batch(batch)
             preds = {r: m(batch["img"]) for r, m in models.items()}
@@ -143,6 +149,7 @@ class NoiseProbe:
                     continue
                 valid_rows += rows
                 tags += t
+            classes.append(batch["cls"].view(-1).long().cpu().numpy()[valid_rows])
             for me, peer in (("f", "g"), ("g", "f")):
                 a = crit.loss_f.assign(dec[me], batch)
                 for sig, store in ((crit.cfg.select_signal, losses), (other, losses_other)):
@@ -152,9 +159,21 @@ class NoiseProbe:
                     obj, has = object_scores(terms, a, crit.cfg)
                     obj = torch.where(has, obj, torch.full_like(obj, float("nan")))
                     store[me].append(obj.cpu().numpy()[valid_rows])
+        from .review import drop_verdicts
+
+        cfg = crit.cfg
+        cls = np.concatenate(classes) if classes else np.zeros(0, int)
+        scores = {r: np.concatenate(losses[r]) if losses[r] else np.zeros(0) for r in ("f", "g")}
+        dropped = {r: drop_verdicts(scores[r], cls, rate, cfg.select_balance) for r in ("f", "g")}
+        if cfg.drop_rule == "both" and cfg.coteach_mode == "per-object":
+            dropped["f"] = dropped["g"] = dropped["f"] & dropped["g"]
         out = {}
         for r in ("f", "g"):
-            q = selection_quality(np.concatenate(losses[r]) if losses[r] else np.zeros(0), tags, rate)
+            ranked = scores[r]  # the AUROC of the scores as the selection ranks them
+            if cfg.select_balance == "median" and len(ranked):
+                ranked = center_per_group(torch.from_numpy(ranked), groups=torch.from_numpy(cls),
+                                          min_count=1).double().numpy()
+            q = selection_quality(ranked, tags, rate, dropped[r])
             out.update({f"noise/{k}_{r}": round(v, 5) for k, v in q.items()})
             lo = np.concatenate(losses_other[r]) if losses_other[r] else np.zeros(0)
             ok = ~np.isnan(lo)
