@@ -103,6 +103,40 @@ def test_demo_is_deterministic_and_cached(tmp_path):
         assert len(rec["tags"]) == len((a / "labels" / "train" / f"{stem}.txt").read_text().splitlines())
 
 
+def test_demo_generation_waits_for_a_concurrent_one(tmp_path):
+    """Two first uses at once (two benchmark runs on a fresh machine) must not delete each other's images: the second
+    waits on the first's lock, then finds the dataset built and leaves it as it is."""
+    import threading
+
+    from filelock import FileLock
+
+    root = make_demo(tmp_path / "d", n_train=4, n_val=2, size=64, seed=1)
+    marker = (root / "demo.json").read_text()
+    image = next((root / "images" / "train").glob("*.jpg"))
+    mtime = image.stat().st_mtime_ns
+    (root / "demo.json").unlink()  # as if another process were still generating
+    done = threading.Event()
+    with FileLock(str(root / ".demo.lock")):  # that process holds the lock
+        t = threading.Thread(target=lambda: (make_demo(root, n_train=4, n_val=2, size=64, seed=1), done.set()))
+        t.start()
+        assert not done.wait(0.5)  # blocked on the lock
+        assert not (root / "demo.json").exists() and image.stat().st_mtime_ns == mtime  # and nothing rewritten
+        (root / "demo.json").write_text(marker)  # the other process finishes
+    t.join(10)
+    assert done.is_set()
+    assert image.stat().st_mtime_ns == mtime  # found built: not generated again
+
+
+def test_demo_rebuilds_an_interrupted_folder(tmp_path):
+    root = make_demo(tmp_path / "d", n_train=4, n_val=2, size=64, seed=1)
+    for f in (root / "images" / "train").glob("*.jpg"):
+        f.unlink()
+    (root / "demo.json").write_text('{"spec": ')  # a marker cut short
+    make_demo(root, n_train=4, n_val=2, size=64, seed=1)
+    assert len(list((root / "images" / "train").glob("*.jpg"))) == 4
+    assert json.loads((root / "demo.json").read_text())["counts"]["true"] > 0
+
+
 def test_scene_boxes_inside_image():
     img, boxes, dis = make_scene(np.random.default_rng(0), 96)
     assert img.shape == (96, 96, 3) and boxes

@@ -16,7 +16,8 @@ boxes, wrong classes, boxes on distractors); ``noise.json`` records which. A ``c
 (hard links, no copies) holds the clean train labels for the upper-bound benchmark.
 
 Layout under ``root``: ``images/{train,val}``, ``labels/{train,val}`` (noisy train), ``noise.json``,
-``clean/images/train``, ``clean/labels/train``, ``demo.json`` (the generation settings).
+``clean/images/train``, ``clean/labels/train``, ``demo.json`` (the generation settings, written last: a folder
+without it is incomplete), ``.demo.lock`` (held while generating, so concurrent first uses build it once).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from filelock import FileLock
 
 from .noise import NoiseRates, corrupt_boxes, format_yolo_line, write_text_atomic
 
@@ -156,8 +158,27 @@ def make_demo(
     rates = (rates or NoiseRates()).validate()
     spec = {"version": VERSION, "n_train": n_train, "n_val": n_val, "size": size, "seed": seed, "rates": asdict(rates)}
     marker = root / "demo.json"
-    if not force and marker.exists() and json.loads(marker.read_text()).get("spec") == spec:
+    if not force and _is_built(marker, spec):
         return root
+    root.mkdir(parents=True, exist_ok=True)
+    # two runs started at once on a fresh machine (the benchmarks' --jobs 2) would otherwise delete and rewrite each
+    # other's images; the second waits here and then finds the dataset built
+    with FileLock(str(root / ".demo.lock")):
+        if force or not _is_built(marker, spec):
+            _generate(root, marker, spec, n_train, n_val, size, seed, rates)
+    return root
+
+
+def _is_built(marker: Path, spec: dict) -> bool:
+    try:
+        return json.loads(marker.read_text()).get("spec") == spec
+    except (OSError, ValueError):  # missing, or a partial write from an interrupted older version
+        return False
+
+
+def _generate(root: Path, marker: Path, spec: dict, n_train: int, n_val: int, size: int, seed: int,
+              rates: NoiseRates) -> None:
+    marker.unlink(missing_ok=True)  # an interrupted rebuild must not look finished
     for sub in ("images", "labels", "clean"):
         shutil.rmtree(root / sub, ignore_errors=True)
     scene_rng = np.random.default_rng(seed)
@@ -185,7 +206,6 @@ def make_demo(
                 counts[t] = counts.get(t, 0) + 1
     write_text_atomic(root / "noise.json", json.dumps({"rates": asdict(rates), "seed": seed, "images": log}))
     write_text_atomic(marker, json.dumps({"spec": spec, "counts": counts}, indent=1))
-    return root
 
 
 
