@@ -18,16 +18,17 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+_PAPER = ["--select-balance", "none", "--mine-conf", "off"]
 RUNS = {
     "clean": ["--mode", "none"],
     "noisy": ["--mode", "none"],
-    # the paper's methods: its raw ranking pinned (the package's default is the class-median ranking, issue 15;
-    # --extra --select-balance median, appended after these, measures it)
-    "per-image": ["--mode", "per-image"],
-    "per-object/anchor": ["--mode", "per-object", "--select", "anchor", "--select-balance", "none"],
-    "per-object/object": ["--mode", "per-object", "--select", "object", "--select-balance", "none"],
-    "per-object/split": ["--mode", "per-object", "--select", "object", "--drop-terms", "split",
-                         "--select-balance", "none"],
+    # the paper's methods: its raw ranking and no mining pinned (the package's defaults are the class-median ranking
+    # and mining, issues 12 and 15; --extra --select-balance median --mine-conf 0.5, appended after these, measures
+    # them)
+    "per-image": ["--mode", "per-image", "--mine-conf", "off"],
+    "per-object/anchor": ["--mode", "per-object", "--select", "anchor", *_PAPER],
+    "per-object/object": ["--mode", "per-object", "--select", "object", *_PAPER],
+    "per-object/split": ["--mode", "per-object", "--select", "object", "--drop-terms", "split", *_PAPER],
 }
 # noise profiles: the demo's default mix, one noise type at a time (same images and clean labels), and "harsh", a mix
 # like the independent benchmark of issue 15 (every box loose, many misses, random background boxes). "miss" uses the

@@ -33,6 +33,9 @@ object_reduce: mean # mean (paper) | min | max | sum
 # no noisy box); README "Why these defaults".
 select_balance: median # median | none (paper) | class
 drop_rule: peer # peer (paper: the peer's ranking drops a box) | both (only a box both models rank worst is dropped)
+# Beyond the paper (issues 12, 15): objects both models detect at >= 0.5 that no label covers become boxes once the
+# forget rate is on (missed objects are no longer taught as background); null is the paper. README "Why these defaults".
+mine_conf: 0.5 # null (paper) | a confidence in (0, 1)
 noise_rate: 0.2 # r_hat
 # ramp_epochs: T_k. Unset here so it defaults to half of --epochs (the paper's 150 of 300).
 sel_box: 0.05 # lambda_box in l_sel (select_combine: sum; max-rank needs no lambda)

@@ -66,3 +66,21 @@ def test_cli_resolves_hyp_flags_and_resume(tmp_path):
         "resume": "last.pt", "device": "cpu"}
     with pytest.raises(ValueError, match="KEY=VALUE"):
         resolve_overrides(get_args_parser().parse_args(["--data", str(d), "--set", "lr0"]))
+
+
+def test_cli_mining_default_on_and_off(tmp_path):
+    """Mining is on by default (hyp and dataclass agree at 0.5); ``--mine-conf off`` beats the hyp's value and reaches
+    the config as None (the paper), a number sets it, anything else is a clear error."""
+    from yolov5_coteach.cli import get_args_parser, resolve_overrides
+    from yolov5_coteach.config import split_overrides
+
+    d = tmp_path / "d.yaml"
+    d.write_text("names: {0: a}\n")
+    parse = get_args_parser().parse_args
+    assert resolve_overrides(parse(["--data", str(d)]))["mine_conf"] == CoTeachConfig().mine_conf == 0.5
+    ov = resolve_overrides(parse(["--data", str(d), "--mine-conf", "off", "--missed-conf", "0.6"]))
+    ct = CoTeachConfig(**split_overrides(ov)[1])
+    assert ct.mine_conf is None and ct.missed_conf == 0.6
+    assert resolve_overrides(parse(["--data", str(d), "--mine-conf", "0.7"]))["mine_conf"] == 0.7
+    with pytest.raises(SystemExit):  # argparse's own error message names the flag
+        parse(["--data", str(d), "--mine-conf", "high"])

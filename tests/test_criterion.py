@@ -37,10 +37,15 @@ class FakeFamily:
         return torch.zeros(3), dict(zip(self.loss_names, torch.zeros(3)))
 
 
+def _cfg(**kw) -> CoTeachConfig:
+    """Settings for the fake families, which have no detections to mine (mining on a real pair: test_mining.py)."""
+    return CoTeachConfig(**{"mine_conf": None, **kw})
+
+
 def test_each_model_is_masked_by_its_peer():
     f = FakeFamily(torch.tensor([0.0, 0.0, 0.0, 5.0]))  # f thinks object 3 is noisy
     g = FakeFamily(torch.tensor([5.0, 0.0, 0.0, 0.0]))  # g thinks object 0 is noisy
-    crit = CoTeachCriterion(f, g, CoTeachConfig(select="anchor"))
+    crit = CoTeachCriterion(f, g, _cfg(select="anchor"))
     crit.rate = 0.25  # 4 positives -> keep ceil(3) = 3
     _, items = crit(None, None, {})
     keep_f, _ = f.seen
@@ -54,7 +59,7 @@ def test_each_model_is_masked_by_its_peer():
 def test_per_image_mode_ignores_whole_images():
     f = FakeFamily(torch.tensor([0.0, 0.0, 0.0, 0.0]))
     g = FakeFamily(torch.tensor([4.0, 4.0, 0.0, 0.0]))  # g: image 0 is noisy (mean 4 vs 0)
-    crit = CoTeachCriterion(f, g, CoTeachConfig(coteach_mode="per-image"))
+    crit = CoTeachCriterion(f, g, _cfg(coteach_mode="per-image"))
     crit.rate = 0.5  # 2 images -> keep 1
     crit(None, None, {})
     keep_f, ignore_f = f.seen
@@ -70,7 +75,7 @@ def test_class_balance_ranks_each_labelled_class_apart():
     keeps = {}
     for balance in ("none", "class"):
         f, g = FakeFamily(torch.zeros(4)), FakeFamily(torch.tensor([0.1, 0.2, 5.0, 6.0]))
-        crit = CoTeachCriterion(f, g, CoTeachConfig(select_balance=balance))
+        crit = CoTeachCriterion(f, g, _cfg(select_balance=balance))
         crit.rate = 0.5
         crit(None, None, batch)
         keeps[balance] = f.seen[0].tolist()
@@ -83,7 +88,7 @@ def test_class_balance_by_anchor_uses_each_positives_object_class():
     # anchor selection: a positive's group is its object's class (here every object one positive, same result)
     batch = {"cls": torch.tensor([[0.0], [0.0], [1.0], [1.0]])}
     f, g = FakeFamily(torch.zeros(4)), FakeFamily(torch.tensor([0.1, 0.2, 5.0, 6.0]))
-    crit = CoTeachCriterion(f, g, CoTeachConfig(select="anchor", select_balance="class"))
+    crit = CoTeachCriterion(f, g, _cfg(select="anchor", select_balance="class"))
     crit.rate = 0.5
     crit(None, None, batch)
     assert f.seen[0].tolist() == [[True, False, False, False], [True, False, False, False]]
@@ -112,12 +117,12 @@ def test_median_balance_without_classes_is_the_papers_ranking_and_class_balance_
     keeps = {}
     for balance in ("none", "median"):
         f, g = FakeFamily(torch.zeros(4)), FakeFamily(torch.tensor([0.1, 5.0, 0.2, 6.0]))
-        crit = CoTeachCriterion(f, g, CoTeachConfig(select_balance=balance))
+        crit = CoTeachCriterion(f, g, _cfg(select_balance=balance))
         crit.rate = 0.5
         crit(None, None, {})
         keeps[balance] = f.seen[0].tolist()
     assert keeps["median"] == keeps["none"] == [[True, False, False, False], [True, False, False, False]]
-    crit = CoTeachCriterion(FakeFamily(torch.zeros(4)), FakeFamily(torch.ones(4)), CoTeachConfig(select_balance="class"))
+    crit = CoTeachCriterion(FakeFamily(torch.zeros(4)), FakeFamily(torch.ones(4)), _cfg(select_balance="class"))
     crit.rate = 0.5
     try:
         crit(None, None, {})
@@ -133,7 +138,7 @@ def test_drop_rule_both_drops_only_what_both_rankings_drop():
     seen = {}
     for rule in ("peer", "both"):
         f, g = FakeFamily(torch.tensor([0.0, 0.0, 5.0, 6.0])), FakeFamily(torch.tensor([5.0, 0.0, 0.0, 6.0]))
-        crit = CoTeachCriterion(f, g, CoTeachConfig(drop_rule=rule))
+        crit = CoTeachCriterion(f, g, _cfg(drop_rule=rule))
         crit.rate = 0.5
         _, items = crit(None, None, {"cls": torch.zeros(4, 1)})
         seen[rule] = (f.seen[0].tolist(), g.seen[0].tolist(), float(items["keep_f"]))
@@ -154,7 +159,7 @@ def test_drop_rule_both_with_split_terms_joins_each_group_apart():
 
     f = SplitFamily(torch.tensor([0.0, 0.0, 5.0, 0.0]), box=torch.tensor([0.0, 9.0, 0.0, 0.0]))
     g = SplitFamily(torch.tensor([5.0, 0.0, 0.0, 0.0]), box=torch.tensor([0.0, 9.0, 0.0, 0.0]))
-    crit = CoTeachCriterion(f, g, CoTeachConfig(drop_rule="both", drop_terms="split", select_balance="none"))
+    crit = CoTeachCriterion(f, g, _cfg(drop_rule="both", drop_terms="split", select_balance="none"))
     crit.rate = 0.25
     crit(None, None, {})
     for fam in (f, g):
@@ -175,7 +180,7 @@ def test_drop_rule_both_needs_object_selection():
 
 def test_rate_zero_drops_nothing():
     f, g = FakeFamily(torch.rand(4)), FakeFamily(torch.rand(4))
-    crit = CoTeachCriterion(f, g, CoTeachConfig())
+    crit = CoTeachCriterion(f, g, _cfg())
     crit.rate = 0.0
     crit(None, None, {})
     assert f.seen == (None, None) and g.seen == (None, None)
@@ -186,12 +191,12 @@ def test_max_rank_drops_box_and_class_outliers_where_the_lambda_sum_keeps_one():
     box = torch.tensor([0.1, 0.9, 0.2, 0.3])  # ranks 0, 1, 1/3, 2/3
     cls = torch.tensor([0.0, 0.1, 0.3, 0.25])  # ranks 0, 1/3, 1, 2/3 -> worse rank 0, 1, 1, 2/3
     f, g = FakeFamily(torch.zeros(4)), FakeFamily(cls, box)
-    crit = CoTeachCriterion(f, g, CoTeachConfig(select_combine="max-rank", object_reduce="min"))
+    crit = CoTeachCriterion(f, g, _cfg(select_combine="max-rank", object_reduce="min"))
     crit.rate = 0.5  # keep 2 of 4 objects
     crit(None, None, {})
     assert f.seen[0].tolist() == [[True, False, False, False], [False, False, True, False]]  # objects 0 and 3
     # the paper's sum 0.05*box + 0.3*cls = 0.005, 0.075, 0.1, 0.09 keeps objects 0 and 1: the bad box stays in
-    crit = CoTeachCriterion(f, g, CoTeachConfig(select_combine="sum"))
+    crit = CoTeachCriterion(f, g, _cfg(select_combine="sum"))
     crit.rate = 0.5
     crit(None, None, {})
     assert f.seen[0].tolist() == [[True, True, False, False], [False, False, False, False]]
@@ -210,7 +215,7 @@ def test_split_drop_judges_box_and_class_apart():
     box = torch.tensor([0.1, 0.9, 0.2, 0.1])
     cls = torch.tensor([0.1, 0.1, 0.2, 2.0])
     f, g = SplitFamily(torch.zeros(4)), SplitFamily(cls, box)
-    crit = CoTeachCriterion(f, g, CoTeachConfig(drop_terms="split"))
+    crit = CoTeachCriterion(f, g, _cfg(drop_terms="split"))
     crit.rate = 0.25  # keep 3 of 4 per group
     _, items = crit(None, None, {})
     keep_box, ignore, keep_cls = f.seen
@@ -221,7 +226,7 @@ def test_split_drop_judges_box_and_class_apart():
     assert abs(float(items["keep_f"]) - 0.75) < 1e-6  # (3 + 3) / 2 of 4 positives
     # the paper's joint drop would remove obj 1 or obj 3 entirely and keep the other whole
     f2, g2 = SplitFamily(torch.zeros(4)), SplitFamily(cls, box)
-    crit2 = CoTeachCriterion(f2, g2, CoTeachConfig())
+    crit2 = CoTeachCriterion(f2, g2, _cfg())
     crit2.rate = 0.25
     crit2(None, None, {})
     assert f2.seen[2] is None and int(f2.seen[0].sum()) == 3
@@ -229,7 +234,7 @@ def test_split_drop_judges_box_and_class_apart():
 
 def test_split_drop_never_drops_a_group_without_selection_terms():
     f, g = SplitFamily(torch.zeros(4)), SplitFamily(torch.tensor([0.0, 0.0, 0.0, 3.0]), torch.tensor([9.0, 0, 0, 0]))
-    crit = CoTeachCriterion(f, g, CoTeachConfig(drop_terms="split", select_loss="cls"))
+    crit = CoTeachCriterion(f, g, _cfg(drop_terms="split", select_loss="cls"))
     crit.rate = 0.25
     crit(None, None, {})
     keep_box, _, keep_cls = f.seen
@@ -240,7 +245,7 @@ def test_split_drop_never_drops_a_group_without_selection_terms():
 def test_rate_cap_collects_scores_even_at_rate_zero():
     f = FakeFamily(torch.tensor([0.0, 0.0, 0.0, 0.0]))
     g = FakeFamily(torch.tensor([1.0, 2.0, 3.0, 4.0]))  # g's class loss on f's objects 0..3
-    crit = CoTeachCriterion(f, g, CoTeachConfig(rate_cap="mixture"))
+    crit = CoTeachCriterion(f, g, _cfg(rate_cap="mixture"))
     crit.rate = 0.0
     crit(None, None, {})
     assert f.seen == (None, None)  # nothing dropped at rate 0 ...
@@ -255,7 +260,7 @@ def test_rate_cap_records_the_centred_scores_under_median_balance():
     # (2 boxes per class here, under the 8 a class needs for its own median: all over the batch's, 0.6)
     f = FakeFamily(torch.tensor([0.0, 0.0, 0.0, 0.0]))
     g = FakeFamily(torch.tensor([1.0, 2.0, 3.0, 4.0]))
-    crit = CoTeachCriterion(f, g, CoTeachConfig(rate_cap="mixture", select_balance="median"))
+    crit = CoTeachCriterion(f, g, _cfg(rate_cap="mixture", select_balance="median"))
     crit.rate = 0.0
     crit(None, None, {"cls": torch.tensor([[0.0], [0.0], [1.0], [1.0]])})
     assert torch.allclose(crit.pop_scores()[:4], torch.tensor([0.5, 1.0, 1.5, 2.0]))

@@ -13,8 +13,10 @@ def test_tables_follow_the_paper():
                                           "Standard co-teaching", "Per-object co-teaching", "Base (ground truth)"]
     by = {r.name: r for r in main_rows}
     assert by["Per-object co-teaching"].paper == (46.61, 22.05) and by["Soft distillation"].flags == ["--mode", "soft"]
-    # the paper's rows rank as the paper does, whatever the package's default ranking
-    assert by["Per-object co-teaching"].flags == ["--mode", "per-object", "--select-balance", "none"]
+    # the paper's rows rank as the paper does and mine nothing, whatever the package's defaults
+    paper = ["--select-balance", "none", "--mine-conf", "off"]
+    assert by["Per-object co-teaching"].flags == ["--mode", "per-object", *paper]
+    assert by["Standard co-teaching"].flags == ["--mode", "per-image", *paper]
     assert by["Data distillation"].labels == "tta" and by["Base (ground truth)"].labels == "gt"
     assert table_rows("main", "acdc")[0].paper == (18.82, 8.92) and table_rows("main")[0].paper is None
     lsel = table_rows("lsel", "kitti")

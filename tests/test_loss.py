@@ -205,7 +205,7 @@ def test_missed_objects_seen_by_both_models_are_not_background(tau, ignored):
         for seq in m.model[-1].cv3:
             seq[-1].bias.data.fill_(3.0)
     batch = make_batch()
-    crit = CoTeachCriterion(AnchorFreeLoss(f), AnchorFreeLoss(g), CoTeachConfig(missed_conf=tau))
+    crit = CoTeachCriterion(AnchorFreeLoss(f), AnchorFreeLoss(g), CoTeachConfig(missed_conf=tau, mine_conf=None))
     crit.rate = 0.2
     lf, lg = crit.loss_f, crit.loss_g
     d_f = lf.decode(f(batch["img"]))

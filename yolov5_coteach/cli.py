@@ -65,12 +65,12 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--class-correct", type=float, default=None,
                    help="beyond the paper: where the peer is confident a box is another class, train it on a soft "
                         "target mixing the label with the peer's class distribution, with this strength (0 = off)")
-    p.add_argument("--missed-conf", type=float, default=None,
+    p.add_argument("--missed-conf", type=_conf_or_off, default=None,
                    help="beyond the paper: background where both models see an object above this confidence is not "
-                        "taught as background (missed objects); off by default")
-    p.add_argument("--mine-conf", type=float, default=None,
+                        "taught as background (missed objects); off by default ('off' turns a hyp's value off)")
+    p.add_argument("--mine-conf", type=_conf_or_off, default=None,
                    help="beyond the paper: objects both models detect above this confidence and no label covers are "
-                        "added as boxes (mining missed objects); off by default")
+                        "added as boxes (mining missed objects; default 0.5, 'off' for the paper's method)")
     p.add_argument("--rate-cap", choices=("none", "mixture"), default=None,
                    help="beyond the paper: 'mixture' caps each epoch's forget rate by the share of a separated "
                         "high-loss mode of the previous epoch's selection scores (0 without one); default none")
@@ -81,6 +81,19 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--noautoanchor", action="store_true", help="anchor head: keep the config's anchors (YOLOv5's flag)")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="any other Ultralytics train key")
     return p
+
+
+def _conf_or_off(v: str):
+    """A confidence flag's value: a float, or ``off`` / ``none`` (the option turned off, kept apart from "not given")."""
+    if v.strip().lower() in ("off", "none"):
+        return OFF
+    try:
+        return float(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a confidence in (0, 1) or 'off', got {v!r}") from None
+
+
+OFF = "off"  # a flag's explicit "turned off" (None means the flag was not given: the hyp's or the default value)
 
 
 def _parse_value(v: str):
@@ -120,6 +133,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "drop_rule": args.drop_rule,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
+    ov.update({k: None for k in ("missed_conf", "mine_conf") if flags[k] == OFF})  # 'off' beats a hyp's value
     if args.exist_ok:
         ov["exist_ok"] = True
     if args.no_plots:

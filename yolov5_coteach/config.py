@@ -70,9 +70,10 @@ class CoTeachConfig:
             dropped, for both models, only when each model ranks it among the worst; where one model has no positive
             on it, it is kept). On labels with nothing wrong the two rankings overlap little, so little is dropped;
             boxes that are plainly wrong are ranked high by both. Other modes ignore it.
-        mine_conf: beyond the paper (issue 12): once the forget rate is > 0, objects that *both* models detect above
-            this confidence (same class, IoU ≥ 0.5 between them) and no label overlaps (IoU < 0.3) are added to the
-            mini-batch's targets as boxes (co-mining of missed objects, ``mining.py``); ``None`` turns it off.
+        mine_conf: beyond the paper (issues 12, 15), default 0.5: once the forget rate is > 0, objects that *both*
+            models detect above this confidence (same class, IoU ≥ 0.5 between them) and no label overlaps (IoU < 0.3)
+            are added to the mini-batch's targets as boxes (co-mining of missed objects, ``mining.py``); ``None`` (the
+            paper) turns it off. Pairs only: plain training (``none``) and ``soft`` never mine.
         noise_rate: r̂, the estimated share of noisy positives (paper: 0.2).
         rate_cap: beyond the paper (issue 15): ``mixture`` caps each epoch's forget rate by the share of the high-loss
             mode of a 2-Gaussian mixture on the previous epoch's selection scores, and at 0 when the scores have no
@@ -113,7 +114,7 @@ class CoTeachConfig:
     class_correct: float = 0.0  # class correction by the peer: soft-target strength (0 = off)
     correct_conf: float = 0.5  # box / class correction: the peer's confidence needed to change a target
     missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
-    mine_conf: float | None = None  # add boxes both models detect above this and no label covers (off: None)
+    mine_conf: float | None = 0.5  # add boxes both models detect above this and no label covers (paper: None, off)
     review: bool = True  # pairs: write review.csv (every train box's verdict, confident unlabelled detections) at the end
     review_conf: float = 0.5  # review queue: confidence both models need for an unlabelled detection to be listed
     soft_min_score: float = 0.1  # soft mode: auto labels whose best class score is below this are not targets

@@ -38,8 +38,9 @@ from pathlib import Path
 from .noise import write_text_atomic
 
 # the paper's reported numbers (../shared/method.md), mAP % on val: (@0.5, @0.5:0.95) per dataset
-# the paper's per-object rows rank the raw l_sel (the package's default centres it on each class's median, issue 15)
-PAPER_RANKING = ["--select-balance", "none"]
+# the paper's co-teaching rows rank the raw l_sel and add no boxes (the package's defaults centre it on each class's
+# median and mine boxes both models see, issues 12 and 15)
+PAPER_METHOD = ["--select-balance", "none", "--mine-conf", "off"]
 PAPER_MAIN = {
     "OWLv2": {"kitti": (32.34, 16.52), "acdc": (18.82, 8.92), "bdd": (30.81, 15.86)},
     "Base": {"kitti": (31.12, 16.18), "acdc": (20.12, 9.27), "bdd": (32.14, 16.2)},
@@ -81,19 +82,19 @@ def table_rows(table: str, paper: str | None = None) -> list[Row]:
             Row("Base", "pseudo", ["--mode", "none"], paper=pm("Base")),
             Row("Soft distillation", "auto", ["--mode", "soft"], paper=pm("Soft distillation")),
             Row("Data distillation", "tta", ["--mode", "none"], paper=pm("Data distillation")),
-            Row("Standard co-teaching", "pseudo", ["--mode", "per-image"], paper=pm("Standard co-teaching")),
-            Row("Per-object co-teaching", "pseudo", ["--mode", "per-object", *PAPER_RANKING], paper=pm("Per-object co-teaching")),
+            Row("Standard co-teaching", "pseudo", ["--mode", "per-image", *PAPER_METHOD], paper=pm("Standard co-teaching")),
+            Row("Per-object co-teaching", "pseudo", ["--mode", "per-object", *PAPER_METHOD], paper=pm("Per-object co-teaching")),
             Row("Base (ground truth)", "gt", ["--mode", "none"], paper=pm("Base (ground truth)")),
         ]
     kitti = paper == "kitti"
     if table == "lsel":
-        return [Row(f"l_sel = {t}", "pseudo", ["--mode", "per-object", *PAPER_RANKING, "--select-loss", t],
+        return [Row(f"l_sel = {t}", "pseudo", ["--mode", "per-object", *PAPER_METHOD, "--select-loss", t],
                     paper=PAPER_LSEL[t] if kitti else None) for t in PAPER_LSEL]
     if table == "unlabelled":
-        return [Row(f"{int(f * 100)} % unlabelled", "mix", ["--mode", "per-object", *PAPER_RANKING], mix=(f, 0.0),
+        return [Row(f"{int(f * 100)} % unlabelled", "mix", ["--mode", "per-object", *PAPER_METHOD], mix=(f, 0.0),
                     paper=PAPER_UNLABELLED[f] if kitti else None) for f in PAPER_UNLABELLED]
     if table == "gt-mix":
-        return [Row(f"{int(round((1 - g) * 100))} % pseudo / {int(round(g * 100))} % GT", "mix", ["--mode", "per-object", *PAPER_RANKING],
+        return [Row(f"{int(round((1 - g) * 100))} % pseudo / {int(round(g * 100))} % GT", "mix", ["--mode", "per-object", *PAPER_METHOD],
                     mix=(1.0, g), paper=PAPER_GT_MIX[g] if kitti else None) for g in PAPER_GT_MIX]
     raise ValueError(f"--table must be one of {TABLES}, got {table!r}")
 
