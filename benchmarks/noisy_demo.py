@@ -18,7 +18,8 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-_PAPER = ["--select-balance", "none", "--mine-conf", "off"]
+sys.path.insert(0, str(ROOT))
+from yolov5_coteach.experiments import PAPER_METHOD as _PAPER  # noqa: E402  (one definition of "the paper's method")
 RUNS = {
     "clean": ["--mode", "none"],
     "noisy": ["--mode", "none"],

@@ -83,6 +83,9 @@ def get_args_parser() -> argparse.ArgumentParser:
     return p
 
 
+OFF = "off"  # a flag's explicit "turned off" (None means the flag was not given: the hyp's or the default value)
+
+
 def _conf_or_off(v: str):
     """A confidence flag's value: a float, or ``off`` / ``none`` (the option turned off, kept apart from "not given")."""
     if v.strip().lower() in ("off", "none"):
@@ -91,9 +94,6 @@ def _conf_or_off(v: str):
         return float(v)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a confidence in (0, 1) or 'off', got {v!r}") from None
-
-
-OFF = "off"  # a flag's explicit "turned off" (None means the flag was not given: the hyp's or the default value)
 
 
 def _parse_value(v: str):
