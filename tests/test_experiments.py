@@ -10,13 +10,15 @@ from yolov5_coteach.experiments import Row, get_args_parser, main, summarise, ta
 def test_tables_follow_the_paper():
     main_rows = table_rows("main", "kitti")
     assert [r.name for r in main_rows] == ["OWLv2", "Base", "Soft distillation", "Data distillation",
-                                          "Standard co-teaching", "Per-object co-teaching", "Base (ground truth)"]
+                                          "Standard co-teaching", "Per-object co-teaching",
+                                          "Per-object co-teaching (package defaults)", "Base (ground truth)"]
     by = {r.name: r for r in main_rows}
     assert by["Per-object co-teaching"].paper == (46.61, 22.05) and by["Soft distillation"].flags == ["--mode", "soft"]
     # the paper's rows rank as the paper does and mine nothing, whatever the package's defaults
     paper = ["--select-balance", "none", "--mine-conf", "off"]
     assert by["Per-object co-teaching"].flags == ["--mode", "per-object", *paper]
     assert by["Standard co-teaching"].flags == ["--mode", "per-image", *paper]
+    assert by["Per-object co-teaching (package defaults)"].paper is None  # beyond the paper: no number to compare
     assert by["Data distillation"].labels == "tta" and by["Base (ground truth)"].labels == "gt"
     assert table_rows("main", "acdc")[0].paper == (18.82, 8.92) and table_rows("main")[0].paper is None
     lsel = table_rows("lsel", "kitti")
@@ -82,3 +84,21 @@ def test_teacher_path_labels_twice_and_fills_the_teacher_row(tmp_path, tiny_demo
     cmds = (tmp_path / "exp" / "commands.sh").read_text()
     assert "--tta flip zoom" in cmds and "labels/tta/data.yaml" in cmds
     assert "| OWLv2 | teacher |" in (tmp_path / "exp" / "table.md").read_text()
+
+
+def test_method_rows_resolve_through_the_cli(tmp_path):
+    """The rows' flags, parsed as train_coteach.py parses them (with the built-in hyp), give the paper's method on the
+    paper's rows and the package's defaults (class-median ranking, mining) on the defaults row."""
+    from yolov5_coteach.cli import get_args_parser, resolve_overrides
+    from yolov5_coteach.config import CoTeachConfig, split_overrides
+
+    d = tmp_path / "d.yaml"
+    d.write_text("names: {0: a}\n")
+    by = {r.name: r for r in table_rows("main")}
+    cfg = lambda row: CoTeachConfig(**split_overrides(resolve_overrides(get_args_parser().parse_args(  # noqa: E731
+        ["--data", str(d), *by[row].flags])))[1])
+    paper, ours = cfg("Per-object co-teaching"), cfg("Per-object co-teaching (package defaults)")
+    assert (paper.coteach_mode, paper.select_balance, paper.mine_conf) == ("per-object", "none", None)
+    assert (ours.coteach_mode, ours.select_balance, ours.mine_conf) == ("per-object", "median", 0.5)
+    assert cfg("Standard co-teaching").coteach_mode == "per-image" and cfg("Standard co-teaching").mine_conf is None
+

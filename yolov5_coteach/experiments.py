@@ -84,6 +84,8 @@ def table_rows(table: str, paper: str | None = None) -> list[Row]:
             Row("Data distillation", "tta", ["--mode", "none"], paper=pm("Data distillation")),
             Row("Standard co-teaching", "pseudo", ["--mode", "per-image", *PAPER_METHOD], paper=pm("Standard co-teaching")),
             Row("Per-object co-teaching", "pseudo", ["--mode", "per-object", *PAPER_METHOD], paper=pm("Per-object co-teaching")),
+            # beyond the paper: the package's defaults (class-median ranking, mining of missed objects; issues 12, 15)
+            Row("Per-object co-teaching (package defaults)", "pseudo", ["--mode", "per-object"]),
             Row("Base (ground truth)", "gt", ["--mode", "none"], paper=pm("Base (ground truth)")),
         ]
     kitti = paper == "kitti"
