@@ -20,13 +20,17 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 from yolov5_coteach.experiments import PAPER_METHOD as _PAPER  # noqa: E402  (one definition of "the paper's method")
+from yolov5_coteach.experiments import PAPER_TRAINING as _PLAIN  # noqa: E402
 RUNS = {
-    "clean": ["--mode", "none"],
-    "noisy": ["--mode", "none"],
+    # plain training as the paper's (Ultralytics' loss gains: the Base of every table below)
+    "clean": ["--mode", "none", *_PLAIN],
+    "noisy": ["--mode", "none", *_PLAIN],
+    # plain training with the package's defaults (the noisy-label loss gains, issue 12); takes --extra, like the pairs
+    "plain": ["--mode", "none"],
     # the paper's methods: its raw ranking and no mining pinned (the package's defaults are the class-median ranking
     # and mining, issues 12 and 15; --extra --select-balance median --mine-conf 0.5, appended after these, measures
     # them)
-    "per-image": ["--mode", "per-image", "--mine-conf", "off"],
+    "per-image": ["--mode", "per-image", "--mine-conf", "off", *_PLAIN],
     "per-object/anchor": ["--mode", "per-object", "--select", "anchor", *_PAPER],
     "per-object/object": ["--mode", "per-object", "--select", "object", *_PAPER],
     "per-object/split": ["--mode", "per-object", "--select", "object", "--drop-terms", "split", *_PAPER],

@@ -11,11 +11,12 @@ def test_tables_follow_the_paper():
     main_rows = table_rows("main", "kitti")
     assert [r.name for r in main_rows] == ["OWLv2", "Base", "Soft distillation", "Data distillation",
                                           "Standard co-teaching", "Per-object co-teaching",
-                                          "Per-object co-teaching (package defaults)", "Base (ground truth)"]
+                                          "Base (package defaults)", "Per-object co-teaching (package defaults)",
+                                          "Base (ground truth)"]
     by = {r.name: r for r in main_rows}
-    assert by["Per-object co-teaching"].paper == (46.61, 22.05) and by["Soft distillation"].flags == ["--mode", "soft"]
+    assert by["Per-object co-teaching"].paper == (46.61, 22.05) and by["Soft distillation"].flags == ["--mode", "soft", "--box-gains", "ultralytics"]
     # the paper's rows rank as the paper does and mine nothing, whatever the package's defaults
-    paper = ["--select-balance", "none", "--mine-conf", "off"]
+    paper = ["--select-balance", "none", "--mine-conf", "off", "--box-gains", "ultralytics"]
     assert by["Per-object co-teaching"].flags == ["--mode", "per-object", *paper]
     assert by["Standard co-teaching"].flags == ["--mode", "per-image", *paper]
     assert by["Per-object co-teaching (package defaults)"].paper is None  # beyond the paper: no number to compare
@@ -88,7 +89,8 @@ def test_teacher_path_labels_twice_and_fills_the_teacher_row(tmp_path, tiny_demo
 
 def test_method_rows_resolve_through_the_cli(tmp_path):
     """The rows' flags, parsed as train_coteach.py parses them (with the built-in hyp), give the paper's method on the
-    paper's rows and the package's defaults (class-median ranking, mining) on the defaults row."""
+    paper's rows (Ultralytics' loss gains on plain training too) and the package's defaults (class-median ranking, mining,
+    the noisy-label gains) on the defaults rows."""
     from yolov5_coteach.cli import get_args_parser, resolve_overrides
     from yolov5_coteach.config import CoTeachConfig, split_overrides
 
@@ -98,7 +100,11 @@ def test_method_rows_resolve_through_the_cli(tmp_path):
     cfg = lambda row: CoTeachConfig(**split_overrides(resolve_overrides(get_args_parser().parse_args(  # noqa: E731
         ["--data", str(d), *by[row].flags])))[1])
     paper, ours = cfg("Per-object co-teaching"), cfg("Per-object co-teaching (package defaults)")
-    assert (paper.coteach_mode, paper.select_balance, paper.mine_conf) == ("per-object", "none", None)
-    assert (ours.coteach_mode, ours.select_balance, ours.mine_conf) == ("per-object", "median", 0.5)
+    assert (paper.coteach_mode, paper.select_balance, paper.mine_conf, paper.box_gains) == (
+        "per-object", "none", None, "ultralytics")
+    assert (ours.coteach_mode, ours.select_balance, ours.mine_conf, ours.box_gains) == ("per-object", "median", 0.5, "noisy")
+    for row in ("Base", "Soft distillation", "Data distillation", "Base (ground truth)"):  # the paper's plain training
+        assert cfg(row).box_gains == "ultralytics", row
+    assert cfg("Base (package defaults)").coteach_mode == "none" and cfg("Base (package defaults)").box_gains == "noisy"
     assert cfg("Standard co-teaching").coteach_mode == "per-image" and cfg("Standard co-teaching").mine_conf is None
 

@@ -59,6 +59,9 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--drop-rule", choices=("peer", "both"), default=None,
                    help="per-object, object selection: 'peer' (paper) drops what the peer ranks worst; 'both' (beyond "
                         "the paper) drops a box only when both models rank it among the worst")
+    p.add_argument("--box-gains", choices=("noisy", "ultralytics"), default=None,
+                   help="anchor-free head, where --set box/dfl are not given: 'noisy' (default, beyond the paper) box 3.0, "
+                        "dfl 3.0 (less CIoU, more distribution-focal loss: robust to loose boxes); 'ultralytics' 7.5, 1.5")
     p.add_argument("--box-correct", type=float, default=None,
                    help="beyond the paper: move box targets toward the peer's box where it sees the object, with this "
                         "strength (0 = off, the default; 0.5 = halfway at full confidence)")
@@ -130,7 +133,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "missed_conf": args.missed_conf, "box_correct": args.box_correct,
         "class_correct": args.class_correct, "rate_cap": args.rate_cap,
         "select_balance": args.select_balance, "mine_conf": args.mine_conf,
-        "drop_rule": args.drop_rule,
+        "drop_rule": args.drop_rule, "box_gains": args.box_gains,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
     ov.update({k: None for k in ("missed_conf", "mine_conf") if flags[k] == OFF})  # 'off' beats a hyp's value

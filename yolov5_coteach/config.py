@@ -26,6 +26,7 @@ DROP_TERMS = ("all", "split")
 RATE_CAPS = ("none", "mixture")
 BALANCES = ("none", "class", "median")
 DROP_RULES = ("peer", "both")
+BOX_GAINS = ("noisy", "ultralytics")
 BOX_TERMS = ("box", "dfl")  # where the object is: dropped together under drop_terms=split
 CLASS_TERMS = ("cls", "obj")  # what (and whether) it is
 
@@ -70,6 +71,11 @@ class CoTeachConfig:
             dropped, for both models, only when each model ranks it among the worst; where one model has no positive
             on it, it is kept). On labels with nothing wrong the two rankings overlap little, so little is dropped;
             boxes that are plainly wrong are ranked high by both. Other modes ignore it.
+        box_gains: the anchor-free head's ``box`` and ``dfl`` loss gains, each where not given: ``noisy`` (beyond the
+            paper, issue 12; every mode, plain training included: ``box`` 3.0, ``dfl`` 3.0, i.e. less weight on the
+            CIoU term, which fits each loose box as drawn, and more on the distribution-focal term, whose expected
+            edge is a mean over the labels of similar objects) or ``ultralytics`` (its 7.5 and 1.5). A ``box`` or
+            ``dfl`` the user gives always wins; the anchor head keeps its own gains (the paper's) either way.
         mine_conf: beyond the paper (issues 12, 15), default 0.5: once the forget rate is > 0, objects that *both*
             models detect above this confidence (same class, IoU ≥ 0.5 between them) and no label overlaps (IoU < 0.3)
             are added to the mini-batch's targets as boxes (co-mining of missed objects, ``mining.py``); ``None`` (the
@@ -97,6 +103,7 @@ class CoTeachConfig:
     drop_terms: str = "all"  # all (paper) | split (box and class terms selected apart)
     select_balance: str = "median"  # median (beyond the paper, issue 15) | none (paper: one raw ranking) | class
     drop_rule: str = "peer"  # peer (paper: the peer's ranking drops) | both (dropped only if both models rank it worst)
+    box_gains: str = "noisy"  # anchor-free head, unless box/dfl are given: noisy (box 3, dfl 3) | ultralytics (7.5, 1.5)
     noise_rate: float = 0.2  # r̂ (paper 0.2)
     rate_cap: str = "none"  # none (paper) | mixture (cap r_e by the high-loss mode's share, 0 without one)
     ramp_epochs: int | None = None  # T_k; None = half of the epochs (paper: 150 of 300)
@@ -150,6 +157,7 @@ class CoTeachConfig:
         _in("rate_cap", RATE_CAPS)
         _in("select_balance", BALANCES)
         _in("drop_rule", DROP_RULES)
+        _in("box_gains", BOX_GAINS)
         if self.drop_rule == "both" and self.coteach_mode == "per-object" and self.select != "object":
             raise ValueError("coteach key 'drop_rule: both' needs select: object (the two models must rank the same "
                              f"candidates, ground-truth boxes; their positive anchors differ), got select: {self.select}")

@@ -40,7 +40,9 @@ from .noise import write_text_atomic
 # the paper's reported numbers (../shared/method.md), mAP % on val: (@0.5, @0.5:0.95) per dataset
 # the paper's co-teaching rows rank the raw l_sel and add no boxes (the package's defaults centre it on each class's
 # median and mine boxes both models see, issues 12 and 15)
-PAPER_METHOD = ["--select-balance", "none", "--mine-conf", "off"]
+# the paper's training: Ultralytics' loss gains on the anchor-free head (the anchor head keeps the paper's either way)
+PAPER_TRAINING = ["--box-gains", "ultralytics"]
+PAPER_METHOD = ["--select-balance", "none", "--mine-conf", "off", *PAPER_TRAINING]
 PAPER_MAIN = {
     "OWLv2": {"kitti": (32.34, 16.52), "acdc": (18.82, 8.92), "bdd": (30.81, 15.86)},
     "Base": {"kitti": (31.12, 16.18), "acdc": (20.12, 9.27), "bdd": (32.14, 16.2)},
@@ -79,14 +81,16 @@ def table_rows(table: str, paper: str | None = None) -> list[Row]:
     if table == "main":
         return [
             Row("OWLv2", "teacher", paper=pm("OWLv2")),
-            Row("Base", "pseudo", ["--mode", "none"], paper=pm("Base")),
-            Row("Soft distillation", "auto", ["--mode", "soft"], paper=pm("Soft distillation")),
-            Row("Data distillation", "tta", ["--mode", "none"], paper=pm("Data distillation")),
+            Row("Base", "pseudo", ["--mode", "none", *PAPER_TRAINING], paper=pm("Base")),
+            Row("Soft distillation", "auto", ["--mode", "soft", *PAPER_TRAINING], paper=pm("Soft distillation")),
+            Row("Data distillation", "tta", ["--mode", "none", *PAPER_TRAINING], paper=pm("Data distillation")),
             Row("Standard co-teaching", "pseudo", ["--mode", "per-image", *PAPER_METHOD], paper=pm("Standard co-teaching")),
             Row("Per-object co-teaching", "pseudo", ["--mode", "per-object", *PAPER_METHOD], paper=pm("Per-object co-teaching")),
-            # beyond the paper: the package's defaults (class-median ranking, mining of missed objects; issues 12, 15)
+            # beyond the paper: the package's defaults (class-median ranking, mining of missed objects, the noisy-label
+            # loss gains; issues 12, 15), plain training beside them with the same gains
+            Row("Base (package defaults)", "pseudo", ["--mode", "none"]),
             Row("Per-object co-teaching (package defaults)", "pseudo", ["--mode", "per-object"]),
-            Row("Base (ground truth)", "gt", ["--mode", "none"], paper=pm("Base (ground truth)")),
+            Row("Base (ground truth)", "gt", ["--mode", "none", *PAPER_TRAINING], paper=pm("Base (ground truth)")),
         ]
     kitti = paper == "kitti"
     if table == "lsel":

@@ -166,6 +166,9 @@ class CoTeachTrainer(DetectionTrainer):
             # DDP workers and resumed runs already carry the resolved values
             for k, v in ANCHOR_GAINS.items():
                 ul.setdefault(k, v)
+        elif not ul.get("resume") and self.coteach.box_gains == "noisy":
+            for k, v in NOISY_LABEL_GAINS.items():  # issue 12: plain training and pairs alike, unless given
+                ul.setdefault(k, v)
         if isinstance(ul.get("data"), str) and (ours := find_config(ul["data"], "data")) is not None:
             if Path(ul["data"]).name == ul["data"]:  # a bare name of ours (demo.yaml, kitti.yaml): from any folder
                 ul["data"] = str(ours)
@@ -599,6 +602,9 @@ class CoTeachTrainer(DetectionTrainer):
 
 
 ANCHOR_GAINS = {"box": 0.05, "cls": 0.3}  # the paper's (= YOLOv5 hyp.scratch-high) gains of the anchor head
+# the anchor-free head's gains for noisy labels (``box_gains: noisy``; Ultralytics: box 7.5, dfl 1.5). Measured on the
+# demo (README, "Loss gains for noisy boxes"): plain training on the default mix +0.021 mAP50-95, harsh +0.079
+NOISY_LABEL_GAINS = {"box": 3.0, "dfl": 3.0}
 
 
 def is_anchor_model(model) -> bool:
