@@ -14,7 +14,8 @@ def test_tables_follow_the_paper():
                                           "Base (package defaults)", "Per-object co-teaching (package defaults)",
                                           "Base (ground truth)"]
     by = {r.name: r for r in main_rows}
-    assert by["Per-object co-teaching"].paper == (46.61, 22.05) and by["Soft distillation"].flags == ["--mode", "soft", "--box-gains", "ultralytics"]
+    assert by["Per-object co-teaching"].paper == (46.61, 22.05)
+    assert by["Soft distillation"].flags == ["--mode", "soft", "--box-gains", "ultralytics"]
     # the paper's rows rank as the paper does and mine nothing, whatever the package's defaults
     paper = ["--select-balance", "none", "--mine-conf", "off", "--box-gains", "ultralytics"]
     assert by["Per-object co-teaching"].flags == ["--mode", "per-object", *paper]

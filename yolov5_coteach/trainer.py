@@ -161,13 +161,13 @@ class CoTeachTrainer(DetectionTrainer):
                     LOGGER.warning(f"Resume ignores co-teaching keys {changed}, using the checkpoint's values.")
                 ct = saved
         self.coteach = CoTeachConfig.from_dict(ct)
-        if not ul.get("resume") and is_anchor_model(ul.get("model")):
-            # the anchor head's own gains (the paper's λ_box 0.05, λ_cls 0.3; λ_obj is the key 'obj') unless given;
-            # DDP workers and resumed runs already carry the resolved values
-            for k, v in ANCHOR_GAINS.items():
-                ul.setdefault(k, v)
-        elif not ul.get("resume") and self.coteach.box_gains == "noisy":
-            for k, v in NOISY_LABEL_GAINS.items():  # issue 12: plain training and pairs alike, unless given
+        if not ul.get("resume"):
+            # each head's own gains unless given: the anchor head's are the paper's (λ_box 0.05, λ_cls 0.3; λ_obj is the
+            # key 'obj'), the anchor-free head's the noisy-label ones (issue 12, every mode) unless box_gains is
+            # 'ultralytics'; DDP workers and resumed runs already carry the resolved values
+            anchor = is_anchor_model(ul.get("model"))
+            gains = ANCHOR_GAINS if anchor else NOISY_LABEL_GAINS if self.coteach.box_gains == "noisy" else {}
+            for k, v in gains.items():
                 ul.setdefault(k, v)
         if isinstance(ul.get("data"), str) and (ours := find_config(ul["data"], "data")) is not None:
             if Path(ul["data"]).name == ul["data"]:  # a bare name of ours (demo.yaml, kitti.yaml): from any folder
