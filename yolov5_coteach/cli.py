@@ -65,6 +65,9 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--box-correct", type=float, default=None,
                    help="beyond the paper: move box targets toward the peer's box where it sees the object, with this "
                         "strength (0 = off, the default; 0.5 = halfway at full confidence)")
+    p.add_argument("--correct-gate", choices=("conf", "agree"), default=None,
+                   help="box correction: which boxes move: 'conf' (default) where the peer is confident in the class; "
+                        "'agree' where the two models agree with each other more than with the label (loose boxes)")
     p.add_argument("--class-correct", type=float, default=None,
                    help="beyond the paper: where the peer is confident a box is another class, train it on a soft "
                         "target mixing the label with the peer's class distribution, with this strength (0 = off)")
@@ -133,7 +136,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "missed_conf": args.missed_conf, "box_correct": args.box_correct,
         "class_correct": args.class_correct, "rate_cap": args.rate_cap,
         "select_balance": args.select_balance, "mine_conf": args.mine_conf,
-        "drop_rule": args.drop_rule, "box_gains": args.box_gains,
+        "drop_rule": args.drop_rule, "box_gains": args.box_gains, "correct_gate": args.correct_gate,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
     ov.update({k: None for k in ("missed_conf", "mine_conf") if flags[k] == OFF})  # 'off' beats a hyp's value

@@ -26,6 +26,7 @@ DROP_TERMS = ("all", "split")
 RATE_CAPS = ("none", "mixture")
 BALANCES = ("none", "class", "median")
 DROP_RULES = ("peer", "both")
+CORRECT_GATES = ("conf", "agree")
 BOX_GAINS = ("noisy", "ultralytics")
 BOX_TERMS = ("box", "dfl")  # where the object is: dropped together under drop_terms=split
 CLASS_TERMS = ("cls", "obj")  # what (and whether) it is
@@ -120,6 +121,8 @@ class CoTeachConfig:
     box_correct: float = 0.0  # box correction by the peer: blend strength at full ramp and confidence (0 = off)
     class_correct: float = 0.0  # class correction by the peer: soft-target strength (0 = off)
     correct_conf: float = 0.5  # box / class correction: the peer's confidence needed to change a target
+    correct_gate: str = "conf"  # box correction: conf (peer confident in the class) | agree (models agree off the label)
+    agree_margin: float = 0.2  # box correction, agree gate: the IoU gap at which the full strength is reached
     missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
     mine_conf: float | None = 0.5  # add boxes both models detect above this and no label covers (paper: None, off)
     review: bool = True  # pairs: write review.csv (every train box's verdict, confident unlabelled detections) at the end
@@ -175,6 +178,9 @@ class CoTeachConfig:
         for k in ("box_correct", "class_correct", "correct_conf"):
             if not 0.0 <= float(getattr(self, k)) <= 1.0:
                 raise ValueError(f"coteach key '{k}' must be in [0, 1], got {getattr(self, k)}")
+        _in("correct_gate", CORRECT_GATES)
+        if not 0.0 < float(self.agree_margin) <= 1.0:
+            raise ValueError(f"coteach key 'agree_margin' must be in (0, 1], got {self.agree_margin}")
         for key in ("missed_conf", "mine_conf"):
             v = getattr(self, key)
             if v is not None and not 0.0 < float(v) < 1.0:

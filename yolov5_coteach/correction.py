@@ -9,6 +9,13 @@ the peer's probability of the labelled class there), and the target becomes
 only where the peer sees the object (``c_peer ≥ min_conf``, its mean class probability) at the labelled place
 (``IoU(b_peer, t) ≥ min_iou``): a box the peer does not see is never moved. ``ramp`` follows the forget rate
 (``r_e / r̂``), so an untrained peer is not listened to. Boxes are normalised xyxy of the network input.
+
+That confidence gate moves the boxes the peer fits best, i.e. the labels that are already right. The ``agree`` gate
+(``agreement_weights``) asks instead whether the two models agree with each other more than either agrees with the
+label: ``gap = IoU(b_own, b_peer) − max(IoU(b_own, t), IoU(b_peer, t))``. A label the models can fit (a clean box)
+has gap ≤ 0 and stays; a box whose edges are off in a way neither model can learn from the image (a loose box) has
+two models that land on the same place away from it, gap > 0, and it moves toward the peer by
+``strength · ramp · min(1, gap / margin)``.
 """
 
 from __future__ import annotations
@@ -65,7 +72,41 @@ def corrected_targets(target: torch.Tensor, peer: torch.Tensor, conf: torch.Tens
     """
     moved = (conf >= min_conf) & (bbox_iou(target, peer, xywh=False).view(-1) >= min_iou)  # row i with row i
     w = (float(strength) * conf).clamp(0, 1) * moved
-    return target + w[:, None] * (peer - target), moved
+    return blend(target, peer, w), moved
+
+
+def blend(target: torch.Tensor, peer: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``t + w·(b_peer − t)`` row by row."""
+    return target + w[:, None] * (peer - target)
+
+
+def agreement_weights(target: torch.Tensor, own: torch.Tensor, peer: torch.Tensor, strength: float,
+                      margin: float = 0.2, min_iou: float = 0.5) -> tuple[torch.Tensor, torch.Tensor]:
+    """Blend weight of each target toward the peer's box under the ``agree`` gate (module docstring).
+
+    Args:
+        target (torch.Tensor): (n, 4) labelled boxes, xyxy.
+        own (torch.Tensor): (n, 4) the model's own boxes of each object (``object_boxes``).
+        peer (torch.Tensor): (n, 4) the peer's boxes of each object.
+        strength (float): Weight at full ramp once ``gap ≥ margin``, in [0, 1].
+        margin (float): Gap (in IoU) at which the full strength is reached.
+        min_iou (float): The peer's box must still overlap the label this much (the same object).
+
+    Returns:
+        w (torch.Tensor): (n,) blend weights (0 where not moved).
+        moved (torch.Tensor): (n,) bool, ``w > 0``.
+
+    Examples:
+        >>> t = torch.tensor([[0.0, 0.0, 10.0, 10.0]])
+        >>> w, m = agreement_weights(t, torch.tensor([[0.0, 0.0, 8.0, 10.0]]), torch.tensor([[0.0, 0.0, 8.0, 10.0]]), 1.0)
+        >>> round(float(w), 3), bool(m)  # both at IoU 0.8 with the label, 1.0 with each other: gap 0.2
+        (1.0, True)
+    """
+    iou = lambda u, v: bbox_iou(u, v, xywh=False).view(-1)  # row i with row i
+    i_op, i_ot, i_pt = iou(own, peer), iou(own, target), iou(peer, target)
+    gap = i_op - torch.maximum(i_ot, i_pt)
+    w = (float(strength) * (gap / max(float(margin), 1e-9))).clamp(0, float(strength)) * (i_pt >= min_iou)
+    return w, w > 0
 
 
 def object_class_probs(probs: torch.Tensor, index: torch.Tensor, n: int) -> torch.Tensor:

@@ -10,7 +10,7 @@ import torch
 
 from .compat import xywh2xyxy
 from .config import BOX_TERMS, CLASS_TERMS, CoTeachConfig
-from .correction import corrected_classes, corrected_targets, object_boxes, object_class_probs
+from .correction import agreement_weights, blend, corrected_classes, corrected_targets, object_boxes, object_class_probs
 from .distributed import gather_candidates
 from .mining import mine_batch
 from .selection import (
@@ -198,12 +198,22 @@ class CoTeachCriterion:
         cfg = self.cfg
         ramp = min(1.0, self.rate / cfg.noise_rate) if cfg.noise_rate > 0 else 1.0
         label = xywh2xyxy(batch["bboxes"].float())
+        shares = []
         for fam, d, a, peer_fam, d_peer in sides:
             pb, pc = peer_fam.peer_boxes(d_peer, a, batch)
             ob, oc = object_boxes(pb, pc, a.fg_rows, a.n_targets)
-            new, moved = corrected_targets(label.to(ob.device), ob, oc, cfg.box_correct * ramp, cfg.correct_conf)
+            t = label.to(ob.device)
+            if cfg.correct_gate == "agree":  # the two models agree with each other more than with the label
+                own, own_c = object_boxes(*fam.peer_boxes(d, a, batch), a.fg_rows, a.n_targets)
+                w, moved = agreement_weights(t, own, ob, cfg.box_correct * ramp, cfg.agree_margin)
+                new = blend(t, ob, w)
+            else:
+                new, moved = corrected_targets(t, ob, oc, cfg.box_correct * ramp, cfg.correct_conf)
             fam.set_target_boxes(d, a, new, moved)
-            self.moved_share = float(moved.float().mean()) if len(moved) else 0.0
+            shares.append(float(moved.float().mean()) if len(moved) else 0.0)
+        self.moved_share = shares[-1] if shares else 0.0
+        self.moved_sum = getattr(self, "moved_sum", 0.0) + sum(shares) / max(len(shares), 1)
+        self.moved_n = getattr(self, "moved_n", 0) + 1
 
     def correct_classes(self, batch: dict, *sides) -> None:
         """Soft class targets where the peer is confident an object is another class (``correction.py``), with the

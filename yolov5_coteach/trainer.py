@@ -400,6 +400,10 @@ class CoTeachTrainer(DetectionTrainer):
                 out[f"{prefix}/rate_cap"] = round(float(getattr(self, "rate_cap", 0.0)), 5)
             if self.coteach.mine_conf is not None:  # boxes mined so far this epoch
                 out[f"{prefix}/mined"] = int(getattr(unwrap_model(self.model).criterion, "mined", 0))
+            if self.coteach.box_correct > 0:  # mean share of the batches' objects whose box target moved this epoch
+                crit = unwrap_model(self.model).criterion
+                n = getattr(crit, "moved_n", 0)
+                out[f"{prefix}/moved"] = round(getattr(crit, "moved_sum", 0.0) / n, 5) if n else 0.0
         return out
 
     def final_eval(self):
@@ -640,6 +644,7 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
     pair.rate = rate
     if pair.criterion is not None:
         pair.criterion.mined = 0  # mined boxes are counted per epoch
+        pair.criterion.moved_sum, pair.criterion.moved_n = 0.0, 0  # so is the share of moved boxes
 
 
 __all__ = ["CoTeachTrainer", "CoTeachValidator", "atomic_write_bytes"]
