@@ -3,7 +3,7 @@
 import torch
 
 from yolov5_coteach.compat import bbox_iou
-from yolov5_coteach.correction import corrected_targets, object_boxes
+from yolov5_coteach.correction import agreement_weights, corrected_targets, object_boxes
 
 
 def test_blend_and_gates_by_hand():
@@ -16,6 +16,20 @@ def test_blend_and_gates_by_hand():
                              torch.tensor([1.0, 1.0, 0.5]), torch.tensor([0, 0, 2]), 3)
     assert box[0].tolist() == [0.0, 0.0, 3.0, 3.0] and conf.tolist() == [1.0, 0.0, 0.5]
     assert abs(float(bbox_iou(t[:1], p[:1], xywh=False)) - 80 / 120) < 1e-6  # the gate's IoU (Ultralytics')
+
+
+def test_agreement_gate_by_hand():
+    t = torch.tensor([[0.0, 0.0, 10.0, 10.0]]).repeat(5, 1)
+    own = torch.tensor([[0.0, 0, 8, 10], [0.0, 0, 10, 10], [0.0, 0, 8, 10], [0.0, 0, 9, 10], [0.0, 0, 9, 10]])
+    peer = torch.tensor([[0.0, 0, 8, 10], [0.0, 0, 8, 10], [30.0, 30, 40, 40], [0.0, 0, 8, 10], [0.0, 0, 9, 10]])
+    w, moved = agreement_weights(t, own, peer, strength=0.8, margin=0.2)
+    # row 0: the models agree (IoU 1.0), each at 0.8 with the label: gap 0.2 = margin -> full strength 0.8
+    # row 1: the model fits the label (IoU 1.0 > 0.8 between the models): gap < 0, a clean box stays
+    # row 2: the peer is elsewhere (IoU 0 with the label): never moved whatever the gap
+    # row 3: IoU(own, peer) 8/9 = 0.889 < IoU(own, label) 0.9: gap -0.011, stays
+    # row 4: both at 0.9 with the label, 1.0 with each other: gap 0.1 -> half the strength, 0.4
+    assert torch.allclose(w, torch.tensor([0.8, 0.0, 0.0, 0.0, 0.4]), atol=1e-4)
+    assert moved.tolist() == [True, False, False, False, True]
 
 
 def test_anchor_free_targets_round_trip_through_normalised_boxes():
@@ -161,3 +175,34 @@ def test_criterion_relabels_where_the_peer_is_sure_of_another_class():
     want_dir = onehot + 0.45 * (peer - onehot)  # then times each positive's alignment
     assert torch.allclose(ts / ts.sum(-1, keepdim=True), (want_dir / want_dir.sum(-1, keepdim=True))[a.fg_rows],
                           atol=1e-5)
+
+
+def test_criterion_agree_gate_moves_only_boxes_both_models_place_elsewhere():
+    from tests.test_loss import make_batch, make_model
+    from yolov5_coteach.config import CoTeachConfig
+    from yolov5_coteach.criterion import CoTeachCriterion
+    from yolov5_coteach.loss import AnchorFreeLoss
+
+    f, g = make_model(0), make_model(1)
+    batch = make_batch()
+    xywh = batch["bboxes"]
+    label = torch.cat([xywh[:, :2] - xywh[:, 2:] / 2, xywh[:, :2] + xywh[:, 2:] / 2], 1)
+    shrunk = label.clone()
+    shrunk[:, 2] = label[:, 0] + 0.8 * (label[:, 2] - label[:, 0])  # 80 % of the width: IoU 0.8 with the label
+    cfg = CoTeachConfig(box_correct=1.0, correct_gate="agree", agree_margin=0.2, noise_rate=0.2)
+    for own_f, want_w in ((shrunk, 1.0), (label, 0.0)):  # f agrees with g off the label / f fits the label
+        crit = CoTeachCriterion(AnchorFreeLoss(f), AnchorFreeLoss(g), cfg)
+        crit.rate = 0.2  # full ramp
+        crit.loss_f.peer_boxes = lambda d, a, b, o=own_f: (o[a.fg_rows], torch.full((int(a.fg.sum()),), 0.3))
+        crit.loss_g.peer_boxes = lambda d, a, b: (shrunk[a.fg_rows], torch.full((int(a.fg.sum()),), 0.3))
+        captured = {}
+        for side in ("f", "g"):
+            fam = getattr(crit, f"loss_{side}")
+            orig = fam.masked_loss
+            fam.masked_loss = lambda d, a, *r, o=orig, s=side: captured.setdefault(s, a) and o(d, a, *r)
+        crit(f(batch["img"]), g(batch["img"]), batch)
+        for side, peer in (("f", shrunk), ("g", own_f)):  # each model's target moves toward its peer's box
+            a = captured[side]
+            want = (label + want_w * (peer - label))[a.fg_rows] * 64
+            assert torch.allclose(a.target_bboxes[a.fg], want, atol=1e-3), (side, want_w)
+        assert crit.moved_share == (1.0 if want_w else 0.0)
