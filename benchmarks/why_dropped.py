@@ -3,7 +3,8 @@
 For every train box of a demo-generated dataset the injector knows its noise tag and (unless hallucinated) its clean
 twin. Joined with ``review.csv`` (what the pair dropped at the final forget rate), this prints per tag the share of
 boxes dropped by f and g, and for loose boxes the mean IoU with their clean box among the dropped and the kept (does
-the selection pick the loosest?), plus the share of confident unlabelled detections that are real missed objects.
+the selection pick the loosest?), the review's suggested fix (the ``agree`` gate of box correction, offline: the
+share of each tag it moves, and each tag's mean IoU with its clean box before and after the fix), plus the share of confident unlabelled detections that are real missed objects.
 
     python benchmarks/why_dropped.py RUN_DIR DATASET_ROOT
 """
@@ -47,13 +48,21 @@ def analyse(run: Path, root: Path) -> dict:
         clean = read_boxes(root / "clean" / "labels" / "train" / f"{stem}.txt")
         missed = [tuple(m) for m in rec["missed"]]
         kept_clean = [c for c in clean if not any(np.allclose(c, m) for m in missed)]
-        iou = iou_xywh(noisy[j][1:], kept_clean[j][1:]) if j < len(kept_clean) and j < len(noisy) else float("nan")
+        twin = j < len(kept_clean) and j < len(noisy) and tags[j] != "halluc" and tags[j] != "background"
+        iou = iou_xywh(noisy[j][1:], kept_clean[j][1:]) if twin else float("nan")
+        fixed = (iou_xywh((r["fix_cx"], r["fix_cy"], r["fix_w"], r["fix_h"]), kept_clean[j][1:])
+                 if twin and "fix_cx" in r and not pd.isna(r["fix_cx"]) else float("nan"))
         rows.append({"tag": tags[j] if j < len(tags) else "?", "dropped_f": bool(r["dropped_f"]),
-                     "dropped_g": bool(r["dropped_g"]), "iou_clean": iou})
+                     "dropped_g": bool(r["dropped_g"]), "iou_clean": iou, "iou_fixed": fixed,
+                     "fix_weight": float(r.get("fix_weight", float("nan")))})
     t = pd.DataFrame(rows)
     out = {"boxes": len(t), "by_tag": {}}
     for tag, g in t.groupby("tag"):
         out["by_tag"][tag] = {"n": len(g), "dropped_f": round(g.dropped_f.mean(), 3), "dropped_g": round(g.dropped_g.mean(), 3)}
+        if g.iou_fixed.notna().any():  # the suggested fix: how many move, and closer to the clean box or not
+            out["by_tag"][tag].update({"fixed": round(float((g.fix_weight > 0).mean()), 3),
+                                       "iou_clean_label": round(float(g.iou_clean.mean()), 3),
+                                       "iou_clean_fixed": round(float(g.iou_fixed.mean()), 3)})
     loose = t[t.tag.str.contains("loose")]
     if len(loose):
         out["loose_iou_dropped"] = round(loose[loose.dropped_f].iou_clean.mean(), 3)

@@ -30,6 +30,11 @@ def test_review_queue_after_a_run(coteach_run, tiny_demo, tmp_path):
         c, cx, cy, w, h = (float(x) for x in lines[int(r["box"])].split())
         assert int(r["cls"]) == int(c) and abs(r["cx"] - cx) < 2e-3 and abs(r["w"] - w) < 2e-3
     assert list(df["suspect"]) == sorted(df["suspect"], reverse=True)
+    # the agree gate's suggested fix: a weight in [0, 1] for every box; where it is 0 the fix is the label itself
+    assert labels["fix_weight"].between(0, 1).all()
+    still = labels[labels.fix_weight == 0]
+    assert np.allclose(still[["fix_cx", "fix_cy", "fix_w", "fix_h"]].values, still[["cx", "cy", "w", "h"]].values,
+                       atol=2e-5)
     # models that see an object everywhere: confident detections no label covers are listed as unlabelled
     t = copy.copy(t)  # the run is shared with other tests: change a copy of its EMA only
     t.ema = copy.deepcopy(t.ema)
@@ -42,6 +47,22 @@ def test_review_queue_after_a_run(coteach_run, tiny_demo, tmp_path):
     assert len(un) > 0 and (un[["det_conf_f", "det_conf_g"]] >= 0.5).all().all()
     sheet = contact_sheet(out, root, tmp_path / "sheet.jpg", top=12)
     assert sheet.is_file() and sheet.stat().st_size > 0
+
+
+def test_suggested_fix_by_hand():
+    import torch
+
+    from yolov5_coteach.review import suggested_fix
+
+    t = torch.tensor([[0.0, 0.0, 10.0, 10.0]])
+    both = {"f": torch.tensor([[0.0, 0.0, 8.0, 10.0]]), "g": torch.tensor([[0.0, 0.0, 8.0, 10.0]])}
+    fix, w = suggested_fix(t, both, margin=0.2)  # IoU 1.0 with each other, 0.8 with the label: gap 0.2, full weight
+    assert float(w) == pytest.approx(1.0, abs=1e-4) and torch.allclose(fix, both["f"], atol=1e-3)
+    fix, w = suggested_fix(t, both, margin=0.4)  # half the margin reached: halfway to their mean box
+    assert float(w) == pytest.approx(0.5, abs=1e-4) and torch.allclose(fix, torch.tensor([[0.0, 0.0, 9.0, 10.0]]))
+    fit = {"f": t.clone(), "g": torch.tensor([[0.0, 0.0, 8.0, 10.0]])}  # f fits the label: it stays
+    assert float(suggested_fix(t, fit, 0.2)[1]) == 0.0 and torch.equal(suggested_fix(t, fit, 0.2)[0], t)
+    assert float(suggested_fix(t, {"f": both["f"]}, 0.2)[1]) == 0.0  # g does not see the labelled class
 
 
 def test_drop_verdicts_follow_the_selection_balance():

@@ -8,7 +8,10 @@ selection, per labelled class under ``select_balance=class``, on scores divided 
 ``select_balance=median``; under ``drop_rule=both`` a box counts as dropped by both only where both readings drop
 it; a box with no positive anchor has no score, is never
 trained on and is not counted as dropped, but ranks as most suspect), and each model's best-overlapping detection (class, confidence, IoU with the label, box): a suggested
-correction. It also lists every *confident unlabelled detection*: both models detect the same class there
+correction. ``fix_*`` is the label moved by the ``agree`` gate of box correction (``correction.agreement_weights``, full
+strength, ``agree_margin`` of the run) toward the mean of both models' detections where both name the labelled class:
+``fix_weight`` 0 where the models fit the label, up to 1 where they agree with each other well away from it (a loose
+box). It also lists every *confident unlabelled detection*: both models detect the same class there
 (confidence ≥ ``review_conf``, IoU ≥ 0.5 between them) and no label overlaps it (IoU < 0.3): a likely missed object.
 
 ``review.csv`` (pandas-readable, image paths relative to the dataset root, boxes normalised ``cx cy w h`` of the
@@ -29,11 +32,12 @@ import numpy as np
 import torch
 
 from .compat import xywh2xyxy, xyxy2xywh
+from .correction import agreement_weights, blend
 from .selection import center_per_group
 
 COLUMNS = ("kind", "image", "box", "cls", "cx", "cy", "w", "h", "score_f", "score_g", "dropped_f", "dropped_g",
            "det_cls_f", "det_conf_f", "det_iou_f", "det_cls_g", "det_conf_g", "det_iou_g",
-           "det_cx", "det_cy", "det_w", "det_h", "suspect")
+           "det_cx", "det_cy", "det_w", "det_h", "fix_cx", "fix_cy", "fix_w", "fix_h", "fix_weight", "suspect")
 
 
 def _to_original(xyxy: torch.Tensor, img_hw, ori_hw, ratio_pad) -> torch.Tensor:
@@ -89,6 +93,25 @@ def drop_verdicts(scores: np.ndarray, cls: np.ndarray, rate: float, balance: str
     return dropped
 
 
+def suggested_fix(label: torch.Tensor, match: dict, margin: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The review's suggested box: the label moved by the ``agree`` gate (full strength) toward the mean of both
+    models' detections; the label itself (weight 0) unless both models detect its class here.
+
+    Args:
+        label (torch.Tensor): (1, 4) xyxy.
+        match (dict): ``{"f": (1, 4), "g": (1, 4)}``, each model's best-overlapping detection of the labelled class;
+            a model without one is left out.
+        margin (float): ``agree_margin``.
+
+    Returns:
+        fix (torch.Tensor): (1, 4) xyxy; weight (torch.Tensor): (1,) in [0, 1].
+    """
+    if len(match) < 2:
+        return label, torch.zeros(1)
+    w, _ = agreement_weights(label, match["f"], match["g"], 1.0, margin)
+    return blend(label, (match["f"] + match["g"]) / 2, w), w
+
+
 def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
     """Score every train box with both EMA models and write ``review.csv`` (see the module docstring)."""
     import torchvision
@@ -135,18 +158,23 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
                 rec = {"kind": "label", "image": rel, "box": j, "cls": int(cls[j]),
                        **dict(zip(("cx", "cy", "w", "h"), lab_n[j].tolist())),
                        "score_f": float(scores["f"][rows[j]]), "score_g": float(scores["g"][rows[j]])}
-                best_box = None
+                best_box, match = None, {}
                 for r in ("f", "g"):
                     if len(d[r]):
                         iou = torchvision.ops.box_iou(lab[j:j + 1], d[r][:, :4])[0]
                         k = int(iou.argmax())
                         rec.update({f"det_cls_{r}": int(d[r][k, 5]), f"det_conf_{r}": float(d[r][k, 4]),
                                     f"det_iou_{r}": float(iou[k])})
+                        if int(d[r][k, 5]) == int(cls[j]):
+                            match[r] = d[r][k:k + 1, :4]
                         if best_box is None or float(d[r][k, 4]) > best_box[0]:
                             best_box = (float(d[r][k, 4]), d[r][k:k + 1, :4])
                 if best_box is not None:
                     bx = xyxy2xywh(_to_original(best_box[1], hw, ori, rp))[0].tolist()
                     rec.update(dict(zip(("det_cx", "det_cy", "det_w", "det_h"), bx)))
+                fix, wt = suggested_fix(lab[j:j + 1], match, crit.cfg.agree_margin)
+                bx = xyxy2xywh(_to_original(fix, hw, ori, rp))[0].tolist()
+                rec.update({**dict(zip(("fix_cx", "fix_cy", "fix_w", "fix_h"), bx)), "fix_weight": float(wt[0])})
                 recs.append(rec)
             # confident unlabelled detections: both models agree on an object no label covers
             df, dg = d["f"][d["f"][:, 4] >= conf], d["g"][d["g"][:, 4] >= conf]
