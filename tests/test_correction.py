@@ -206,3 +206,31 @@ def test_criterion_agree_gate_moves_only_boxes_both_models_place_elsewhere():
             want = (label + want_w * (peer - label))[a.fg_rows] * 64
             assert torch.allclose(a.target_bboxes[a.fg], want, atol=1e-3), (side, want_w)
         assert crit.moved_share == (1.0 if want_w else 0.0)
+
+
+def test_agree_gate_on_the_anchor_head():
+    from tests.test_anchor import _batch, _model
+    from yolov5_coteach.anchor.loss import AnchorLoss
+    from yolov5_coteach.config import CoTeachConfig
+    from yolov5_coteach.criterion import CoTeachCriterion
+
+    f, g = _model(3), _model(3)
+    batch = _batch(3)
+    xywh = batch["bboxes"]
+    label = torch.cat([xywh[:, :2] - xywh[:, 2:] / 2, xywh[:, :2] + xywh[:, 2:] / 2], 1)
+    shrunk = label.clone()
+    shrunk[:, 2] = label[:, 0] + 0.8 * (label[:, 2] - label[:, 0])
+    cfg = CoTeachConfig(box_correct=1.0, correct_gate="agree", noise_rate=0.2)
+    out = {}
+    for own_f in ("off", "fit"):
+        crit = CoTeachCriterion(AnchorLoss(f), AnchorLoss(g), cfg)
+        crit.rate = 0.2
+        for fam, boxes in ((crit.loss_f, shrunk if own_f == "off" else label), (crit.loss_g, shrunk)):
+            def seen(p, a, b, bx=boxes):
+                return bx[a.fg_rows], torch.full((len(a.fg_rows),), 0.3)
+            fam.peer_boxes = seen
+        crit(f(batch["img"]), g(batch["img"]), batch)
+        out[own_f] = crit.moved_share
+    # the rejected sliver and the empty image have no positives; every object with positives moves when both models
+    # place it at 80 % of its width, none when f fits the label (g's last side is judged by f there)
+    assert abs(out["off"] - 0.8) < 1e-6 and out["fit"] == 0.0  # 4 of 5 objects
