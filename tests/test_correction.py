@@ -32,6 +32,22 @@ def test_agreement_gate_by_hand():
     assert moved.tolist() == [True, False, False, False, True]
 
 
+def test_agree_median_gate_by_hand():
+    t = torch.tensor([[0.0, 0.0, 10.0, 10.0]]).repeat(4, 1)
+    own = torch.tensor([[0.0, 0, 8, 10], [0.0, 0, 9, 10], [0.0, 0, 9, 10], [0.0, 0, 9.5, 10]])
+    peer = torch.tensor([[0.0, 0, 8, 10], [0.0, 0, 9, 10], [0.0, 0, 9, 10], [0.0, 0, 9, 10]])
+    # gaps 0.2, 0.1, 0.1 and 9/9.5 - 0.95 = -0.003; the batch median (torch: the lower middle value) is 0.1
+    w, _ = agreement_weights(t, own, peer, strength=1.0, margin=0.2)
+    assert torch.allclose(w, torch.tensor([1.0, 0.5, 0.5, 0.0]), atol=1e-4)
+    w, moved = agreement_weights(t, own, peer, strength=1.0, margin=0.2, center=True)
+    assert torch.allclose(w, torch.tensor([0.5, 0.0, 0.0, 0.0]), atol=1e-4) and moved.tolist() == [True, False, False, False]
+    # a negative median (models that fit most labels) is not subtracted: the gate is then the plain agree gate
+    own2, peer2 = own.clone(), peer.clone()
+    own2[1:3], peer2[1:3] = t[1:3], torch.tensor([[0.0, 0, 9, 10]])  # two rows fitted: gap 0.9 - 1.0 = -0.1
+    w, _ = agreement_weights(t, own2, peer2, 1.0, 0.2, center=True)
+    assert torch.allclose(w, agreement_weights(t, own2, peer2, 1.0, 0.2)[0]) and abs(float(w[0]) - 1.0) < 1e-4
+
+
 def test_anchor_free_targets_round_trip_through_normalised_boxes():
     from tests.test_loss import decoded_and_assigned
 

@@ -26,7 +26,7 @@ DROP_TERMS = ("all", "split")
 RATE_CAPS = ("none", "mixture")
 BALANCES = ("none", "class", "median")
 DROP_RULES = ("peer", "both")
-CORRECT_GATES = ("conf", "agree")
+CORRECT_GATES = ("conf", "agree", "agree-median")
 BOX_GAINS = ("noisy", "ultralytics")
 BOX_TERMS = ("box", "dfl")  # where the object is: dropped together under drop_terms=split
 CLASS_TERMS = ("cls", "obj")  # what (and whether) it is
@@ -56,6 +56,10 @@ class CoTeachConfig:
         box_correct, correct_conf: beyond the paper (issue 12): a box target moves toward the peer's box of the
             object by ``box_correct · ramp · c`` where the peer's confidence ``c`` in its class is ≥ ``correct_conf``
             and its box overlaps the label (IoU ≥ 0.5); ``ramp = r_e / r̂`` (``correction.py``). 0 turns it off.
+        correct_gate, agree_margin: which boxes box correction moves: ``conf`` (the peer's confidence, above), ``agree``
+            (where the two models agree with each other more than either agrees with the label, by a gap in IoU; full
+            strength at ``agree_margin``; ``correction.agreement_weights``) or ``agree-median`` (that gap measured from
+            the batch's median gap, when positive).
         class_correct: beyond the paper (issue 12): where the peer is confident (≥ ``correct_conf``) an object is
             another class, its class target becomes ``(1 − w)·onehot + w·p_peer``, ``w = class_correct · ramp · conf``.
         missed_conf: beyond the paper (issue 12): background anchors (anchor head: cells) where *both* models
@@ -121,7 +125,7 @@ class CoTeachConfig:
     box_correct: float = 0.0  # box correction by the peer: blend strength at full ramp and confidence (0 = off)
     class_correct: float = 0.0  # class correction by the peer: soft-target strength (0 = off)
     correct_conf: float = 0.5  # box / class correction: the peer's confidence needed to change a target
-    correct_gate: str = "conf"  # box correction: conf (peer confident in the class) | agree (models agree off the label)
+    correct_gate: str = "conf"  # box correction: conf (peer sure of the class) | agree (models agree off the label) | agree-median
     agree_margin: float = 0.2  # box correction, agree gate: the IoU gap at which the full strength is reached
     missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
     mine_conf: float | None = 0.5  # add boxes both models detect above this and no label covers (paper: None, off)

@@ -15,7 +15,10 @@ That confidence gate moves the boxes the peer fits best, i.e. the labels that ar
 label: ``gap = IoU(b_own, b_peer) − max(IoU(b_own, t), IoU(b_peer, t))``. A label the models can fit (a clean box)
 has gap ≤ 0 and stays; a box whose edges are off in a way neither model can learn from the image (a loose box) has
 two models that land on the same place away from it, gap > 0, and it moves toward the peer by
-``strength · ramp · min(1, gap / margin)``.
+``strength · ramp · min(1, gap / margin)``. Measured, that feeds itself: each model's targets pulled toward its peer
+make the two agree more, so the gap opens on clean boxes too (README, "Box correction by agreement"). ``agree-median``
+measures each gap from the batch's median gap instead (when that is positive): only a box whose two models agree with
+each other unusually well *for this batch* moves, and models that agree everywhere move nothing.
 """
 
 from __future__ import annotations
@@ -81,7 +84,7 @@ def blend(target: torch.Tensor, peer: torch.Tensor, w: torch.Tensor) -> torch.Te
 
 
 def agreement_weights(target: torch.Tensor, own: torch.Tensor, peer: torch.Tensor, strength: float,
-                      margin: float = 0.2, min_iou: float = 0.5) -> tuple[torch.Tensor, torch.Tensor]:
+                      margin: float = 0.2, min_iou: float = 0.5, center: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """Blend weight of each target toward the peer's box under the ``agree`` gate (module docstring).
 
     Args:
@@ -91,6 +94,8 @@ def agreement_weights(target: torch.Tensor, own: torch.Tensor, peer: torch.Tenso
         strength (float): Weight at full ramp once ``gap ≥ margin``, in [0, 1].
         margin (float): Gap (in IoU) at which the full strength is reached.
         min_iou (float): The peer's box must still overlap the label this much (the same object).
+        center (bool): Measure each gap from the batch's median gap (when positive) instead of from 0
+            (``correct_gate="agree-median"``).
 
     Returns:
         w (torch.Tensor): (n,) blend weights (0 where not moved).
@@ -105,7 +110,10 @@ def agreement_weights(target: torch.Tensor, own: torch.Tensor, peer: torch.Tenso
     iou = lambda u, v: bbox_iou(u, v, xywh=False).view(-1)  # row i with row i
     i_op, i_ot, i_pt = iou(own, peer), iou(own, target), iou(peer, target)
     gap = i_op - torch.maximum(i_ot, i_pt)
-    w = (float(strength) * (gap / max(float(margin), 1e-9))).clamp(0, float(strength)) * (i_pt >= min_iou)
+    valid = (i_pt >= min_iou) & (i_ot > 0)
+    if center and valid.any():  # a gap unusual for this batch: co-trained models that agree everywhere move nothing
+        gap = gap - gap[valid].median().clamp(min=0)
+    w = (float(strength) * (gap / max(float(margin), 1e-9))).clamp(0, float(strength)) * valid
     return w, w > 0
 
 

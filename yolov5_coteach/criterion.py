@@ -203,9 +203,10 @@ class CoTeachCriterion:
             pb, pc = peer_fam.peer_boxes(d_peer, a, batch)
             ob, oc = object_boxes(pb, pc, a.fg_rows, a.n_targets)
             t = label.to(ob.device)
-            if cfg.correct_gate == "agree":  # the two models agree with each other more than with the label
-                own, own_c = object_boxes(*fam.peer_boxes(d, a, batch), a.fg_rows, a.n_targets)
-                w, moved = agreement_weights(t, own, ob, cfg.box_correct * ramp, cfg.agree_margin)
+            if cfg.correct_gate.startswith("agree"):  # the two models agree with each other more than with the label
+                own, _ = object_boxes(*fam.peer_boxes(d, a, batch), a.fg_rows, a.n_targets)
+                w, moved = agreement_weights(t, own, ob, cfg.box_correct * ramp, cfg.agree_margin,
+                                             center=cfg.correct_gate == "agree-median")
                 new = blend(t, ob, w)
             else:
                 new, moved = corrected_targets(t, ob, oc, cfg.box_correct * ramp, cfg.correct_conf)
