@@ -311,3 +311,35 @@ def test_noisy_label_gains_default_and_opt_out(tiny_demo, tmp_path):
     assert cli["box_gains"] == "ultralytics"
     with pytest.raises(ValueError, match="box_gains"):
         CoTeachTrainer(overrides={**base, "box_gains": "strong"})
+
+
+def test_training_never_opens_the_noise_record_or_the_clean_labels(tiny_demo, tmp_path):
+    """Issue 12's honesty check: with every option that judges labels on (mining, box correction by agreement, class
+    correction, missed-object ignoring, the review queue), a run opens neither the injector's noise.json nor anything
+    under clean/ (they sit beside the train images, for the probe only; the probe is off here: noise_log none)."""
+    import os
+    import sys
+
+    root = (tiny_demo.parent / "demo").resolve()
+    secret = [str(root / "noise.json"), str(root / "clean")]
+    assert (root / "noise.json").is_file() and any((root / "clean" / "labels" / "train").glob("*.txt"))
+    seen, active = [], [True]
+
+    def hook(event, args):  # audit hooks cannot be removed: this one goes quiet when the test ends
+        if active[0] and event == "open" and args and isinstance(args[0], (str, bytes, os.PathLike)):
+            p = os.path.abspath(os.fsdecode(args[0]))
+            if any(p == s or p.startswith(s + os.sep) for s in secret):
+                seen.append(p)
+
+    sys.addaudithook(hook)
+    try:
+        open(root / "noise.json").close()  # the hook sees a read of the record ...
+        assert seen == [str(root / "noise.json")]
+        seen.clear()
+        t = run(tmp_path, tiny_demo, "--epochs", "2", "--name", "honest", "--box-correct", "1.0", "--correct-gate",
+                "agree", "--class-correct", "0.5", "--missed-conf", "0.5", "--mine-conf", "0.3",
+                "--set", "noise_log=none")
+    finally:
+        active[0] = False
+    assert seen == []  # ... and training (both models, every option, validation and the review queue) made none
+    assert (t.save_dir / "review.csv").is_file() and float(t.model.rate) > 0  # the options were live
