@@ -4,7 +4,8 @@ For every train box of a demo-generated dataset the injector knows its noise tag
 twin. Joined with ``review.csv`` (what the pair dropped at the final forget rate), this prints per tag the share of
 boxes dropped by f and g, and for loose boxes the mean IoU with their clean box among the dropped and the kept (does
 the selection pick the loosest?), the review's suggested fix (the ``agree`` gate of box correction, offline: the
-share of each tag it moves, and each tag's mean IoU with its clean box before and after the fix), plus the share of confident unlabelled detections that are real missed objects.
+share of each tag it moves, and each tag's mean IoU with its clean box before and after the fix), plus the share of
+confident unlabelled detections that are real missed objects.
 
     python benchmarks/why_dropped.py RUN_DIR DATASET_ROOT
 """

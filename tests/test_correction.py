@@ -40,7 +40,8 @@ def test_agree_median_gate_by_hand():
     w, _ = agreement_weights(t, own, peer, strength=1.0, margin=0.2)
     assert torch.allclose(w, torch.tensor([1.0, 0.5, 0.5, 0.0]), atol=1e-4)
     w, moved = agreement_weights(t, own, peer, strength=1.0, margin=0.2, center=True)
-    assert torch.allclose(w, torch.tensor([0.5, 0.0, 0.0, 0.0]), atol=1e-4) and moved.tolist() == [True, False, False, False]
+    assert torch.allclose(w, torch.tensor([0.5, 0.0, 0.0, 0.0]), atol=1e-4)
+    assert moved.tolist() == [True, False, False, False]
     # a negative median (models that fit most labels) is not subtracted: the gate is then the plain agree gate
     own2, peer2 = own.clone(), peer.clone()
     own2[1:3], peer2[1:3] = t[1:3], torch.tensor([[0.0, 0, 9, 10]])  # two rows fitted: gap 0.9 - 1.0 = -0.1

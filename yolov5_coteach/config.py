@@ -125,7 +125,8 @@ class CoTeachConfig:
     box_correct: float = 0.0  # box correction by the peer: blend strength at full ramp and confidence (0 = off)
     class_correct: float = 0.0  # class correction by the peer: soft-target strength (0 = off)
     correct_conf: float = 0.5  # box / class correction: the peer's confidence needed to change a target
-    correct_gate: str = "conf"  # box correction: conf (peer sure of the class) | agree (models agree off the label) | agree-median
+    correct_gate: str = "conf"  # box correction: conf (peer sure of the class) | agree (models agree off the label)
+    #                             | agree-median (that agreement measured from the batch's median)
     agree_margin: float = 0.2  # box correction, agree gate: the IoU gap at which the full strength is reached
     missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
     mine_conf: float | None = 0.5  # add boxes both models detect above this and no label covers (paper: None, off)

@@ -83,8 +83,8 @@ def blend(target: torch.Tensor, peer: torch.Tensor, w: torch.Tensor) -> torch.Te
     return target + w[:, None] * (peer - target)
 
 
-def agreement_weights(target: torch.Tensor, own: torch.Tensor, peer: torch.Tensor, strength: float,
-                      margin: float = 0.2, min_iou: float = 0.5, center: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+def agreement_weights(target: torch.Tensor, own: torch.Tensor, peer: torch.Tensor, strength: float, margin: float = 0.2,
+                      min_iou: float = 0.5, center: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """Blend weight of each target toward the peer's box under the ``agree`` gate (module docstring).
 
     Args:
@@ -103,7 +103,8 @@ def agreement_weights(target: torch.Tensor, own: torch.Tensor, peer: torch.Tenso
 
     Examples:
         >>> t = torch.tensor([[0.0, 0.0, 10.0, 10.0]])
-        >>> w, m = agreement_weights(t, torch.tensor([[0.0, 0.0, 8.0, 10.0]]), torch.tensor([[0.0, 0.0, 8.0, 10.0]]), 1.0)
+        >>> b = torch.tensor([[0.0, 0.0, 8.0, 10.0]])
+        >>> w, m = agreement_weights(t, b, b.clone(), 1.0)
         >>> round(float(w), 3), bool(m)  # both at IoU 0.8 with the label, 1.0 with each other: gap 0.2
         (1.0, True)
     """

@@ -82,6 +82,8 @@ class CoTeachCriterion:
         self.loss_f, self.loss_g, self.cfg = loss_f, loss_g, cfg
         self.rate = 0.0
         self.mined = 0  # boxes added by mining (mine_conf) since the trainer last reset it (each epoch)
+        self.moved_share = 0.0  # box correction: share of the last side's objects moved in the last batch
+        self.moved_sum, self.moved_n = 0.0, 0  # ... and the sum of the batches' shares and their count (each epoch)
         names = tuple(loss_f.loss_names)
         self.loss_names = names + (tuple(f"g_{n}" for n in names) + ("keep_f", "keep_g") if loss_g else ())
 
@@ -213,8 +215,8 @@ class CoTeachCriterion:
             fam.set_target_boxes(d, a, new, moved)
             shares.append(float(moved.float().mean()) if len(moved) else 0.0)
         self.moved_share = shares[-1] if shares else 0.0
-        self.moved_sum = getattr(self, "moved_sum", 0.0) + sum(shares) / max(len(shares), 1)
-        self.moved_n = getattr(self, "moved_n", 0) + 1
+        self.moved_sum += sum(shares) / max(len(shares), 1)
+        self.moved_n += 1
 
     def correct_classes(self, batch: dict, *sides) -> None:
         """Soft class targets where the peer is confident an object is another class (``correction.py``), with the

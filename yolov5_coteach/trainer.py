@@ -162,8 +162,8 @@ class CoTeachTrainer(DetectionTrainer):
                 ct = saved
         self.coteach = CoTeachConfig.from_dict(ct)
         if not ul.get("resume"):
-            # each head's own gains unless given: the anchor head's are the paper's (λ_box 0.05, λ_cls 0.3; λ_obj is the
-            # key 'obj'), the anchor-free head's the noisy-label ones (issue 12, every mode) unless box_gains is
+            # each head's own gains unless given: the anchor head's are the paper's (λ_box 0.05, λ_cls 0.3; λ_obj is
+            # the key 'obj'), the anchor-free head's the noisy-label ones (issue 12, every mode) unless box_gains is
             # 'ultralytics'; DDP workers and resumed runs already carry the resolved values
             anchor = is_anchor_model(ul.get("model"))
             gains = ANCHOR_GAINS if anchor else NOISY_LABEL_GAINS if self.coteach.box_gains == "noisy" else {}
@@ -402,8 +402,7 @@ class CoTeachTrainer(DetectionTrainer):
                 out[f"{prefix}/mined"] = int(getattr(unwrap_model(self.model).criterion, "mined", 0))
             if self.coteach.box_correct > 0:  # mean share of the batches' objects whose box target moved this epoch
                 crit = unwrap_model(self.model).criterion
-                n = getattr(crit, "moved_n", 0)
-                out[f"{prefix}/moved"] = round(getattr(crit, "moved_sum", 0.0) / n, 5) if n else 0.0
+                out[f"{prefix}/moved"] = round(crit.moved_sum / crit.moved_n, 5) if crit.moved_n else 0.0
         return out
 
     def final_eval(self):
