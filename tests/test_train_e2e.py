@@ -343,3 +343,57 @@ def test_training_never_opens_the_noise_record_or_the_clean_labels(tiny_demo, tm
         active[0] = False
     assert seen == []  # ... and training (both models, every option, validation and the review queue) made none
     assert (t.save_dir / "review.csv").is_file() and float(t.model.rate) > 0  # the options were live
+
+
+@pytest.mark.parametrize("cfg", ["yolov5n.yaml", "yolov5n-anchor.yaml"])
+def test_frozen_judges_taken_at_full_rate_kept_out_of_training_and_resumed(tiny_demo, tmp_path, cfg):
+    # agree-frozen: the judges are copies of both EMA models taken when r_e reaches r̂ (epoch 1 here, T_k 1); they
+    # are no parameters of the pair, never change while the pair trains, and only last.pt carries them (for resume)
+    args = get_args_parser().parse_args(["--data", str(tiny_demo), "--project", str(tmp_path), *COMMON,
+                                         "--epochs", "3", "--name", "j", "--cfg", cfg, "--box-correct", "1.0",
+                                         "--correct-gate", "agree-frozen", "--set", "agree_floor=0.0"])
+    t = CoTeachTrainer(overrides=resolve_overrides(args))
+    seen = {}
+
+    def first_batch(tr):
+        pair = tr.model
+        if "j" not in seen and pair.judges is not None:
+            seen["j"] = [{k: v.clone() for k, v in j.state_dict().items()} for j in pair.judges]
+            ema = tr.ema.ema
+            seen["ema_equal"] = all(torch.equal(a.float(), b.float()) for m, j in zip((ema.model_f, ema.model_g),
+                                    pair.judges) for a, b in zip(m.state_dict().values(), j.state_dict().values())
+                                    if a.is_floating_point())
+            seen["params"] = {id(p) for p in pair.parameters()}
+
+    def interrupt(tr):
+        if tr.epoch == 1:
+            raise KeyboardInterrupt  # after the second epoch's checkpoint
+
+    t.add_callback("on_train_batch_start", first_batch)
+    t.add_callback("on_model_save", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        t.train()
+    pair = t.model
+    assert seen["ema_equal"]  # taken from the EMA models, at the first epoch at full rate
+    assert all(not j.training for j in pair.judges)
+    assert not any(id(p) in seen["params"] for j in pair.judges for p in j.parameters())
+    assert not any(k.startswith("judges") for k in pair.state_dict())
+    for j, before in zip(pair.judges, seen["j"]):  # a whole epoch of training later, unchanged
+        assert all(torch.equal(v, before[k]) for k, v in j.state_dict().items())
+    rows = list(csv.DictReader(open(t.save_dir / "results.csv")))
+    moved = [float(next(v for c, v in r.items() if c.strip() == "train/moved")) for r in rows]
+    assert all(0.0 <= m <= 1.0 for m in moved)
+    w = t.save_dir / "weights"
+    ck = torch.load(w / "last.pt", weights_only=False)
+    assert ck["judges"] is not None and "judges" not in torch.load(w / "best.pt", weights_only=False)
+    t2 = CoTeachTrainer(overrides={"resume": str(w / "last.pt")})
+    got = {}
+    t2.add_callback("on_train_batch_start", lambda tr: got.setdefault("j", tr.model.judges))
+    t2.add_callback("on_train_batch_start", lambda tr: got.setdefault("ema", tr.ema.ema.model_f.state_dict()))
+    t2.add_callback("on_train_batch_start", lambda tr: setattr(tr, "stop", True))
+    t2.train()
+    for j, before in zip(got["j"], seen["j"]):  # restored from last.pt, not re-taken from the resumed EMA
+        assert all(torch.allclose(v.float(), before[k].float(), atol=1e-2) for k, v in j.state_dict().items()
+                   if v.is_floating_point())
+    assert not all(torch.allclose(v.float(), got["ema"][k].float(), atol=1e-2)
+                   for k, v in got["j"][0].state_dict().items() if v.is_floating_point())

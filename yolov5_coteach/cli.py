@@ -65,10 +65,11 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--box-correct", type=float, default=None,
                    help="beyond the paper: move box targets toward the peer's box where it sees the object, with this "
                         "strength (0 = off, the default; 0.5 = halfway at full confidence)")
-    p.add_argument("--correct-gate", choices=("conf", "agree", "agree-median"), default=None,
+    p.add_argument("--correct-gate", choices=("conf", "agree", "agree-median", "agree-frozen"), default=None,
                    help="box correction: which boxes move: 'conf' (default) where the peer is confident in the class; "
                         "'agree' where the two models agree with each other more than with the label (loose boxes); "
-                        "'agree-median' where they do so more than is usual in the batch")
+                        "'agree-median' where they do so more than is usual in the batch; 'agree-frozen' where two "
+                        "frozen snapshots of the pair (taken when the forget rate reaches r̂) do so, moving toward them")
     p.add_argument("--class-correct", type=float, default=None,
                    help="beyond the paper: where the peer is confident a box is another class, train it on a soft "
                         "target mixing the label with the peer's class distribution, with this strength (0 = off)")

@@ -26,7 +26,7 @@ DROP_TERMS = ("all", "split")
 RATE_CAPS = ("none", "mixture")
 BALANCES = ("none", "class", "median")
 DROP_RULES = ("peer", "both")
-CORRECT_GATES = ("conf", "agree", "agree-median")
+CORRECT_GATES = ("conf", "agree", "agree-median", "agree-frozen")
 BOX_GAINS = ("noisy", "ultralytics")
 BOX_TERMS = ("box", "dfl")  # where the object is: dropped together under drop_terms=split
 CLASS_TERMS = ("cls", "obj")  # what (and whether) it is
@@ -58,8 +58,11 @@ class CoTeachConfig:
             and its box overlaps the label (IoU ≥ 0.5); ``ramp = r_e / r̂`` (``correction.py``). 0 turns it off.
         correct_gate, agree_margin: which boxes box correction moves: ``conf`` (the peer's confidence, above), ``agree``
             (where the two models agree with each other more than either agrees with the label, by a gap in IoU; full
-            strength at ``agree_margin``; ``correction.agreement_weights``) or ``agree-median`` (that gap measured from
-            the batch's median gap, when positive).
+            strength at ``agree_margin``; ``correction.agreement_weights``), ``agree-median`` (that gap measured from
+            the batch's median gap, when positive) or ``agree-frozen`` (the gap of two *frozen* judges, snapshots of
+            both EMA models taken when the forget rate reaches r̂, and the target moves toward their mean box: the
+            judges never learn from the moved targets, so the gate cannot feed itself). ``agree_floor``: a gap up to
+            this moves nothing (the weight is ``min(1, (gap − floor) / margin)``).
         class_correct: beyond the paper (issue 12): where the peer is confident (≥ ``correct_conf``) an object is
             another class, its class target becomes ``(1 − w)·onehot + w·p_peer``, ``w = class_correct · ramp · conf``.
         missed_conf: beyond the paper (issue 12): background anchors (anchor head: cells) where *both* models
@@ -127,7 +130,9 @@ class CoTeachConfig:
     correct_conf: float = 0.5  # box / class correction: the peer's confidence needed to change a target
     correct_gate: str = "conf"  # box correction: conf (peer sure of the class) | agree (models agree off the label)
     #                             | agree-median (that agreement measured from the batch's median)
+    #                             | agree-frozen (the agreement of frozen snapshots of both models, taken at T_k)
     agree_margin: float = 0.2  # box correction, agree gate: the IoU gap at which the full strength is reached
+    agree_floor: float = 0.0  # box correction, agree gates: a gap up to this moves nothing (full at floor + margin)
     missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
     mine_conf: float | None = 0.5  # add boxes both models detect above this and no label covers (paper: None, off)
     review: bool = True  # pairs: write review.csv (every train box's verdict, confident unlabelled detections) at the end
@@ -186,6 +191,8 @@ class CoTeachConfig:
         _in("correct_gate", CORRECT_GATES)
         if not 0.0 < float(self.agree_margin) <= 1.0:
             raise ValueError(f"coteach key 'agree_margin' must be in (0, 1], got {self.agree_margin}")
+        if not 0.0 <= float(self.agree_floor) < 1.0:
+            raise ValueError(f"coteach key 'agree_floor' must be in [0, 1), got {self.agree_floor}")
         for key in ("missed_conf", "mine_conf"):
             v = getattr(self, key)
             if v is not None and not 0.0 < float(v) < 1.0:

@@ -18,7 +18,10 @@ two models that land on the same place away from it, gap > 0, and it moves towar
 ``strength · ramp · min(1, gap / margin)``. Measured, that feeds itself: each model's targets pulled toward its peer
 make the two agree more, so the gap opens on clean boxes too (README, "Box correction by agreement"). ``agree-median``
 measures each gap from the batch's median gap instead (when that is positive): only a box whose two models agree with
-each other unusually well *for this batch* moves, and models that agree everywhere move nothing.
+each other unusually well *for this batch* moves, and models that agree everywhere move nothing. ``agree-frozen``
+breaks the loop: the gap is measured between two *judges*, frozen snapshots of both EMA models taken when the forget
+rate reaches r̂, and the target moves toward the judges' mean box; the judges never see a moved target. A ``floor``
+on the gap (``gap − floor``) keeps the many small positive gaps of clean boxes from moving them a little each.
 """
 
 from __future__ import annotations
@@ -84,18 +87,19 @@ def blend(target: torch.Tensor, peer: torch.Tensor, w: torch.Tensor) -> torch.Te
 
 
 def agreement_weights(target: torch.Tensor, own: torch.Tensor, peer: torch.Tensor, strength: float, margin: float = 0.2,
-                      min_iou: float = 0.5, center: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+                      min_iou: float = 0.5, center: bool = False, floor: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
     """Blend weight of each target toward the peer's box under the ``agree`` gate (module docstring).
 
     Args:
         target (torch.Tensor): (n, 4) labelled boxes, xyxy.
         own (torch.Tensor): (n, 4) the model's own boxes of each object (``object_boxes``).
         peer (torch.Tensor): (n, 4) the peer's boxes of each object.
-        strength (float): Weight at full ramp once ``gap ≥ margin``, in [0, 1].
-        margin (float): Gap (in IoU) at which the full strength is reached.
+        strength (float): Weight at full ramp once ``gap ≥ floor + margin``, in [0, 1].
+        margin (float): Gap (in IoU) above ``floor`` at which the full strength is reached.
         min_iou (float): The peer's box must still overlap the label this much (the same object).
         center (bool): Measure each gap from the batch's median gap (when positive) instead of from 0
             (``correct_gate="agree-median"``).
+        floor (float): A gap up to this moves nothing; the weight is ``strength · min(1, (gap − floor) / margin)``.
 
     Returns:
         w (torch.Tensor): (n,) blend weights (0 where not moved).
@@ -114,7 +118,7 @@ def agreement_weights(target: torch.Tensor, own: torch.Tensor, peer: torch.Tenso
     valid = (i_pt >= min_iou) & (i_ot > 0)
     if center and valid.any():  # a gap unusual for this batch: co-trained models that agree everywhere move nothing
         gap = gap - gap[valid].median().clamp(min=0)
-    w = (float(strength) * (gap / max(float(margin), 1e-9))).clamp(0, float(strength)) * valid
+    w = (float(strength) * ((gap - float(floor)) / max(float(margin), 1e-9))).clamp(0, float(strength)) * valid
     return w, w > 0
 
 

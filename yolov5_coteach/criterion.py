@@ -194,24 +194,37 @@ class CoTeachCriterion:
         seen, self._seen = getattr(self, "_seen", []), []
         return torch.cat(seen) if seen else torch.zeros(0)
 
-    def correct_boxes(self, batch: dict, *sides) -> None:
+    def correct_boxes(self, batch: dict, *sides, judges=None) -> None:
         """Move each model's box targets toward its peer's boxes where the peer sees the object (``correction.py``);
-        the strength ramps with the forget rate (``r_e / r̂``)."""
+        the strength ramps with the forget rate (``r_e / r̂``). ``judges``: the frozen judges' decoded predictions
+        ``(d_jf, d_jg)`` for ``correct_gate="agree-frozen"`` (nothing moves before they exist)."""
         cfg = self.cfg
         ramp = min(1.0, self.rate / cfg.noise_rate) if cfg.noise_rate > 0 else 1.0
         label = xywh2xyxy(batch["bboxes"].float())
+        strength = cfg.box_correct * ramp
         shares = []
         for fam, d, a, peer_fam, d_peer in sides:
+            if cfg.correct_gate == "agree-frozen":  # both judges' boxes at this model's objects; the judges never learn
+                if judges is None:
+                    continue
+                jf, _ = object_boxes(*self.loss_f.peer_boxes(judges[0], a, batch), a.fg_rows, a.n_targets)
+                jg, _ = object_boxes(*self.loss_g.peer_boxes(judges[1], a, batch), a.fg_rows, a.n_targets)
+                t = label.to(jf.device)
+                w, moved = agreement_weights(t, jf, jg, strength, cfg.agree_margin, floor=cfg.agree_floor)
+                new = blend(t, (jf + jg) / 2, w)
+                fam.set_target_boxes(d, a, new, moved)
+                shares.append(float(moved.float().mean()) if len(moved) else 0.0)
+                continue
             pb, pc = peer_fam.peer_boxes(d_peer, a, batch)
             ob, oc = object_boxes(pb, pc, a.fg_rows, a.n_targets)
             t = label.to(ob.device)
             if cfg.correct_gate.startswith("agree"):  # the two models agree with each other more than with the label
                 own, _ = object_boxes(*fam.peer_boxes(d, a, batch), a.fg_rows, a.n_targets)
-                w, moved = agreement_weights(t, own, ob, cfg.box_correct * ramp, cfg.agree_margin,
-                                             center=cfg.correct_gate == "agree-median")
+                w, moved = agreement_weights(t, own, ob, strength, cfg.agree_margin,
+                                             center=cfg.correct_gate == "agree-median", floor=cfg.agree_floor)
                 new = blend(t, ob, w)
             else:
-                new, moved = corrected_targets(t, ob, oc, cfg.box_correct * ramp, cfg.correct_conf)
+                new, moved = corrected_targets(t, ob, oc, strength, cfg.correct_conf)
             fam.set_target_boxes(d, a, new, moved)
             shares.append(float(moved.float().mean()) if len(moved) else 0.0)
         self.moved_share = shares[-1] if shares else 0.0
@@ -231,8 +244,11 @@ class CoTeachCriterion:
             fam.set_class_targets(a, targets, moved)
             self.relabelled_share = float(moved.float().mean()) if len(moved) else 0.0
 
-    def __call__(self, preds_f, preds_g, batch: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    def __call__(self, preds_f, preds_g, batch: dict, judge_preds=None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Loss of both models on one mini-batch.
+
+        ``judge_preds``: raw outputs ``(f, g)`` of the frozen judges on the same images (``correct_gate="agree-frozen"``,
+        once the trainer has taken them), or None.
 
         Returns:
             loss (torch.Tensor): (6,) f's then g's (box, cls, dfl) × batch size; ``loss.sum()`` is backpropagated,
@@ -275,7 +291,8 @@ class CoTeachCriterion:
                 keep_f, ignore_f, cls_f = self.keep_masks(peer_on_f, a_f, batch.get("cls"))
                 keep_g, ignore_g, cls_g = self.keep_masks(peer_on_g, a_g, batch.get("cls"))
         if self.rate > 0 and self.cfg.box_correct > 0:  # after the selection, which judges the labels as given
-            self.correct_boxes(batch, (lf_fam, d_f, a_f, lg_fam, d_g), (lg_fam, d_g, a_g, lf_fam, d_f))
+            judges = None if judge_preds is None else (lf_fam.decode(judge_preds[0]), lg_fam.decode(judge_preds[1]))
+            self.correct_boxes(batch, (lf_fam, d_f, a_f, lg_fam, d_g), (lg_fam, d_g, a_g, lf_fam, d_f), judges=judges)
         if self.rate > 0 and self.cfg.class_correct > 0:
             self.correct_classes(batch, (lf_fam, a_f, lg_fam, d_g), (lg_fam, a_g, lf_fam, d_f))
         # keep_cls only when split: a family without it (the interface before drop_terms) still works for "all"

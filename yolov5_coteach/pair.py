@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from copy import deepcopy
+
 import torch
 from torch import nn
 
@@ -37,6 +39,7 @@ class CoTeachPair(nn.Module):
         self.coteach = cfg.to_dict()
         self.criterion = None
         self.rate = 0.0  # forget rate r_e, set by the trainer at each epoch start
+        self.judges = None  # (f, g) frozen snapshots for correct_gate="agree-frozen"; a tuple, so not submodules
         for k in ("stride", "names", "nc", "yaml", "args"):
             if hasattr(model_f, k):
                 setattr(self, k, getattr(model_f, k))
@@ -80,7 +83,27 @@ class CoTeachPair(nn.Module):
         if preds is None:
             img = batch["img"]
             preds = (self.model_f(img), self.model_g(img) if self.model_g is not None else None)
-        return self.criterion(preds[0], preds[1], batch)
+        judge_preds = None
+        if self.judges is not None and self.criterion.cfg.box_correct > 0 and self.rate > 0:
+            with torch.no_grad():  # frozen: their outputs are targets, never trained
+                judge_preds = tuple(j(batch["img"]) for j in self.judges)
+        return self.criterion(preds[0], preds[1], batch, judge_preds=judge_preds)
+
+    def freeze_judges(self, model_f: nn.Module, model_g: nn.Module) -> None:
+        """Take frozen copies of ``model_f`` and ``model_g`` (e.g. both EMA models) as the ``agree-frozen`` judges.
+
+        They run in eval mode (their BatchNorm statistics stay as taken; both loss families read the raw maps from
+        an inference output) under ``no_grad``, and are kept out of the pair's parameters and state dict (a tuple is
+        not a submodule), so the optimizer, the EMA and ``.to()`` of the pair never touch them.
+        """
+        device = next(self.model_f.parameters()).device
+        judges = []
+        for m in (model_f, model_g):
+            j = deepcopy(m).float().to(device).eval()
+            for p in j.parameters():
+                p.requires_grad_(False)
+            judges.append(j)
+        self.judges = tuple(judges)
 
     def forward(self, x, *args, **kwargs):
         """Loss for a batch dict; f's predictions for an image tensor."""

@@ -93,7 +93,7 @@ def drop_verdicts(scores: np.ndarray, cls: np.ndarray, rate: float, balance: str
     return dropped
 
 
-def suggested_fix(label: torch.Tensor, match: dict, margin: float) -> tuple[torch.Tensor, torch.Tensor]:
+def suggested_fix(label: torch.Tensor, match: dict, margin: float, floor: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
     """The review's suggested box: the label moved by the ``agree`` gate (full strength) toward the mean of both
     models' detections; the label itself (weight 0) unless both models detect its class here.
 
@@ -102,13 +102,14 @@ def suggested_fix(label: torch.Tensor, match: dict, margin: float) -> tuple[torc
         match (dict): ``{"f": (1, 4), "g": (1, 4)}``, each model's best-overlapping detection of the labelled class;
             a model without one is left out.
         margin (float): ``agree_margin``.
+        floor (float): ``agree_floor``.
 
     Returns:
         fix (torch.Tensor): (1, 4) xyxy; weight (torch.Tensor): (1,) in [0, 1].
     """
     if len(match) < 2:
         return label, torch.zeros(1)
-    w, _ = agreement_weights(label, match["f"], match["g"], 1.0, margin)
+    w, _ = agreement_weights(label, match["f"], match["g"], 1.0, margin, floor=floor)
     return blend(label, (match["f"] + match["g"]) / 2, w), w
 
 
@@ -172,7 +173,7 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
                 if best_box is not None:
                     bx = xyxy2xywh(_to_original(best_box[1], hw, ori, rp))[0].tolist()
                     rec.update(dict(zip(("det_cx", "det_cy", "det_w", "det_h"), bx)))
-                fix, wt = suggested_fix(lab[j:j + 1], match, crit.cfg.agree_margin)
+                fix, wt = suggested_fix(lab[j:j + 1], match, crit.cfg.agree_margin, crit.cfg.agree_floor)
                 bx = xyxy2xywh(_to_original(fix, hw, ori, rp))[0].tolist()
                 rec.update({**dict(zip(("fix_cx", "fix_cy", "fix_w", "fix_h"), bx)), "fix_weight": float(wt[0])})
                 recs.append(rec)

@@ -505,7 +505,11 @@ class CoTeachTrainer(DetectionTrainer):
         buf = io.BytesIO()
         torch.save(ckpt_f, buf)
         data = buf.getvalue()
-        atomic_write_bytes(self.last, data)
+        judges = getattr(unwrap_model(self.model), "judges", None)
+        if judges is not None:  # agree-frozen: only last.pt (the resume file) carries the frozen judges
+            buf = io.BytesIO()
+            torch.save({**ckpt_f, "judges": tuple(self._snapshot(j) for j in judges)}, buf)
+        atomic_write_bytes(self.last, buf.getvalue())
         if self.best_fitness == self.fitness:
             atomic_write_bytes(self.best, data)
         if (self.save_period > 0) and (self.epoch % self.save_period == 0):
@@ -542,6 +546,8 @@ class CoTeachTrainer(DetectionTrainer):
             ckpt = {**ckpt, "ema": self._pair_from_ckpt(ckpt)}
         super()._load_checkpoint_state(ckpt)
         self.best_fitness_g = ckpt.get("best_fitness_g")
+        if self.has_peer and ckpt.get("judges") is not None:  # agree-frozen: the judges taken before the interruption
+            unwrap_model(self.model).freeze_judges(*ckpt["judges"])
 
     def resume_training(self, ckpt):
         """Resume epoch and state of both models (upstream 8.4.190 minus its end-to-end head branch)."""
@@ -641,6 +647,11 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
         trainer.rate_cap = float(cap)
         rate = min(rate, trainer.rate_cap)
     pair.rate = rate
+    if (trainer.has_peer and cfg.correct_gate == "agree-frozen" and cfg.box_correct > 0 and pair.judges is None
+            and cfg.noise_rate > 0 and forget_rate(trainer.epoch + 1, cfg.noise_rate, cfg.ramp_epochs) >= cfg.noise_rate):
+        src = trainer.ema.ema if trainer.ema is not None else pair  # the EMA models, as validated and shipped
+        pair.freeze_judges(src.model_f, src.model_g)
+        LOGGER.info(f"co-teaching: box correction judges frozen at epoch {trainer.epoch + 1} (agree-frozen)")
     if pair.criterion is not None:
         pair.criterion.mined = 0  # mined boxes are counted per epoch
         pair.criterion.moved_sum, pair.criterion.moved_n = 0.0, 0  # so is the share of moved boxes
