@@ -22,6 +22,8 @@ def test_defaults_are_the_papers():
         ({"noise_rate": 1.2}, "noise_rate"),
         ({"ramp_epochs": -3}, "ramp_epochs"),
         ({"sel_cls": -1}, "sel_cls"),
+        ({"agree_floor": 1.0}, "agree_floor"),
+        ({"correct_gate": "frozen"}, "correct_gate"),
     ],
 )
 def test_bad_values_name_the_key(kw, key):

@@ -49,6 +49,16 @@ def test_agree_median_gate_by_hand():
     assert torch.allclose(w, agreement_weights(t, own2, peer2, 1.0, 0.2)[0]) and abs(float(w[0]) - 1.0) < 1e-4
 
 
+def test_agreement_floor_by_hand():
+    t = torch.tensor([[0.0, 0.0, 10.0, 10.0]]).repeat(3, 1)
+    b = torch.tensor([[0.0, 0, 8, 10], [0.0, 0, 9.5, 10], [0.0, 0, 7, 10]])  # both models there: gaps 0.2, 0.05, 0.3
+    w, moved = agreement_weights(t, b, b.clone(), strength=1.0, margin=0.1, floor=0.1)
+    # (gap - floor) / margin: 1.0 at 0.2, nothing under the floor (0.05), capped at the strength beyond 0.2
+    assert torch.allclose(w, torch.tensor([1.0, 0.0, 1.0]), atol=1e-4) and moved.tolist() == [True, False, True]
+    w, _ = agreement_weights(t, b, b.clone(), strength=0.6, margin=0.2, floor=0.04)
+    assert torch.allclose(w, torch.tensor([0.48, 0.03, 0.6]), atol=1e-4)  # 0.6 · (0.16, 0.01, 0.26) / 0.2, capped
+
+
 def test_anchor_free_targets_round_trip_through_normalised_boxes():
     from tests.test_loss import decoded_and_assigned
 
@@ -251,3 +261,71 @@ def test_agree_gate_on_the_anchor_head():
     # the rejected sliver and the empty image have no positives; every object with positives moves when both models
     # place it at 80 % of its width, none when f fits the label (g's last side is judged by f there)
     assert abs(out["off"] - 0.8) < 1e-6 and out["fit"] == 0.0  # 4 of 5 objects
+
+
+def test_frozen_gate_moves_toward_the_judges_never_the_live_models():
+    from tests.test_loss import make_batch, make_model
+    from yolov5_coteach.config import CoTeachConfig
+    from yolov5_coteach.criterion import CoTeachCriterion
+    from yolov5_coteach.loss import AnchorFreeLoss
+
+    f, g = make_model(0), make_model(1)
+    batch = make_batch()
+    xywh = batch["bboxes"]
+    label = torch.cat([xywh[:, :2] - xywh[:, 2:] / 2, xywh[:, :2] + xywh[:, 2:] / 2], 1)
+    shrunk = label.clone()
+    shrunk[:, 2] = label[:, 0] + 0.8 * (label[:, 2] - label[:, 0])  # IoU 0.8 with the label
+    boxes = {"shrunk": shrunk, "label": label}
+
+    def run(judges, floor=0.0):
+        cfg = CoTeachConfig(box_correct=1.0, correct_gate="agree-frozen", agree_margin=0.2, agree_floor=floor,
+                            noise_rate=0.2)
+        crit = CoTeachCriterion(AnchorFreeLoss(f), AnchorFreeLoss(g), cfg)
+        crit.rate = 0.2
+        captured = {}
+        for side in ("f", "g"):
+            fam = getattr(crit, f"loss_{side}")
+            dec, orig = fam.decode, fam.masked_loss
+            fam.decode = lambda p, o=dec: p if isinstance(p, str) else o(p)  # a judge's "output" names its boxes
+            # the live models place every object at the shrunk box: the frozen gate must not listen to them
+            fam.peer_boxes = lambda d, a, b: ((boxes[d] if isinstance(d, str) else shrunk)[a.fg_rows],
+                                              torch.full((len(a.fg_rows),), 0.3))
+            fam.masked_loss = lambda d, a, *r, o=orig, s=side: captured.setdefault(s, a) and o(d, a, *r)
+        crit(f(batch["img"]), g(batch["img"]), batch, judge_preds=judges)
+        return crit, captured
+
+    for judges, floor, want_w in ((None, 0.0, 0.0),  # no judges yet: nothing moves, however the live models agree
+                                  (("shrunk", "shrunk"), 0.0, 1.0),  # both judges off the label alike: gap 0.2
+                                  (("shrunk", "shrunk"), 0.1, 0.5),  # the floor takes 0.1 of that gap
+                                  (("shrunk", "label"), 0.0, 0.0)):  # one judge fits the label: gap -0.2
+        crit, captured = run(judges, floor)
+        for side in ("f", "g"):  # both models get the same target, toward the judges' mean box
+            a = captured[side]
+            want = (label + want_w * (shrunk - label))[a.fg_rows] * 64
+            assert torch.allclose(a.target_bboxes[a.fg], want, atol=1e-3), (judges, floor, side)
+        assert crit.moved_share == (1.0 if want_w else 0.0)
+
+
+def test_pair_runs_the_judges_only_when_they_can_move_a_box():
+    from tests.test_loss import make_batch, make_model
+    from yolov5_coteach.pair import CoTeachPair
+
+    f, g = make_model(0), make_model(1)
+    pair = CoTeachPair(f, g, {"box_correct": 1.0, "correct_gate": "agree-frozen"})
+    batch = make_batch()
+    seen = []
+    pair.loss(batch)  # builds the criterion
+    pair.criterion.__class__ = type("Spy", (pair.criterion.__class__,), {
+        "__call__": lambda self, pf, pg, b, judge_preds=None: seen.append(judge_preds) or (torch.zeros(6), {})})
+    pair.rate = 0.2
+    pair.loss(batch)  # no judges taken yet
+    pair.freeze_judges(make_model(2), make_model(3))
+    pair.rate = 0.0
+    pair.loss(batch)  # the forget rate (and so the correction's ramp) is 0
+    pair.rate = 0.2
+    pair.loss(batch)
+    assert seen[:2] == [None, None] and len(seen[2]) == 2
+    assert all(not j.training and not any(p.requires_grad for p in j.parameters()) for j in pair.judges)
+    assert not any(k.startswith("judges") for k in pair.state_dict())  # not submodules: no optimizer, EMA or DDP
+    want = pair.judges[0](batch["img"])
+    assert torch.allclose(seen[2][0][1]["scores"], want[1]["scores"])  # f's judge, in eval mode
