@@ -86,7 +86,7 @@ def run_one(name: str, seed: int, args) -> dict:
     out = ROOT / "benchmarks" / "out" / "noisy_demo" / f"{name.replace('/', '_')}{tag}_s{seed}"
     done = out / "metrics.json"
     if done.exists() and not args.force:  # resumable: a finished run is not redone
-        return json.loads(done.read_text())
+        return with_last_epochs(json.loads(done.read_text()), out)
     if getattr(args, "cached_only", False):
         raise RuntimeError(f"{name} seed {seed}: not run yet ({out.name})")
     code = (
@@ -109,6 +109,27 @@ def run_one(name: str, seed: int, args) -> dict:
     if "g" in s:
         m["g"] = {k: s["g"][k] for k in ("metrics/mAP50(B)", "metrics/mAP50-95(B)")}
     done.write_text(json.dumps(m))
+    return with_last_epochs(m, out)
+
+
+LAST = 5  # epochs averaged by the second estimate (issue 15's independent benchmark reads the mean of the last 5)
+
+
+def with_last_epochs(m: dict, out: Path) -> dict:
+    """Add each model's mean validation mAP50-95 over the last ``LAST`` epochs (``results.csv``) as ``last5``.
+
+    The final validation of ``best.pt`` picks the best epoch on the very split it reports, and at 25 epochs the
+    per-epoch values still move by ±0.01–0.04: a mean over the last epochs is the steadier of the two estimates.
+    """
+    csv = out / "results.csv"
+    if not csv.exists():
+        return m
+    lines = [ln.split(",") for ln in csv.read_text().splitlines() if ln.strip()]
+    head, rows = [c.strip() for c in lines[0]], lines[1:][-LAST:]
+    for model, col in (("f", "metrics/mAP50-95(B)"), ("g", "metrics_g/mAP50-95(B)")):
+        if model in m and col in head:
+            i = head.index(col)
+            m[model]["last5"] = sum(float(r[i]) for r in rows) / len(rows)
     return m
 
 
@@ -143,11 +164,11 @@ def main():
         for seed in args.seeds:
             r = done[name, seed]
             if "g" in r:  # the pair's average: the fair single-number summary of a co-teaching run
-                r["f+g"] = {k: (r["f"][k] + r["g"][k]) / 2 for k in r["f"]}
+                r["f+g"] = {k: (r["f"][k] + r["g"][k]) / 2 for k in r["f"] if k in r["g"]}
             results.setdefault(name, []).append(r)
 
     def vals(name, key, model):
-        return [r[model][key] for r in results.get(name, []) if model in r]
+        return [r[model][key] for r in results.get(name, []) if model in r and key in r[model]]
 
     def mean(name, key, model="f"):
         v = vals(name, key, model)
@@ -160,15 +181,18 @@ def main():
     key = "metrics/mAP50-95(B)"
     lo, hi = mean("noisy", key), mean("clean", key)
     print(f"\n{args.cfg}, profile {args.profile}, seeds {args.seeds}, {args.epochs} epochs, imgsz {args.imgsz}")
-    print("| method | model | mAP50 | mAP50-95 (mean ± half-range) | gap closed (50-95) |\n|---|---|---|---|---|")
+    lo5, hi5 = mean("noisy", "last5"), mean("clean", "last5")
+    print("| method | model | mAP50 | mAP50-95 (mean ± half-range) | gap closed (50-95) | mAP50-95, mean of the last "
+          f"{LAST} epochs | gap closed (last {LAST}) |\n|---|---|---|---|---|---|---|")
     for name in results:
         for model in ("f", "g", "f+g"):
             if not vals(name, key, model):
                 continue
-            v = mean(name, key, model)
+            v, v5 = mean(name, key, model), mean(name, "last5", model)
             gap = (v - lo) / (hi - lo) if hi > lo else float("nan")
+            gap5 = (v5 - lo5) / (hi5 - lo5) if hi5 > lo5 else float("nan")
             print(f"| {name} | {model} | {mean(name, 'metrics/mAP50(B)', model):.3f} | {v:.3f} ± {spread(name, key, model):.3f} "
-                  f"| {gap:+.0%} |")
+                  f"| {gap:+.0%} | {v5:.3f} | {gap5:+.0%} |")
     cfg = "" if args.cfg == "yolov5n.yaml" else "_" + Path(args.cfg).stem
     out = ROOT / "benchmarks" / "out" / f"noisy_demo{cfg}_{args.profile}{'_' + args.tag if args.tag else ''}.json"
     out.write_text(json.dumps({"args": vars(args), "results": results}, indent=1))
