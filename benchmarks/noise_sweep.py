@@ -34,16 +34,20 @@ def score(r: dict, key: str = KEY) -> float:
     return sum(ms) / len(ms)
 
 
-def gap_table(results: dict, profiles: list[str], runs: list[str], seeds: list[int]) -> dict:
-    """Per profile and run: mean mAP50-95, its seed half-range, and the gap closed ``(v − noisy) / (clean − noisy)``."""
-    clean = [score(results["clean", "default", s]) for s in seeds if ("clean", "default", s) in results]
+def gap_table(results: dict, profiles: list[str], runs: list[str], seeds: list[int], key: str = KEY) -> dict:
+    """Per profile and run: mean mAP50-95, its seed half-range, and the gap closed ``(v − noisy) / (clean − noisy)``.
+
+    ``key``: ``metrics/mAP50-95(B)`` (the final validation of ``best.pt``) or ``last5`` (the mean of the last 5
+    epochs' validation, ``noisy_demo.with_last_epochs``)."""
+    score_ = lambda r: score(r, key)  # noqa: E731
+    clean = [score_(results["clean", "default", s]) for s in seeds if ("clean", "default", s) in results]
     hi = sum(clean) / len(clean) if clean else float("nan")
     table = {}
     for prof in profiles:
-        noisy = [score(results["noisy", prof, s]) for s in seeds if ("noisy", prof, s) in results]
+        noisy = [score_(results["noisy", prof, s]) for s in seeds if ("noisy", prof, s) in results]
         lo = sum(noisy) / len(noisy) if noisy else float("nan")
         for run in runs:
-            v = [score(results[run, prof, s]) for s in seeds if (run, prof, s) in results]
+            v = [score_(results[run, prof, s]) for s in seeds if (run, prof, s) in results]
             if not v:
                 continue
             m = sum(v) / len(v)
@@ -94,6 +98,8 @@ def main():
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--force", action="store_true")
     p.add_argument("--cached-only", action="store_true", help="only tabulate finished runs, train nothing")
+    p.add_argument("--estimate", choices=("best", "last5"), default="best",
+                   help="each run's number: the final validation of best.pt, or the mean of its last 5 epochs")
     p.add_argument("--tag", default="", help="name suffix of the co-teaching runs (use with --extra)")
     p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more train_coteach.py flags (co-teaching runs)")
     args = p.parse_args()
@@ -122,9 +128,10 @@ def main():
             except RuntimeError as e:  # one failed run is reported, the sweep goes on
                 failed.append(str(e))
                 print(f"FAILED {j}: {e}", flush=True)
-    table = gap_table(results, args.profiles, runs, args.seeds)
-    print(f"\n{args.cfg}, seeds {args.seeds}, {args.epochs} epochs, imgsz {args.imgsz}; mAP50-95 (f+g for pairs), "
-          "gap closed between Base (noisy) and clean")
+    key = KEY if args.estimate == "best" else "last5"
+    table = gap_table(results, args.profiles, runs, args.seeds, key)
+    print(f"\n{args.cfg}, seeds {args.seeds}, {args.epochs} epochs, imgsz {args.imgsz}; mAP50-95 (f+g for pairs; "
+          f"{'best.pt' if key == KEY else 'mean of the last 5 epochs'}), gap closed between Base (noisy) and clean")
     print("| profile | " + " | ".join(runs) + " |\n|---|" + "---|" * len(runs))
     for prof in args.profiles:
         cells = []
