@@ -33,7 +33,9 @@ object_reduce: mean # mean (paper) | min | max | sum
 # no noisy box); README "Why these defaults".
 select_balance: median # median | none (paper) | class
 drop_rule: peer # peer (paper: the peer's ranking drops a box) | both (only a box both models rank worst is dropped)
-box_gains: noisy # noisy (anchor-free head: box 3.0, dfl 3.0 unless given) | ultralytics (7.5, 1.5)
+# Anchor-free head: Ultralytics' gains. 'noisy' (box 3.0, dfl 3.0) trains faster on noisy boxes in 25 epochs but is
+# no better at 50 and costs at 100 (README "Training length"), so it is opt-in since session 12.
+box_gains: ultralytics # ultralytics (box 7.5, dfl 1.5 unless given) | noisy (3.0, 3.0)
 # Beyond the paper (issues 12, 15): objects both models detect at >= 0.5 that no label covers become boxes once the
 # forget rate is on (missed objects are no longer taught as background); null is the paper. README "Why these defaults".
 mine_conf: 0.5 # null (paper) | a confidence in (0, 1)

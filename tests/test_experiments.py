@@ -103,9 +103,11 @@ def test_method_rows_resolve_through_the_cli(tmp_path):
     paper, ours = cfg("Per-object co-teaching"), cfg("Per-object co-teaching (package defaults)")
     assert (paper.coteach_mode, paper.select_balance, paper.mine_conf, paper.box_gains) == (
         "per-object", "none", None, "ultralytics")
-    assert (ours.coteach_mode, ours.select_balance, ours.mine_conf, ours.box_gains) == ("per-object", "median", 0.5, "noisy")
+    assert (ours.coteach_mode, ours.select_balance, ours.mine_conf, ours.box_gains) == (
+        "per-object", "median", 0.5, "ultralytics")
     for row in ("Base", "Soft distillation", "Data distillation", "Base (ground truth)"):  # the paper's plain training
         assert cfg(row).box_gains == "ultralytics", row
-    assert cfg("Base (package defaults)").coteach_mode == "none" and cfg("Base (package defaults)").box_gains == "noisy"
+    base = cfg("Base (package defaults)")
+    assert base.coteach_mode == "none" and base.box_gains == "ultralytics"
     assert cfg("Standard co-teaching").coteach_mode == "per-image" and cfg("Standard co-teaching").mine_conf is None
 

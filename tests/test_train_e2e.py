@@ -297,18 +297,18 @@ def test_class_balance_and_mining_train(tiny_demo, tmp_path, cfg, balance):
     assert (t.save_dir / "review.csv").is_file()
 
 
-def test_noisy_label_gains_default_and_opt_out(tiny_demo, tmp_path):
-    """Anchor-free head: box 3.0 / dfl 3.0 by default, plain training included (issue 12); each gain the user gives
-    wins on its own; ``box_gains: ultralytics`` (the CLI's ``--box-gains ultralytics``) restores Ultralytics' 7.5 / 1.5.
+def test_noisy_label_gains_opt_in(tiny_demo, tmp_path):
+    """Anchor-free head: Ultralytics' box 7.5 / dfl 1.5 by default; ``box_gains: noisy`` (the CLI's ``--box-gains
+    noisy``) gives box 3.0 / dfl 3.0, plain training included (issue 12); each gain the user gives wins on its own.
     (The anchor head keeps the paper's 0.05: test_anchor_autoanchor_same_anchors_everywhere_and_not_on_resume.)"""
     base = {"model": "yolov5n.yaml", "data": str(tiny_demo), "project": str(tmp_path), "name": "g", "exist_ok": True,
             "device": "cpu", "imgsz": 64}
     gains = lambda **kw: (lambda a: (a.box, a.dfl))(CoTeachTrainer(overrides={**base, **kw}).args)  # noqa: E731
-    assert gains(coteach_mode="none") == gains() == (3.0, 3.0)
-    assert gains(box=5.0) == (5.0, 3.0) and gains(dfl=2.0) == (3.0, 2.0)
-    assert gains(box_gains="ultralytics") == (7.5, 1.5)
-    cli = resolve_overrides(get_args_parser().parse_args(["--data", str(tiny_demo), "--box-gains", "ultralytics"]))
-    assert cli["box_gains"] == "ultralytics"
+    assert gains() == gains(box_gains="ultralytics") == (7.5, 1.5)
+    assert gains(coteach_mode="none", box_gains="noisy") == gains(box_gains="noisy") == (3.0, 3.0)
+    assert gains(box=5.0, box_gains="noisy") == (5.0, 3.0) and gains(dfl=2.0, box_gains="noisy") == (3.0, 2.0)
+    cli = resolve_overrides(get_args_parser().parse_args(["--data", str(tiny_demo), "--box-gains", "noisy"]))
+    assert cli["box_gains"] == "noisy"
     with pytest.raises(ValueError, match="box_gains"):
         CoTeachTrainer(overrides={**base, "box_gains": "strong"})
 

@@ -60,8 +60,9 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="per-object, object selection: 'peer' (paper) drops what the peer ranks worst; 'both' (beyond "
                         "the paper) drops a box only when both models rank it among the worst")
     p.add_argument("--box-gains", choices=("noisy", "ultralytics"), default=None,
-                   help="anchor-free head, where --set box/dfl are not given: 'noisy' (default, beyond the paper) box 3.0, "
-                        "dfl 3.0 (less CIoU, more distribution-focal loss: robust to loose boxes); 'ultralytics' 7.5, 1.5")
+                   help="anchor-free head, where --set box/dfl are not given: 'ultralytics' (default) 7.5, 1.5; 'noisy' "
+                        "(beyond the paper) box 3.0, dfl 3.0: less CIoU, more distribution-focal loss, faster on noisy "
+                        "boxes in short runs (25 epochs), no better from 50 epochs on")
     p.add_argument("--box-correct", type=float, default=None,
                    help="beyond the paper: move box targets toward the peer's box where it sees the object, with this "
                         "strength (0 = off, the default; 0.5 = halfway at full confidence)")

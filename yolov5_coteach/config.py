@@ -79,11 +79,13 @@ class CoTeachConfig:
             dropped, for both models, only when each model ranks it among the worst; where one model has no positive
             on it, it is kept). On labels with nothing wrong the two rankings overlap little, so little is dropped;
             boxes that are plainly wrong are ranked high by both. Other modes ignore it.
-        box_gains: the anchor-free head's ``box`` and ``dfl`` loss gains, each where not given: ``noisy`` (beyond the
-            paper, issue 12; every mode, plain training included: ``box`` 3.0, ``dfl`` 3.0, i.e. less weight on the
-            CIoU term, which fits each loose box as drawn, and more on the distribution-focal term, whose expected
-            edge is a mean over the labels of similar objects) or ``ultralytics`` (its 7.5 and 1.5). A ``box`` or
-            ``dfl`` the user gives always wins; the anchor head keeps its own gains (the paper's) either way.
+        box_gains: the anchor-free head's ``box`` and ``dfl`` loss gains, each where not given: ``ultralytics`` (the
+            default: its 7.5 and 1.5) or ``noisy`` (beyond the paper, issue 12; every mode, plain training included:
+            ``box`` 3.0, ``dfl`` 3.0, i.e. less weight on the CIoU term, which fits each loose box as drawn, and more
+            on the distribution-focal term). ``noisy`` converges faster on noisy boxes and pays on short schedules
+            (25 epochs on the demo) but is neutral at 50 epochs and costs at 100 (README, "Training length"), so it
+            is opt-in since session 12. A ``box`` or ``dfl`` the user gives always wins; the anchor head keeps its own
+            gains (the paper's) either way.
         mine_conf: beyond the paper (issues 12, 15), default 0.5: once the forget rate is > 0, objects that *both*
             models detect above this confidence (same class, IoU ≥ 0.5 between them) and no label overlaps (IoU < 0.3)
             are added to the mini-batch's targets as boxes (co-mining of missed objects, ``mining.py``); ``None`` (the
@@ -111,7 +113,7 @@ class CoTeachConfig:
     drop_terms: str = "all"  # all (paper) | split (box and class terms selected apart)
     select_balance: str = "median"  # median (beyond the paper, issue 15) | none (paper: one raw ranking) | class
     drop_rule: str = "peer"  # peer (paper: the peer's ranking drops) | both (dropped only if both models rank it worst)
-    box_gains: str = "noisy"  # anchor-free head, unless box/dfl are given: noisy (box 3, dfl 3) | ultralytics (7.5, 1.5)
+    box_gains: str = "ultralytics"  # anchor-free head, unless box/dfl are given: ultralytics (7.5, 1.5) | noisy (3, 3)
     noise_rate: float = 0.2  # r̂ (paper 0.2)
     rate_cap: str = "none"  # none (paper) | mixture (cap r_e by the high-loss mode's share, 0 without one)
     ramp_epochs: int | None = None  # T_k; None = half of the epochs (paper: 150 of 300)

@@ -163,8 +163,8 @@ class CoTeachTrainer(DetectionTrainer):
         self.coteach = CoTeachConfig.from_dict(ct)
         if not ul.get("resume"):
             # each head's own gains unless given: the anchor head's are the paper's (λ_box 0.05, λ_cls 0.3; λ_obj is
-            # the key 'obj'), the anchor-free head's the noisy-label ones (issue 12, every mode) unless box_gains is
-            # 'ultralytics'; DDP workers and resumed runs already carry the resolved values
+            # the key 'obj'), the anchor-free head's Ultralytics' own unless box_gains is 'noisy' (issue 12, every
+            # mode); DDP workers and resumed runs already carry the resolved values
             anchor = is_anchor_model(ul.get("model"))
             gains = ANCHOR_GAINS if anchor else NOISY_LABEL_GAINS if self.coteach.box_gains == "noisy" else {}
             for k, v in gains.items():
@@ -611,8 +611,9 @@ class CoTeachTrainer(DetectionTrainer):
 
 
 ANCHOR_GAINS = {"box": 0.05, "cls": 0.3}  # the paper's (= YOLOv5 hyp.scratch-high) gains of the anchor head
-# the anchor-free head's gains for noisy labels (``box_gains: noisy``; Ultralytics: box 7.5, dfl 1.5). Measured on the
-# demo (README, "Loss gains for noisy boxes"): plain training on the default mix +0.021 mAP50-95, harsh +0.079
+# the anchor-free head's gains for noisy labels (``box_gains: noisy``, opt-in; Ultralytics: box 7.5, dfl 1.5). Measured
+# on the demo (README, "Loss gains for noisy boxes", "Training length"): at 25 epochs plain training on the default mix
+# +0.021 mAP50-95, harsh +0.079; at 50 epochs neutral, at 100 epochs −0.010 for the pair (mean of the last 5 epochs)
 NOISY_LABEL_GAINS = {"box": 3.0, "dfl": 3.0}
 
 
