@@ -212,24 +212,26 @@ class CoTeachCriterion:
                 t = label.to(jf.device)
                 w, moved = agreement_weights(t, jf, jg, strength, cfg.agree_margin, floor=cfg.agree_floor)
                 new = blend(t, (jf + jg) / 2, w)
-                fam.set_target_boxes(d, a, new, moved)
-                shares.append(float(moved.float().mean()) if len(moved) else 0.0)
-                continue
-            pb, pc = peer_fam.peer_boxes(d_peer, a, batch)
-            ob, oc = object_boxes(pb, pc, a.fg_rows, a.n_targets)
-            t = label.to(ob.device)
-            if cfg.correct_gate.startswith("agree"):  # the two models agree with each other more than with the label
-                own, _ = object_boxes(*fam.peer_boxes(d, a, batch), a.fg_rows, a.n_targets)
-                w, moved = agreement_weights(t, own, ob, strength, cfg.agree_margin,
-                                             center=cfg.correct_gate == "agree-median", floor=cfg.agree_floor)
-                new = blend(t, ob, w)
             else:
-                new, moved = corrected_targets(t, ob, oc, strength, cfg.correct_conf)
+                new, moved = self._peer_corrected(batch, label, strength, fam, d, a, peer_fam, d_peer)
             fam.set_target_boxes(d, a, new, moved)
             shares.append(float(moved.float().mean()) if len(moved) else 0.0)
         self.moved_share = shares[-1] if shares else 0.0
         self.moved_sum += sum(shares) / max(len(shares), 1)
         self.moved_n += 1
+
+    def _peer_corrected(self, batch, label, strength, fam, d, a, peer_fam, d_peer):
+        """One model's box targets under the live gates (``conf``, ``agree``, ``agree-median``): toward its peer."""
+        cfg = self.cfg
+        pb, pc = peer_fam.peer_boxes(d_peer, a, batch)
+        ob, oc = object_boxes(pb, pc, a.fg_rows, a.n_targets)
+        t = label.to(ob.device)
+        if cfg.correct_gate.startswith("agree"):  # the two models agree with each other more than with the label
+            own, _ = object_boxes(*fam.peer_boxes(d, a, batch), a.fg_rows, a.n_targets)
+            w, moved = agreement_weights(t, own, ob, strength, cfg.agree_margin,
+                                         center=cfg.correct_gate == "agree-median", floor=cfg.agree_floor)
+            return blend(t, ob, w), moved
+        return corrected_targets(t, ob, oc, strength, cfg.correct_conf)
 
     def correct_classes(self, batch: dict, *sides) -> None:
         """Soft class targets where the peer is confident an object is another class (``correction.py``), with the
