@@ -502,18 +502,15 @@ class CoTeachTrainer(DetectionTrainer):
         for stale in self.wdir.glob(".*.pt.tmp*"):  # left by a process killed mid-write (atomic_write_bytes)
             if stale.name.rsplit("tmp", 1)[-1] != str(os.getpid()):
                 stale.unlink(missing_ok=True)
-        buf = io.BytesIO()
-        torch.save(ckpt_f, buf)
-        data = buf.getvalue()
-        judges = getattr(unwrap_model(self.model), "judges", None)
-        if judges is not None:  # agree-frozen: only last.pt (the resume file) carries the frozen judges
-            buf = io.BytesIO()
-            torch.save({**ckpt_f, "judges": tuple(self._snapshot(j) for j in judges)}, buf)
-        atomic_write_bytes(self.last, buf.getvalue())
+        judges = unwrap_model(self.model).judges  # agree-frozen: only last.pt (the resume file) carries them
+        last = _serialize(ckpt_f if judges is None else {**ckpt_f, "judges": tuple(self._snapshot(j) for j in judges)})
+        atomic_write_bytes(self.last, last)
+        data = last if judges is None else None  # the judge-free bytes, serialised only if a file below needs them
         if self.best_fitness == self.fitness:
+            data = data or _serialize(ckpt_f)
             atomic_write_bytes(self.best, data)
         if (self.save_period > 0) and (self.epoch % self.save_period == 0):
-            atomic_write_bytes(self.wdir / f"epoch{self.epoch}.pt", data)
+            atomic_write_bytes(self.wdir / f"epoch{self.epoch}.pt", data or _serialize(ckpt_f))
         if g is not None:
             ckpt_g = {
                 "epoch": -1,  # a finished model, like a stripped checkpoint: resume goes through last.pt
@@ -524,11 +521,10 @@ class CoTeachTrainer(DetectionTrainer):
                 "coteach": {**self.coteach.to_dict(), "role": "g"},
                 **common,
             }
-            buf = io.BytesIO()
-            torch.save(ckpt_g, buf)
-            atomic_write_bytes(self.last_g, buf.getvalue())
+            data_g = _serialize(ckpt_g)
+            atomic_write_bytes(self.last_g, data_g)
             if self.best_fitness_g is not None and self.best_fitness_g == self.fitness_g:
-                atomic_write_bytes(self.best_g, buf.getvalue())
+                atomic_write_bytes(self.best_g, data_g)
         return True
 
     def _pair_from_ckpt(self, ckpt) -> CoTeachPair:
@@ -634,11 +630,17 @@ def is_anchor_model(model) -> bool:
     return is_anchor_cfg(model)
 
 
+def _serialize(obj) -> bytes:
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return buf.getvalue()
+
+
 def _update_forget_rate(trainer: CoTeachTrainer) -> None:
     """``on_train_epoch_start``: set r_e for this epoch (the paper counts epochs from 1)."""
     pair = unwrap_model(trainer.model)
     cfg = trainer.coteach
-    rate = forget_rate(trainer.epoch + 1, cfg.noise_rate, cfg.ramp_epochs) if trainer.has_peer else 0.0
+    rate = scheduled = forget_rate(trainer.epoch + 1, cfg.noise_rate, cfg.ramp_epochs) if trainer.has_peer else 0.0
     if trainer.has_peer and cfg.rate_cap == "mixture":  # beyond the paper: follow the previous epoch's scores
         seen = pair.criterion.pop_scores() if pair.criterion is not None else torch.zeros(0)
         cap = torch.tensor([mixture_cap(seen.numpy()) if len(seen) else 0.0])
@@ -648,8 +650,8 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
         trainer.rate_cap = float(cap)
         rate = min(rate, trainer.rate_cap)
     pair.rate = rate
-    if (trainer.has_peer and cfg.correct_gate == "agree-frozen" and cfg.box_correct > 0 and pair.judges is None
-            and cfg.noise_rate > 0 and forget_rate(trainer.epoch + 1, cfg.noise_rate, cfg.ramp_epochs) >= cfg.noise_rate):
+    if (cfg.correct_gate == "agree-frozen" and cfg.box_correct > 0 and pair.judges is None and cfg.noise_rate > 0
+            and scheduled >= cfg.noise_rate):  # the judges are taken when the (uncapped) schedule reaches r̂
         src = trainer.ema.ema if trainer.ema is not None else pair  # the EMA models, as validated and shipped
         pair.freeze_judges(src.model_f, src.model_g)
         LOGGER.info(f"co-teaching: box correction judges frozen at epoch {trainer.epoch + 1} (agree-frozen)")
