@@ -31,8 +31,10 @@ GRID = ((0.0, 0.2), (0.05, 0.1), (0.1, 0.1), (0.1, 0.2), (0.15, 0.1))  # (floor,
 
 
 def xyxy(b) -> torch.Tensor:
-    b = torch.as_tensor(np.asarray(b, dtype=np.float32).reshape(-1, 4))
-    return torch.cat([b[:, :2] - b[:, 2:] / 2, b[:, :2] + b[:, 2:] / 2], 1)
+    """Normalised ``cx cy w h`` (a label line's box) as an (n, 4) xyxy tensor."""
+    from yolov5_coteach.compat import xywh2xyxy
+
+    return xywh2xyxy(torch.tensor(b, dtype=torch.float32).reshape(-1, 4))
 
 
 def load_pair(run: Path, epoch: int | None, tmp: Path):

@@ -124,12 +124,12 @@ def with_last_epochs(m: dict, out: Path) -> dict:
     csv = out / "results.csv"
     if not csv.exists():
         return m
-    lines = [ln.split(",") for ln in csv.read_text().splitlines() if ln.strip()]
-    head, rows = [c.strip() for c in lines[0]], lines[1:][-LAST:]
+    import pandas as pd
+
+    rows = pd.read_csv(csv).rename(columns=str.strip).tail(LAST)
     for model, col in (("f", "metrics/mAP50-95(B)"), ("g", "metrics_g/mAP50-95(B)")):
-        if model in m and col in head:
-            i = head.index(col)
-            m[model]["last5"] = sum(float(r[i]) for r in rows) / len(rows)
+        if model in m and col in rows:
+            m[model]["last5"] = float(rows[col].mean())
     return m
 
 
