@@ -6,6 +6,15 @@ from yolov5_coteach.compat import bbox_iou
 from yolov5_coteach.correction import agreement_weights, corrected_targets, object_boxes
 
 
+def label_and_shrunk(batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """The batch's labels as normalised xyxy, and each cut to 80 % of its width (IoU 0.8 with the label)."""
+    xywh = batch["bboxes"]
+    label = torch.cat([xywh[:, :2] - xywh[:, 2:] / 2, xywh[:, :2] + xywh[:, 2:] / 2], 1)
+    shrunk = label.clone()
+    shrunk[:, 2] = label[:, 0] + 0.8 * (label[:, 2] - label[:, 0])
+    return label, shrunk
+
+
 def test_blend_and_gates_by_hand():
     t = torch.tensor([[0.0, 0.0, 10.0, 10.0], [0.0, 0.0, 10.0, 10.0], [0.0, 0.0, 10.0, 10.0]])
     p = torch.tensor([[2.0, 0.0, 12.0, 10.0], [2.0, 0.0, 12.0, 10.0], [30.0, 30.0, 40.0, 40.0]])
@@ -212,10 +221,7 @@ def test_criterion_agree_gate_moves_only_boxes_both_models_place_elsewhere():
 
     f, g = make_model(0), make_model(1)
     batch = make_batch()
-    xywh = batch["bboxes"]
-    label = torch.cat([xywh[:, :2] - xywh[:, 2:] / 2, xywh[:, :2] + xywh[:, 2:] / 2], 1)
-    shrunk = label.clone()
-    shrunk[:, 2] = label[:, 0] + 0.8 * (label[:, 2] - label[:, 0])  # 80 % of the width: IoU 0.8 with the label
+    label, shrunk = label_and_shrunk(batch)
     cfg = CoTeachConfig(box_correct=1.0, correct_gate="agree", agree_margin=0.2, noise_rate=0.2)
     for own_f, want_w in ((shrunk, 1.0), (label, 0.0)):  # f agrees with g off the label / f fits the label
         crit = CoTeachCriterion(AnchorFreeLoss(f), AnchorFreeLoss(g), cfg)
@@ -243,10 +249,7 @@ def test_agree_gate_on_the_anchor_head():
 
     f, g = _model(3), _model(3)
     batch = _batch(3)
-    xywh = batch["bboxes"]
-    label = torch.cat([xywh[:, :2] - xywh[:, 2:] / 2, xywh[:, :2] + xywh[:, 2:] / 2], 1)
-    shrunk = label.clone()
-    shrunk[:, 2] = label[:, 0] + 0.8 * (label[:, 2] - label[:, 0])
+    label, shrunk = label_and_shrunk(batch)
     cfg = CoTeachConfig(box_correct=1.0, correct_gate="agree", noise_rate=0.2)
     out = {}
     for own_f in ("off", "fit"):
@@ -271,10 +274,7 @@ def test_frozen_gate_moves_toward_the_judges_never_the_live_models():
 
     f, g = make_model(0), make_model(1)
     batch = make_batch()
-    xywh = batch["bboxes"]
-    label = torch.cat([xywh[:, :2] - xywh[:, 2:] / 2, xywh[:, :2] + xywh[:, 2:] / 2], 1)
-    shrunk = label.clone()
-    shrunk[:, 2] = label[:, 0] + 0.8 * (label[:, 2] - label[:, 0])  # IoU 0.8 with the label
+    label, shrunk = label_and_shrunk(batch)
     boxes = {"shrunk": shrunk, "label": label}
 
     def run(judges, floor=0.0):
