@@ -67,7 +67,8 @@ def matched_boxes(run: Path, root: Path, clean_dir: Path, epoch: int | None, img
                 if rec is None or not labels:
                     continue
                 missed = [tuple(m) for m in rec["missed"]]
-                twins = [c for c in read_boxes(clean_dir / f"{p.stem}.txt") if not any(np.allclose(c, m) for m in missed)]
+                twins = [c for c in read_boxes(clean_dir / f"{p.stem}.txt")
+                         if not any(np.allclose(c, m) for m in missed)]
                 for j, lab in enumerate(labels):
                     tag = rec["tags"][j] if j < len(rec["tags"]) else "?"
                     if tag in ("halluc", "background") or j >= len(twins):
@@ -84,7 +85,8 @@ def matched_boxes(run: Path, root: Path, clean_dir: Path, epoch: int | None, img
                             break
                         best.append(bx[int(iou.argmax())])
                     if len(best) == 2:
-                        rows.append({"tag": tag, "label": t[0], "twin": xyxy(twins[j][1:])[0], "f": best[0], "g": best[1]})
+                        rows.append({"tag": tag, "label": t[0], "twin": xyxy(twins[j][1:])[0],
+                                     "f": best[0], "g": best[1]})
     return pd.DataFrame(rows)
 
 

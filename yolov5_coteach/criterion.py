@@ -249,8 +249,8 @@ class CoTeachCriterion:
     def __call__(self, preds_f, preds_g, batch: dict, judge_preds=None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Loss of both models on one mini-batch.
 
-        ``judge_preds``: raw outputs ``(f, g)`` of the frozen judges on the same images (``correct_gate="agree-frozen"``,
-        once the trainer has taken them), or None.
+        ``judge_preds``: raw outputs ``(f, g)`` of the frozen judges on the same images
+        (``correct_gate="agree-frozen"``, once the trainer has taken them), or None.
 
         Returns:
             loss (torch.Tensor): (6,) f's then g's (box, cls, dfl) × batch size; ``loss.sum()`` is backpropagated,
