@@ -27,6 +27,7 @@ RATE_CAPS = ("none", "mixture")
 BALANCES = ("none", "class", "median")
 DROP_RULES = ("peer", "both")
 CORRECT_GATES = ("conf", "agree", "agree-median", "agree-frozen")
+SELECT_JUDGES = ("none", "max")
 BOX_GAINS = ("noisy", "ultralytics")
 BOX_TERMS = ("box", "dfl")  # where the object is: dropped together under drop_terms=split
 CLASS_TERMS = ("cls", "obj")  # what (and whether) it is
@@ -135,6 +136,9 @@ class CoTeachConfig:
     #                             | agree-frozen (the agreement of frozen snapshots of both models, taken at T_k)
     agree_margin: float = 0.2  # box correction, agree gate: the IoU gap at which the full strength is reached
     agree_floor: float = 0.0  # box correction, agree gates: a gap up to this moves nothing (full at floor + margin)
+    select_judges: str = "none"  # per-object selection: none (the live peer ranks) | max (the live peer's or the
+    #                              frozen judge's class-centred score, whichever is worse)
+    judge_epoch: int | None = None  # epoch whose start freezes the judges; None: when the forget rate reaches r̂
     missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
     mine_conf: float | None = 0.5  # add boxes both models detect above this and no label covers (paper: None, off)
     review: bool = True  # pairs: write review.csv (every train box's verdict, confident unlabelled detections) at the end
@@ -155,6 +159,11 @@ class CoTeachConfig:
     def weights(self) -> dict[str, float]:
         """λ of each selection term, e.g. ``{"box": 0.05, "cls": 0.3}``."""
         return {t: float(getattr(self, f"sel_{t}")) for t in self.terms}
+
+    @property
+    def needs_judges(self) -> bool:
+        """Whether training takes frozen judges: for the ``agree-frozen`` gate or for judged selection."""
+        return (self.correct_gate == "agree-frozen" and float(self.box_correct) > 0) or self.select_judges != "none"
 
     def validate(self) -> CoTeachConfig:
         """Raise ``ValueError`` naming the offending key if any value is out of range."""
@@ -195,6 +204,9 @@ class CoTeachConfig:
             raise ValueError(f"coteach key 'agree_margin' must be in (0, 1], got {self.agree_margin}")
         if not 0.0 <= float(self.agree_floor) < 1.0:
             raise ValueError(f"coteach key 'agree_floor' must be in [0, 1), got {self.agree_floor}")
+        _in("select_judges", SELECT_JUDGES)
+        if self.judge_epoch is not None and int(self.judge_epoch) < 1:
+            raise ValueError(f"coteach key 'judge_epoch' must be >= 1 (or None), got {self.judge_epoch}")
         for key in ("missed_conf", "mine_conf"):
             v = getattr(self, key)
             if v is not None and not 0.0 < float(v) < 1.0:
@@ -210,6 +222,7 @@ class CoTeachConfig:
                 raise ValueError(f"coteach key '{k}' must be >= 0, got {getattr(self, k)}")
         self.noise_rate = float(self.noise_rate)
         self.ramp_epochs = None if self.ramp_epochs is None else int(self.ramp_epochs)
+        self.judge_epoch = None if self.judge_epoch is None else int(self.judge_epoch)
         return self
 
     def resolve_ramp(self, epochs: int) -> CoTeachConfig:

@@ -29,7 +29,7 @@ def object_scores(terms: dict[str, torch.Tensor], a, cfg: CoTeachConfig) -> tupl
 
 
 def select_over_batch(per_term: dict[str, torch.Tensor], valid: torch.Tensor, rate: float, cfg: CoTeachConfig,
-                      groups: torch.Tensor | None = None):
+                      groups: torch.Tensor | None = None, judge_term: dict[str, torch.Tensor] | None = None):
     """Keep mask of this process's candidates, ranked among the whole mini-batch's (all DDP ranks' candidates).
 
     Args:
@@ -40,16 +40,27 @@ def select_over_batch(per_term: dict[str, torch.Tensor], valid: torch.Tensor, ra
         groups (torch.Tensor, optional): (n,) the candidates' labelled classes: each class is ranked apart
             (``select_balance=class``) or its scores divided by the class's median before one ranking
             (``select_balance=median``); None ranks them all together.
+        judge_term (dict[str, torch.Tensor], optional): A frozen judge's terms on the same candidates
+            (``select_judges=max``): the peer's and the judge's scores are each divided by their (class's) median
+            and a candidate is ranked by the larger, so what either finds unusually costly goes.
 
     Returns:
         (torch.Tensor): (n,) bool, the candidates to train on.
     """
     names = list(per_term)
-    cols = [per_term[t] for t in names] + ([groups.to(valid.device).float()] if groups is not None else [])
+    jnames = list(judge_term or {})
+    cols = ([per_term[t] for t in names] + [judge_term[t] for t in jnames]
+            + ([groups.to(valid.device).float()] if groups is not None else []))
     values, valid_all, mine = gather_candidates(torch.stack(cols, 1), valid)
     score = combine_terms({t: values[:, i] for i, t in enumerate(names)}, cfg.weights, valid_all, cfg.select_combine)
     g = values[:, -1].long() if groups is not None else None
-    if cfg.select_balance == "median" and g is not None:  # one overall median cannot change the ranking
+    if jnames:  # two rankers on one scale: each centred on its own (class) median, the worse verdict counts
+        judged = combine_terms({t: values[:, len(names) + i] for i, t in enumerate(jnames)}, cfg.weights, valid_all,
+                               cfg.select_combine)
+        score = torch.maximum(center_per_group(score, valid_all, g), center_per_group(judged, valid_all, g))
+        if cfg.select_balance == "median":
+            g = None
+    elif cfg.select_balance == "median" and g is not None:  # one overall median cannot change the ranking
         score, g = center_per_group(score, valid_all, g), None
     return select_small_loss_per_group(score, rate, valid=valid_all, groups=g)[mine]
 
@@ -87,7 +98,8 @@ class CoTeachCriterion:
         names = tuple(loss_f.loss_names)
         self.loss_names = names + (tuple(f"g_{n}" for n in names) + ("keep_f", "keep_g") if loss_g else ())
 
-    def keep_masks(self, peer_terms: dict[str, torch.Tensor], a, classes: torch.Tensor | None = None):
+    def keep_masks(self, peer_terms: dict[str, torch.Tensor], a, classes: torch.Tensor | None = None,
+                   judge_terms: dict[str, torch.Tensor] | None = None):
         """Turn the peer's per-positive selection terms into keep / ignore masks over this model's anchors.
 
         Args:
@@ -110,10 +122,11 @@ class CoTeachCriterion:
             keep_img = select_over_batch(per_term, has, self.rate, cfg) | ~has  # images without positives kept
             keep[fg] = keep_img[a.fg_images]
             return keep, a.expand_images(~keep_img), None  # a dropped image is removed from the loss entirely
-        keeps, has, spread = self.candidate_keeps(peer_terms, a, classes)
+        keeps, has, spread = self.candidate_keeps(peer_terms, a, classes, judge_terms)
         return _spread_keeps(keeps, spread, fg)
 
-    def candidate_keeps(self, peer_terms: dict[str, torch.Tensor], a, classes: torch.Tensor | None = None):
+    def candidate_keeps(self, peer_terms: dict[str, torch.Tensor], a, classes: torch.Tensor | None = None,
+                        judge_terms: dict[str, torch.Tensor] | None = None):
         """The peer's verdict per candidate in per-object mode, before it is spread over this model's anchors.
 
         Returns:
@@ -131,31 +144,38 @@ class CoTeachCriterion:
             if classes is None:
                 raise ValueError(f"select_balance={cfg.select_balance} needs the batch's classes")
             classes = _box_classes(classes, fg.device)
+        judged = None
         if cfg.select == "object":
             per_term, has = aggregate_terms(peer_terms, cfg.weights, a.fg_rows, a.n_targets, cfg.object_reduce)
+            if judge_terms is not None:
+                judged, _ = aggregate_terms(judge_terms, cfg.weights, a.fg_rows, a.n_targets, cfg.object_reduce)
             spread = a.fg_rows
             groups = classes if balanced else None
         else:
             per_term, has = aggregate_terms(peer_terms, cfg.weights)
+            if judge_terms is not None:
+                judged, _ = aggregate_terms(judge_terms, cfg.weights)
             spread = slice(None)
             groups = classes[a.fg_rows] if balanced else None
         if cfg.drop_terms == "all":
-            return {"all": select_over_batch(per_term, has, self.rate, cfg, groups)}, has, spread
+            return {"all": select_over_batch(per_term, has, self.rate, cfg, groups, judged)}, has, spread
         keeps = {}
         for name, group in (("box", BOX_TERMS), ("cls", CLASS_TERMS)):
             sub = {t: v for t, v in per_term.items() if t in group}
+            jsub = None if judged is None else {t: v for t, v in judged.items() if t in group}
             # a group with no selection term (e.g. select_loss=cls for the box group) is never dropped
-            keeps[name] = select_over_batch(sub, has, self.rate, cfg, groups) if sub else torch.ones_like(has)
+            keeps[name] = select_over_batch(sub, has, self.rate, cfg, groups, jsub) if sub else torch.ones_like(has)
         return keeps, has, spread
 
-    def joint_keep_masks(self, peer_on_f, a_f, peer_on_g, a_g, classes: torch.Tensor | None = None):
+    def joint_keep_masks(self, peer_on_f, a_f, peer_on_g, a_g, classes: torch.Tensor | None = None,
+                         judge_on_f=None, judge_on_g=None):
         """``drop_rule=both``: each object is dropped for both models only when each model's ranking drops it.
 
         g's ranking of the objects (on f's positives) and f's (on g's positives) are joined per object
         (``selection.keep_unless_both_drop``), then spread over each model's own positives.
         """
-        by_g, has_g, spread_f = self.candidate_keeps(peer_on_f, a_f, classes)
-        by_f, has_f, spread_g = self.candidate_keeps(peer_on_g, a_g, classes)
+        by_g, has_g, spread_f = self.candidate_keeps(peer_on_f, a_f, classes, judge_on_f)
+        by_f, has_f, spread_g = self.candidate_keeps(peer_on_g, a_g, classes, judge_on_g)
         joint = {k: keep_unless_both_drop(by_g[k], has_g, by_f[k], has_f) for k in by_g}
         return _spread_keeps(joint, spread_f, a_f.fg), _spread_keeps(joint, spread_g, a_g.fg)
 
@@ -278,6 +298,7 @@ class CoTeachCriterion:
             a_f = lf_fam.with_background_ignored(a_f, seen)
             a_g = lg_fam.with_background_ignored(a_g, seen)
         cls_f = cls_g = None
+        judges = None if judge_preds is None else (lf_fam.decode(judge_preds[0]), lg_fam.decode(judge_preds[1]))
         collect = self.cfg.rate_cap != "none"  # the scores are needed even at rate 0, to set the next epoch's cap
         if self.rate > 0 or collect:
             sig = self.cfg.select_signal
@@ -286,14 +307,17 @@ class CoTeachCriterion:
             if collect:
                 self.record_scores(peer_on_f, a_f, batch.get("cls"))
                 self.record_scores(peer_on_g, a_g, batch.get("cls"))
+            judge_on_f = judge_on_g = None
+            if judges is not None and self.cfg.select_judges != "none":  # the frozen g judges f's boxes, and back
+                judge_on_f = lg_fam.selection_terms(judges[1], a_f, batch, sig)
+                judge_on_g = lf_fam.selection_terms(judges[0], a_g, batch, sig)
             if self.rate > 0 and self.cfg.drop_rule == "both" and self.cfg.coteach_mode == "per-object":
                 (keep_f, ignore_f, cls_f), (keep_g, ignore_g, cls_g) = self.joint_keep_masks(
-                    peer_on_f, a_f, peer_on_g, a_g, batch.get("cls"))
+                    peer_on_f, a_f, peer_on_g, a_g, batch.get("cls"), judge_on_f, judge_on_g)
             elif self.rate > 0:
-                keep_f, ignore_f, cls_f = self.keep_masks(peer_on_f, a_f, batch.get("cls"))
-                keep_g, ignore_g, cls_g = self.keep_masks(peer_on_g, a_g, batch.get("cls"))
+                keep_f, ignore_f, cls_f = self.keep_masks(peer_on_f, a_f, batch.get("cls"), judge_on_f)
+                keep_g, ignore_g, cls_g = self.keep_masks(peer_on_g, a_g, batch.get("cls"), judge_on_g)
         if self.rate > 0 and self.cfg.box_correct > 0:  # after the selection, which judges the labels as given
-            judges = None if judge_preds is None else (lf_fam.decode(judge_preds[0]), lg_fam.decode(judge_preds[1]))
             self.correct_boxes(batch, (lf_fam, d_f, a_f, lg_fam, d_g), (lg_fam, d_g, a_g, lf_fam, d_f), judges=judges)
         if self.rate > 0 and self.cfg.class_correct > 0:
             self.correct_classes(batch, (lf_fam, a_f, lg_fam, d_g), (lg_fam, a_g, lf_fam, d_f))

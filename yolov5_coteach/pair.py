@@ -39,7 +39,7 @@ class CoTeachPair(nn.Module):
         self.coteach = cfg.to_dict()
         self.criterion = None
         self.rate = 0.0  # forget rate r_e, set by the trainer at each epoch start
-        self.judges = None  # (f, g) frozen snapshots for correct_gate="agree-frozen"; a tuple, so not submodules
+        self.judges = None  # (f, g) frozen snapshots (agree-frozen gate, select_judges); a tuple, so not submodules
         for k in ("stride", "names", "nc", "yaml", "args"):
             if hasattr(model_f, k):
                 setattr(self, k, getattr(model_f, k))
@@ -84,13 +84,14 @@ class CoTeachPair(nn.Module):
             img = batch["img"]
             preds = (self.model_f(img), self.model_g(img) if self.model_g is not None else None)
         judge_preds = None
-        if self.judges is not None and self.criterion.cfg.box_correct > 0 and self.rate > 0:
+        if self.judges is not None and self.criterion.cfg.needs_judges and self.rate > 0:
             with torch.no_grad():  # frozen: their outputs are targets, never trained
                 judge_preds = tuple(j(batch["img"]) for j in self.judges)
         return self.criterion(preds[0], preds[1], batch, judge_preds=judge_preds)
 
     def freeze_judges(self, model_f: nn.Module, model_g: nn.Module) -> None:
-        """Take frozen copies of ``model_f`` and ``model_g`` (e.g. both EMA models) as the ``agree-frozen`` judges.
+        """Take frozen copies of ``model_f`` and ``model_g`` (e.g. both EMA models) as the judges (``agree-frozen``
+        box correction, ``select_judges``).
 
         They run in eval mode (their BatchNorm statistics stay as taken; both loss families read the raw maps from
         an inference output) under ``no_grad``, and are kept out of the pair's parameters and state dict (a tuple is

@@ -650,11 +650,13 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
         trainer.rate_cap = float(cap)
         rate = min(rate, trainer.rate_cap)
     pair.rate = rate
-    if (cfg.correct_gate == "agree-frozen" and cfg.box_correct > 0 and pair.judges is None and cfg.noise_rate > 0
-            and scheduled >= cfg.noise_rate):  # the judges are taken when the (uncapped) schedule reaches r̂
+    if trainer.has_peer and cfg.needs_judges and pair.judges is None and cfg.noise_rate > 0 and (
+            trainer.epoch + 1 >= cfg.judge_epoch if cfg.judge_epoch is not None
+            else scheduled >= cfg.noise_rate):  # by default taken when the (uncapped) schedule reaches r̂
         src = trainer.ema.ema if trainer.ema is not None else pair  # the EMA models, as validated and shipped
         pair.freeze_judges(src.model_f, src.model_g)
-        LOGGER.info(f"co-teaching: box correction judges frozen at epoch {trainer.epoch + 1} (agree-frozen)")
+        LOGGER.info(f"co-teaching: judges frozen at epoch {trainer.epoch + 1} "
+                    f"({'select_judges=' + cfg.select_judges if cfg.select_judges != 'none' else 'agree-frozen'})")
     if pair.criterion is not None:
         pair.criterion.mined = 0  # mined boxes are counted per epoch
         pair.criterion.moved_sum, pair.criterion.moved_n = 0.0, 0  # so is the share of moved boxes
