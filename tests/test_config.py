@@ -24,6 +24,8 @@ def test_defaults_are_the_papers():
         ({"sel_cls": -1}, "sel_cls"),
         ({"agree_floor": 1.0}, "agree_floor"),
         ({"correct_gate": "frozen"}, "correct_gate"),
+        ({"select_judges": "min"}, "select_judges"),
+        ({"judge_epoch": 0}, "judge_epoch"),
     ],
 )
 def test_bad_values_name_the_key(kw, key):

@@ -306,7 +306,7 @@ def test_frozen_gate_moves_toward_the_judges_never_the_live_models():
         assert crit.moved_share == (1.0 if want_w else 0.0)
 
 
-def test_pair_runs_the_judges_only_when_they_can_move_a_box():
+def test_pair_runs_the_judges_only_when_they_can_move_a_box_or_rank_one():
     from tests.test_loss import make_batch, make_model
     from yolov5_coteach.pair import CoTeachPair
 
@@ -329,3 +329,13 @@ def test_pair_runs_the_judges_only_when_they_can_move_a_box():
     assert not any(k.startswith("judges") for k in pair.state_dict())  # not submodules: no optimizer, EMA or DDP
     want = pair.judges[0](batch["img"])
     assert torch.allclose(seen[2][0][1]["scores"], want[1]["scores"])  # f's judge, in eval mode
+    for coteach, runs in (({"select_judges": "max"}, True), ({"box_correct": 1.0}, False)):  # conf gate: no judges
+        pair = CoTeachPair(make_model(0), make_model(1), coteach)
+        pair.loss(batch)
+        seen.clear()
+        pair.criterion.__class__ = type("Spy", (pair.criterion.__class__,), {
+            "__call__": lambda self, pf, pg, b, judge_preds=None: seen.append(judge_preds) or (torch.zeros(6), {})})
+        pair.freeze_judges(make_model(2), make_model(3))
+        pair.rate = 0.2
+        pair.loss(batch)
+        assert (seen[0] is not None) == runs, coteach

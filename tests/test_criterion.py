@@ -113,6 +113,70 @@ def test_median_balance_drops_what_is_bad_for_its_class_without_a_quota():
     assert dropped == {"none": [14, 15], "class": [7, 15], "median": [6, 7]}
 
 
+def test_judged_selection_drops_what_either_the_peer_or_the_frozen_judge_finds_costly():
+    # 8 boxes of one class, rate 0.25 -> keep ceil(6) = 6, drop 2. The live peer finds box 6 costly (4.0) and has
+    # learned box 7 (0.5); the frozen judge finds box 7 costly (10 against its median 2). Centred on their medians
+    # (live: 1.2, the lower middle; judge: 2) the larger of the two is [1, 1, 1, 1.083, 1.167, 1.25, 3.33, 5]:
+    # boxes 6 and 7 go. The live peer alone drops 5 and 6.
+    from yolov5_coteach.criterion import select_over_batch
+
+    live = torch.tensor([1.0, 1.1, 1.2, 1.3, 1.4, 1.5, 4.0, 0.5])
+    judge = torch.tensor([2.0] * 7 + [10.0])
+    valid = torch.ones(8, dtype=torch.bool)
+    cfg = CoTeachConfig(select_balance="median")
+    zero = torch.zeros(8)
+    alone = select_over_batch({"box": zero, "cls": live}, valid, 0.25, cfg)
+    judged = select_over_batch({"box": zero, "cls": live}, valid, 0.25, cfg, judge_term={"box": zero, "cls": judge})
+    assert (~alone).nonzero().view(-1).tolist() == [5, 6]
+    assert (~judged).nonzero().view(-1).tolist() == [6, 7]
+    # with classes, each ranker is centred per class: class 1's judge scores are all large (a hard class), not noisy
+    groups = torch.tensor([0] * 8 + [1] * 8)
+    judged = select_over_batch({"box": torch.zeros(16), "cls": torch.cat([live, live])}, torch.ones(16, dtype=torch.bool),
+                               0.25, cfg, groups, {"box": torch.zeros(16), "cls": torch.cat([judge, judge * 5])})
+    assert (~judged).nonzero().view(-1).tolist() == [6, 7, 14, 15]
+
+
+class JudgedFamily(FakeFamily):
+    """A fake family whose terms depend on whose predictions it reads: a judge's "output" is its name."""
+
+    def __init__(self, opinion, judges):
+        super().__init__(opinion)
+        self.judges = judges  # name -> (M,) cls term of that judge
+
+    def decode(self, preds):
+        return preds if isinstance(preds, str) else super().decode(preds)
+
+    def selection_terms(self, d, a, batch, signal):
+        if isinstance(d, str):
+            return {"box": torch.zeros(4), "cls": self.judges[d].clone(), "dfl": torch.zeros(4)}
+        return super().selection_terms(d, a, batch, signal)
+
+
+def test_criterion_ranks_each_model_by_the_peers_frozen_judge_too():
+    # the live models find nothing costly; f's judge marks object 0, g's judge object 3. f is judged by g's judge
+    # (drops object 3), g by f's judge (drops object 0); without judges (or with select_judges none) only ties decide
+    tables = {"jf": torch.tensor([9.0, 1.0, 1.0, 1.0]), "jg": torch.tensor([1.0, 1.0, 1.0, 9.0])}
+    live = torch.tensor([1.0, 1.0, 1.0, 1.0])
+    for mode, judges, want_f, want_g in (("max", ("jf", "jg"), [3], [0]), ("max", None, None, None),
+                                          ("none", ("jf", "jg"), None, None)):
+        f, g = JudgedFamily(live, tables), JudgedFamily(live, tables)
+        crit = CoTeachCriterion(f, g, _cfg(select_judges=mode, select_balance="none"))
+        crit.rate = 0.25  # 4 objects -> keep 3
+        crit(None, None, {}, judge_preds=judges)
+        dropped = {}
+        for r, fam in (("f", f), ("g", g)):
+            keep = fam.seen[0][torch.tensor([[True, True, False, False], [True, False, True, False]])]
+            dropped[r] = (~keep).nonzero().view(-1).tolist()
+        if want_f is not None:
+            assert dropped == {"f": want_f, "g": want_g}, (mode, judges)
+        else:  # the judges are not read: the same verdicts as a criterion never given any
+            f0, g0 = FakeFamily(live), FakeFamily(live)
+            ref = CoTeachCriterion(f0, g0, _cfg(select_balance="none"))
+            ref.rate = 0.25
+            ref(None, None, {})
+            assert f.seen[0].tolist() == f0.seen[0].tolist() and g.seen[0].tolist() == g0.seen[0].tolist()
+
+
 def test_median_balance_without_classes_is_the_papers_ranking_and_class_balance_needs_them():
     keeps = {}
     for balance in ("none", "median"):
