@@ -6,7 +6,8 @@ augmentation: for model f, the score its peer g gives the box (each ``l_sel`` te
 box, then combined, exactly as training scores objects), and vice versa. At the target rate r̂ it "drops" the
 highest-scoring share — as the selection ranks them: divided by each class's median under ``select_balance=median``,
 per class under ``class``, and only where both models' readings drop a box under ``drop_rule=both``
-(``review.drop_verdicts``) — and reports, per model:
+(``review.drop_verdicts``), and with ``select_judges=max`` on the larger of the peer's and the peer's frozen judge's
+centred scores, once the judges exist — and reports, per model:
 
 - ``precision``: of the dropped boxes, the share truly noisy; ``recall``: of the noisy boxes, the share dropped;
 - ``recall_<type>``: the share of each noise type dropped; ``auroc``: P(a noisy box outranks a clean one);
@@ -127,6 +128,10 @@ class NoiseProbe:
         if crit is None:
             return {}
         models = {"f": pair.model_f, "g": pair.model_g}
+        from .compat import unwrap_model
+
+        judges = getattr(unwrap_model(trainer.model), "judges", None) if crit.cfg.select_judges != "none" else None
+        judged = {"f": [], "g": []}  # select_judges: the peer's frozen judge's scores, ranked with the peer's
         losses = {"f": [], "g": []}
         other = "weighted" if crit.cfg.select_signal == "hard" else "hard"
         losses_other = {"f": [], "g": []}  # the other signal, for its AUROC only (ablation for free)
@@ -135,6 +140,8 @@ class NoiseProbe:
             batch = trainer.preprocess_batch(batch)
             preds = {r: m(batch["img"]) for r, m in models.items()}
             dec = {r: crit.loss_f.decode(preds[r]) for r in models}
+            if judges is not None:
+                dec_j = {r: crit.loss_f.decode(j(batch["img"])) for r, j in zip(("f", "g"), judges)}
             n_t = int(batch["cls"].shape[0])
             bidx = batch["batch_idx"].long().tolist()
             per_img = {}
@@ -159,18 +166,31 @@ class NoiseProbe:
                     obj, has = object_scores(terms, a, crit.cfg)
                     obj = torch.where(has, obj, torch.full_like(obj, float("nan")))
                     store[me].append(obj.cpu().numpy()[valid_rows])
+                if judges is not None:
+                    terms = crit.loss_f.selection_terms(dec_j[peer], a, batch, crit.cfg.select_signal)
+                    obj, has = object_scores(terms, a, crit.cfg)
+                    obj = torch.where(has, obj, torch.full_like(obj, float("nan")))
+                    judged[me].append(obj.cpu().numpy()[valid_rows])
         from .review import drop_verdicts
 
         cfg = crit.cfg
         cls = np.concatenate(classes) if classes else np.zeros(0, int)
         scores = {r: np.concatenate(losses[r]) if losses[r] else np.zeros(0) for r in ("f", "g")}
-        dropped = {r: drop_verdicts(scores[r], cls, rate, cfg.select_balance) for r in ("f", "g")}
+        balance = cfg.select_balance
+        if judges is not None:  # as the judged selection ranks them: each ranker centred, the worse verdict counts
+            groups = None if balance == "none" or not len(cls) else torch.from_numpy(cls)
+            for r in ("f", "g"):
+                live, jud = (torch.from_numpy(np.asarray(x, float)) for x in (scores[r], np.concatenate(judged[r])))
+                scores[r] = torch.maximum(center_per_group(live, groups=groups, min_count=1),
+                                          center_per_group(jud, groups=groups, min_count=1)).double().numpy()
+            balance = "class" if balance == "class" else "none"  # already centred
+        dropped = {r: drop_verdicts(scores[r], cls, rate, balance) for r in ("f", "g")}
         if cfg.drop_rule == "both" and cfg.coteach_mode == "per-object":
             dropped["f"] = dropped["g"] = dropped["f"] & dropped["g"]
         out = {}
         for r in ("f", "g"):
             ranked = scores[r]  # the AUROC of the scores as the selection ranks them
-            if cfg.select_balance == "median" and len(ranked):
+            if balance == "median" and len(ranked):
                 ranked = center_per_group(torch.from_numpy(ranked), groups=torch.from_numpy(cls),
                                           min_count=1).double().numpy()
             q = selection_quality(ranked, tags, rate, dropped[r])
