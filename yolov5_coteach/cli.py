@@ -71,6 +71,13 @@ def get_args_parser() -> argparse.ArgumentParser:
                         "'agree' where the two models agree with each other more than with the label (loose boxes); "
                         "'agree-median' where they do so more than is usual in the batch; 'agree-frozen' where two "
                         "frozen snapshots of the pair (taken when the forget rate reaches r̂) do so, moving toward them")
+    p.add_argument("--select-judges", choices=("none", "max"), default=None,
+                   help="beyond the paper: 'max' ranks each object by the larger of its peer's and its peer's frozen "
+                        "judge's class-centred score (judges: snapshots of both EMA models, see --judge-epoch), so a "
+                        "label the live pair has learned to fit is still dropped if the judge found it costly; "
+                        "default none")
+    p.add_argument("--judge-epoch", type=int, default=None,
+                   help="epoch whose start freezes the judges (default: when the forget rate reaches r̂)")
     p.add_argument("--class-correct", type=float, default=None,
                    help="beyond the paper: where the peer is confident a box is another class, train it on a soft "
                         "target mixing the label with the peer's class distribution, with this strength (0 = off)")
@@ -140,6 +147,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "class_correct": args.class_correct, "rate_cap": args.rate_cap,
         "select_balance": args.select_balance, "mine_conf": args.mine_conf,
         "drop_rule": args.drop_rule, "box_gains": args.box_gains, "correct_gate": args.correct_gate,
+        "select_judges": args.select_judges, "judge_epoch": args.judge_epoch,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
     ov.update({k: None for k in ("missed_conf", "mine_conf") if flags[k] == OFF})  # 'off' beats a hyp's value
