@@ -171,19 +171,16 @@ class NoiseProbe:
                     obj, has = object_scores(terms, a, crit.cfg)
                     obj = torch.where(has, obj, torch.full_like(obj, float("nan")))
                     judged[me].append(obj.cpu().numpy()[valid_rows])
-        from .review import drop_verdicts
+        from .review import drop_verdicts, judged_scores
 
         cfg = crit.cfg
         cls = np.concatenate(classes) if classes else np.zeros(0, int)
         scores = {r: np.concatenate(losses[r]) if losses[r] else np.zeros(0) for r in ("f", "g")}
         balance = cfg.select_balance
         if judges is not None:  # as the judged selection ranks them: each ranker centred, the worse verdict counts
-            groups = None if balance == "none" or not len(cls) else torch.from_numpy(cls)
             for r in ("f", "g"):
-                live, jud = (torch.from_numpy(np.asarray(x, float)) for x in (scores[r], np.concatenate(judged[r])))
-                scores[r] = torch.maximum(center_per_group(live, groups=groups, min_count=1),
-                                          center_per_group(jud, groups=groups, min_count=1)).double().numpy()
-            balance = "class" if balance == "class" else "none"  # already centred
+                scores[r], b = judged_scores(scores[r], np.concatenate(judged[r]), cls, cfg.select_balance)
+            balance = b
         dropped = {r: drop_verdicts(scores[r], cls, rate, balance) for r in ("f", "g")}
         if cfg.drop_rule == "both" and cfg.coteach_mode == "per-object":
             dropped["f"] = dropped["g"] = dropped["f"] & dropped["g"]

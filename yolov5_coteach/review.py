@@ -6,8 +6,9 @@ without augmentation. For each labelled box the queue holds each model's selecti
 rate's top share over the whole train set (``dropped_f`` / ``dropped_g``: the global reading of the per-batch
 selection, per labelled class under ``select_balance=class``, on scores divided by their class's median under
 ``select_balance=median``; under ``drop_rule=both`` a box counts as dropped by both only where both readings drop
-it; a box with no positive anchor has no score, is never
-trained on and is not counted as dropped, but ranks as most suspect), and each model's best-overlapping detection (class, confidence, IoU with the label, box): a suggested
+it; with ``select_judges=max`` and judges taken, ``judge_f`` / ``judge_g`` hold the score of the peer's frozen judge
+and ``score_*`` the larger of the two class-centred scores, as that selection ranks them; a box with no positive
+anchor has no score, is never trained on and is not counted as dropped, but ranks as most suspect), and each model's best-overlapping detection (class, confidence, IoU with the label, box): a suggested
 correction. ``fix_*`` is the label moved by the ``agree`` gate of box correction (``correction.agreement_weights``, full
 strength, ``agree_margin`` of the run) toward the mean of both models' detections where both name the labelled class:
 ``fix_weight`` 0 where the models fit the label, up to 1 where they agree with each other well away from it (a loose
@@ -35,8 +36,8 @@ from .compat import xywh2xyxy, xyxy2xywh
 from .correction import agreement_weights, blend
 from .selection import center_per_group
 
-COLUMNS = ("kind", "image", "box", "cls", "cx", "cy", "w", "h", "score_f", "score_g", "dropped_f", "dropped_g",
-           "det_cls_f", "det_conf_f", "det_iou_f", "det_cls_g", "det_conf_g", "det_iou_g",
+COLUMNS = ("kind", "image", "box", "cls", "cx", "cy", "w", "h", "score_f", "score_g", "judge_f", "judge_g",
+           "dropped_f", "dropped_g", "det_cls_f", "det_conf_f", "det_iou_f", "det_cls_g", "det_conf_g", "det_iou_g",
            "det_cx", "det_cy", "det_w", "det_h", "fix_cx", "fix_cy", "fix_w", "fix_h", "fix_weight", "suspect")
 
 
@@ -60,6 +61,24 @@ def rank01(x: np.ndarray) -> np.ndarray:
     r = np.empty(len(x))
     r[np.argsort(x, kind="stable")] = np.arange(len(x))
     return r / max(len(x) - 1, 1)
+
+
+def judged_scores(live: np.ndarray, judge: np.ndarray, cls: np.ndarray, balance: str = "none"):
+    """``select_judges=max`` over a whole set of boxes: the peer's and the judge's scores, each divided by its class's
+    median (``balance`` ``median`` or ``class``; one median for ``none``), and the larger kept, as the selection ranks
+    them. Returns the scores and the ``balance`` to give ``drop_verdicts`` for them (already centred: ``none``, or
+    ``class`` to keep the quota per class).
+
+    Examples:
+        >>> s, b = judged_scores(np.array([1.0, 1.0, 1.0, 4.0]), np.array([2.0, 2.0, 8.0, 2.0]), np.zeros(4, int))
+        >>> s.tolist(), b
+        ([1.0, 1.0, 4.0, 4.0], 'none')
+    """
+    groups = None if balance == "none" or not len(cls) else torch.from_numpy(np.asarray(cls))
+    live, judge = (torch.from_numpy(np.asarray(x, float)) for x in (live, judge))
+    s = torch.maximum(center_per_group(live, groups=groups, min_count=1), center_per_group(judge, groups=groups,
+                                                                                           min_count=1))
+    return s.double().numpy(), ("class" if balance == "class" else "none")
 
 
 @torch.no_grad()
@@ -129,6 +148,9 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
     ds = trainer.build_dataset(trainer.data["train"], mode="val", batch=trainer.batch_size)
     loader = build_dataloader(ds, trainer.batch_size, 0, shuffle=False, rank=-1)
     models = {"f": pair.model_f, "g": pair.model_g}
+    from .compat import unwrap_model
+
+    judges = getattr(unwrap_model(trainer.model), "judges", None) if crit.cfg.select_judges != "none" else None
     recs = []
     for batch in loader:
         batch = trainer.preprocess_batch(batch)
@@ -142,6 +164,11 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
             terms = crit.loss_f.selection_terms(dec[peer], a, batch, crit.cfg.select_signal)
             s, has = object_scores(terms, a, crit.cfg)
             scores[me] = torch.where(has, s, torch.full_like(s, float("nan"))).cpu()
+            if judges is not None:  # the peer's frozen judge on the same boxes
+                j = judges[0 if peer == "f" else 1]
+                terms = crit.loss_f.selection_terms(crit.loss_f.decode(j(img)), a, batch, crit.cfg.select_signal)
+                s, has = object_scores(terms, a, crit.cfg)
+                scores[f"judge_{me}"] = torch.where(has, s, torch.full_like(s, float("nan"))).cpu()
         dets = {r: non_max_suppression(preds[r], conf_thres=0.05, iou_thres=0.6, nc=len(trainer.data["names"]))
                 for r in models}
         bidx = batch["batch_idx"].long().cpu()
@@ -158,7 +185,8 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
             for j in range(len(rows)):
                 rec = {"kind": "label", "image": rel, "box": j, "cls": int(cls[j]),
                        **dict(zip(("cx", "cy", "w", "h"), lab_n[j].tolist())),
-                       "score_f": float(scores["f"][rows[j]]), "score_g": float(scores["g"][rows[j]])}
+                       "score_f": float(scores["f"][rows[j]]), "score_g": float(scores["g"][rows[j]]),
+                       **{k: float(scores[k][rows[j]]) for k in ("judge_f", "judge_g") if k in scores}}
                 best_box, match = None, {}
                 for r in ("f", "g"):
                     if len(d[r]):
@@ -196,8 +224,16 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
     labels = [r for r in recs if r["kind"] == "label"]
     rate = float(crit.rate)
     cls = np.array([r["cls"] for r in labels])
-    dropped = {role: drop_verdicts(np.array([r[f"score_{role}"] for r in labels], float), cls, rate,
-                                   crit.cfg.select_balance) for role in ("f", "g")}
+    balance = crit.cfg.select_balance
+    if judges is not None and labels:  # as the judged selection ranks them
+        for role in ("f", "g"):
+            s, b = judged_scores(np.array([r[f"score_{role}"] for r in labels], float),
+                                 np.array([r[f"judge_{role}"] for r in labels], float), cls, balance)
+            for r, v in zip(labels, s):
+                r[f"score_{role}"] = float(v)
+        balance = b
+    dropped = {role: drop_verdicts(np.array([r[f"score_{role}"] for r in labels], float), cls, rate, balance)
+               for role in ("f", "g")}
     if crit.cfg.drop_rule == "both" and crit.cfg.coteach_mode == "per-object":  # dropped only where both rankings drop
         dropped["f"] = dropped["g"] = dropped["f"] & dropped["g"]
     for role in ("f", "g"):
