@@ -397,3 +397,22 @@ def test_frozen_judges_taken_at_full_rate_kept_out_of_training_and_resumed(tiny_
                    if v.is_floating_point())
     assert not all(torch.allclose(v.float(), got["ema"][k].float(), atol=1e-2)
                    for k, v in got["j"][0].state_dict().items() if v.is_floating_point())
+
+
+@pytest.mark.parametrize("cfg", ["yolov5n.yaml", "yolov5n-anchor.yaml"])
+def test_judged_selection_takes_judges_at_judge_epoch_and_the_review_ranks_with_them(tiny_demo, tmp_path, cfg):
+    import pandas as pd
+
+    args = get_args_parser().parse_args(["--data", str(tiny_demo), "--project", str(tmp_path), *COMMON,
+                                         "--epochs", "2", "--name", "sj", "--cfg", cfg, "--select-judges", "max",
+                                         "--judge-epoch", "2"])
+    t = CoTeachTrainer(overrides=resolve_overrides(args))
+    taken = {}
+    t.add_callback("on_train_batch_start", lambda tr: taken.setdefault(tr.epoch, tr.model.judges is not None))
+    t.train()
+    assert taken == {0: False, 1: True}  # at full rate from epoch 1 (T_k 1), but judges only from epoch 2
+    r = pd.read_csv(t.save_dir / "review.csv")
+    lab = r[r.kind == "label"]
+    assert lab.judge_f.notna().any() and lab.judge_g.notna().any()
+    scored = lab.score_f.notna()
+    assert 0 < lab.dropped_f[scored].mean() < 0.6  # about r̂ = 0.3 of the scored boxes, on the judged ranking
