@@ -115,9 +115,9 @@ def test_median_balance_drops_what_is_bad_for_its_class_without_a_quota():
 
 def test_judged_selection_drops_what_either_the_peer_or_the_frozen_judge_finds_costly():
     # 8 boxes of one class, rate 0.25 -> keep ceil(6) = 6, drop 2. The live peer finds box 6 costly (4.0) and has
-    # learned box 7 (0.5); the frozen judge finds box 7 costly (10 against its median 2). Centred on their medians
-    # (live: 1.2, the lower middle; judge: 2) the larger of the two is [1, 1, 1, 1.083, 1.167, 1.25, 3.33, 5]:
-    # boxes 6 and 7 go. The live peer alone drops 5 and 6.
+    # learned box 7 (0.5); the frozen judge finds box 7 costly (10; its other scores tie at 2, broken by position).
+    # Ranked in [0, 1]: live [1, 2, 3, 4, 5, 6, 7, 0] / 7, judge [0, 1, 2, 3, 4, 5, 6, 7] / 7; the larger rank is
+    # [1, 2, 3, 4, 5, 6, 7, 7] / 7: boxes 6 and 7 go. The live peer alone drops 5 and 6.
     from yolov5_coteach.criterion import select_over_batch
 
     live = torch.tensor([1.0, 1.1, 1.2, 1.3, 1.4, 1.5, 4.0, 0.5])
@@ -129,7 +129,12 @@ def test_judged_selection_drops_what_either_the_peer_or_the_frozen_judge_finds_c
     judged = select_over_batch({"box": zero, "cls": live}, valid, 0.25, cfg, judge_term={"box": zero, "cls": judge})
     assert (~alone).nonzero().view(-1).tolist() == [5, 6]
     assert (~judged).nonzero().view(-1).tolist() == [6, 7]
-    # with classes, each ranker is centred per class: class 1's judge scores are all large (a hard class), not noisy
+    # a judge whose scores barely spread (0.90 ... 0.97, as an early model's do) is heard as much: ranks, not scores
+    flat = torch.tensor([0.90, 0.91, 0.92, 0.93, 0.94, 0.95, 0.96, 0.97])
+    judged = select_over_batch({"box": zero, "cls": live}, valid, 0.25, cfg, judge_term={"box": zero, "cls": flat})
+    assert (~judged).nonzero().view(-1).tolist() == [6, 7]
+    # with classes, each ranker is centred per class first: class 1's judge scores are all 5x (a hard class, not
+    # noise), so each class loses its own boxes 6 and 7
     groups = torch.tensor([0] * 8 + [1] * 8)
     judged = select_over_batch({"box": torch.zeros(16), "cls": torch.cat([live, live])}, torch.ones(16, dtype=torch.bool),
                                0.25, cfg, groups, {"box": torch.zeros(16), "cls": torch.cat([judge, judge * 5])})
@@ -153,28 +158,22 @@ class JudgedFamily(FakeFamily):
 
 
 def test_criterion_ranks_each_model_by_the_peers_frozen_judge_too():
-    # the live models find nothing costly; f's judge marks object 0, g's judge object 3. f is judged by g's judge
-    # (drops object 3), g by f's judge (drops object 0); without judges (or with select_judges none) only ties decide
-    tables = {"jf": torch.tensor([9.0, 1.0, 1.0, 1.0]), "jg": torch.tensor([1.0, 1.0, 1.0, 9.0])}
-    live = torch.tensor([1.0, 1.0, 1.0, 1.0])
-    for mode, judges, want_f, want_g in (("max", ("jf", "jg"), [3], [0]), ("max", None, None, None),
-                                          ("none", ("jf", "jg"), None, None)):
-        f, g = JudgedFamily(live, tables), JudgedFamily(live, tables)
+    # rate 0.5: each model keeps 2 of its 4 objects. g finds f's object 3 costly, g's judge f's object 1; f finds
+    # g's object 0 costly, f's judge g's object 2. Ranks (in thirds): f by g [0, 1, 2, 3], by g's judge [0, 3, 1, 2]
+    # -> max [0, 3, 2, 3]: f drops 1 and 3 (2 and 3 by g alone); g by f [3, 0, 1, 2], by f's judge [0, 1, 3, 2]
+    # -> max [3, 1, 3, 2]: g drops 0 and 2 (0 and 3 by f alone)
+    tables = {"jf": torch.tensor([0.1, 0.2, 9.0, 0.3]), "jg": torch.tensor([0.1, 9.0, 0.2, 0.3])}
+    live_f, live_g = torch.tensor([5.0, 0.1, 0.2, 0.3]), torch.tensor([0.1, 0.2, 0.3, 5.0])
+    fg = torch.tensor([[True, True, False, False], [True, False, True, False]])
+    for mode, judges, want in (("max", ("jf", "jg"), {"f": [1, 3], "g": [0, 2]}),
+                               ("max", None, {"f": [2, 3], "g": [0, 3]}),  # no judges taken yet
+                               ("none", ("jf", "jg"), {"f": [2, 3], "g": [0, 3]})):  # judges there, not asked
+        f, g = JudgedFamily(live_f, tables), JudgedFamily(live_g, tables)
         crit = CoTeachCriterion(f, g, _cfg(select_judges=mode, select_balance="none"))
-        crit.rate = 0.25  # 4 objects -> keep 3
+        crit.rate = 0.5
         crit(None, None, {}, judge_preds=judges)
-        dropped = {}
-        for r, fam in (("f", f), ("g", g)):
-            keep = fam.seen[0][torch.tensor([[True, True, False, False], [True, False, True, False]])]
-            dropped[r] = (~keep).nonzero().view(-1).tolist()
-        if want_f is not None:
-            assert dropped == {"f": want_f, "g": want_g}, (mode, judges)
-        else:  # the judges are not read: the same verdicts as a criterion never given any
-            f0, g0 = FakeFamily(live), FakeFamily(live)
-            ref = CoTeachCriterion(f0, g0, _cfg(select_balance="none"))
-            ref.rate = 0.25
-            ref(None, None, {})
-            assert f.seen[0].tolist() == f0.seen[0].tolist() and g.seen[0].tolist() == g0.seen[0].tolist()
+        dropped = {r: (~fam.seen[0][fg]).nonzero().view(-1).tolist() for r, fam in (("f", f), ("g", g))}
+        assert dropped == want, (mode, judges)
 
 
 def test_median_balance_without_classes_is_the_papers_ranking_and_class_balance_needs_them():

@@ -19,6 +19,7 @@ from .selection import (
     center_per_group,
     combine_terms,
     keep_unless_both_drop,
+    normalized_rank,
     select_small_loss_per_group,
 )
 
@@ -42,7 +43,10 @@ def select_over_batch(per_term: dict[str, torch.Tensor], valid: torch.Tensor, ra
             (``select_balance=median``); None ranks them all together.
         judge_term (dict[str, torch.Tensor], optional): A frozen judge's terms on the same candidates
             (``select_judges=max``): the peer's and the judge's scores are each divided by their (class's) median
-            and a candidate is ranked by the larger, so what either finds unusually costly goes.
+            and ranked in the batch, and a candidate is ranked by the larger rank, so what either finds unusually
+            costly goes. Ranks, not the centred scores: an early judge's scores spread far less than the live
+            peer's (on the demo a judge of epoch 10 gives nearly every box ≈ 0.9), so its doubts would never reach
+            the top of a ranking on the scores themselves.
 
     Returns:
         (torch.Tensor): (n,) bool, the candidates to train on.
@@ -54,10 +58,11 @@ def select_over_batch(per_term: dict[str, torch.Tensor], valid: torch.Tensor, ra
     values, valid_all, mine = gather_candidates(torch.stack(cols, 1), valid)
     score = combine_terms({t: values[:, i] for i, t in enumerate(names)}, cfg.weights, valid_all, cfg.select_combine)
     g = values[:, -1].long() if groups is not None else None
-    if jnames:  # two rankers on one scale: each centred on its own (class) median, the worse verdict counts
+    if jnames:  # two rankers: each centred on its (class) median and ranked, the worse rank counts
         judged = combine_terms({t: values[:, len(names) + i] for i, t in enumerate(jnames)}, cfg.weights, valid_all,
                                cfg.select_combine)
-        score = torch.maximum(center_per_group(score, valid_all, g), center_per_group(judged, valid_all, g))
+        score = torch.maximum(normalized_rank(center_per_group(score, valid_all, g), valid_all),
+                              normalized_rank(center_per_group(judged, valid_all, g), valid_all))
         if cfg.select_balance == "median":
             g = None
     elif cfg.select_balance == "median" and g is not None:  # one overall median cannot change the ranking

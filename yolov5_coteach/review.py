@@ -34,7 +34,7 @@ import torch
 
 from .compat import xywh2xyxy, xyxy2xywh
 from .correction import agreement_weights, blend
-from .selection import center_per_group
+from .selection import center_per_group, normalized_rank
 
 COLUMNS = ("kind", "image", "box", "cls", "cx", "cy", "w", "h", "score_f", "score_g", "judge_f", "judge_g",
            "dropped_f", "dropped_g", "det_cls_f", "det_conf_f", "det_iou_f", "det_cls_g", "det_conf_g", "det_iou_g",
@@ -65,20 +65,23 @@ def rank01(x: np.ndarray) -> np.ndarray:
 
 def judged_scores(live: np.ndarray, judge: np.ndarray, cls: np.ndarray, balance: str = "none"):
     """``select_judges=max`` over a whole set of boxes: the peer's and the judge's scores, each divided by its class's
-    median (``balance`` ``median`` or ``class``; one median for ``none``), and the larger kept, as the selection ranks
-    them. Returns the scores and the ``balance`` to give ``drop_verdicts`` for them (already centred: ``none``, or
-    ``class`` to keep the quota per class).
+    median (``balance`` ``median`` or ``class``; one median for ``none``) and ranked in [0, 1], the larger rank kept,
+    as the selection ranks them. Returns the scores and the ``balance`` to give ``drop_verdicts`` for them (already
+    centred: ``none``, or ``class`` to keep the quota per class).
 
     Examples:
-        >>> s, b = judged_scores(np.array([1.0, 1.0, 1.0, 4.0]), np.array([2.0, 2.0, 8.0, 2.0]), np.zeros(4, int))
-        >>> s.tolist(), b
-        ([1.0, 1.0, 4.0, 4.0], 'none')
+        >>> s, b = judged_scores(np.array([1.0, 2.0, 3.0, 4.0]), np.array([0.9, 0.8, 1.0, 0.7]), np.zeros(4, int))
+        >>> s.round(3).tolist(), b
+        ([0.667, 0.333, 1.0, 1.0], 'none')
     """
     groups = None if balance == "none" or not len(cls) else torch.from_numpy(np.asarray(cls))
-    live, judge = (torch.from_numpy(np.asarray(x, float)) for x in (live, judge))
-    s = torch.maximum(center_per_group(live, groups=groups, min_count=1), center_per_group(judge, groups=groups,
-                                                                                           min_count=1))
-    return s.double().numpy(), ("class" if balance == "class" else "none")
+    ranks = []
+    for x in (live, judge):
+        x = torch.from_numpy(np.asarray(x, float))
+        ranks.append(normalized_rank(center_per_group(x, groups=groups, min_count=1), ~x.isnan()))
+    s = torch.maximum(*ranks).double().numpy()
+    s[np.isnan(np.asarray(live, float))] = np.nan  # a box with no positive stays unscored
+    return s, ("class" if balance == "class" else "none")
 
 
 @torch.no_grad()
