@@ -136,8 +136,9 @@ def test_judged_selection_drops_what_either_the_peer_or_the_frozen_judge_finds_c
     # with classes, each ranker is centred per class first: class 1's judge scores are all 5x (a hard class, not
     # noise), so each class loses its own boxes 6 and 7
     groups = torch.tensor([0] * 8 + [1] * 8)
-    judged = select_over_batch({"box": torch.zeros(16), "cls": torch.cat([live, live])}, torch.ones(16, dtype=torch.bool),
-                               0.25, cfg, groups, {"box": torch.zeros(16), "cls": torch.cat([judge, judge * 5])})
+    zero16, valid16 = torch.zeros(16), torch.ones(16, dtype=torch.bool)
+    judged = select_over_batch({"box": zero16, "cls": torch.cat([live, live])}, valid16, 0.25, cfg, groups,
+                               {"box": zero16, "cls": torch.cat([judge, judge * 5])})
     assert (~judged).nonzero().view(-1).tolist() == [6, 7, 14, 15]
 
 
