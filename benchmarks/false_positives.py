@@ -50,11 +50,9 @@ def _xyxy(boxes: list, size: int) -> torch.Tensor:
 
 
 def _iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    from yolov5_coteach.compat import bbox_iou
+    import torchvision
 
-    if not len(a) or not len(b):
-        return torch.zeros(len(a), len(b))
-    return bbox_iou(a[:, None, :], b[None, :, :], xywh=False).squeeze(-1)
+    return torchvision.ops.box_iou(a.float(), b.float())  # (len(a), len(b)), empty sides included
 
 
 def classify(det_xyxy, det_cls, det_conf, boxes: list, distractors: list, size: int) -> dict[str, int]:
