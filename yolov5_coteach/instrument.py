@@ -7,7 +7,7 @@ box, then combined, exactly as training scores objects), and vice versa. At the 
 highest-scoring share — as the selection ranks them: divided by each class's median under ``select_balance=median``,
 per class under ``class``, and only where both models' readings drop a box under ``drop_rule=both``
 (``review.drop_verdicts``), and with ``select_judges=max`` on the larger of the peer's and the peer's frozen judge's
-centred scores, once the judges exist — and reports, per model:
+class-centred ranks (``review.judged_scores``), once the judges exist — and reports, per model:
 
 - ``precision``: of the dropped boxes, the share truly noisy; ``recall``: of the noisy boxes, the share dropped;
 - ``recall_<type>``: the share of each noise type dropped; ``auroc``: P(a noisy box outranks a clean one);
