@@ -65,8 +65,8 @@ class CoTeachConfig:
             judges never learn from the moved targets, so the gate cannot feed itself). ``agree_floor``: a gap up to
             this moves nothing (the weight is ``min(1, (gap − floor) / margin)``).
         select_judges, judge_epoch: beyond the paper (issue 12): ``max`` ranks each candidate (per-object mode) by
-            the larger of two scores, each divided by its class's median in the batch: its peer's, and that of the
-            peer's *judge*, a frozen snapshot of the peer's EMA model taken at the start of epoch ``judge_epoch``
+            the larger of two ranks in the mini-batch, each of a score divided by its class's median: its peer's, and
+            that of the peer's *judge*, a frozen snapshot of the peer's EMA model taken at the start of epoch ``judge_epoch``
             (None: when the forget rate reaches r̂). The live pair learns to fit labels it was once right to doubt
             (on the demo a consistently hallucinated kind of object); the judge keeps its early doubt. ``none``: the
             live peer alone (the paper). The judges are the ones ``agree-frozen`` box correction uses.
@@ -143,7 +143,7 @@ class CoTeachConfig:
     agree_margin: float = 0.2  # box correction, agree gate: the IoU gap at which the full strength is reached
     agree_floor: float = 0.0  # box correction, agree gates: a gap up to this moves nothing (full at floor + margin)
     select_judges: str = "none"  # per-object selection: none (the live peer ranks) | max (the live peer's or the
-    #                              frozen judge's class-centred score, whichever is worse)
+    #                              frozen judge's rank of the class-centred score, whichever is worse)
     judge_epoch: int | None = None  # epoch whose start freezes the judges; None: when the forget rate reaches r̂
     missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
     mine_conf: float | None = 0.5  # add boxes both models detect above this and no label covers (paper: None, off)
