@@ -66,8 +66,8 @@ class CoTeachConfig:
             this moves nothing (the weight is ``min(1, (gap − floor) / margin)``).
         select_judges, judge_epoch: beyond the paper (issue 12): ``max`` ranks each candidate (per-object mode) by
             the larger of two ranks in the mini-batch, each of a score divided by its class's median: its peer's, and
-            that of the peer's *judge*, a frozen snapshot of the peer's EMA model taken at the start of epoch ``judge_epoch``
-            (None: when the forget rate reaches r̂). The live pair learns to fit labels it was once right to doubt
+            that of the peer's *judge*, a frozen snapshot of the peer's EMA model taken at the start of epoch
+            ``judge_epoch`` (None: when the forget rate reaches r̂). The live pair learns to fit labels it was once right to doubt
             (on the demo a consistently hallucinated kind of object); the judge keeps its early doubt. ``none``: the
             live peer alone (the paper). The judges are the ones ``agree-frozen`` box correction uses.
         class_correct: beyond the paper (issue 12): where the peer is confident (≥ ``correct_conf``) an object is
