@@ -67,9 +67,9 @@ class CoTeachConfig:
         select_judges, judge_epoch: beyond the paper (issue 12): ``max`` ranks each candidate (per-object mode) by
             the larger of two ranks in the mini-batch, each of a score divided by its class's median: its peer's, and
             that of the peer's *judge*, a frozen snapshot of the peer's EMA model taken at the start of epoch
-            ``judge_epoch`` (None: when the forget rate reaches r̂). The live pair learns to fit labels it was once right to doubt
-            (on the demo a consistently hallucinated kind of object); the judge keeps its early doubt. ``none``: the
-            live peer alone (the paper). The judges are the ones ``agree-frozen`` box correction uses.
+            ``judge_epoch`` (None: when the forget rate reaches r̂). The live pair learns to fit labels it was once
+            right to doubt (on the demo a consistently hallucinated kind of object); the judge keeps its early doubt.
+            ``none``: the live peer alone (the paper). The judges are the ones ``agree-frozen`` box correction uses.
         class_correct: beyond the paper (issue 12): where the peer is confident (≥ ``correct_conf``) an object is
             another class, its class target becomes ``(1 − w)·onehot + w·p_peer``, ``w = class_correct · ramp · conf``.
         missed_conf: beyond the paper (issue 12): background anchors (anchor head: cells) where *both* models
