@@ -2,8 +2,9 @@
 
 For every train box of a demo-generated dataset the injector knows its noise tag and (unless hallucinated) its clean
 twin. Joined with ``review.csv`` (what the pair dropped at the final forget rate), this prints per tag the share of
-boxes dropped by f and g, and for loose boxes the mean IoU with their clean box among the dropped and the kept (does
-the selection pick the loosest?), the review's suggested fix (the ``agree`` gate of box correction, offline: the
+boxes dropped by f and g, per tag and labelled class the share dropped by either (where the fixed budget r̂ goes:
+clean boxes of a hard class, or the noisy ones), and for loose boxes the mean IoU with their clean box among the
+dropped and the kept (does the selection pick the loosest?), the review's suggested fix (the ``agree`` gate of box correction, offline: the
 share of each tag it moves, and each tag's mean IoU with its clean box before and after the fix), plus the share of
 confident unlabelled detections that are real missed objects.
 
@@ -53,7 +54,7 @@ def analyse(run: Path, root: Path) -> dict:
         iou = iou_xywh(noisy[j][1:], kept_clean[j][1:]) if twin else float("nan")
         fixed = (iou_xywh((r["fix_cx"], r["fix_cy"], r["fix_w"], r["fix_h"]), kept_clean[j][1:])
                  if twin and "fix_cx" in r and not pd.isna(r["fix_cx"]) else float("nan"))
-        rows.append({"tag": tags[j] if j < len(tags) else "?", "dropped_f": bool(r["dropped_f"]),
+        rows.append({"tag": tags[j] if j < len(tags) else "?", "cls": int(r["cls"]), "dropped_f": bool(r["dropped_f"]),
                      "dropped_g": bool(r["dropped_g"]), "iou_clean": iou, "iou_fixed": fixed,
                      "fix_weight": float(r.get("fix_weight", float("nan")))})
     t = pd.DataFrame(rows)
@@ -64,6 +65,9 @@ def analyse(run: Path, root: Path) -> dict:
             out["by_tag"][tag].update({"fixed": round(float((g.fix_weight > 0).mean()), 3),
                                        "iou_clean_label": round(float(g.iou_clean.mean()), 3),
                                        "iou_clean_fixed": round(float(g.iou_fixed.mean()), 3)})
+    either = t.dropped_f | t.dropped_g
+    out["by_tag_class"] = {tag: {int(c): {"n": len(gc), "dropped_any": round(float(either[gc.index].mean()), 3)}
+                                 for c, gc in g.groupby("cls")} for tag, g in t.groupby("tag")}
     loose = t[t.tag.str.contains("loose")]
     if len(loose):
         out["loose_iou_dropped"] = round(loose[loose.dropped_f].iou_clean.mean(), 3)

@@ -1,0 +1,32 @@
+"""benchmarks/why_dropped.py: the review queue joined with the injector's record, by hand on one image."""
+
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from why_dropped import analyse  # noqa: E402
+
+HEADER = "kind,image,box,cls,cx,cy,w,h,dropped_f,dropped_g\n"
+
+
+def test_drop_shares_per_tag_and_class(tmp_path):
+    root, run = tmp_path / "demo", tmp_path / "run"
+    (root / "labels/train").mkdir(parents=True)
+    (root / "clean/labels/train").mkdir(parents=True)
+    run.mkdir()
+    # three labels: a clean car, a clean person, a hallucinated person (the injector appends those; no clean twin)
+    (root / "labels/train/a.txt").write_text("0 0.2 0.2 0.2 0.2\n1 0.5 0.5 0.1 0.3\n1 0.7 0.7 0.1 0.3\n")
+    (root / "clean/labels/train/a.txt").write_text("0 0.2 0.2 0.2 0.2\n1 0.5 0.5 0.1 0.3\n")
+    record = {"images": {"a": {"tags": ["clean", "clean", "halluc"], "missed": []}}}
+    (root / "noise.json").write_text(json.dumps(record))
+    (run / "review.csv").write_text(HEADER + "label,demo/images/train/a.jpg,0,0,0.2,0.2,0.2,0.2,False,False\n"
+                                    "label,demo/images/train/a.jpg,1,1,0.5,0.5,0.1,0.3,False,True\n"
+                                    "label,demo/images/train/a.jpg,2,1,0.7,0.7,0.1,0.3,True,False\n")
+    out = analyse(run, root)
+    assert out["boxes"] == 3
+    assert out["by_tag"]["halluc"] == {"n": 1, "dropped_f": 1.0, "dropped_g": 0.0}
+    assert out["by_tag"]["clean"] == {"n": 2, "dropped_f": 0.0, "dropped_g": 0.5}
+    # either model's drop counts; the clean person went (g), the clean car stayed
+    assert out["by_tag_class"] == {"clean": {0: {"n": 1, "dropped_any": 0.0}, 1: {"n": 1, "dropped_any": 1.0}},
+                                   "halluc": {1: {"n": 1, "dropped_any": 1.0}}}
