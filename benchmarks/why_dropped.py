@@ -4,9 +4,9 @@ For every train box of a demo-generated dataset the injector knows its noise tag
 twin. Joined with ``review.csv`` (what the pair dropped at the final forget rate), this prints per tag the share of
 boxes dropped by f and g, per tag and labelled class the share dropped by either (where the fixed budget r̂ goes:
 clean boxes of a hard class, or the noisy ones), and for loose boxes the mean IoU with their clean box among the
-dropped and the kept (does the selection pick the loosest?), the review's suggested fix (the ``agree`` gate of box correction, offline: the
-share of each tag it moves, and each tag's mean IoU with its clean box before and after the fix), plus the share of
-confident unlabelled detections that are real missed objects.
+dropped and the kept (does the selection pick the loosest?), the review's suggested fix (the ``agree`` gate of box
+correction, offline: the share of each tag it moves, and each tag's mean IoU with its clean box before and after the
+fix), plus the share of confident unlabelled detections that are real missed objects.
 
     python benchmarks/why_dropped.py RUN_DIR DATASET_ROOT
 """
@@ -54,8 +54,8 @@ def analyse(run: Path, root: Path) -> dict:
         iou = iou_xywh(noisy[j][1:], kept_clean[j][1:]) if twin else float("nan")
         fixed = (iou_xywh((r["fix_cx"], r["fix_cy"], r["fix_w"], r["fix_h"]), kept_clean[j][1:])
                  if twin and "fix_cx" in r and not pd.isna(r["fix_cx"]) else float("nan"))
-        rows.append({"tag": tags[j] if j < len(tags) else "?", "cls": int(r["cls"]), "dropped_f": bool(r["dropped_f"]),
-                     "dropped_g": bool(r["dropped_g"]), "iou_clean": iou, "iou_fixed": fixed,
+        rows.append({"tag": tags[j] if j < len(tags) else "?", "cls": int(r["cls"]),
+                     "dropped_f": bool(r["dropped_f"]), "dropped_g": bool(r["dropped_g"]), "iou_clean": iou, "iou_fixed": fixed,
                      "fix_weight": float(r.get("fix_weight", float("nan")))})
     t = pd.DataFrame(rows)
     out = {"boxes": len(t), "by_tag": {}}
