@@ -55,7 +55,8 @@ def analyse(run: Path, root: Path) -> dict:
         fixed = (iou_xywh((r["fix_cx"], r["fix_cy"], r["fix_w"], r["fix_h"]), kept_clean[j][1:])
                  if twin and "fix_cx" in r and not pd.isna(r["fix_cx"]) else float("nan"))
         rows.append({"tag": tags[j] if j < len(tags) else "?", "cls": int(r["cls"]),
-                     "dropped_f": bool(r["dropped_f"]), "dropped_g": bool(r["dropped_g"]), "iou_clean": iou, "iou_fixed": fixed,
+                     "dropped_f": bool(r["dropped_f"]), "dropped_g": bool(r["dropped_g"]),
+                     "iou_clean": iou, "iou_fixed": fixed,
                      "fix_weight": float(r.get("fix_weight", float("nan")))})
     t = pd.DataFrame(rows)
     out = {"boxes": len(t), "by_tag": {}}
