@@ -7,12 +7,12 @@ rate's top share over the whole train set (``dropped_f`` / ``dropped_g``: the gl
 selection, per labelled class under ``select_balance=class``, on scores divided by their class's median under
 ``select_balance=median``; under ``drop_rule=both`` a box counts as dropped by both only where both readings drop
 it; with ``select_judges=max`` and judges taken, ``judge_f`` / ``judge_g`` hold the score of the peer's frozen judge
-and ``score_*`` the larger of the two class-centred scores, as that selection ranks them; a box with no positive
-anchor has no score, is never trained on and is not counted as dropped, but ranks as most suspect), and each model's
-best-overlapping detection (class, confidence, IoU with the label, box): a suggested correction. ``fix_*`` is the
-label moved by the ``agree`` gate of box correction (``correction.agreement_weights``, full
-strength, ``agree_margin`` of the run) toward the mean of both models' detections where both name the labelled class:
-``fix_weight`` 0 where the models fit the label, up to 1 where they agree with each other well away from it (a loose
+and ``score_*`` the larger of the two ranks of the class-centred scores (in [0, 1]), as that selection ranks them; a
+box with no positive anchor has no score, is never trained on and is not counted as dropped, but ranks as most
+suspect), and each model's best-overlapping detection (class, confidence, IoU with the label, box): a suggested
+correction. ``fix_*`` is the label moved by the ``agree`` gate of box correction (``correction.agreement_weights``,
+full strength, ``agree_margin`` of the run) toward the mean of both models' detections where both name the labelled
+class: ``fix_weight`` 0 where the models fit the label, up to 1 where they agree with each other well away from it (a loose
 box). It also lists every *confident unlabelled detection*: both models detect the same class there
 (confidence ≥ ``review_conf``, IoU ≥ 0.5 between them) and no label overlaps it (IoU < 0.3): a likely missed object.
 
