@@ -78,6 +78,10 @@ def get_args_parser() -> argparse.ArgumentParser:
                         "default none")
     p.add_argument("--judge-epoch", type=int, default=None,
                    help="epoch whose start freezes the judges (default: when the forget rate reaches r̂)")
+    p.add_argument("--select-memory", type=_conf_or_off, default=None,
+                   help="beyond the paper: rank each object on the running mean of every score its peer gave it over "
+                        "the run (1 = plain mean; β < 1 a moving average over ~1/(1-β) readings) instead of this "
+                        "mini-batch's alone; off by default ('off' turns a hyp's value off)")
     p.add_argument("--class-correct", type=float, default=None,
                    help="beyond the paper: where the peer is confident a box is another class, train it on a soft "
                         "target mixing the label with the peer's class distribution, with this strength (0 = off)")
@@ -147,10 +151,10 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "class_correct": args.class_correct, "rate_cap": args.rate_cap,
         "select_balance": args.select_balance, "mine_conf": args.mine_conf,
         "drop_rule": args.drop_rule, "box_gains": args.box_gains, "correct_gate": args.correct_gate,
-        "select_judges": args.select_judges, "judge_epoch": args.judge_epoch,
+        "select_judges": args.select_judges, "judge_epoch": args.judge_epoch, "select_memory": args.select_memory,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
-    ov.update({k: None for k in ("missed_conf", "mine_conf") if flags[k] == OFF})  # 'off' beats a hyp's value
+    ov.update({k: None for k in ("missed_conf", "mine_conf", "select_memory") if flags[k] == OFF})  # 'off' beats a hyp's value
     if args.exist_ok:
         ov["exist_ok"] = True
     if args.no_plots:

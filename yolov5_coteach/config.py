@@ -70,6 +70,11 @@ class CoTeachConfig:
             ``judge_epoch`` (None: when the forget rate reaches r̂). The live pair learns to fit labels it was once
             right to doubt (on the demo a consistently hallucinated kind of object); the judge keeps its early doubt.
             ``none``: the live peer alone (the paper). The judges are the ones ``agree-frozen`` box correction uses.
+        select_memory: beyond the paper (issue 12): per-object selection ranks each train box on the running mean of
+            every score its peer gave it so far (the class-centred score that is ranked; ``memory.py``), not on this
+            mini-batch's reading alone, so a box the peer doubted early stays doubted after the peer has learned to fit
+            it. The value is the decay β: 1 the plain mean over all readings, β < 1 a moving average over about
+            ``1 / (1 − β)`` readings. ``None`` (the paper): this mini-batch's score. Other modes ignore it.
         class_correct: beyond the paper (issue 12): where the peer is confident (≥ ``correct_conf``) an object is
             another class, its class target becomes ``(1 − w)·onehot + w·p_peer``, ``w = class_correct · ramp · conf``.
         missed_conf: beyond the paper (issue 12): background anchors (anchor head: cells) where *both* models
@@ -145,6 +150,8 @@ class CoTeachConfig:
     select_judges: str = "none"  # per-object selection: none (the live peer ranks) | max (the live peer's or the
     #                              frozen judge's rank of the class-centred score, whichever is worse)
     judge_epoch: int | None = None  # epoch whose start freezes the judges; None: when the forget rate reaches r̂
+    select_memory: float | None = None  # per-object selection: rank each box on the running mean of its peer's
+    #                                     scores over the run, decay β in (0, 1] (1: plain mean); None: this batch's
     missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
     mine_conf: float | None = 0.5  # add boxes both models detect above this and no label covers (paper: None, off)
     review: bool = True  # pairs: write review.csv (every train box's verdict, confident unlabelled detections) at the end
@@ -213,6 +220,14 @@ class CoTeachConfig:
         _in("select_judges", SELECT_JUDGES)
         if self.judge_epoch is not None and int(self.judge_epoch) < 1:
             raise ValueError(f"coteach key 'judge_epoch' must be >= 1 (or None), got {self.judge_epoch}")
+        if self.select_memory is not None:
+            if not 0.0 < float(self.select_memory) <= 1.0:
+                raise ValueError(f"coteach key 'select_memory' must be in (0, 1] (the decay β) or None, "
+                                 f"got {self.select_memory}")
+            if self.coteach_mode == "per-object" and (self.select != "object" or self.drop_terms != "all"):
+                raise ValueError("coteach key 'select_memory' needs select: object and drop_terms: all (one score per "
+                                 f"train box), got select: {self.select}, drop_terms: {self.drop_terms}")
+            self.select_memory = float(self.select_memory)
         for key in ("missed_conf", "mine_conf"):
             v = getattr(self, key)
             if v is not None and not 0.0 < float(v) < 1.0:

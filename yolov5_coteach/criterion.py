@@ -12,6 +12,7 @@ from .compat import xywh2xyxy
 from .config import BOX_TERMS, CLASS_TERMS, CoTeachConfig
 from .correction import agreement_weights, blend, corrected_classes, corrected_targets, object_boxes, object_class_probs
 from .distributed import gather_candidates
+from .memory import SelectionMemory
 from .mining import mine_batch
 from .selection import (
     aggregate_terms,
@@ -30,7 +31,8 @@ def object_scores(terms: dict[str, torch.Tensor], a, cfg: CoTeachConfig) -> tupl
 
 
 def select_over_batch(per_term: dict[str, torch.Tensor], valid: torch.Tensor, rate: float, cfg: CoTeachConfig,
-                      groups: torch.Tensor | None = None, judge_term: dict[str, torch.Tensor] | None = None):
+                      groups: torch.Tensor | None = None, judge_term: dict[str, torch.Tensor] | None = None,
+                      ids: torch.Tensor | None = None, memory: SelectionMemory | None = None):
     """Keep mask of this process's candidates, ranked among the whole mini-batch's (all DDP ranks' candidates).
 
     Args:
@@ -47,26 +49,43 @@ def select_over_batch(per_term: dict[str, torch.Tensor], valid: torch.Tensor, ra
             costly goes. Ranks, not the centred scores: an early judge's scores spread far less than the live
             peer's (on the demo a judge of epoch 10 gives nearly every box ≈ 0.9), so its doubts would never reach
             the top of a ranking on the scores themselves.
+        ids (torch.Tensor, optional): (n,) the candidates' box ids (−1: none), with ``memory``
+            (``select_memory``): the peer's score that would be ranked (class-centred under ``median``) is folded
+            into the box's running mean, and the mean is ranked instead (``memory.py``).
+        memory (SelectionMemory, optional): The peer's memory of its scores per box.
 
     Returns:
         (torch.Tensor): (n,) bool, the candidates to train on.
     """
     names = list(per_term)
     jnames = list(judge_term or {})
+    remembered = memory is not None and ids is not None
     cols = ([per_term[t] for t in names] + [judge_term[t] for t in jnames]
-            + ([groups.to(valid.device).float()] if groups is not None else []))
-    values, valid_all, mine = gather_candidates(torch.stack(cols, 1), valid)
+            + ([ids.to(valid.device)] if remembered else [])
+            + ([groups.to(valid.device)] if groups is not None else []))
+    values, valid_all, mine = gather_candidates(torch.stack([c.float() for c in cols], 1), valid)
     score = combine_terms({t: values[:, i] for i, t in enumerate(names)}, cfg.weights, valid_all, cfg.select_combine)
     g = values[:, -1].long() if groups is not None else None
+    if remembered:  # every rank folds in the same gathered readings, so the memories stay equal across DDP ranks
+        box = values[:, len(names) + len(jnames)].round().long()
+        box = torch.where(valid_all, box, torch.full_like(box, -1))
+
+        def recall(s):
+            return memory.update(box, s)
+    else:
+        def recall(s):
+            return s
     if jnames:  # two rankers: each centred on its (class) median and ranked, the worse rank counts
         judged = combine_terms({t: values[:, len(names) + i] for i, t in enumerate(jnames)}, cfg.weights, valid_all,
                                cfg.select_combine)
-        score = torch.maximum(normalized_rank(center_per_group(score, valid_all, g), valid_all),
+        score = torch.maximum(normalized_rank(recall(center_per_group(score, valid_all, g)), valid_all),
                               normalized_rank(center_per_group(judged, valid_all, g), valid_all))
         if cfg.select_balance == "median":
             g = None
     elif cfg.select_balance == "median" and g is not None:  # one overall median cannot change the ranking
-        score, g = center_per_group(score, valid_all, g), None
+        score, g = recall(center_per_group(score, valid_all, g)), None
+    else:
+        score = recall(score)
     return select_small_loss_per_group(score, rate, valid=valid_all, groups=g)[mine]
 
 
@@ -100,11 +119,16 @@ class CoTeachCriterion:
         self.mined = 0  # boxes added by mining (mine_conf) since the trainer last reset it (each epoch)
         self.moved_share = 0.0  # box correction: share of the last side's objects moved in the last batch
         self.moved_sum, self.moved_n = 0.0, 0  # ... and the sum of the batches' shares and their count (each epoch)
+        # select_memory: the peer's running scores per train box; "f": g's readings, which select f's boxes
+        self.memory = ({side: SelectionMemory(cfg.select_memory) for side in ("f", "g")}
+                       if cfg.select_memory is not None and loss_g is not None and cfg.coteach_mode == "per-object"
+                       else None)
         names = tuple(loss_f.loss_names)
         self.loss_names = names + (tuple(f"g_{n}" for n in names) + ("keep_f", "keep_g") if loss_g else ())
 
     def keep_masks(self, peer_terms: dict[str, torch.Tensor], a, classes: torch.Tensor | None = None,
-                   judge_terms: dict[str, torch.Tensor] | None = None):
+                   judge_terms: dict[str, torch.Tensor] | None = None, ids: torch.Tensor | None = None,
+                   memory: SelectionMemory | None = None):
         """Turn the peer's per-positive selection terms into keep / ignore masks over this model's anchors.
 
         Args:
@@ -113,6 +137,8 @@ class CoTeachCriterion:
             classes (torch.Tensor, optional): (n_targets,) the batch's labelled classes; with
                 ``select_balance=class`` each class's candidates are ranked apart (required then), with ``median`` each
                 class's scores are centred on its median (without them: one class, the paper's ranking).
+            judge_terms: The frozen judge's terms at the same positives (``select_judges``), or None.
+            ids, memory: The batch's (n_targets,) box ids and the peer's ``SelectionMemory`` (``select_memory``).
 
         Returns:
             keep (torch.Tensor): (B, A) bool, positives to train on (with ``drop_terms=split``: their box terms).
@@ -127,11 +153,12 @@ class CoTeachCriterion:
             keep_img = select_over_batch(per_term, has, self.rate, cfg) | ~has  # images without positives kept
             keep[fg] = keep_img[a.fg_images]
             return keep, a.expand_images(~keep_img), None  # a dropped image is removed from the loss entirely
-        keeps, has, spread = self.candidate_keeps(peer_terms, a, classes, judge_terms)
+        keeps, has, spread = self.candidate_keeps(peer_terms, a, classes, judge_terms, ids, memory)
         return _spread_keeps(keeps, spread, fg)
 
     def candidate_keeps(self, peer_terms: dict[str, torch.Tensor], a, classes: torch.Tensor | None = None,
-                        judge_terms: dict[str, torch.Tensor] | None = None):
+                        judge_terms: dict[str, torch.Tensor] | None = None, ids: torch.Tensor | None = None,
+                        memory: SelectionMemory | None = None):
         """The peer's verdict per candidate in per-object mode, before it is spread over this model's anchors.
 
         Returns:
@@ -163,7 +190,10 @@ class CoTeachCriterion:
             spread = slice(None)
             groups = classes[a.fg_rows] if balanced else None
         if cfg.drop_terms == "all":
-            return {"all": select_over_batch(per_term, has, self.rate, cfg, groups, judged)}, has, spread
+            if cfg.select != "object":
+                ids = memory = None  # a memory is per train box (the config refuses it with anchor selection)
+            keep = select_over_batch(per_term, has, self.rate, cfg, groups, judged, ids, memory)
+            return {"all": keep}, has, spread
         keeps = {}
         for name, group in (("box", BOX_TERMS), ("cls", CLASS_TERMS)):
             sub = {t: v for t, v in per_term.items() if t in group}
@@ -173,16 +203,24 @@ class CoTeachCriterion:
         return keeps, has, spread
 
     def joint_keep_masks(self, peer_on_f, a_f, peer_on_g, a_g, classes: torch.Tensor | None = None,
-                         judge_on_f=None, judge_on_g=None):
+                         judge_on_f=None, judge_on_g=None, ids=None):
         """``drop_rule=both``: each object is dropped for both models only when each model's ranking drops it.
 
         g's ranking of the objects (on f's positives) and f's (on g's positives) are joined per object
         (``selection.keep_unless_both_drop``), then spread over each model's own positives.
         """
-        by_g, has_g, spread_f = self.candidate_keeps(peer_on_f, a_f, classes, judge_on_f)
-        by_f, has_f, spread_g = self.candidate_keeps(peer_on_g, a_g, classes, judge_on_g)
+        mem_f, mem_g = self.memories(ids)
+        by_g, has_g, spread_f = self.candidate_keeps(peer_on_f, a_f, classes, judge_on_f, ids, mem_f)
+        by_f, has_f, spread_g = self.candidate_keeps(peer_on_g, a_g, classes, judge_on_g, ids, mem_g)
         joint = {k: keep_unless_both_drop(by_g[k], has_g, by_f[k], has_f) for k in by_g}
         return _spread_keeps(joint, spread_f, a_f.fg), _spread_keeps(joint, spread_g, a_g.fg)
+
+    def memories(self, ids: torch.Tensor | None):
+        """``(f's, g's)`` selection memories (``select_memory``; each holds the *peer's* readings), or ``(None, None)``
+        when off or when the batch has no box ids (a batch not from the train loader, e.g. a test's)."""
+        if self.memory is None or ids is None:
+            return None, None
+        return self.memory["f"], self.memory["g"]
 
     def candidate_scores(self, peer_terms: dict[str, torch.Tensor], a, classes: torch.Tensor | None = None):
         """The peer's one score per candidate (object, anchor or image, as the selection ranks them), valid ones.
@@ -318,10 +356,12 @@ class CoTeachCriterion:
                 judge_on_g = lf_fam.selection_terms(judges[0], a_g, batch, sig)
             if self.rate > 0 and self.cfg.drop_rule == "both" and self.cfg.coteach_mode == "per-object":
                 (keep_f, ignore_f, cls_f), (keep_g, ignore_g, cls_g) = self.joint_keep_masks(
-                    peer_on_f, a_f, peer_on_g, a_g, batch.get("cls"), judge_on_f, judge_on_g)
+                    peer_on_f, a_f, peer_on_g, a_g, batch.get("cls"), judge_on_f, judge_on_g, batch.get("box_id"))
             elif self.rate > 0:
-                keep_f, ignore_f, cls_f = self.keep_masks(peer_on_f, a_f, batch.get("cls"), judge_on_f)
-                keep_g, ignore_g, cls_g = self.keep_masks(peer_on_g, a_g, batch.get("cls"), judge_on_g)
+                ids = batch.get("box_id")
+                mem_f, mem_g = self.memories(ids)
+                keep_f, ignore_f, cls_f = self.keep_masks(peer_on_f, a_f, batch.get("cls"), judge_on_f, ids, mem_f)
+                keep_g, ignore_g, cls_g = self.keep_masks(peer_on_g, a_g, batch.get("cls"), judge_on_g, ids, mem_g)
         if self.rate > 0 and self.cfg.box_correct > 0:  # after the selection, which judges the labels as given
             self.correct_boxes(batch, (lf_fam, d_f, a_f, lg_fam, d_g), (lg_fam, d_g, a_g, lf_fam, d_f), judges=judges)
         if self.rate > 0 and self.cfg.class_correct > 0:

@@ -142,6 +142,16 @@ class IgnoreRegionDataset(YOLODataset):
             LOGGER.warning(f"ignore regions are used only with detection datasets, not {type(ds).__name__}")
         return ds
 
+    @staticmethod
+    def collate_fn(batch: list[dict]) -> dict:
+        """Upstream collate after widening an empty image's (0, 1) ``cls`` (upstream ``Format``) to the batch's width
+        (soft scores, box ids: more than one column)."""
+        width = max(b["cls"].shape[1] for b in batch if b["cls"].ndim == 2)
+        for b in batch:
+            if b["cls"].shape[0] == 0 and b["cls"].shape[1] != width:
+                b["cls"] = torch.zeros(0, width)
+        return YOLODataset.collate_fn(batch)
+
     def load_regions(self) -> None:
         """Read the sidecars into ``regions`` (im_file → (K, 4) normalised cx cy w h); bad ones skipped and counted."""
         self.regions, self.bad_sidecars = {}, 0
@@ -159,8 +169,30 @@ class IgnoreRegionDataset(YOLODataset):
         if n:
             LOGGER.info(f"{self.prefix}{n} ignore regions in {len(self.regions)} images (not taught as background)")
 
+    def enable_box_ids(self) -> int:
+        """Carry each label row's *box id* (its row in the train set's labels, in label order) as a last ``cls``
+        column through the augmentations (``memory.py``; the trainer moves it to ``batch["box_id"]``); the ignore
+        rows get −1 there. Returns the number of ids. The column is float32, exact below 2**24 ids."""
+        starts, n = {}, 0
+        for lb in self.labels:
+            starts[lb["im_file"]] = n
+            n += len(lb["cls"])
+        if n >= 2**24:
+            raise ValueError(f"{self.prefix}select_memory supports up to 2**24 train boxes, this dataset has {n}")
+        self.box_id_start = starts
+        return n
+
     def update_labels_info(self, label: dict) -> dict:
-        """Append the image's regions as class ``-1`` rows before upstream builds its ``Instances``."""
+        """Append the box ids (``enable_box_ids``) and the image's regions as class ``-1`` rows before upstream builds
+        its ``Instances``."""
+        starts = getattr(self, "box_id_start", None)
+        if starts is not None:
+            c0 = label["cls"]
+            cls = c0.reshape(-1, c0.shape[-1]) if c0.ndim == 2 else c0.reshape(-1, 1)
+            ids = starts.get(label.get("im_file"), -1) + np.arange(len(cls), dtype=np.float32)
+            if label.get("im_file") not in starts:  # an image the ids were not counted for (none expected)
+                ids[:] = -1
+            label["cls"] = np.concatenate([cls, ids[:, None]], 1).astype(np.float32)
         r = self.regions.get(label.get("im_file"))
         if r is not None and len(r) and not len(label.get("segments", [])) and label.get("keypoints") is None:
             c0 = label["cls"]

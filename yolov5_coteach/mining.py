@@ -81,7 +81,8 @@ def append_targets(batch: dict, mined: list[torch.Tensor]) -> dict:
     """A copy of ``batch`` with each image's mined boxes (``(m, 5)`` class + normalised xyxy) added to its targets.
 
     Rows stay grouped by image in image order (what Ultralytics' collate gives and the assigners rely on); an image's
-    labels come first, then its mined boxes. Only ``batch_idx``, ``cls`` and ``bboxes`` (normalised xywh) change.
+    labels come first, then its mined boxes. Only ``batch_idx``, ``cls``, ``bboxes`` (normalised xywh) and, where the
+    batch has them, ``box_id`` (−1 for a mined box, ``memory.py``) change.
 
     Examples:
         >>> b = {"batch_idx": torch.tensor([0.0, 1.0]), "cls": torch.tensor([[2.0], [0.0]]),
@@ -104,6 +105,9 @@ def append_targets(batch: dict, mined: list[torch.Tensor]) -> dict:
     out["batch_idx"] = all_idx[order]
     out["cls"] = torch.cat([cls.view(-1, 1).to(dev), new_cls.view(-1, 1)])[order]
     out["bboxes"] = torch.cat([boxes, new_box])[order]
+    if batch.get("box_id") is not None:  # selection memory: a mined box has no id
+        ids = batch["box_id"].view(-1).to(dev)
+        out["box_id"] = torch.cat([ids, torch.full((len(new_idx),), -1, dtype=ids.dtype, device=dev)])[order]
     return out
 
 

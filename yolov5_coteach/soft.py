@@ -124,12 +124,4 @@ class SoftLabelDataset(IgnoreRegionDataset):
             label["cls"] = soft_rows(np.eye(nc, dtype=np.float32)[c]) if len(c) else np.zeros((0, 1 + nc), np.float32)
         return super().update_labels_info(label)
 
-    @staticmethod
-    def collate_fn(batch: list[dict]) -> dict:
-        """Upstream collate after widening an empty image's (0, 1) ``cls`` (upstream ``Format``) to (0, 1 + C)."""
-        width = max(b["cls"].shape[1] for b in batch if b["cls"].ndim == 2)
-        for b in batch:
-            if b["cls"].shape[0] == 0 and b["cls"].shape[1] != width:
-                b["cls"] = torch.zeros(0, width)
-        return IgnoreRegionDataset.collate_fn(batch)
 

@@ -33,6 +33,7 @@ from .compat import (
 from .config import CoTeachConfig, split_overrides
 from .anchor.upstream import is_upstream_checkpoint, load_upstream_checkpoint
 from .ignore_regions import IgnoreRegionDataset, split_ignore_rows
+from .memory import split_box_ids
 from .soft import SoftLabelDataset, split_soft_scores
 from .resources import find_config
 from .review import build_review
@@ -323,12 +324,25 @@ class CoTeachTrainer(DetectionTrainer):
                     raise ValueError(f"--mode soft needs a detection dataset, got {type(ds).__name__}")
             else:
                 ds = IgnoreRegionDataset.from_dataset(ds)
+                if self.uses_memory:
+                    if not isinstance(ds, IgnoreRegionDataset):
+                        raise ValueError(f"select_memory needs a detection dataset, got {type(ds).__name__}")
+                    LOGGER.info(f"co-teaching: selection memory over {ds.enable_box_ids()} train boxes "
+                                f"(decay {self.coteach.select_memory})")
         return ds
+
+    @property
+    def uses_memory(self) -> bool:
+        """Whether training batches carry box ids for the selection memory (``select_memory``, pairs, per-object)."""
+        return self.has_peer and self.coteach.coteach_mode == "per-object" and self.coteach.select_memory is not None
 
     def preprocess_batch(self, batch: dict) -> dict:
         """Upstream's preprocessing, then the ignore regions leave the targets (``batch["ignore_bboxes"]``) and, in
-        soft mode, the teacher's scores leave the class column (``batch["soft_scores"]``)."""
+        soft mode, the teacher's scores leave the class column (``batch["soft_scores"]``); with ``select_memory`` the box
+        ids leave it (``batch["box_id"]``)."""
         batch = split_ignore_rows(super().preprocess_batch(batch))
+        if self.uses_memory and batch["cls"].ndim == 2 and batch["cls"].shape[1] == 2:  # train batches only (not
+            batch = split_box_ids(batch)  # the probe's or the review's, built in val mode)
         if self.coteach.coteach_mode == "soft":
             batch = split_soft_scores(batch, len(self.data["names"]))
         return batch
@@ -502,10 +516,14 @@ class CoTeachTrainer(DetectionTrainer):
         for stale in self.wdir.glob(".*.pt.tmp*"):  # left by a process killed mid-write (atomic_write_bytes)
             if stale.name.rsplit("tmp", 1)[-1] != str(os.getpid()):
                 stale.unlink(missing_ok=True)
-        judges = unwrap_model(self.model).judges  # agree-frozen: only last.pt (the resume file) carries them
-        last = _serialize(ckpt_f if judges is None else {**ckpt_f, "judges": tuple(self._snapshot(j) for j in judges)})
+        live = unwrap_model(self.model)
+        judges = live.judges  # judges and selection memory: only last.pt (the resume file) carries them
+        memory = live.criterion.memory if live.criterion is not None else None
+        resume_only = {**({} if judges is None else {"judges": tuple(self._snapshot(j) for j in judges)}),
+                       **({} if memory is None else {"select_memory": {k: m.state_dict() for k, m in memory.items()}})}
+        last = _serialize({**ckpt_f, **resume_only})
         atomic_write_bytes(self.last, last)
-        data = last if judges is None else None  # the judge-free bytes, serialised only if a file below needs them
+        data = None if resume_only else last  # the resume-only-free bytes, serialised only if a file below needs them
         if self.best_fitness == self.fitness:
             data = data or _serialize(ckpt_f)
             atomic_write_bytes(self.best, data)
@@ -544,6 +562,8 @@ class CoTeachTrainer(DetectionTrainer):
         self.best_fitness_g = ckpt.get("best_fitness_g")
         if self.has_peer and ckpt.get("judges") is not None:  # agree-frozen: the judges taken before the interruption
             unwrap_model(self.model).freeze_judges(*ckpt["judges"])
+        if self.has_peer and ckpt.get("select_memory") is not None and self.uses_memory:  # the readings so far
+            unwrap_model(self.model).memory_state = ckpt["select_memory"]  # loaded with the criterion
 
     def resume_training(self, ckpt):
         """Resume epoch and state of both models (upstream 8.4.190 minus its end-to-end head branch)."""

@@ -1,0 +1,145 @@
+"""Selection memory (``select_memory``, issue 12): the running mean by hand, the ranking on it, the box ids through
+Ultralytics' augmentation, and a short run that saves and resumes the memory."""
+
+import pytest
+import torch
+import yaml
+
+from yolov5_coteach.config import CoTeachConfig
+from yolov5_coteach.criterion import CoTeachCriterion, select_over_batch
+from yolov5_coteach.memory import SelectionMemory, split_box_ids, update_running_mean
+
+from test_criterion import FakeFamily
+
+
+def test_running_mean_then_moving_average_by_hand():
+    # readings 3, 6, 9 of one box: the plain mean is 3, 4.5, 6; with β = 0.5 the step is max(0.5, 1/n):
+    # 3, 3 + (6 − 3)·0.5 = 4.5, 4.5 + (9 − 4.5)·0.5 = 6.75
+    for decay, want in ((1.0, [3.0, 4.5, 6.0]), (0.5, [3.0, 4.5, 6.75])):
+        mean, count = torch.zeros(1), torch.zeros(1, dtype=torch.long)
+        got = [float(update_running_mean(mean, count, torch.tensor([0]), torch.tensor([v]), decay)) for v in (3, 6, 9)]
+        assert got == pytest.approx(want)
+        assert count.tolist() == [3]
+
+
+def test_duplicates_count_once_and_rows_without_id_or_value_change_nothing():
+    mean, count = torch.zeros(3), torch.zeros(3, dtype=torch.long)
+    out = update_running_mean(mean, count, torch.tensor([1, 1, -1, 2]), torch.tensor([2.0, 6.0, 5.0, float("nan")]))
+    assert out[:3].tolist() == [4.0, 4.0, 5.0] and out[3].isnan()  # box 1 read twice: one reading of 4
+    assert count.tolist() == [0, 1, 0] and mean.tolist() == [0.0, 4.0, 0.0]
+    with pytest.raises(ValueError, match="decay"):
+        SelectionMemory(decay=0.0)
+
+
+def test_memory_grows_and_round_trips():
+    mem = SelectionMemory(1.0)
+    mem.update(torch.tensor([2]), torch.tensor([1.0]))
+    assert len(mem) == 3
+    other = SelectionMemory(1.0)
+    other.load_state_dict(mem.state_dict())
+    assert other.update(torch.tensor([2]), torch.tensor([3.0])).tolist() == [2.0]
+
+
+def test_ranking_on_the_memory_keeps_an_early_doubt():
+    # 8 boxes, rate 0.25: keep 6, drop 2. Batch 1: the peer finds boxes 6 and 7 costly. Batch 2 (same boxes): it has
+    # learned box 7 (0.5) and one view made box 5 costly (3.0). This batch alone drops 5 and 6; the means
+    # (1.0, 1.05, 1.1, 1.15, 1.2, 2.0, 2.75, 4.25) drop 6 and 7.
+    cfg = CoTeachConfig(select_balance="none")
+    valid, zero, ids = torch.ones(8, dtype=torch.bool), torch.zeros(8), torch.arange(8)
+    first = torch.tensor([1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 4.0, 8.0])
+    second = torch.tensor([1.0, 1.1, 1.2, 1.3, 1.4, 3.0, 1.5, 0.5])
+    mem = SelectionMemory(1.0)
+    for scores, want in ((first, [6, 7]), (second, [6, 7])):
+        keep = select_over_batch({"box": zero, "cls": scores}, valid, 0.25, cfg, ids=ids, memory=mem)
+        assert (~keep).nonzero().view(-1).tolist() == want
+    alone = select_over_batch({"box": zero, "cls": second}, valid, 0.25, cfg)
+    assert (~alone).nonzero().view(-1).tolist() == [5, 6]
+    # the memory holds the ranked score, λ_cls · l_cls (0.3 ×)
+    assert mem.mean[:8].tolist() == pytest.approx([0.3 * v for v in (1.0, 1.05, 1.1, 1.15, 1.2, 2.0, 2.75, 4.25)])
+
+
+def test_criterion_remembers_boxes_by_id_not_by_position():
+    # rate 0.25: each model keeps 3 of 4 objects. Batch 1 (ids 10..13): g finds id 13 (row 3) costly, so f drops it.
+    # Batch 2 holds the same boxes in another order (ids 13, 11, 12, 10): g now finds row 2 (id 12) costly (3.0) and
+    # id 13 (row 0) fine. Alone that drops row 2; the means (id 13: 4, id 12: 1.5) drop row 0, i.e. id 13 again.
+    f = FakeFamily(torch.zeros(4))
+    g = FakeFamily(torch.tensor([0.0, 0.0, 0.0, 8.0]))
+    crit = CoTeachCriterion(f, g, CoTeachConfig(mine_conf=None, select_memory=1.0))
+    crit.rate = 0.25
+    crit(None, None, {"box_id": torch.tensor([10, 11, 12, 13])})
+    assert f.seen[0].tolist() == [[True, True, False, False], [True, False, False, False]]  # row 3: image 1 anchor 2
+    g.opinion = torch.tensor([0.0, 0.0, 3.0, 0.0])
+    crit(None, None, {"box_id": torch.tensor([13, 11, 12, 10])})
+    assert f.seen[0].tolist() == [[False, True, False, False], [True, False, True, False]]  # row 0 dropped
+    assert crit.memory["f"].count[10:14].tolist() == [2, 2, 2, 2] and crit.memory["g"].count[10:14].sum() == 8
+    # without ids (a batch not from the train loader) the same criterion ranks this batch alone
+    crit(None, None, {})
+    assert f.seen[0].tolist() == [[True, True, False, False], [False, False, True, False]]
+
+
+def test_memory_settings_are_checked():
+    with pytest.raises(ValueError, match="select_memory"):
+        CoTeachConfig(select_memory=1.5)
+    with pytest.raises(ValueError, match="select: object"):
+        CoTeachConfig(select_memory=1.0, select="anchor")
+    with pytest.raises(ValueError, match="drop_terms: all"):
+        CoTeachConfig(select_memory=1.0, drop_terms="split")
+    assert CoTeachConfig(select_memory=1.0, coteach_mode="per-image").select_memory == 1.0  # ignored there
+
+
+def test_box_ids_survive_mosaic_and_name_the_right_label(tmp_path, tiny_demo):
+    from yolov5_coteach.compat import build_yolo_dataset, get_cfg
+    from yolov5_coteach.ignore_regions import IgnoreRegionDataset, split_ignore_rows
+
+    root = tiny_demo.parent / "demo"
+    names = yaml.safe_load(tiny_demo.read_text())["names"]
+    cfg = get_cfg(overrides={"imgsz": 64, "mosaic": 1.0, "fliplr": 0.5, "degrees": 5.0})
+    ds = build_yolo_dataset(cfg, str(root / "images" / "train"), 8,
+                            {"names": names, "nc": len(names), "channels": 3}, mode="train")
+    ds = IgnoreRegionDataset.from_dataset(ds)
+    n = ds.enable_box_ids()
+    classes = torch.cat([torch.as_tensor(lb["cls"]).view(-1) for lb in ds.labels])
+    assert n == len(classes) > 0
+    batch = split_box_ids(split_ignore_rows(ds.collate_fn([ds[i] for i in range(8)])))
+    ids = batch["box_id"]
+    assert batch["cls"].shape == (len(ids), 1) and (ids >= 0).all() and (ids < n).all()
+    assert torch.equal(classes[ids], batch["cls"].view(-1))  # each row's id points at a label of its class
+    assert len(ids.unique()) > 8  # boxes of several images (mosaic)
+
+
+@pytest.mark.slow
+def test_training_saves_the_memory_in_last_only_and_resume_restores_it(tiny_demo, tmp_path):
+    from yolov5_coteach.cli import get_args_parser, resolve_overrides
+    from yolov5_coteach.trainer import CoTeachTrainer
+
+    args = get_args_parser().parse_args([
+        "--data", str(tiny_demo), "--project", str(tmp_path), "--cfg", "yolov5n.yaml", "--imgsz", "64",
+        "--batch-size", "8", "--device", "cpu", "--workers", "0", "--no-plots", "--exist-ok", "--noise-rate", "0.3",
+        "--ramp-epochs", "1", "--epochs", "3", "--name", "m", "--select-memory", "1"])
+    t = CoTeachTrainer(overrides=resolve_overrides(args))
+
+    def interrupt(tr):
+        raise KeyboardInterrupt  # right after the first checkpoint
+
+    t.add_callback("on_model_save", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        t.train()
+    w = t.save_dir / "weights"
+    saved = torch.load(w / "last.pt", weights_only=False)["select_memory"]
+    n_boxes = sum(len(lb["cls"]) for lb in t.train_loader.dataset.labels)
+    for side in ("f", "g"):  # 64-px mosaic crops of 16 images in 2 batches: about half the boxes read in epoch 1
+        assert len(saved[side]["count"]) <= n_boxes and (saved[side]["count"] > 0).sum() >= 0.25 * n_boxes
+    assert "select_memory" not in torch.load(w / "best.pt", weights_only=False)
+    t2 = CoTeachTrainer(overrides={"resume": str(w / "last.pt")})
+    got = {}
+
+    def grab(tr):  # the loss of the first resumed batch has run: the counts are the saved ones plus this batch
+        if "count" not in got:
+            got["count"] = tr.model.criterion.memory["f"].count.clone()
+            tr.stop = True
+
+    t2.add_callback("on_train_batch_end", grab)
+    t2.train()
+    before = saved["f"]["count"]
+    after = got["count"][:len(before)]
+    assert (after >= before).all() and (after - before).max() == 1 and (after > before).any()
