@@ -143,3 +143,11 @@ def test_training_saves_the_memory_in_last_only_and_resume_restores_it(tiny_demo
     before = saved["f"]["count"]
     after = got["count"][:len(before)]
     assert (after >= before).all() and (after - before).max() == 1 and (after > before).any()
+    import pandas as pd  # the review queue ranks what the selection ranked: the running means
+
+    rows = pd.read_csv(t.save_dir / "results.csv")  # the noise probe ran on the means too (tiny_demo has noise.json)
+    assert 0.0 <= float(rows["noise/precision_f"].iloc[-1]) <= 1.0
+    lab = (r := pd.read_csv(t2.save_dir / "review.csv"))[r.kind == "label"]
+    read = lab.memory_f.notna()
+    assert read.mean() > 0.25 and (lab.score_f[read] - lab.memory_f[read]).abs().max() < 1e-4
+    assert not lab.dropped_f[~read].any() and lab.dropped_f[read].any()

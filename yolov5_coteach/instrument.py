@@ -7,7 +7,8 @@ box, then combined, exactly as training scores objects), and vice versa. At the 
 highest-scoring share — as the selection ranks them: divided by each class's median under ``select_balance=median``,
 per class under ``class``, and only where both models' readings drop a box under ``drop_rule=both``
 (``review.drop_verdicts``), and with ``select_judges=max`` on the larger of the peer's and the peer's frozen judge's
-class-centred ranks (``review.judged_scores``), once the judges exist — and reports, per model:
+class-centred ranks (``review.judged_scores``), once the judges exist; with ``select_memory`` on the running means of
+the peer's training scores per box (``memory.py``) instead of this pass's scores — and reports, per model:
 
 - ``precision``: of the dropped boxes, the share truly noisy; ``recall``: of the noisy boxes, the share dropped;
 - ``recall_<type>``: the share of each noise type dropped; ``auroc``: P(a noisy box outranks a clean one);
@@ -26,6 +27,7 @@ import numpy as np
 import torch
 
 from .criterion import object_scores
+from .memory import remembered_scores, trainer_memory
 from .selection import center_per_group
 
 TYPES = ("loose", "wrong", "halluc", "background")
@@ -132,6 +134,8 @@ class NoiseProbe:
 
         judges = getattr(unwrap_model(trainer.model), "judges", None) if crit.cfg.select_judges != "none" else None
         judged = {"f": [], "g": []}  # select_judges: the peer's frozen judge's scores, ranked with the peer's
+        memory = trainer_memory(trainer)  # select_memory: the selection ranks the peer's running means
+        remembered = {"f": [], "g": []}
         losses = {"f": [], "g": []}
         other = "weighted" if crit.cfg.select_signal == "hard" else "hard"
         losses_other = {"f": [], "g": []}  # the other signal, for its AUROC only (ablation for free)
@@ -156,6 +160,9 @@ class NoiseProbe:
                     continue
                 valid_rows += rows
                 tags += t
+                if memory is not None:
+                    for r in ("f", "g"):
+                        remembered[r].append(remembered_scores(memory[0][r], memory[1], batch["im_file"][b], len(rows)))
             classes.append(batch["cls"].view(-1).long().cpu().numpy()[valid_rows])
             for me, peer in (("f", "g"), ("g", "f")):
                 a = crit.loss_f.assign(dec[me], batch)
@@ -177,6 +184,9 @@ class NoiseProbe:
         cls = np.concatenate(classes) if classes else np.zeros(0, int)
         scores = {r: np.concatenate(losses[r]) if losses[r] else np.zeros(0) for r in ("f", "g")}
         balance = cfg.select_balance
+        if memory is not None:  # the running means (already class-centred under median) replace this pass's scores
+            scores = {r: np.concatenate(remembered[r]) if remembered[r] else np.zeros(0) for r in ("f", "g")}
+            balance = "none" if balance == "median" else balance
         if judges is not None:  # as the judged selection ranks them: each ranker centred, the worse verdict counts
             for r in ("f", "g"):
                 scores[r], b = judged_scores(scores[r], np.concatenate(judged[r]), cls, cfg.select_balance)

@@ -19,6 +19,7 @@ it through the augmentations as a last class column; the trainer moves it to ``b
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 
@@ -115,6 +116,40 @@ class SelectionMemory:
         self.mean, self.count = state["mean"].float().clone(), state["count"].long().clone()
 
 
+def remembered_scores(memory: SelectionMemory, starts: dict, im_file: str, n: int) -> np.ndarray:
+    """The memory's running means for the ``n`` label rows of one train image, in label order (what the probe and
+    the review queue rank when ``select_memory`` is on); NaN for a box never read, or an image without ids.
+
+    Examples:
+        >>> mem = SelectionMemory()
+        >>> _ = mem.update(torch.tensor([3]), torch.tensor([2.0]))
+        >>> remembered_scores(mem, {"a.jpg": 2}, "a.jpg", 3).tolist()
+        [nan, 2.0, nan]
+    """
+    out = np.full(n, np.nan)
+    start = starts.get(im_file)
+    if start is None or n == 0:
+        return out
+    ids = np.arange(start, start + n)
+    have = ids < len(memory)
+    idx = ids[have]
+    count, mean = memory.count.cpu().numpy(), memory.mean.cpu().numpy()
+    vals = np.where(count[idx] > 0, mean[idx], np.nan)
+    out[have] = vals
+    return out
+
+
+def trainer_memory(trainer):
+    """``(memories, starts)`` of a run with ``select_memory`` — the live criterion's ``{"f", "g"}`` memories and the
+    train dataset's first box id per image — or None (off, not built yet, or no train loader)."""
+    crit = getattr(getattr(trainer, "model", None), "criterion", None)
+    ds = getattr(getattr(trainer, "train_loader", None), "dataset", None)
+    starts = getattr(ds, "box_id_start", None)
+    if crit is None or getattr(crit, "memory", None) is None or starts is None:
+        return None
+    return crit.memory, starts
+
+
 def split_box_ids(batch: dict) -> dict:
     """Move the last ``cls`` column of a collated batch (the box ids, ``IgnoreRegionDataset.enable_box_ids``) into
     ``batch["box_id"]`` (N,) long; ``cls`` keeps its other columns. Call after the ignore rows left the batch.
@@ -132,4 +167,4 @@ def split_box_ids(batch: dict) -> dict:
     return batch
 
 
-__all__ = ["SelectionMemory", "split_box_ids", "update_running_mean"]
+__all__ = ["SelectionMemory", "remembered_scores", "split_box_ids", "trainer_memory", "update_running_mean"]

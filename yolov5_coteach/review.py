@@ -9,7 +9,8 @@ selection, per labelled class under ``select_balance=class``, on scores divided 
 it; with ``select_judges=max`` and judges taken, ``judge_f`` / ``judge_g`` hold the score of the peer's frozen judge
 and ``score_*`` the larger of the two ranks of the class-centred scores (in [0, 1]), as that selection ranks them; a
 box with no positive anchor has no score, is never trained on and is not counted as dropped, but ranks as most
-suspect), and each model's best-overlapping detection (class, confidence, IoU with the label, box): a suggested
+suspect; with ``select_memory`` ``memory_f`` / ``memory_g`` hold the running mean of the peer's training scores of the
+box — what that selection ranks — and ``score_*`` and the verdicts follow them), and each model's best-overlapping detection (class, confidence, IoU with the label, box): a suggested
 correction. ``fix_*`` is the label moved by the ``agree`` gate of box correction (``correction.agreement_weights``,
 full strength, ``agree_margin`` of the run) toward the mean of both models' detections where both name the labelled
 class: ``fix_weight`` 0 where the models fit the label, up to 1 where they agree with each other well away from it
@@ -35,9 +36,11 @@ import torch
 
 from .compat import xywh2xyxy, xyxy2xywh
 from .correction import agreement_weights, blend
+from .memory import remembered_scores, trainer_memory
 from .selection import center_per_group, normalized_rank
 
 COLUMNS = ("kind", "image", "box", "cls", "cx", "cy", "w", "h", "score_f", "score_g", "judge_f", "judge_g",
+           "memory_f", "memory_g",
            "dropped_f", "dropped_g", "det_cls_f", "det_conf_f", "det_iou_f", "det_cls_g", "det_conf_g", "det_iou_g",
            "det_cx", "det_cy", "det_w", "det_h", "fix_cx", "fix_cy", "fix_w", "fix_h", "fix_weight", "suspect")
 
@@ -155,6 +158,7 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
     from .compat import unwrap_model
 
     judges = getattr(unwrap_model(trainer.model), "judges", None) if crit.cfg.select_judges != "none" else None
+    memory = trainer_memory(trainer)
     recs = []
     for batch in loader:
         batch = trainer.preprocess_batch(batch)
@@ -186,11 +190,14 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
             cls = batch["cls"][rows].view(-1).long().cpu()
             d = {r: dets[r][b].float().cpu() for r in models}  # (n, 6) xyxy conf cls
             lab_n = xyxy2xywh(_to_original(lab, hw, ori, rp)) if len(lab) else lab
+            mem = ({r: remembered_scores(memory[0][r], memory[1], im_file, len(rows)) for r in ("f", "g")}
+                   if memory is not None else None)
             for j in range(len(rows)):
                 rec = {"kind": "label", "image": rel, "box": j, "cls": int(cls[j]),
                        **dict(zip(("cx", "cy", "w", "h"), lab_n[j].tolist())),
                        "score_f": float(scores["f"][rows[j]]), "score_g": float(scores["g"][rows[j]]),
-                       **{k: float(scores[k][rows[j]]) for k in ("judge_f", "judge_g") if k in scores}}
+                       **{k: float(scores[k][rows[j]]) for k in ("judge_f", "judge_g") if k in scores},
+                       **({f"memory_{r}": float(mem[r][j]) for r in ("f", "g")} if mem is not None else {})}
                 best_box, match = None, {}
                 for r in ("f", "g"):
                     if len(d[r]):
@@ -229,6 +236,11 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
     rate = float(crit.rate)
     cls = np.array([r["cls"] for r in labels])
     balance = crit.cfg.select_balance
+    if memory is not None and labels:  # the selection ranks the running means (class-centred under median)
+        for role in ("f", "g"):
+            for r in labels:
+                r[f"score_{role}"] = r[f"memory_{role}"]
+        balance = "none" if balance == "median" else balance
     if judges is not None and labels:  # as the judged selection ranks them
         for role in ("f", "g"):
             s, b = judged_scores(np.array([r[f"score_{role}"] for r in labels], float),
