@@ -108,12 +108,13 @@ def test_box_ids_survive_mosaic_and_name_the_right_label(tmp_path, tiny_demo):
 
 
 @pytest.mark.slow
-def test_training_saves_the_memory_in_last_only_and_resume_restores_it(tiny_demo, tmp_path):
+@pytest.mark.parametrize("cfg", ["yolov5n.yaml", "yolov5n-anchor.yaml"])
+def test_training_saves_the_memory_in_last_only_and_resume_restores_it(tiny_demo, tmp_path, cfg):
     from yolov5_coteach.cli import get_args_parser, resolve_overrides
     from yolov5_coteach.trainer import CoTeachTrainer
 
     args = get_args_parser().parse_args([
-        "--data", str(tiny_demo), "--project", str(tmp_path), "--cfg", "yolov5n.yaml", "--imgsz", "64",
+        "--data", str(tiny_demo), "--project", str(tmp_path), "--cfg", cfg, "--imgsz", "64",
         "--batch-size", "8", "--device", "cpu", "--workers", "0", "--no-plots", "--exist-ok", "--noise-rate", "0.3",
         "--ramp-epochs", "1", "--epochs", "3", "--name", "m", "--select-memory", "1"])
     t = CoTeachTrainer(overrides=resolve_overrides(args))

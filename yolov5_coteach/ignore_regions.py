@@ -179,7 +179,7 @@ class IgnoreRegionDataset(YOLODataset):
             n += len(lb["cls"])
         if n >= 2**24:
             raise ValueError(f"{self.prefix}select_memory supports up to 2**24 train boxes, this dataset has {n}")
-        self.box_id_start = starts
+        self.box_id_start, self.n_box_ids = starts, n
         return n
 
     def update_labels_info(self, label: dict) -> dict:

@@ -33,7 +33,7 @@ from .compat import (
 from .config import CoTeachConfig, split_overrides
 from .anchor.upstream import is_upstream_checkpoint, load_upstream_checkpoint
 from .ignore_regions import IgnoreRegionDataset, split_ignore_rows
-from .memory import split_box_ids
+from .memory import split_box_ids, trainer_memory
 from .soft import SoftLabelDataset, split_soft_scores
 from .resources import find_config
 from .review import build_review
@@ -677,6 +677,12 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
         pair.freeze_judges(src.model_f, src.model_g)
         LOGGER.info(f"co-teaching: judges frozen at epoch {trainer.epoch + 1} "
                     f"({'select_judges=' + cfg.select_judges if cfg.select_judges != 'none' else 'agree-frozen'})")
+    memory = trainer_memory(trainer)
+    if memory is not None and trainer.epoch > trainer.start_epoch and RANK in {-1, 0}:
+        n = int(getattr(trainer.train_loader.dataset, "n_box_ids", 0)) or 1
+        count = memory[0]["f"].count
+        LOGGER.info(f"co-teaching: selection memory has read {int((count > 0).sum()) / n:.0%} of the {n} train boxes, "
+                    f"{float(count.sum()) / n:.1f} times each on average")
     if pair.criterion is not None:
         pair.criterion.mined = 0  # mined boxes are counted per epoch
         pair.criterion.moved_sum, pair.criterion.moved_n = 0.0, 0  # so is the share of moved boxes
