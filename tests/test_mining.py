@@ -50,6 +50,9 @@ def test_append_targets_keeps_rows_grouped_by_image():
     assert torch.allclose(out["bboxes"][4], torch.tensor([0.8, 0.8, 0.4, 0.4]))
     assert out["img"] == 7 and batch["cls"].shape == (3, 1)  # other keys carried, the input untouched
     assert append_targets(batch, [torch.zeros(0, 5)] * 3) is batch
+    # with the selection memory's box ids, a mined box gets id -1 and every label keeps its own
+    out = append_targets({**batch, "box_id": torch.tensor([4, 5, 9])}, mined)
+    assert out["box_id"].tolist() == [4, 5, -1, 9, -1]
 
 
 def test_mine_batch_counts_and_adds():
