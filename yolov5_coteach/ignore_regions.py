@@ -189,9 +189,8 @@ class IgnoreRegionDataset(YOLODataset):
         if starts is not None:
             c0 = label["cls"]
             cls = c0.reshape(-1, c0.shape[-1]) if c0.ndim == 2 else c0.reshape(-1, 1)
-            ids = starts.get(label.get("im_file"), -1) + np.arange(len(cls), dtype=np.float32)
-            if label.get("im_file") not in starts:  # an image the ids were not counted for (none expected)
-                ids[:] = -1
+            start = starts.get(label.get("im_file"))  # None: an image the ids were not counted for (none expected)
+            ids = np.full(len(cls), -1, np.float32) if start is None else start + np.arange(len(cls), dtype=np.float32)
             label["cls"] = np.concatenate([cls, ids[:, None]], 1).astype(np.float32)
         r = self.regions.get(label.get("im_file"))
         if r is not None and len(r) and not len(label.get("segments", [])) and label.get("keypoints") is None:

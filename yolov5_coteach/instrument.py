@@ -162,7 +162,7 @@ class NoiseProbe:
                 tags += t
                 if memory is not None:
                     for r in ("f", "g"):
-                        remembered[r].append(remembered_scores(memory[0][r], memory[1], batch["im_file"][b], len(rows)))
+                        remembered[r].append(remembered_scores(*memory[0][r], memory[1], batch["im_file"][b], len(rows)))
             classes.append(batch["cls"].view(-1).long().cpu().numpy()[valid_rows])
             for me, peer in (("f", "g"), ("g", "f")):
                 a = crit.loss_f.assign(dec[me], batch)

@@ -116,14 +116,13 @@ class SelectionMemory:
         self.mean, self.count = state["mean"].float().clone(), state["count"].long().clone()
 
 
-def remembered_scores(memory: SelectionMemory, starts: dict, im_file: str, n: int) -> np.ndarray:
-    """The memory's running means for the ``n`` label rows of one train image, in label order (what the probe and
-    the review queue rank when ``select_memory`` is on); NaN for a box never read, or an image without ids.
+def remembered_scores(mean: np.ndarray, count: np.ndarray, starts: dict, im_file: str, n: int) -> np.ndarray:
+    """The running means for the ``n`` label rows of one train image, in label order (what the probe and the review
+    queue rank when ``select_memory`` is on), from a memory's ``mean`` / ``count`` as arrays (``trainer_memory``); NaN
+    for a box never read, or an image without ids.
 
     Examples:
-        >>> mem = SelectionMemory()
-        >>> _ = mem.update(torch.tensor([3]), torch.tensor([2.0]))
-        >>> remembered_scores(mem, {"a.jpg": 2}, "a.jpg", 3).tolist()
+        >>> remembered_scores(np.array([0.0, 0.0, 0.0, 2.0]), np.array([0, 0, 0, 1]), {"a.jpg": 2}, "a.jpg", 3).tolist()
         [nan, 2.0, nan]
     """
     out = np.full(n, np.nan)
@@ -131,23 +130,22 @@ def remembered_scores(memory: SelectionMemory, starts: dict, im_file: str, n: in
     if start is None or n == 0:
         return out
     ids = np.arange(start, start + n)
-    have = ids < len(memory)
+    have = ids < len(mean)
     idx = ids[have]
-    count, mean = memory.count.cpu().numpy(), memory.mean.cpu().numpy()
-    vals = np.where(count[idx] > 0, mean[idx], np.nan)
-    out[have] = vals
+    out[have] = np.where(count[idx] > 0, mean[idx], np.nan)
     return out
 
 
 def trainer_memory(trainer):
-    """``(memories, starts)`` of a run with ``select_memory`` — the live criterion's ``{"f", "g"}`` memories and the
-    train dataset's first box id per image — or None (off, not built yet, or no train loader)."""
+    """``(memories, starts)`` of a run with ``select_memory`` — ``{"f", "g"}``: each live memory's ``(mean, count)``
+    as numpy arrays, taken once per pass, and the train dataset's first box id per image — or None (off, not built
+    yet, or no train loader)."""
     crit = getattr(getattr(trainer, "model", None), "criterion", None)
     ds = getattr(getattr(trainer, "train_loader", None), "dataset", None)
     starts = getattr(ds, "box_id_start", None)
     if crit is None or getattr(crit, "memory", None) is None or starts is None:
         return None
-    return crit.memory, starts
+    return {k: (m.mean.cpu().numpy(), m.count.cpu().numpy()) for k, m in crit.memory.items()}, starts
 
 
 def split_box_ids(batch: dict) -> dict:

@@ -190,7 +190,7 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
             cls = batch["cls"][rows].view(-1).long().cpu()
             d = {r: dets[r][b].float().cpu() for r in models}  # (n, 6) xyxy conf cls
             lab_n = xyxy2xywh(_to_original(lab, hw, ori, rp)) if len(lab) else lab
-            mem = ({r: remembered_scores(memory[0][r], memory[1], im_file, len(rows)) for r in ("f", "g")}
+            mem = ({r: remembered_scores(*memory[0][r], memory[1], im_file, len(rows)) for r in ("f", "g")}
                    if memory is not None else None)
             for j in range(len(rows)):
                 rec = {"kind": "label", "image": rel, "box": j, "cls": int(cls[j]),

@@ -680,7 +680,7 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
     memory = trainer_memory(trainer)
     if memory is not None and trainer.epoch > trainer.start_epoch and RANK in {-1, 0}:
         n = int(getattr(trainer.train_loader.dataset, "n_box_ids", 0)) or 1
-        count = memory[0]["f"].count
+        count = memory[0]["f"][1]
         LOGGER.info(f"co-teaching: selection memory has read {int((count > 0).sum()) / n:.0%} of the {n} train boxes, "
                     f"{float(count.sum()) / n:.1f} times each on average")
     if pair.criterion is not None:
