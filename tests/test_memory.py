@@ -1,6 +1,7 @@
 """Selection memory (``select_memory``, issue 12): the running mean by hand, the ranking on it, the box ids through
 Ultralytics' augmentation, and a short run that saves and resumes the memory."""
 
+import numpy as np
 import pytest
 import torch
 import yaml
@@ -75,6 +76,40 @@ def test_criterion_remembers_boxes_by_id_not_by_position():
     # without ids (a batch not from the train loader) the same criterion ranks this batch alone
     crit(None, None, {})
     assert f.seen[0].tolist() == [[True, True, False, False], [False, False, True, False]]
+
+
+def test_capped_to_rate_zero_the_memory_still_reads_every_box_and_nothing_is_dropped():
+    # rate_cap=mixture fits the cap on the memory's means; a cap of 0 must not freeze the memory, or it could never
+    # lift again: at rate 0 the peer's scores are still folded in (0.3 x its cls loss), no box is dropped
+    f = FakeFamily(torch.tensor([1.0, 2.0, 3.0, 4.0]))
+    g = FakeFamily(torch.tensor([2.0, 4.0, 6.0, 8.0]))
+    crit = CoTeachCriterion(f, g, CoTeachConfig(mine_conf=None, select_memory=1.0, rate_cap="mixture"))
+    crit.rate = 0.0
+    crit(None, None, {"box_id": torch.tensor([0, 1, 2, 3])})
+    assert f.seen == (None, None) and g.seen == (None, None)
+    assert crit.memory["f"].mean.tolist() == pytest.approx([0.6, 1.2, 1.8, 2.4])  # g's readings of f's boxes
+    assert crit.memory["g"].mean.tolist() == pytest.approx([0.3, 0.6, 0.9, 1.2])
+    assert crit.memory["f"].count.tolist() == [1, 1, 1, 1]
+    assert len(crit.pop_scores()) == 0  # the trainer reads the memory, not a second copy of the scores
+
+
+def test_memory_cap_grows_with_the_separation_of_the_modes():
+    from yolov5_coteach.schedule import MEMORY_SEPARATION, mixture_cap, mixture_separation
+
+    rng = np.random.default_rng(0)
+    lo, hi = MEMORY_SEPARATION
+    one = rng.lognormal(0.0, 0.1, 1000)  # clean labels: one mode of means near 1
+    far = np.r_[rng.lognormal(0.0, 0.1, 700), rng.lognormal(0.6, 0.1, 300)]  # 30 % far out (D ≈ 6)
+    near = np.r_[rng.lognormal(0.0, 0.1, 700), rng.lognormal(0.15, 0.1, 300)]  # the same 30 %, overlapping
+    d1, _ = mixture_separation(one)
+    d3, w3 = mixture_separation(far)
+    d2, w2 = mixture_separation(near)
+    assert d1 < lo and mixture_cap(one, lo, hi) == 0.0
+    assert d3 > hi and mixture_cap(far, lo, hi) == pytest.approx(w3) and w3 == pytest.approx(0.3, abs=0.02)
+    assert lo < d2 < hi and mixture_cap(near, lo, hi) == pytest.approx(w2 * (d2 - lo) / (hi - lo))
+    assert mixture_cap(near) == 0.0  # the hard bar (per-batch scores) gives nothing below D = 2
+    with pytest.raises(ValueError, match="full_separation"):
+        mixture_cap(near, 2.0, 1.0)
 
 
 def test_memory_settings_are_checked():

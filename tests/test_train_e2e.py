@@ -283,6 +283,22 @@ def test_rate_cap_limits_the_forget_rate(tiny_demo, tmp_path):
     assert get(rows[0], "train/rate_cap") == 0.0  # nothing seen before the first epoch: nothing dropped
 
 
+def test_rate_cap_on_the_selection_memory(tiny_demo, tmp_path):
+    # with select_memory the cap is fitted on the memory's running means; epoch 1 starts with an empty memory, so its
+    # cap and rate are 0, yet the memory reads every batch (or the cap could never lift)
+    from yolov5_coteach.schedule import forget_rate
+
+    t = run(tmp_path, tiny_demo, "--epochs", "2", "--name", "capmem", "--rate-cap", "mixture", "--select-memory", "1")
+    rows = list(csv.DictReader(open(t.save_dir / "results.csv")))
+    get = lambda r, k: float(next(v for c, v in r.items() if c.strip() == k))  # noqa: E731
+    assert get(rows[0], "train/rate") == get(rows[0], "train/rate_cap") == get(rows[0], "train/separation") == 0.0
+    assert get(rows[1], "train/separation") > 0.0  # a mixture was fitted on what epoch 1 read
+    assert get(rows[1], "train/rate") == pytest.approx(min(forget_rate(2, 0.3, 1), get(rows[1], "train/rate_cap")),
+                                                       abs=1e-5)
+    mem = torch.load(t.save_dir / "weights" / "last.pt", weights_only=False)["select_memory"]
+    assert all((mem[s]["count"] >= 1).float().mean() > 0.5 for s in ("f", "g"))
+
+
 @pytest.mark.parametrize("cfg,balance", [("yolov5n.yaml", "class"), ("yolov5n-anchor.yaml", "median")])
 def test_class_balance_and_mining_train(tiny_demo, tmp_path, cfg, balance):
     # a near-zero mining confidence makes the random models agree somewhere: mined boxes flow through assignment,

@@ -106,7 +106,10 @@ class CoTeachConfig:
         rate_cap: beyond the paper (issue 15): ``mixture`` caps each epoch's forget rate by the share of the high-loss
             mode of a 2-Gaussian mixture on the previous epoch's selection scores, and at 0 when the scores have no
             separated second mode (``schedule.mixture_cap``): nothing is dropped when the boxes the peer would drop
-            do not look different from the kept ones. ``none``: the paper's schedule.
+            do not look different from the kept ones. With ``select_memory`` the mixture is fitted on every read
+            box's running mean instead (both memories), and the cap grows from 0 at Ashman's D = 1 to the high mode's
+            weight at D = 2 (``schedule.MEMORY_SEPARATION``); the memory keeps reading at rate 0, so the cap can lift
+            again. ``none``: the paper's schedule.
         ramp_epochs: T_k, epochs over which the forget rate ramps from 0 to r̂; ``None`` (the default, for every
             entry point) means half of the run's epochs, the paper's 150 of 300 (``resolve_ramp``).
         sel_box, sel_cls, sel_dfl, sel_obj: λ weights of l_sel (paper: λ_box 0.05, λ_cls 0.3, λ_obj 0.7).

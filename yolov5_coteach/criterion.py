@@ -347,21 +347,25 @@ class CoTeachCriterion:
             sig = self.cfg.select_signal
             peer_on_f = lg_fam.selection_terms(d_g, a_f, batch, sig)  # g judges f's positives
             peer_on_g = lf_fam.selection_terms(d_f, a_g, batch, sig)  # f judges g's positives
-            if collect:
+            if collect and self.memory is None:  # with the memory the trainer fits the cap on its means instead
                 self.record_scores(peer_on_f, a_f, batch.get("cls"))
                 self.record_scores(peer_on_g, a_g, batch.get("cls"))
             judge_on_f = judge_on_g = None
             if judges is not None and self.cfg.select_judges != "none":  # the frozen g judges f's boxes, and back
                 judge_on_f = lg_fam.selection_terms(judges[1], a_f, batch, sig)
                 judge_on_g = lf_fam.selection_terms(judges[0], a_g, batch, sig)
-            if self.rate > 0 and self.cfg.drop_rule == "both" and self.cfg.coteach_mode == "per-object":
+            # capped to 0 (rate_cap with select_memory): the memory still reads every box, so the cap can lift again
+            read_only = self.rate == 0 and self.memory is not None
+            if (self.rate > 0 or read_only) and self.cfg.drop_rule == "both" and self.cfg.coteach_mode == "per-object":
                 (keep_f, ignore_f, cls_f), (keep_g, ignore_g, cls_g) = self.joint_keep_masks(
                     peer_on_f, a_f, peer_on_g, a_g, batch.get("cls"), judge_on_f, judge_on_g, batch.get("box_id"))
-            elif self.rate > 0:
+            elif self.rate > 0 or read_only:
                 ids = batch.get("box_id")
                 mem_f, mem_g = self.memories(ids)
                 keep_f, ignore_f, cls_f = self.keep_masks(peer_on_f, a_f, batch.get("cls"), judge_on_f, ids, mem_f)
                 keep_g, ignore_g, cls_g = self.keep_masks(peer_on_g, a_g, batch.get("cls"), judge_on_g, ids, mem_g)
+            if read_only:  # nothing is dropped at rate 0
+                keep_f = ignore_f = cls_f = keep_g = ignore_g = cls_g = None
         if self.rate > 0 and self.cfg.box_correct > 0:  # after the selection, which judges the labels as given
             self.correct_boxes(batch, (lf_fam, d_f, a_f, lg_fam, d_g), (lg_fam, d_g, a_g, lf_fam, d_f), judges=judges)
         if self.rate > 0 and self.cfg.class_correct > 0:

@@ -112,14 +112,43 @@ def fit_two_gaussians(x, iters: int = 200):
     return pi, mu, var
 
 
-def mixture_cap(loss, min_separation: float = 2.0, eps: float = 1e-6) -> float:
-    """Forget-rate cap from one epoch's selection scores: the share of the high-loss mode, if there is one.
+# rate_cap=mixture on the selection memory's means: the cap grows from 0 at Ashman's D = 1 (heavily overlapping modes,
+# no visible second one) to the high mode's full weight at D = 2 (the bimodality bar). Measured on the demo's final
+# memories (issue 12): clean labels D 0.61 / 0.87 (f / g), noisy profiles 1.54 – 3.05.
+MEMORY_SEPARATION = (1.0, 2.0)
 
-    A 2-Gaussian mixture is fitted to ``log(loss)``; when its modes are separated (Ashman's
-    ``D = |μ1 − μ2| / sqrt((σ1² + σ2²) / 2) ≥ min_separation``; D > 2 is the usual bimodality bar) the cap is the
-    high mode's weight, else 0: when the boxes the peer would drop do not look different from the kept ones, dropping
-    them removes supervision and buys nothing (issue 15), so nothing is dropped. Beyond the paper (r̂ is set by hand
-    there).
+
+def mixture_separation(loss, eps: float = 1e-6) -> tuple[float, float]:
+    """``(D, w)`` of a 2-Gaussian mixture on ``log(loss)``: Ashman's separation of its modes
+    ``D = |μ1 − μ2| / sqrt((σ1² + σ2²) / 2)`` and the weight of the high-loss mode; ``(0, 0)`` when there is nothing to
+    fit (< 10 finite values or no spread).
+
+    Examples:
+        >>> import numpy as np
+        >>> rng = np.random.default_rng(0)
+        >>> d, w = mixture_separation(np.r_[rng.lognormal(-4, 0.3, 800), rng.lognormal(0, 0.3, 200)])
+        >>> d > 10, round(w, 2)
+        (True, 0.2)
+    """
+    import numpy as np
+
+    x = np.asarray(loss, dtype=float)
+    fit = fit_two_gaussians(np.log(x[np.isfinite(x)] + eps))
+    if fit is None:
+        return 0.0, 0.0
+    pi, mu, var = fit
+    return float(abs(mu[1] - mu[0]) / np.sqrt((var[0] + var[1]) / 2)), float(pi[int(np.argmax(mu))])
+
+
+def mixture_cap(loss, min_separation: float = 2.0, full_separation: float | None = None, eps: float = 1e-6) -> float:
+    """Forget-rate cap from selection scores: the share of the high-loss mode, if there is one.
+
+    A 2-Gaussian mixture is fitted to ``log(loss)`` (``mixture_separation``); when its modes are separated (Ashman's
+    ``D ≥ min_separation``; D > 2 is the usual bimodality bar) the cap is the high mode's weight, else 0: when the
+    boxes the peer would drop do not look different from the kept ones, dropping them removes supervision and buys
+    nothing (issue 15), so nothing is dropped. With ``full_separation`` the cap instead grows linearly from 0 at
+    ``min_separation`` to the full weight at ``full_separation`` (no jump from 0 to the weight when D wavers around
+    one bar). Beyond the paper (r̂ is set by hand there).
 
     Examples:
         >>> import numpy as np
@@ -128,12 +157,9 @@ def mixture_cap(loss, min_separation: float = 2.0, eps: float = 1e-6) -> float:
         >>> round(mixture_cap(two), 2), mixture_cap(rng.lognormal(-2, 0.5, 1000))
         (0.2, 0.0)
     """
-    import numpy as np
-
-    x = np.asarray(loss, dtype=float)
-    fit = fit_two_gaussians(np.log(x[np.isfinite(x)] + eps))
-    if fit is None:
-        return 0.0
-    pi, mu, var = fit
-    d = abs(mu[1] - mu[0]) / np.sqrt((var[0] + var[1]) / 2)
-    return float(pi[int(np.argmax(mu))]) if d >= min_separation else 0.0
+    d, w = mixture_separation(loss, eps)
+    if full_separation is None:
+        return w if d >= min_separation else 0.0
+    if full_separation <= min_separation:
+        raise ValueError(f"full_separation ({full_separation}) must be above min_separation ({min_separation})")
+    return w * min(1.0, max(0.0, (d - min_separation) / (full_separation - min_separation)))

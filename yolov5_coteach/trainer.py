@@ -40,7 +40,7 @@ from .review import build_review
 from .instrument import NoiseProbe, find_noise_log, selection_quality
 from .pair import CoTeachPair, models_identical
 from .distributed import world_size
-from .schedule import forget_rate, mixture_cap
+from .schedule import MEMORY_SEPARATION, forget_rate, mixture_cap, mixture_separation
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file and ``os.replace``, so a crash never leaves half a file."""
@@ -412,6 +412,8 @@ class CoTeachTrainer(DetectionTrainer):
             out[f"{prefix}/rate"] = round(float(unwrap_model(self.model).rate), 5)
             if self.coteach.rate_cap != "none":
                 out[f"{prefix}/rate_cap"] = round(float(getattr(self, "rate_cap", 0.0)), 5)
+                if self.coteach.select_memory is not None:  # how far apart the memory's two modes are (Ashman's D)
+                    out[f"{prefix}/separation"] = round(float(getattr(self, "memory_separation", 0.0)), 4)
             if self.coteach.mine_conf is not None:  # boxes mined so far this epoch
                 out[f"{prefix}/mined"] = int(getattr(unwrap_model(self.model).criterion, "mined", 0))
             if self.coteach.box_correct > 0:  # mean share of the batches' objects whose box target moved this epoch
@@ -661,9 +663,16 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
     pair = unwrap_model(trainer.model)
     cfg = trainer.coteach
     rate = scheduled = forget_rate(trainer.epoch + 1, cfg.noise_rate, cfg.ramp_epochs) if trainer.has_peer else 0.0
+    memory = trainer_memory(trainer)
     if trainer.has_peer and cfg.rate_cap == "mixture":  # beyond the paper: follow the previous epoch's scores
         seen = pair.criterion.pop_scores() if pair.criterion is not None else torch.zeros(0)
-        cap = torch.tensor([mixture_cap(seen.numpy()) if len(seen) else 0.0])
+        if memory is not None:  # or, with the memory, every box's running mean so far (both peers' readings)
+            seen = torch.from_numpy(np.concatenate([m[c > 0] for m, c in memory[0].values()]))
+            sep = mixture_separation(seen.numpy()) if len(seen) else (0.0, 0.0)
+            trainer.memory_separation = sep[0]
+            cap = torch.tensor([mixture_cap(seen.numpy(), *MEMORY_SEPARATION) if len(seen) else 0.0])
+        else:
+            cap = torch.tensor([mixture_cap(seen.numpy()) if len(seen) else 0.0])
         if world_size() > 1:  # every rank the same rate (the selection is global over ranks)
             torch.distributed.all_reduce(cap.to(trainer.device))
             cap = cap / world_size()
@@ -677,7 +686,6 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
         pair.freeze_judges(src.model_f, src.model_g)
         LOGGER.info(f"co-teaching: judges frozen at epoch {trainer.epoch + 1} "
                     f"({'select_judges=' + cfg.select_judges if cfg.select_judges != 'none' else 'agree-frozen'})")
-    memory = trainer_memory(trainer)
     if memory is not None and trainer.epoch > trainer.start_epoch and RANK in {-1, 0}:
         n = int(getattr(trainer.train_loader.dataset, "n_box_ids", 0)) or 1
         count = memory[0]["f"][1]
