@@ -13,8 +13,8 @@ suspect; with ``select_memory`` ``memory_f`` / ``memory_g`` hold the running mea
 box — what that selection ranks — and ``score_*`` and the verdicts follow them), and each model's best-overlapping
 detection (class, confidence, IoU with the label, box): a suggested correction. ``fix_*`` is the label moved by the
 ``agree`` gate of box correction (``correction.agreement_weights``, full strength, ``agree_margin`` of the run)
-toward the mean of both models' detections where both name the labelled class: ``fix_weight`` 0 where the models fit the label, up to 1 where they agree with each other well away from it
-(a loose box). It also lists every *confident unlabelled detection*: both models detect the same class there
+toward the mean of both models' detections where both name the labelled class: ``fix_weight`` 0 where the models
+fit the label, up to 1 where they agree with each other well away from it (a loose box). It also lists every *confident unlabelled detection*: both models detect the same class there
 (confidence ≥ ``review_conf``, IoU ≥ 0.5 between them) and no label overlaps it (IoU < 0.3): a likely missed object.
 
 ``review.csv`` (pandas-readable, image paths relative to the dataset root, boxes normalised ``cx cy w h`` of the
