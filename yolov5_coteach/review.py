@@ -14,8 +14,9 @@ box — what that selection ranks — and ``score_*`` and the verdicts follow th
 detection (class, confidence, IoU with the label, box): a suggested correction. ``fix_*`` is the label moved by the
 ``agree`` gate of box correction (``correction.agreement_weights``, full strength, ``agree_margin`` of the run)
 toward the mean of both models' detections where both name the labelled class: ``fix_weight`` 0 where the models
-fit the label, up to 1 where they agree with each other well away from it (a loose box). It also lists every *confident unlabelled detection*: both models detect the same class there
-(confidence ≥ ``review_conf``, IoU ≥ 0.5 between them) and no label overlaps it (IoU < 0.3): a likely missed object.
+fit the label, up to 1 where they agree with each other well away from it (a loose box). It also lists every
+*confident unlabelled detection*: both models detect the same class there (confidence ≥ ``review_conf``, IoU ≥ 0.5
+between them) and no label overlaps it (IoU < 0.3): a likely missed object.
 
 ``review.csv`` (pandas-readable, image paths relative to the dataset root, boxes normalised ``cx cy w h`` of the
 original image) is sorted by ``suspect`` (the mean of both peer-score ranks for labels; the pair's mean confidence for
