@@ -112,6 +112,20 @@ def test_memory_cap_grows_with_the_separation_of_the_modes():
         mixture_cap(near, 2.0, 1.0)
 
 
+def test_a_resumed_run_reads_its_saved_memory_before_the_criterion_is_built():
+    from types import SimpleNamespace
+
+    from yolov5_coteach.memory import trainer_memory
+
+    state = {s: {"decay": 1.0, "mean": torch.tensor([0.5, 2.0]), "count": torch.tensor([1, 3])} for s in ("f", "g")}
+    loader = SimpleNamespace(dataset=SimpleNamespace(box_id_start={"a.jpg": 0}))
+    resumed = SimpleNamespace(model=SimpleNamespace(criterion=None, memory_state=state), train_loader=loader)
+    mems, starts = trainer_memory(resumed)  # what the first resumed epoch's cap is fitted on
+    assert starts == {"a.jpg": 0} and mems["g"][0].tolist() == [0.5, 2.0] and mems["g"][1].tolist() == [1, 3]
+    fresh = SimpleNamespace(model=SimpleNamespace(criterion=None, memory_state=None), train_loader=loader)
+    assert trainer_memory(fresh) is None
+
+
 def test_memory_settings_are_checked():
     with pytest.raises(ValueError, match="select_memory"):
         CoTeachConfig(select_memory=1.5)

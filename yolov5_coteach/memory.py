@@ -138,12 +138,19 @@ def remembered_scores(mean: np.ndarray, count: np.ndarray, starts: dict, im_file
 
 def trainer_memory(trainer):
     """``(memories, starts)`` of a run with ``select_memory`` — ``{"f", "g"}``: each live memory's ``(mean, count)``
-    as numpy arrays, taken once per pass, and the train dataset's first box id per image — or None (off, not built
-    yet, or no train loader)."""
-    crit = getattr(getattr(trainer, "model", None), "criterion", None)
+    as numpy arrays, taken once per pass, and the train dataset's first box id per image — or None (off, or no train
+    loader). Before the criterion is built, a resumed run's saved memories (``pair.memory_state``), so the first
+    resumed epoch's forget-rate cap reads what the interrupted run had read."""
+    model = getattr(trainer, "model", None)
+    crit = getattr(model, "criterion", None)
     ds = getattr(getattr(trainer, "train_loader", None), "dataset", None)
     starts = getattr(ds, "box_id_start", None)
-    if crit is None or getattr(crit, "memory", None) is None or starts is None:
+    if starts is None:
+        return None
+    if crit is None and getattr(model, "memory_state", None) is not None:
+        return {k: (st["mean"].float().cpu().numpy(), st["count"].long().cpu().numpy())
+                for k, st in model.memory_state.items()}, starts
+    if crit is None or getattr(crit, "memory", None) is None:
         return None
     return {k: (m.mean.cpu().numpy(), m.count.cpu().numpy()) for k, m in crit.memory.items()}, starts
 
