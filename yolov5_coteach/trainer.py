@@ -690,7 +690,9 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
         n = int(getattr(trainer.train_loader.dataset, "n_box_ids", 0)) or 1
         count = memory[0]["f"][1]
         LOGGER.info(f"co-teaching: selection memory has read {int((count > 0).sum()) / n:.0%} of the {n} train boxes, "
-                    f"{float(count.sum()) / n:.1f} times each on average")
+                    f"{float(count.sum()) / n:.1f} times each on average"
+                    + (f"; its means' modes are D = {trainer.memory_separation:.2f} apart, the forget rate capped at "
+                       f"{trainer.rate_cap:.3f}" if cfg.rate_cap == "mixture" and trainer.has_peer else ""))
     if pair.criterion is not None:
         pair.criterion.mined = 0  # mined boxes are counted per epoch
         pair.criterion.moved_sum, pair.criterion.moved_n = 0.0, 0  # so is the share of moved boxes
