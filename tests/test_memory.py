@@ -134,6 +134,10 @@ def test_memory_settings_are_checked():
     with pytest.raises(ValueError, match="drop_terms: all"):
         CoTeachConfig(select_memory=1.0, drop_terms="split")
     assert CoTeachConfig(select_memory=1.0, coteach_mode="per-image").select_memory == 1.0  # ignored there
+    # the memory's own budget: rate_cap defaults to mixture with it (on its means), to the paper's none without it
+    assert CoTeachConfig(select_memory=1.0).rate_cap == "mixture" and CoTeachConfig().rate_cap == "none"
+    assert CoTeachConfig(select_memory=1.0, rate_cap="none").rate_cap == "none"
+    assert CoTeachConfig(select_memory=1.0, coteach_mode="per-image").rate_cap == "none"
 
 
 def test_box_ids_survive_mosaic_and_name_the_right_label(tmp_path, tiny_demo):
@@ -165,7 +169,8 @@ def test_training_saves_the_memory_in_last_only_and_resume_restores_it(tiny_demo
     args = get_args_parser().parse_args([
         "--data", str(tiny_demo), "--project", str(tmp_path), "--cfg", cfg, "--imgsz", "64",
         "--batch-size", "8", "--device", "cpu", "--workers", "0", "--no-plots", "--exist-ok", "--noise-rate", "0.3",
-        "--ramp-epochs", "1", "--epochs", "3", "--name", "m", "--select-memory", "1"])
+        "--ramp-epochs", "1", "--epochs", "3", "--name", "m", "--select-memory", "1",
+        "--rate-cap", "none"])  # the paper's schedule: drops from epoch 1 (the cap would wait for separated means)
     t = CoTeachTrainer(overrides=resolve_overrides(args))
 
     def interrupt(tr):

@@ -288,7 +288,7 @@ def test_rate_cap_on_the_selection_memory(tiny_demo, tmp_path):
     # cap and rate are 0, yet the memory reads every batch (or the cap could never lift)
     from yolov5_coteach.schedule import forget_rate
 
-    t = run(tmp_path, tiny_demo, "--epochs", "2", "--name", "capmem", "--rate-cap", "mixture", "--select-memory", "1")
+    t = run(tmp_path, tiny_demo, "--epochs", "2", "--name", "capmem", "--select-memory", "1")  # the cap by default
     rows = list(csv.DictReader(open(t.save_dir / "results.csv")))
     get = lambda r, k: float(next(v for c, v in r.items() if c.strip() == k))  # noqa: E731
     assert get(rows[0], "train/rate") == get(rows[0], "train/rate_cap") == get(rows[0], "train/separation") == 0.0
@@ -354,7 +354,7 @@ def test_training_never_opens_the_noise_record_or_the_clean_labels(tiny_demo, tm
         seen.clear()
         t = run(tmp_path, tiny_demo, "--epochs", "2", "--name", "honest", "--box-correct", "1.0", "--correct-gate",
                 "agree", "--class-correct", "0.5", "--missed-conf", "0.5", "--mine-conf", "0.3",
-                "--select-memory", "1", "--set", "noise_log=none")
+                "--select-memory", "1", "--rate-cap", "none", "--set", "noise_log=none")  # no cap: rate > 0
     finally:
         active[0] = False
     assert seen == []  # ... and training (both models, every option, validation and the review queue) made none

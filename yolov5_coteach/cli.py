@@ -95,7 +95,7 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="beyond the paper: 'mixture' caps each epoch's forget rate by the share of a separated "
                         "high-loss mode of the previous epoch's selection scores (0 without one); with "
                         "--select-memory, of the boxes' running means (growing with the modes' separation); "
-                        "default none")
+                        "default: mixture with --select-memory, else none")
     p.add_argument("--noise-rate", type=float, default=None, help="estimated noise rate r_hat (paper 0.2)")
     p.add_argument("--ramp-epochs", type=int, default=None, help="T_k, forget-rate ramp (default: half the epochs)")
     p.add_argument("--drop-obj", choices=("ignore", "background", "positive"), default=None,

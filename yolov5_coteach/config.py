@@ -109,7 +109,9 @@ class CoTeachConfig:
             do not look different from the kept ones. With ``select_memory`` the mixture is fitted on every read
             box's running mean instead (both memories), and the cap grows from 0 at Ashman's D = 1 to the high mode's
             weight at D = 2 (``schedule.MEMORY_SEPARATION``); the memory keeps reading at rate 0, so the cap can lift
-            again. ``none``: the paper's schedule.
+            again. ``none``: the paper's schedule. Unset (None): ``mixture`` with ``select_memory`` in per-object
+            mode (measured: it keeps the memory's gain on noisy labels and drops nothing once clean labels show no
+            second mode), else ``none``.
         ramp_epochs: T_k, epochs over which the forget rate ramps from 0 to r̂; ``None`` (the default, for every
             entry point) means half of the run's epochs, the paper's 150 of 300 (``resolve_ramp``).
         sel_box, sel_cls, sel_dfl, sel_obj: λ weights of l_sel (paper: λ_box 0.05, λ_cls 0.3, λ_obj 0.7).
@@ -130,7 +132,8 @@ class CoTeachConfig:
     drop_rule: str = "peer"  # peer (paper: the peer's ranking drops) | both (dropped only if both models rank it worst)
     box_gains: str = "ultralytics"  # anchor-free head, unless box/dfl are given: ultralytics (7.5, 1.5) | noisy (3, 3)
     noise_rate: float = 0.2  # r̂ (paper 0.2)
-    rate_cap: str = "none"  # none (paper) | mixture (cap r_e by the high-loss mode's share, 0 without one)
+    rate_cap: str | None = None  # none (paper) | mixture (cap r_e by the high-loss mode's share, 0 without one);
+    # None: mixture with select_memory in per-object mode (the cap on the memory's means), else none
     ramp_epochs: int | None = None  # T_k; None = half of the epochs (paper: 150 of 300)
     sel_box: float = 0.05  # λ_box in l_sel (paper)
     sel_cls: float = 0.3  # λ_cls in l_sel (paper)
@@ -194,6 +197,8 @@ class CoTeachConfig:
         _in("object_reduce", REDUCES)
         _in("drop_obj", DROP_OBJ)
         _in("drop_terms", DROP_TERMS)
+        if self.rate_cap is None:  # the memory's own budget: drop only what its means separate (README)
+            self.rate_cap = "mixture" if self.select_memory is not None and self.coteach_mode == "per-object" else "none"
         _in("rate_cap", RATE_CAPS)
         _in("select_balance", BALANCES)
         _in("drop_rule", DROP_RULES)
