@@ -157,7 +157,16 @@ def mixture_cap(loss, min_separation: float = 2.0, full_separation: float | None
         >>> round(mixture_cap(two), 2), mixture_cap(rng.lognormal(-2, 0.5, 1000))
         (0.2, 0.0)
     """
-    d, w = mixture_separation(loss, eps)
+    return separation_cap(*mixture_separation(loss, eps), min_separation, full_separation)
+
+
+def separation_cap(d: float, w: float, min_separation: float = 2.0, full_separation: float | None = None) -> float:
+    """``mixture_cap`` from a fitted ``(D, w)`` (``mixture_separation``).
+
+    Examples:
+        >>> separation_cap(1.5, 0.4), separation_cap(1.5, 0.4, 1.0, 2.0), separation_cap(2.5, 0.4, 1.0, 2.0)
+        (0.0, 0.2, 0.4)
+    """
     if full_separation is None:
         return w if d >= min_separation else 0.0
     if full_separation <= min_separation:

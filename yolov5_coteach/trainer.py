@@ -40,7 +40,7 @@ from .review import build_review
 from .instrument import NoiseProbe, find_noise_log, selection_quality
 from .pair import CoTeachPair, models_identical
 from .distributed import world_size
-from .schedule import MEMORY_SEPARATION, forget_rate, mixture_cap, mixture_separation
+from .schedule import MEMORY_SEPARATION, forget_rate, mixture_cap, mixture_separation, separation_cap
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file and ``os.replace``, so a crash never leaves half a file."""
@@ -670,7 +670,7 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
             seen = torch.from_numpy(np.concatenate([m[c > 0] for m, c in memory[0].values()]))
             sep = mixture_separation(seen.numpy()) if len(seen) else (0.0, 0.0)
             trainer.memory_separation = sep[0]
-            cap = torch.tensor([mixture_cap(seen.numpy(), *MEMORY_SEPARATION) if len(seen) else 0.0])
+            cap = torch.tensor([separation_cap(*sep, *MEMORY_SEPARATION)])
         else:
             cap = torch.tensor([mixture_cap(seen.numpy()) if len(seen) else 0.0])
         if world_size() > 1:  # every rank the same rate (the selection is global over ranks)
