@@ -665,13 +665,12 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
     rate = scheduled = forget_rate(trainer.epoch + 1, cfg.noise_rate, cfg.ramp_epochs) if trainer.has_peer else 0.0
     memory = trainer_memory(trainer)
     if trainer.has_peer and cfg.rate_cap == "mixture":  # beyond the paper: follow the previous epoch's scores
-        seen = pair.criterion.pop_scores() if pair.criterion is not None else torch.zeros(0)
         if memory is not None:  # or, with the memory, every box's running mean so far (both peers' readings)
-            seen = torch.from_numpy(np.concatenate([m[c > 0] for m, c in memory[0].values()]))
-            sep = mixture_separation(seen.numpy()) if len(seen) else (0.0, 0.0)
+            sep = mixture_separation(np.concatenate([m[c > 0] for m, c in memory[0].values()]))  # (0, 0): too few
             trainer.memory_separation = sep[0]
             cap = torch.tensor([separation_cap(*sep, *MEMORY_SEPARATION)])
         else:
+            seen = pair.criterion.pop_scores() if pair.criterion is not None else torch.zeros(0)
             cap = torch.tensor([mixture_cap(seen.numpy()) if len(seen) else 0.0])
         if world_size() > 1:  # every rank the same rate (the selection is global over ranks)
             torch.distributed.all_reduce(cap.to(trainer.device))
