@@ -88,3 +88,21 @@ def test_cli_mining_default_on_and_off(tmp_path):
     assert resolve_overrides(parse(["--data", str(d), "--mine-conf", "0.7"]))["mine_conf"] == 0.7
     with pytest.raises(SystemExit):  # argparse's own error message names the flag
         parse(["--data", str(d), "--mine-conf", "high"])
+
+
+def test_relabel_conf_flag_and_its_limits(tmp_path):
+    """``--relabel-conf`` is off by default, a number reaches the config, ``off`` is None; out of (0, 1) or with
+    ``drop_terms: split`` (no whole-box verdict to undo) it is a clear error naming the key."""
+    from yolov5_coteach.cli import get_args_parser, resolve_overrides
+    from yolov5_coteach.config import split_overrides
+
+    d = tmp_path / "d.yaml"
+    d.write_text("names: {0: a}\n")
+    parse = get_args_parser().parse_args
+    assert CoTeachConfig().relabel_conf is None and "relabel_conf" not in resolve_overrides(parse(["--data", str(d)]))
+    ov = resolve_overrides(parse(["--data", str(d), "--relabel-conf", "0.6"]))
+    assert CoTeachConfig(**split_overrides(ov)[1]).relabel_conf == 0.6
+    assert resolve_overrides(parse(["--data", str(d), "--relabel-conf", "off"]))["relabel_conf"] is None
+    for bad in ({"relabel_conf": 1.0}, {"relabel_conf": 0.0}, {"relabel_conf": 0.5, "drop_terms": "split"}):
+        with pytest.raises(ValueError, match="relabel_conf"):
+            CoTeachConfig(**bad)

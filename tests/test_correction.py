@@ -1,5 +1,6 @@
 """Box correction by the peer: pure blending by hand, the two families' frames round-trip, the criterion's gate."""
 
+import pytest
 import torch
 
 from yolov5_coteach.compat import bbox_iou
@@ -339,3 +340,75 @@ def test_pair_runs_the_judges_only_when_they_can_move_a_box_or_rank_one():
         pair.rate = 0.2
         pair.loss(batch)
         assert (seen[0] is not None) == runs, coteach
+
+
+def test_dropped_objects_and_relabel_by_hand():
+    from yolov5_coteach.correction import dropped_objects, relabel_dropped
+
+    # object 0: one of two positives kept; 1: both dropped; 2: no positive (never "dropped"); 3: its one positive dropped
+    keep = torch.tensor([True, False, False, False, False])
+    rows = torch.tensor([0, 0, 1, 1, 3])
+    assert dropped_objects(keep, rows, 4).tolist() == [False, True, False, True]
+    labels = torch.tensor([0, 1, 2, 2])
+    dropped = torch.tensor([True, True, True, True])
+    own = torch.tensor([[0.9, 0.0, 0.0], [0.6, 0.3, 0.0], [0.0, 0.7, 0.1], [0.0, 0.55, 0.1]])
+    peer = torch.tensor([[0.8, 0.0, 0.0], [0.1, 0.2, 0.5], [0.1, 0.5, 0.2], [0.0, 0.45, 0.1]])
+    new, moved = relabel_dropped(labels, dropped, own, peer, min_conf=0.5)
+    # 0: both agree on its own label (nothing to change); 1: the models name different classes; 2: both name class 1,
+    # 0.7 and 0.5 >= 0.5; 3: both name class 1 but the peer only at 0.45
+    assert moved.tolist() == [False, False, True, False] and new.tolist() == [0, 1, 1, 2]
+    new, moved = relabel_dropped(labels, torch.tensor([True, True, False, True]), own, peer, min_conf=0.5)
+    assert not moved.any() and new.tolist() == labels.tolist()  # a kept object is never relabelled
+
+
+@pytest.mark.parametrize("family", ["anchor-free", "anchor"])
+def test_criterion_keeps_dropped_boxes_both_models_name_as_another_class(family):
+    from tests.test_anchor import _batch, _model
+    from tests.test_loss import make_batch, make_model
+    from yolov5_coteach.anchor.loss import AnchorLoss
+    from yolov5_coteach.config import CoTeachConfig
+    from yolov5_coteach.criterion import CoTeachCriterion
+    from yolov5_coteach.loss import AnchorFreeLoss
+
+    if family == "anchor":
+        f, g, batch, Fam = _model(3), _model(3), _batch(3), AnchorLoss
+    else:
+        f, g, batch, Fam = make_model(0), make_model(1), make_batch(), AnchorFreeLoss
+    labels = batch["cls"].view(-1).long()
+    other = torch.nn.functional.one_hot((labels + 1) % 3, 3).float() * 0.9  # both sure of the next class
+
+    def run(relabel_conf, own_probs):
+        cfg = CoTeachConfig(noise_rate=0.5, mine_conf=None, select_balance="none", relabel_conf=relabel_conf)
+        crit = CoTeachCriterion(Fam(f), Fam(g), cfg)
+        crit.rate = 0.5  # half of the objects with positives are dropped for each model
+        seen = {}
+        for side, probs in (("f", own_probs), ("g", other)):
+            fam = getattr(crit, f"loss_{side}")
+            fam.peer_class_probs = lambda d, a, pr=probs: pr[a.fg_rows]
+            orig = fam.masked_loss
+            fam.masked_loss = lambda d, a, keep, *r, o=orig, s=side: seen.setdefault(s, (a, keep)) and o(d, a, keep, *r)
+        crit(f(batch["img"]), g(batch["img"]), batch)
+        return crit, seen
+
+    crit, seen = run(None, other)
+    a, keep = seen["f"]
+    assert not keep[a.fg].all() and crit.relabelled == 0  # off: dropped boxes are ignored
+    dropped = torch.zeros(a.n_targets, dtype=torch.bool)
+    dropped[a.fg_rows[~keep[a.fg]]] = True
+    crit, seen = run(0.5, other)
+    for side in ("f", "g"):
+        a, keep = seen[side]
+        assert keep[a.fg].all()  # every dropped object is back, as the class both models name
+    a, _ = seen["f"]
+    if family == "anchor":
+        want = torch.where(dropped[:, None], other / 0.9, torch.nn.functional.one_hot(labels, 3).float())
+        assert torch.equal(a.soft[torch.unique(a.fg_rows)], want[torch.unique(a.fg_rows)])
+    else:
+        ts = a.target_scores[a.fg]
+        cls = ts.argmax(-1)
+        assert torch.equal(cls, torch.where(dropped[a.fg_rows], (labels[a.fg_rows] + 1) % 3, labels[a.fg_rows]))
+    assert crit.relabelled >= int(dropped.sum())  # f's relabelled objects, plus g's
+    # f itself names the labelled class: the two models disagree, so nothing is relabelled and the drops stand
+    crit, seen = run(0.5, torch.nn.functional.one_hot(labels, 3).float() * 0.9)
+    a, keep = seen["f"]
+    assert not keep[a.fg].all() and crit.relabelled == 0

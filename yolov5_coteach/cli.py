@@ -85,6 +85,9 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--class-correct", type=float, default=None,
                    help="beyond the paper: where the peer is confident a box is another class, train it on a soft "
                         "target mixing the label with the peer's class distribution, with this strength (0 = off)")
+    p.add_argument("--relabel-conf", type=_conf_or_off, default=None,
+                   help="beyond the paper: a box the selection drops is kept, as another class, where both models "
+                        "give that same class at least this probability (wrong-class boxes); off by default")
     p.add_argument("--missed-conf", type=_conf_or_off, default=None,
                    help="beyond the paper: background where both models see an object above this confidence is not "
                         "taught as background (missed objects); off by default ('off' turns a hyp's value off)")
@@ -150,13 +153,14 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "object_reduce": args.object_reduce, "noise_rate": args.noise_rate, "ramp_epochs": args.ramp_epochs,
         "cpu_threads": args.threads, "drop_obj": args.drop_obj, "drop_terms": args.drop_terms,
         "missed_conf": args.missed_conf, "box_correct": args.box_correct,
-        "class_correct": args.class_correct, "rate_cap": args.rate_cap,
+        "class_correct": args.class_correct, "rate_cap": args.rate_cap, "relabel_conf": args.relabel_conf,
         "select_balance": args.select_balance, "mine_conf": args.mine_conf,
         "drop_rule": args.drop_rule, "box_gains": args.box_gains, "correct_gate": args.correct_gate,
         "select_judges": args.select_judges, "judge_epoch": args.judge_epoch, "select_memory": args.select_memory,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
-    ov.update({k: None for k in ("missed_conf", "mine_conf", "select_memory") if flags[k] == OFF})  # 'off' beats a hyp's value
+    ov.update({k: None for k in ("missed_conf", "mine_conf", "select_memory", "relabel_conf")
+               if flags[k] == OFF})  # 'off' beats a hyp's value
     if args.exist_ok:
         ov["exist_ok"] = True
     if args.no_plots:

@@ -77,6 +77,10 @@ class CoTeachConfig:
             ``1 / (1 − β)`` readings. ``None`` (the paper): this mini-batch's score. Other modes ignore it.
         class_correct: beyond the paper (issue 12): where the peer is confident (≥ ``correct_conf``) an object is
             another class, its class target becomes ``(1 − w)·onehot + w·p_peer``, ``w = class_correct · ramp · conf``.
+        relabel_conf: beyond the paper (issue 12): an object the selection drops is kept, and trained as another
+            class, where *both* models name that same class with at least this probability (a wrong-class box has the
+            right extent; ``correction.relabel_dropped``); ``None`` (the paper) ignores every dropped object.
+            Per-object mode with ``drop_terms: all`` only.
         missed_conf: beyond the paper (issue 12): background anchors (anchor head: cells) where *both* models
             predict an object with confidence above this are left out of the background term, as a missed object
             there would be (never taught as background); ``None`` turns it off. Active once the forget rate is > 0.
@@ -158,6 +162,7 @@ class CoTeachConfig:
     judge_epoch: int | None = None  # epoch whose start freezes the judges; None: when the forget rate reaches r̂
     select_memory: float | None = None  # per-object selection: rank each box on the running mean of its peer's
     #                                     scores over the run, decay β in (0, 1] (1: plain mean); None: this batch's
+    relabel_conf: float | None = None  # keep a dropped box under the class both models give it above this (off)
     missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
     mine_conf: float | None = 0.5  # add boxes both models detect above this and no label covers (paper: None, off)
     review: bool = True  # pairs: write review.csv (every train box's verdict, confident unlabelled detections) at the end
@@ -236,10 +241,13 @@ class CoTeachConfig:
                 raise ValueError("coteach key 'select_memory' needs select: object and drop_terms: all (one score per "
                                  f"train box), got select: {self.select}, drop_terms: {self.drop_terms}")
             self.select_memory = float(self.select_memory)
-        for key in ("missed_conf", "mine_conf"):
+        for key in ("missed_conf", "mine_conf", "relabel_conf"):
             v = getattr(self, key)
             if v is not None and not 0.0 < float(v) < 1.0:
                 raise ValueError(f"coteach key '{key}' must be in (0, 1) or None, got {v}")
+        if self.relabel_conf is not None and self.coteach_mode == "per-object" and self.drop_terms != "all":
+            raise ValueError("coteach key 'relabel_conf' needs drop_terms: all (a box is dropped or kept whole), got "
+                             f"drop_terms: {self.drop_terms}")
         if not 0.0 < float(self.review_conf) < 1.0:
             raise ValueError(f"coteach key 'review_conf' must be in (0, 1), got {self.review_conf}")
         if not 0.0 <= float(self.soft_min_score) < 1.0:

@@ -149,3 +149,54 @@ def corrected_classes(labels: torch.Tensor, peer_probs: torch.Tensor, strength: 
     moved = (conf >= min_conf) & (top != labels.long())
     w = (float(strength) * conf).clamp(0, 1) * moved
     return onehot + w[:, None] * (peer_probs - onehot), moved
+
+
+def dropped_objects(keep: torch.Tensor, rows: torch.Tensor, n: int) -> torch.Tensor:
+    """(n,) bool, the objects a selection drops: at least one positive, and none of them kept.
+
+    Args:
+        keep (torch.Tensor): (M,) bool, the keep verdict of each positive.
+        rows (torch.Tensor): (M,) the object (target row) of each positive.
+        n (int): Objects in the batch.
+
+    Examples:
+        >>> dropped_objects(torch.tensor([True, False, False]), torch.tensor([0, 1, 1]), 3).tolist()
+        [False, True, False]
+    """
+    pos = torch.zeros(n, dtype=torch.long, device=rows.device).index_add_(0, rows, torch.ones_like(rows))
+    kept = torch.zeros(n, dtype=torch.long, device=rows.device).index_add_(0, rows, keep.long())
+    return (pos > 0) & (kept == 0)
+
+
+def relabel_dropped(labels: torch.Tensor, dropped: torch.Tensor, own_probs: torch.Tensor, peer_probs: torch.Tensor,
+                    min_conf: float = 0.5) -> tuple[torch.Tensor, torch.Tensor]:
+    """New classes for dropped objects that *both* models name as the same other class (``relabel_conf``).
+
+    A wrong-class box has the right extent: once the selection drops it, it can be trained under the class the two
+    models agree on instead of being ignored. An object moves only where it was dropped, both models' most probable
+    class (mean probability over its positives) is the same, differs from the label, and each model gives it at least
+    ``min_conf``; everything else keeps its label (and its verdict).
+
+    Args:
+        labels (torch.Tensor): (n,) labelled class per object.
+        dropped (torch.Tensor): (n,) bool, the objects the selection dropped (``dropped_objects``).
+        own_probs, peer_probs (torch.Tensor): (n, C) each model's class probabilities per object
+            (``object_class_probs``).
+        min_conf (float): Probability both models need for the new class.
+
+    Returns:
+        classes (torch.Tensor): (n,) long, the class to train each object on.
+        moved (torch.Tensor): (n,) bool, the relabelled objects (to be kept, under their new class).
+
+    Examples:
+        >>> p = torch.tensor([[0.1, 0.8], [0.1, 0.8], [0.1, 0.8], [0.7, 0.2]])
+        >>> q = torch.tensor([[0.2, 0.6], [0.1, 0.4], [0.2, 0.6], [0.1, 0.9]])
+        >>> c, m = relabel_dropped(torch.tensor([0, 0, 0, 0]), torch.tensor([True, True, False, True]), p, q)
+        >>> c.tolist(), m.tolist()
+        ([1, 0, 0, 0], [True, False, False, False])
+    """
+    labels = labels.long()
+    p_own, c_own = own_probs.max(1)
+    p_peer, c_peer = peer_probs.max(1)
+    moved = (dropped.bool() & (c_own == c_peer) & (c_own != labels) & (torch.minimum(p_own, p_peer) >= min_conf))
+    return torch.where(moved, c_own, labels), moved

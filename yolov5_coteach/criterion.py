@@ -10,7 +10,16 @@ import torch
 
 from .compat import xywh2xyxy
 from .config import BOX_TERMS, CLASS_TERMS, CoTeachConfig
-from .correction import agreement_weights, blend, corrected_classes, corrected_targets, object_boxes, object_class_probs
+from .correction import (
+    agreement_weights,
+    blend,
+    corrected_classes,
+    corrected_targets,
+    dropped_objects,
+    object_boxes,
+    object_class_probs,
+    relabel_dropped,
+)
 from .distributed import gather_candidates
 from .memory import SelectionMemory
 from .mining import mine_batch
@@ -117,6 +126,7 @@ class CoTeachCriterion:
         self.loss_f, self.loss_g, self.cfg = loss_f, loss_g, cfg
         self.rate = 0.0
         self.mined = 0  # boxes added by mining (mine_conf) since the trainer last reset it (each epoch)
+        self.relabelled = 0  # dropped boxes kept under another class (relabel_conf), counted like ``mined``
         self.moved_share = 0.0  # box correction: share of the last side's objects moved in the last batch
         self.moved_sum, self.moved_n = 0.0, 0  # ... and the sum of the batches' shares and their count (each epoch)
         # select_memory: the peer's running scores per train box; "f": g's readings, which select f's boxes
@@ -309,6 +319,32 @@ class CoTeachCriterion:
             fam.set_class_targets(a, targets, moved)
             self.relabelled_share = float(moved.float().mean()) if len(moved) else 0.0
 
+    def relabel(self, batch: dict, keep, *sides):
+        """``relabel_conf``: each side's dropped objects that both models name as the same other class become kept
+        positives of that class (``correction.relabel_dropped``); returns the sides' keep masks.
+
+        ``keep``: each side's keep mask over its positives (None: nothing dropped); ``sides``: ``(fam, d, a, peer_fam,
+        d_peer)`` per model, in the order of ``keep``.
+        """
+        labels = _box_classes(batch["cls"], keep[0].device if keep[0] is not None else batch["cls"].device)
+        out = []
+        for k, (fam, d, a, peer_fam, d_peer) in zip(keep, sides):
+            if k is None or a.n_targets == 0:
+                out.append(k)
+                continue
+            rows = a.fg_rows
+            own = object_class_probs(fam.peer_class_probs(d, a), rows, a.n_targets)
+            peer = object_class_probs(peer_fam.peer_class_probs(d_peer, a), rows, a.n_targets)
+            new, moved = relabel_dropped(labels.to(own.device),dropped_objects(k[a.fg], rows, a.n_targets), own,
+                                         peer, float(self.cfg.relabel_conf))
+            if moved.any():
+                fam.set_class_targets(a, torch.nn.functional.one_hot(new, own.shape[1]).float(), moved)
+                k = k.clone()
+                k[a.fg] = k[a.fg] | moved[rows]
+                self.relabelled += int(moved.sum())
+            out.append(k)
+        return out
+
     def __call__(self, preds_f, preds_g, batch: dict, judge_preds=None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Loss of both models on one mini-batch.
 
@@ -366,6 +402,9 @@ class CoTeachCriterion:
                 keep_g, ignore_g, cls_g = self.keep_masks(peer_on_g, a_g, batch.get("cls"), judge_on_g, ids, mem_g)
             if read_only:  # nothing is dropped at rate 0
                 keep_f = ignore_f = cls_f = keep_g = ignore_g = cls_g = None
+            elif self.cfg.relabel_conf is not None and self.cfg.coteach_mode == "per-object":
+                keep_f, keep_g = self.relabel(batch, (keep_f, keep_g), (lf_fam, d_f, a_f, lg_fam, d_g),
+                                              (lg_fam, d_g, a_g, lf_fam, d_f))
         if self.rate > 0 and self.cfg.box_correct > 0:  # after the selection, which judges the labels as given
             self.correct_boxes(batch, (lf_fam, d_f, a_f, lg_fam, d_g), (lg_fam, d_g, a_g, lf_fam, d_f), judges=judges)
         if self.rate > 0 and self.cfg.class_correct > 0:
