@@ -6,7 +6,10 @@ boxes dropped by f and g, per tag and labelled class the share dropped by either
 clean boxes of a hard class, or the noisy ones), and for loose boxes the mean IoU with their clean box among the
 dropped and the kept (does the selection pick the loosest?), the review's suggested fix (the ``agree`` gate of box
 correction, offline: the share of each tag it moves, and each tag's mean IoU with its clean box before and after the
-fix), plus the share of confident unlabelled detections that are real missed objects.
+fix), what relabelling the dropped boxes would do (``--relabel-conf``, offline: a box either model drops whose two
+best-overlapping detections name the same other class at ≥ ``--relabel-conf``: per tag how many, and for wrong-class
+boxes how often that class is the true one), plus the share of confident unlabelled detections that are real missed
+objects.
 
     python benchmarks/why_dropped.py RUN_DIR DATASET_ROOT
 """
@@ -34,7 +37,7 @@ def read_boxes(p: Path) -> list[tuple[float, ...]]:
     return [tuple(float(x) for x in ln.split()) for ln in p.read_text().splitlines() if ln.strip()] if p.exists() else []
 
 
-def analyse(run: Path, root: Path) -> dict:
+def analyse(run: Path, root: Path, relabel_conf: float = 0.5) -> dict:
     """Per-tag drop shares, IoU-to-clean of dropped vs kept loose boxes, and what the unlabelled detections are."""
     df = pd.read_csv(run / "review.csv")
     log = json.loads((root / "noise.json").read_text())["images"]
@@ -54,7 +57,9 @@ def analyse(run: Path, root: Path) -> dict:
         iou = iou_xywh(noisy[j][1:], kept_clean[j][1:]) if twin else float("nan")
         fixed = (iou_xywh((r["fix_cx"], r["fix_cy"], r["fix_w"], r["fix_h"]), kept_clean[j][1:])
                  if twin and "fix_cx" in r and not pd.isna(r["fix_cx"]) else float("nan"))
+        agreed = _agreed_class(r, relabel_conf)
         rows.append({"tag": tags[j] if j < len(tags) else "?", "cls": int(r["cls"]),
+                     "true_cls": int(kept_clean[j][0]) if twin else -1, "agreed_cls": agreed,
                      "dropped_f": bool(r["dropped_f"]), "dropped_g": bool(r["dropped_g"]),
                      "iou_clean": iou, "iou_fixed": fixed,
                      "fix_weight": float(r.get("fix_weight", float("nan")))})
@@ -73,6 +78,12 @@ def analyse(run: Path, root: Path) -> dict:
     if len(loose):
         out["loose_iou_dropped"] = round(loose[loose.dropped_f].iou_clean.mean(), 3)
         out["loose_iou_kept"] = round(loose[~loose.dropped_f].iou_clean.mean(), 3)
+    moved = (t.dropped_f | t.dropped_g) & (t.agreed_cls >= 0) & (t.agreed_cls != t.cls)
+    out["relabel"] = {"conf": relabel_conf, "by_tag": {tag: round(float(moved[g.index].mean()), 3)
+                                                       for tag, g in t.groupby("tag")}}
+    wrong = moved & t.tag.str.contains("wrong")
+    if wrong.any():  # of the wrong-class boxes it would relabel, the share given their true class
+        out["relabel"]["wrong_to_true"] = round(float((t.agreed_cls[wrong] == t.true_cls[wrong]).mean()), 3)
     un = df[df.kind == "unlabelled"]
     if len(un):  # is a confident unlabelled detection one of the missed objects?
         hit = 0
@@ -84,9 +95,20 @@ def analyse(run: Path, root: Path) -> dict:
     return out
 
 
+def _agreed_class(r, conf: float) -> int:
+    """The class both models' best-overlapping detections of a label name, each at >= ``conf`` (else -1)."""
+    try:
+        cf, cg = float(r["det_conf_f"]), float(r["det_conf_g"])
+        kf, kg = int(r["det_cls_f"]), int(r["det_cls_g"])
+    except (KeyError, TypeError, ValueError):  # no detection (NaN) or an old queue without the columns
+        return -1
+    return kf if kf == kg and min(cf, cg) >= conf else -1
+
+
 if __name__ == "__main__":
     p = argparse.ArgumentParser()
     p.add_argument("run", type=Path)
     p.add_argument("root", type=Path)
+    p.add_argument("--relabel-conf", type=float, default=0.5, help="confidence both detections need (relabel reading)")
     a = p.parse_args()
-    print(json.dumps(analyse(a.run, a.root), indent=1))
+    print(json.dumps(analyse(a.run, a.root, a.relabel_conf), indent=1))

@@ -30,3 +30,22 @@ def test_drop_shares_per_tag_and_class(tmp_path):
     # either model's drop counts; the clean person went (g), the clean car stayed
     assert out["by_tag_class"] == {"clean": {0: {"n": 1, "dropped_any": 0.0}, 1: {"n": 1, "dropped_any": 1.0}},
                                    "halluc": {1: {"n": 1, "dropped_any": 1.0}}}
+
+
+def test_relabel_reading_counts_dropped_boxes_both_detections_rename(tmp_path):
+    root, run = tmp_path / "demo", tmp_path / "run"
+    (root / "labels/train").mkdir(parents=True)
+    (root / "clean/labels/train").mkdir(parents=True)
+    run.mkdir()
+    # a wrong-class box (a car labelled person), a clean car, a second wrong-class box (a sign labelled car)
+    (root / "labels/train/a.txt").write_text("1 0.2 0.2 0.2 0.2\n0 0.5 0.5 0.2 0.2\n0 0.8 0.8 0.1 0.1\n")
+    (root / "clean/labels/train/a.txt").write_text("0 0.2 0.2 0.2 0.2\n0 0.5 0.5 0.2 0.2\n2 0.8 0.8 0.1 0.1\n")
+    (root / "noise.json").write_text(json.dumps({"images": {"a": {"tags": ["wrong", "clean", "wrong"], "missed": []}}}))
+    head = "kind,image,box,cls,cx,cy,w,h,dropped_f,dropped_g,det_cls_f,det_conf_f,det_cls_g,det_conf_g\n"
+    (run / "review.csv").write_text(
+        head + "label,a.jpg,0,1,0.2,0.2,0.2,0.2,True,False,0,0.8,0,0.7\n"  # dropped, both say car: the true class
+        "label,a.jpg,1,0,0.5,0.5,0.2,0.2,True,True,0,0.9,1,0.9\n"  # dropped, the detections disagree: kept as dropped
+        "label,a.jpg,2,0,0.8,0.8,0.1,0.1,True,True,1,0.9,1,0.6\n")  # dropped, both say person: wrong again
+    out = analyse(run, root)["relabel"]
+    assert out["by_tag"] == {"clean": 0.0, "wrong": 1.0} and out["wrong_to_true"] == 0.5
+    assert analyse(run, root, relabel_conf=0.65)["relabel"]["by_tag"]["wrong"] == 0.5  # g's 0.6 is too low
