@@ -335,8 +335,8 @@ class CoTeachCriterion:
             rows = a.fg_rows
             own = object_class_probs(fam.peer_class_probs(d, a), rows, a.n_targets)
             peer = object_class_probs(peer_fam.peer_class_probs(d_peer, a), rows, a.n_targets)
-            new, moved = relabel_dropped(labels.to(own.device),dropped_objects(k[a.fg], rows, a.n_targets), own,
-                                         peer, float(self.cfg.relabel_conf))
+            dropped = dropped_objects(k[a.fg], rows, a.n_targets)
+            new, moved = relabel_dropped(labels.to(own.device), dropped, own, peer, float(self.cfg.relabel_conf))
             if moved.any():
                 fam.set_class_targets(a, torch.nn.functional.one_hot(new, own.shape[1]).float(), moved)
                 k = k.clone()
