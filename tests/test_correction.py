@@ -377,6 +377,11 @@ def test_criterion_keeps_dropped_boxes_both_models_name_as_another_class(family)
     labels = batch["cls"].view(-1).long()
     other = torch.nn.functional.one_hot((labels + 1) % 3, 3).float() * 0.9  # both sure of the next class
 
+    def first_positive(rows):  # the first positive of each run of an object's positives carries the probabilities,
+        first = torch.ones(len(rows), dtype=torch.bool)  # the rest 5 % of them: the best positive is read, not the mean
+        first[1:] = rows[1:] != rows[:-1]
+        return torch.where(first | (torch.bincount(rows)[rows] == 1), 1.0, 0.05)
+
     def run(relabel_conf, own_probs):
         cfg = CoTeachConfig(noise_rate=0.5, mine_conf=None, select_balance="none", relabel_conf=relabel_conf)
         crit = CoTeachCriterion(Fam(f), Fam(g), cfg)
@@ -384,7 +389,7 @@ def test_criterion_keeps_dropped_boxes_both_models_name_as_another_class(family)
         seen = {}
         for side, probs in (("f", own_probs), ("g", other)):
             fam = getattr(crit, f"loss_{side}")
-            fam.peer_class_probs = lambda d, a, pr=probs: pr[a.fg_rows]
+            fam.peer_class_probs = lambda d, a, pr=probs: pr[a.fg_rows] * first_positive(a.fg_rows)[:, None]
             orig = fam.masked_loss
             fam.masked_loss = lambda d, a, keep, *r, o=orig, s=side: seen.setdefault(s, (a, keep)) and o(d, a, keep, *r)
         crit(f(batch["img"]), g(batch["img"]), batch)

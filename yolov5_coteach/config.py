@@ -79,7 +79,8 @@ class CoTeachConfig:
             another class, its class target becomes ``(1 − w)·onehot + w·p_peer``, ``w = class_correct · ramp · conf``.
         relabel_conf: beyond the paper (issue 12): an object the selection drops is kept, and trained as another
             class, where *both* models name that same class with at least this probability (a wrong-class box has the
-            right extent; ``correction.relabel_dropped``); ``None`` (the paper) ignores every dropped object.
+            right extent; each model reads its best positive on the box, ``correction.relabel_dropped``); ``None``
+            (the paper) ignores every dropped object.
             Per-object mode with ``drop_terms: all`` only.
         missed_conf: beyond the paper (issue 12): background anchors (anchor head: cells) where *both* models
             predict an object with confidence above this are left out of the background term, as a missed object

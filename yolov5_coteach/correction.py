@@ -130,6 +130,22 @@ def object_class_probs(probs: torch.Tensor, index: torch.Tensor, n: int) -> torc
     return acc / cnt.clamp(min=1)[:, None]
 
 
+def object_class_max(probs: torch.Tensor, index: torch.Tensor, n: int) -> torch.Tensor:
+    """(n, C) the largest class probability over each object's positives (zeros without positives): what the model's
+    best anchor on the object, i.e. its detection, says. The mean over the positives (``object_class_probs``) is far
+    lower: the assigner's positives include weak anchors, and on the demo's wrong-0.3 labels at epoch 17 no box's
+    mean reached 0.27 while the best anchors reach 0.66.
+
+    Examples:
+        >>> m = object_class_max(torch.tensor([[0.2, 0.1], [0.6, 0.3], [0.1, 0.9]]), torch.tensor([0, 0, 2]), 3)
+        >>> [[round(v, 2) for v in r] for r in m.tolist()]
+        [[0.6, 0.3], [0.0, 0.0], [0.1, 0.9]]
+    """
+    probs = probs.detach().float()
+    out = torch.zeros(n, probs.shape[1], device=probs.device)
+    return out.scatter_reduce_(0, index.long()[:, None].expand_as(probs), probs, reduce="amax", include_self=True)
+
+
 def corrected_classes(labels: torch.Tensor, peer_probs: torch.Tensor, strength: float, min_conf: float = 0.5):
     """Soft class targets: where the peer is confident (``max prob ≥ min_conf``) that an object is *another* class,
     its one-hot label is mixed with the peer's distribution, ``(1 − w)·onehot + w·p_peer`` with
@@ -174,14 +190,14 @@ def relabel_dropped(labels: torch.Tensor, dropped: torch.Tensor, own_probs: torc
 
     A wrong-class box has the right extent: once the selection drops it, it can be trained under the class the two
     models agree on instead of being ignored. An object moves only where it was dropped, both models' most probable
-    class (mean probability over its positives) is the same, differs from the label, and each model gives it at least
-    ``min_conf``; everything else keeps its label (and its verdict).
+    class (its best positive's, ``object_class_max``) is the same, differs from the label, and each model gives it at
+    least ``min_conf``; everything else keeps its label (and its verdict).
 
     Args:
         labels (torch.Tensor): (n,) labelled class per object.
         dropped (torch.Tensor): (n,) bool, the objects the selection dropped (``dropped_objects``).
         own_probs, peer_probs (torch.Tensor): (n, C) each model's class probabilities per object
-            (``object_class_probs``).
+            (``object_class_max``).
         min_conf (float): Probability both models need for the new class.
 
     Returns:

@@ -17,6 +17,7 @@ from .correction import (
     corrected_targets,
     dropped_objects,
     object_boxes,
+    object_class_max,
     object_class_probs,
     relabel_dropped,
 )
@@ -333,8 +334,8 @@ class CoTeachCriterion:
                 out.append(k)
                 continue
             rows = a.fg_rows
-            own = object_class_probs(fam.peer_class_probs(d, a), rows, a.n_targets)
-            peer = object_class_probs(peer_fam.peer_class_probs(d_peer, a), rows, a.n_targets)
+            own = object_class_max(fam.peer_class_probs(d, a), rows, a.n_targets)  # each model's best positive
+            peer = object_class_max(peer_fam.peer_class_probs(d_peer, a), rows, a.n_targets)
             dropped = dropped_objects(k[a.fg], rows, a.n_targets)
             new, moved = relabel_dropped(labels.to(own.device), dropped, own, peer, float(self.cfg.relabel_conf))
             if moved.any():
