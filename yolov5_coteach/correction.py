@@ -133,7 +133,7 @@ def object_class_probs(probs: torch.Tensor, index: torch.Tensor, n: int) -> torc
 def object_class_max(probs: torch.Tensor, index: torch.Tensor, n: int) -> torch.Tensor:
     """(n, C) the largest class probability over each object's positives (zeros without positives): what the model's
     best anchor on the object, i.e. its detection, says. The mean over the positives (``object_class_probs``) is far
-    lower: the assigner's positives include weak anchors, and on the demo's wrong-0.3 labels at epoch 17 no box's
+    lower: the assigner's positives include weak anchors, and on the demo's wrong-0.3 labels at epoch 16 no box's
     mean reached 0.27 while the best anchors reach 0.66.
 
     Examples:
