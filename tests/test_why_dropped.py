@@ -10,19 +10,26 @@ from why_dropped import analyse  # noqa: E402
 HEADER = "kind,image,box,cls,cx,cy,w,h,dropped_f,dropped_g\n"
 
 
-def test_drop_shares_per_tag_and_class(tmp_path):
+def make_demo(tmp_path, noisy: str, clean: str, tags: list[str], review: str):
+    """One image ``a`` with its noisy and clean label files, its noise record and a run's review queue."""
     root, run = tmp_path / "demo", tmp_path / "run"
     (root / "labels/train").mkdir(parents=True)
     (root / "clean/labels/train").mkdir(parents=True)
     run.mkdir()
+    (root / "labels/train/a.txt").write_text(noisy)
+    (root / "clean/labels/train/a.txt").write_text(clean)
+    (root / "noise.json").write_text(json.dumps({"images": {"a": {"tags": tags, "missed": []}}}))
+    (run / "review.csv").write_text(review)
+    return run, root
+
+
+def test_drop_shares_per_tag_and_class(tmp_path):
     # three labels: a clean car, a clean person, a hallucinated person (the injector appends those; no clean twin)
-    (root / "labels/train/a.txt").write_text("0 0.2 0.2 0.2 0.2\n1 0.5 0.5 0.1 0.3\n1 0.7 0.7 0.1 0.3\n")
-    (root / "clean/labels/train/a.txt").write_text("0 0.2 0.2 0.2 0.2\n1 0.5 0.5 0.1 0.3\n")
-    record = {"images": {"a": {"tags": ["clean", "clean", "halluc"], "missed": []}}}
-    (root / "noise.json").write_text(json.dumps(record))
-    (run / "review.csv").write_text(HEADER + "label,demo/images/train/a.jpg,0,0,0.2,0.2,0.2,0.2,False,False\n"
-                                    "label,demo/images/train/a.jpg,1,1,0.5,0.5,0.1,0.3,False,True\n"
-                                    "label,demo/images/train/a.jpg,2,1,0.7,0.7,0.1,0.3,True,False\n")
+    run, root = make_demo(tmp_path, "0 0.2 0.2 0.2 0.2\n1 0.5 0.5 0.1 0.3\n1 0.7 0.7 0.1 0.3\n",
+                          "0 0.2 0.2 0.2 0.2\n1 0.5 0.5 0.1 0.3\n", ["clean", "clean", "halluc"],
+                          HEADER + "label,demo/images/train/a.jpg,0,0,0.2,0.2,0.2,0.2,False,False\n"
+                          "label,demo/images/train/a.jpg,1,1,0.5,0.5,0.1,0.3,False,True\n"
+                          "label,demo/images/train/a.jpg,2,1,0.7,0.7,0.1,0.3,True,False\n")
     out = analyse(run, root)
     assert out["boxes"] == 3
     assert out["by_tag"]["halluc"] == {"n": 1, "dropped_f": 1.0, "dropped_g": 0.0}
@@ -33,16 +40,11 @@ def test_drop_shares_per_tag_and_class(tmp_path):
 
 
 def test_relabel_reading_counts_dropped_boxes_both_detections_rename(tmp_path):
-    root, run = tmp_path / "demo", tmp_path / "run"
-    (root / "labels/train").mkdir(parents=True)
-    (root / "clean/labels/train").mkdir(parents=True)
-    run.mkdir()
     # a wrong-class box (a car labelled person), a clean car, a second wrong-class box (a sign labelled car)
-    (root / "labels/train/a.txt").write_text("1 0.2 0.2 0.2 0.2\n0 0.5 0.5 0.2 0.2\n0 0.8 0.8 0.1 0.1\n")
-    (root / "clean/labels/train/a.txt").write_text("0 0.2 0.2 0.2 0.2\n0 0.5 0.5 0.2 0.2\n2 0.8 0.8 0.1 0.1\n")
-    (root / "noise.json").write_text(json.dumps({"images": {"a": {"tags": ["wrong", "clean", "wrong"], "missed": []}}}))
     head = "kind,image,box,cls,cx,cy,w,h,dropped_f,dropped_g,det_cls_f,det_conf_f,det_cls_g,det_conf_g\n"
-    (run / "review.csv").write_text(
+    run, root = make_demo(
+        tmp_path, "1 0.2 0.2 0.2 0.2\n0 0.5 0.5 0.2 0.2\n0 0.8 0.8 0.1 0.1\n",
+        "0 0.2 0.2 0.2 0.2\n0 0.5 0.5 0.2 0.2\n2 0.8 0.8 0.1 0.1\n", ["wrong", "clean", "wrong"],
         head + "label,a.jpg,0,1,0.2,0.2,0.2,0.2,True,False,0,0.8,0,0.7\n"  # dropped, both say car: the true class
         "label,a.jpg,1,0,0.5,0.5,0.2,0.2,True,True,0,0.9,1,0.9\n"  # dropped, the detections disagree: kept as dropped
         "label,a.jpg,2,0,0.8,0.8,0.1,0.1,True,True,1,0.9,1,0.6\n")  # dropped, both say person: wrong again
