@@ -26,6 +26,8 @@ def test_defaults_are_the_papers():
         ({"correct_gate": "frozen"}, "correct_gate"),
         ({"select_judges": "min"}, "select_judges"),
         ({"judge_epoch": 0}, "judge_epoch"),
+        ({"class_conf": 1.5}, "class_conf"),
+        ({"class_correct": -0.1}, "class_correct"),
     ],
 )
 def test_bad_values_name_the_key(kw, key):
@@ -106,3 +108,15 @@ def test_relabel_conf_flag_and_its_limits(tmp_path):
     for bad in ({"relabel_conf": 1.0}, {"relabel_conf": 0.0}, {"relabel_conf": 0.5, "drop_terms": "split"}):
         with pytest.raises(ValueError, match="relabel_conf"):
             CoTeachConfig(**bad)
+
+
+def test_class_correction_flags_reach_the_config(tmp_path):
+    from yolov5_coteach.cli import get_args_parser, resolve_overrides
+
+    d = tmp_path / "d.yaml"
+    d.write_text("names: {0: a}\n")
+    parse = get_args_parser().parse_args
+    assert (CoTeachConfig().class_correct, CoTeachConfig().class_conf) == (0.0, 0.3)
+    ov = resolve_overrides(parse(["--data", str(d), "--class-correct", "1", "--class-conf", "0.4"]))
+    assert (CoTeachConfig(**split_overrides(ov)[1]).class_correct, CoTeachConfig(**split_overrides(ov)[1]).class_conf) \
+        == (1.0, 0.4)

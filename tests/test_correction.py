@@ -188,7 +188,7 @@ def test_class_correction_in_both_families():
     assert out[0] == plain[0] and torch.allclose(out[1], plain[1]) and out[2] != plain[2]  # only the class term
 
 
-def test_criterion_relabels_where_the_peer_is_sure_of_another_class():
+def test_criterion_corrects_classes_both_models_name():
     from tests.test_loss import make_batch, make_model
     from yolov5_coteach.config import CoTeachConfig
     from yolov5_coteach.criterion import CoTeachCriterion
@@ -196,22 +196,46 @@ def test_criterion_relabels_where_the_peer_is_sure_of_another_class():
 
     f, g = make_model(0), make_model(1)
     batch = make_batch()
-    crit = CoTeachCriterion(AnchorFreeLoss(f), AnchorFreeLoss(g), CoTeachConfig(class_correct=1.0, noise_rate=0.2))
-    crit.rate = 0.1  # half the ramp: w = 1.0 * 0.5 * 0.9
     labels = batch["cls"].view(-1).long()
-    peer = torch.nn.functional.one_hot((labels + 1) % 3, 3).float() * 0.9  # sure of the next class
-
-    crit.loss_g.peer_class_probs = lambda d, a: peer[a.fg_rows]
-    captured = {}
-    orig = crit.loss_f.masked_loss
-    crit.loss_f.masked_loss = lambda d, a, *r: captured.setdefault("a", a) and orig(d, a, *r)
-    crit(f(batch["img"]), g(batch["img"]), batch)
-    a = captured["a"]
-    ts = a.target_scores[a.fg]
     onehot = torch.nn.functional.one_hot(labels, 3).float()
-    want_dir = onehot + 0.45 * (peer - onehot)  # then times each positive's alignment
-    assert torch.allclose(ts / ts.sum(-1, keepdim=True), (want_dir / want_dir.sum(-1, keepdim=True))[a.fg_rows],
-                          atol=1e-5)
+    nxt = torch.nn.functional.one_hot((labels + 1) % 3, 3).float()
+
+    def best_only(rows):  # an object's first positive carries the probabilities, the rest 5 % of them (the mean of
+        first = torch.ones(len(rows), dtype=torch.bool)  # 3+ positives is under class_conf 0.3: the best is read)
+        first[1:] = rows[1:] != rows[:-1]
+        return torch.where(first, 1.0, 0.05)
+
+    def run(probs_f, probs_g, strength=1.0):
+        cfg = CoTeachConfig(class_correct=strength, noise_rate=0.2, mine_conf=None)
+        crit = CoTeachCriterion(AnchorFreeLoss(f), AnchorFreeLoss(g), cfg)
+        crit.rate = 0.1  # half the ramp: w = strength * 0.5
+        seen = {}
+        for side, probs in (("f", probs_f), ("g", probs_g)):
+            fam = getattr(crit, f"loss_{side}")
+            fam.peer_class_probs = lambda d, a, pr=probs: pr[a.fg_rows] * best_only(a.fg_rows)[:, None]
+            orig = fam.masked_loss
+            fam.masked_loss = lambda d, a, *r, o=orig, s=side: seen.setdefault(s, a) and o(d, a, *r)
+        crit(f(batch["img"]), g(batch["img"]), batch)
+        return crit, seen
+
+    def direction(a):  # each positive's class target, divided by its alignment
+        ts = a.target_scores[a.fg]
+        return ts / ts.sum(-1, keepdim=True)
+
+    crit, seen = run(nxt * 0.6, nxt * 0.6)  # both models name the next class at 0.6 on their best positive
+    want = onehot + 0.5 * (nxt - onehot)
+    for side in ("f", "g"):
+        a = seen[side]
+        assert torch.allclose(direction(a), want[a.fg_rows], atol=1e-5), side
+    moved = sum(len(torch.unique(seen[s].fg_rows)) for s in ("f", "g"))
+    assert crit.class_corrected == moved > 0
+    # f names the labelled class: the models disagree and no target moves
+    crit, seen = run(onehot * 0.6, nxt * 0.6)
+    a = seen["f"]
+    assert torch.allclose(direction(a), onehot[a.fg_rows], atol=1e-5) and crit.class_corrected == 0
+    # under class_conf (0.3) on either model: nothing moves
+    crit, seen = run(nxt * 0.25, nxt * 0.6)
+    assert crit.class_corrected == 0
 
 
 def test_criterion_agree_gate_moves_only_boxes_both_models_place_elsewhere():

@@ -83,8 +83,11 @@ def get_args_parser() -> argparse.ArgumentParser:
                         "the run (1 = plain mean; β < 1 a moving average over ~1/(1-β) readings) instead of this "
                         "mini-batch's alone; off by default ('off' turns a hyp's value off)")
     p.add_argument("--class-correct", type=float, default=None,
-                   help="beyond the paper: where the peer is confident a box is another class, train it on a soft "
-                        "target mixing the label with the peer's class distribution, with this strength (0 = off)")
+                   help="beyond the paper: where both models name the same other class for a box (their best "
+                        "anchor on it, probability >= --class-conf), move its class target that far toward that class "
+                        "(ramped like the forget rate; 1 = relabel; 0 = off)")
+    p.add_argument("--class-conf", type=float, default=None,
+                   help="class correction: the probability both models need for the other class (default 0.3)")
     p.add_argument("--relabel-conf", type=_conf_or_off, default=None,
                    help="beyond the paper: a box the selection drops is kept, as another class, where both models "
                         "give that same class at least this probability (wrong-class boxes); off by default")
@@ -153,7 +156,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "object_reduce": args.object_reduce, "noise_rate": args.noise_rate, "ramp_epochs": args.ramp_epochs,
         "cpu_threads": args.threads, "drop_obj": args.drop_obj, "drop_terms": args.drop_terms,
         "missed_conf": args.missed_conf, "box_correct": args.box_correct,
-        "class_correct": args.class_correct, "rate_cap": args.rate_cap, "relabel_conf": args.relabel_conf,
+        "class_correct": args.class_correct, "class_conf": args.class_conf, "rate_cap": args.rate_cap, "relabel_conf": args.relabel_conf,
         "select_balance": args.select_balance, "mine_conf": args.mine_conf,
         "drop_rule": args.drop_rule, "box_gains": args.box_gains, "correct_gate": args.correct_gate,
         "select_judges": args.select_judges, "judge_epoch": args.judge_epoch, "select_memory": args.select_memory,

@@ -75,8 +75,10 @@ class CoTeachConfig:
             mini-batch's reading alone, so a box the peer doubted early stays doubted after the peer has learned to fit
             it. The value is the decay β: 1 the plain mean over all readings, β < 1 a moving average over about
             ``1 / (1 − β)`` readings. ``None`` (the paper): this mini-batch's score. Other modes ignore it.
-        class_correct: beyond the paper (issue 12): where the peer is confident (≥ ``correct_conf``) an object is
-            another class, its class target becomes ``(1 − w)·onehot + w·p_peer``, ``w = class_correct · ramp · conf``.
+        class_correct, class_conf: beyond the paper (issue 12): where *both* models name the same other class for a
+            box (each its best positive on it, probability ≥ ``class_conf``), its class target becomes
+            ``(1 − w)·onehot(label) + w·onehot(that class)``, ``w = class_correct · ramp``
+            (``correction.corrected_classes``). 0 turns it off.
         relabel_conf: beyond the paper (issue 12): an object the selection drops is kept, and trained as another
             class, where *both* models name that same class with at least this probability (a wrong-class box has the
             right extent; each model reads its best positive on the box, ``correction.relabel_dropped``); ``None``
@@ -152,7 +154,8 @@ class CoTeachConfig:
     drop_obj: str = "ignore"  # anchor head: a dropped positive's objectness: ignore | background | positive
     box_correct: float = 0.0  # box correction by the peer: blend strength at full ramp and confidence (0 = off)
     class_correct: float = 0.0  # class correction by the peer: soft-target strength (0 = off)
-    correct_conf: float = 0.5  # box / class correction: the peer's confidence needed to change a target
+    correct_conf: float = 0.5  # box correction (conf gate): the peer's mean confidence needed to move a box
+    class_conf: float = 0.3  # class correction: the probability both models need for the other class
     correct_gate: str = "conf"  # box correction: conf (peer sure of the class) | agree (models agree off the label)
     #                             | agree-median (that agreement measured from the batch's median)
     #                             | agree-frozen (the agreement of frozen snapshots of both models, taken at T_k)
@@ -223,7 +226,7 @@ class CoTeachConfig:
             raise ValueError(f"coteach key 'noise_rate' must be in [0, 1), got {self.noise_rate}")
         if self.ramp_epochs is not None and int(self.ramp_epochs) < 0:
             raise ValueError(f"coteach key 'ramp_epochs' must be >= 0, got {self.ramp_epochs}")
-        for k in ("box_correct", "class_correct", "correct_conf"):
+        for k in ("box_correct", "class_correct", "correct_conf", "class_conf"):
             if not 0.0 <= float(getattr(self, k)) <= 1.0:
                 raise ValueError(f"coteach key '{k}' must be in [0, 1], got {getattr(self, k)}")
         _in("correct_gate", CORRECT_GATES)

@@ -122,18 +122,9 @@ def agreement_weights(target: torch.Tensor, own: torch.Tensor, peer: torch.Tenso
     return w, w > 0
 
 
-def object_class_probs(probs: torch.Tensor, index: torch.Tensor, n: int) -> torch.Tensor:
-    """(n, C) mean of the peer's class probabilities over each object's positives (zeros without positives)."""
-    probs = probs.detach().float()
-    cnt = torch.zeros(n, device=probs.device).index_add_(0, index, torch.ones(len(index), device=probs.device))
-    acc = torch.zeros(n, probs.shape[1], device=probs.device).index_add_(0, index, probs)
-    return acc / cnt.clamp(min=1)[:, None]
-
-
 def object_class_max(probs: torch.Tensor, index: torch.Tensor, n: int) -> torch.Tensor:
     """(n, C) the largest class probability over each object's positives (zeros without positives): what the model's
-    best anchor on the object, i.e. its detection, says. The mean over the positives (``object_class_probs``) is far
-    lower: the assigner's positives include weak anchors, and on the demo's wrong-0.3 labels at epoch 16 no box's
+    best anchor on the object, i.e. its detection, says. The mean over the positives is far lower: the assigner's positives include weak anchors, and on the demo's wrong-0.3 labels at epoch 16 no box's
     mean reached 0.27 while the best anchors reach 0.66.
 
     Examples:
@@ -146,25 +137,37 @@ def object_class_max(probs: torch.Tensor, index: torch.Tensor, n: int) -> torch.
     return out.scatter_reduce_(0, index.long()[:, None].expand_as(probs), probs, reduce="amax", include_self=True)
 
 
-def corrected_classes(labels: torch.Tensor, peer_probs: torch.Tensor, strength: float, min_conf: float = 0.5):
-    """Soft class targets: where the peer is confident (``max prob ≥ min_conf``) that an object is *another* class,
-    its one-hot label is mixed with the peer's distribution, ``(1 − w)·onehot + w·p_peer`` with
-    ``w = strength · max prob``; elsewhere the one-hot label.
+def corrected_classes(labels: torch.Tensor, peer_probs: torch.Tensor, strength: float, min_conf: float = 0.3,
+                      own_probs: torch.Tensor | None = None):
+    """Soft class targets: where the peer (and, given ``own_probs``, the model itself) names *another* class with
+    probability ≥ ``min_conf``, the one-hot label moves toward that class, ``(1 − w)·onehot(label) + w·onehot(c)``
+    with ``w = strength``; elsewhere the one-hot label.
+
+    Both readings are each model's best positive on the box (``object_class_max``): what its detection says. With
+    ``own_probs`` the two models must name the same class (the pair's agreement; the criterion always passes it).
 
     Returns:
         targets (torch.Tensor): (n, C).
         moved (torch.Tensor): (n,) bool, the objects whose class target changed.
 
     Examples:
-        >>> t, m = corrected_classes(torch.tensor([0, 1]), torch.tensor([[0.1, 0.9], [0.2, 0.7]]), 1.0)
+        >>> p = torch.tensor([[0.1, 0.9], [0.2, 0.7], [0.6, 0.2]])
+        >>> t, m = corrected_classes(torch.tensor([0, 1, 0]), p, 0.25)
         >>> [[round(v, 2) for v in r] for r in t.tolist()], m.tolist()
-        ([[0.19, 0.81], [0.0, 1.0]], [True, False])
+        ([[0.75, 0.25], [0.0, 1.0], [1.0, 0.0]], [True, False, False])
+        >>> corrected_classes(torch.tensor([0, 1, 0]), p, 0.25, own_probs=p.flip(1))[1].tolist()  # f disagrees
+        [False, False, False]
     """
-    onehot = torch.nn.functional.one_hot(labels.long(), peer_probs.shape[1]).to(peer_probs.dtype)
+    labels = labels.long()
     conf, top = peer_probs.max(1)
-    moved = (conf >= min_conf) & (top != labels.long())
-    w = (float(strength) * conf).clamp(0, 1) * moved
-    return onehot + w[:, None] * (peer_probs - onehot), moved
+    moved = (conf >= min_conf) & (top != labels)
+    if own_probs is not None:
+        c_own, t_own = own_probs.max(1)
+        moved &= (t_own == top) & (c_own >= min_conf)
+    n_cls = peer_probs.shape[1]
+    onehot = torch.nn.functional.one_hot(labels, n_cls).to(peer_probs.dtype)
+    w = float(strength) * moved.to(peer_probs.dtype)
+    return onehot + w[:, None] * (torch.nn.functional.one_hot(top, n_cls).to(peer_probs.dtype) - onehot), moved
 
 
 def dropped_objects(keep: torch.Tensor, rows: torch.Tensor, n: int) -> torch.Tensor:

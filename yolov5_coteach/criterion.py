@@ -18,7 +18,6 @@ from .correction import (
     dropped_objects,
     object_boxes,
     object_class_max,
-    object_class_probs,
     relabel_dropped,
 )
 from .distributed import gather_candidates
@@ -128,6 +127,7 @@ class CoTeachCriterion:
         self.rate = 0.0
         self.mined = 0  # boxes added by mining (mine_conf) since the trainer last reset it (each epoch)
         self.relabelled = 0  # dropped boxes kept under another class (relabel_conf), counted like ``mined``
+        self.class_corrected = 0  # class correction: box targets moved to another class (both models), likewise
         self.moved_share = 0.0  # box correction: share of the last side's objects moved in the last batch
         self.moved_sum, self.moved_n = 0.0, 0  # ... and the sum of the batches' shares and their count (each epoch)
         # select_memory: the peer's running scores per train box; "f": g's readings, which select f's boxes
@@ -308,17 +308,22 @@ class CoTeachCriterion:
         return corrected_targets(t, ob, oc, strength, cfg.correct_conf)
 
     def correct_classes(self, batch: dict, *sides) -> None:
-        """Soft class targets where the peer is confident an object is another class (``correction.py``), with the
-        strength ramped like the forget rate."""
+        """Class targets moved toward the class both models name on a box (``correction.corrected_classes``, each
+        model's best positive, ≥ ``class_conf``), with the strength ramped like the forget rate.
+
+        ``sides``: ``(fam, d, a, peer_fam, d_peer)`` per model."""
         cfg = self.cfg
         ramp = min(1.0, self.rate / cfg.noise_rate) if cfg.noise_rate > 0 else 1.0
         labels = batch["cls"].view(-1).long()
-        for fam, a, peer_fam, d_peer in sides:
-            probs = object_class_probs(peer_fam.peer_class_probs(d_peer, a), a.fg_rows, a.n_targets)
-            targets, moved = corrected_classes(labels.to(probs.device), probs, cfg.class_correct * ramp,
-                                               cfg.correct_conf)
+        for fam, d, a, peer_fam, d_peer in sides:
+            if a.n_targets == 0:
+                continue
+            own = object_class_max(fam.peer_class_probs(d, a), a.fg_rows, a.n_targets)
+            peer = object_class_max(peer_fam.peer_class_probs(d_peer, a), a.fg_rows, a.n_targets)
+            targets, moved = corrected_classes(labels.to(peer.device), peer, cfg.class_correct * ramp,
+                                               float(cfg.class_conf), own_probs=own)
             fam.set_class_targets(a, targets, moved)
-            self.relabelled_share = float(moved.float().mean()) if len(moved) else 0.0
+            self.class_corrected += int(moved.sum())
 
     def relabel(self, batch: dict, keep, *sides):
         """``relabel_conf``: each side's dropped objects that both models name as the same other class become kept
@@ -409,7 +414,7 @@ class CoTeachCriterion:
         if self.rate > 0 and self.cfg.box_correct > 0:  # after the selection, which judges the labels as given
             self.correct_boxes(batch, (lf_fam, d_f, a_f, lg_fam, d_g), (lg_fam, d_g, a_g, lf_fam, d_f), judges=judges)
         if self.rate > 0 and self.cfg.class_correct > 0:
-            self.correct_classes(batch, (lf_fam, a_f, lg_fam, d_g), (lg_fam, a_g, lf_fam, d_f))
+            self.correct_classes(batch, (lf_fam, d_f, a_f, lg_fam, d_g), (lg_fam, d_g, a_g, lf_fam, d_f))
         # keep_cls only when split: a family without it (the interface before drop_terms) still works for "all"
         loss_f, items_f = lf_fam.masked_loss(d_f, a_f, keep_f, ignore_f, *([cls_f] if cls_f is not None else []))
         loss_g, items_g = lg_fam.masked_loss(d_g, a_g, keep_g, ignore_g, *([cls_g] if cls_g is not None else []))

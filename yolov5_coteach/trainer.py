@@ -418,6 +418,8 @@ class CoTeachTrainer(DetectionTrainer):
                 out[f"{prefix}/mined"] = int(getattr(unwrap_model(self.model).criterion, "mined", 0))
             if self.coteach.relabel_conf is not None:  # dropped boxes kept under another class so far this epoch
                 out[f"{prefix}/relabelled"] = int(getattr(unwrap_model(self.model).criterion, "relabelled", 0))
+            if self.coteach.class_correct > 0:  # box targets moved to the class both models name, so far this epoch
+                out[f"{prefix}/class_corrected"] = int(getattr(unwrap_model(self.model).criterion, "class_corrected", 0))
             if self.coteach.box_correct > 0:  # mean share of the batches' objects whose box target moved this epoch
                 crit = unwrap_model(self.model).criterion
                 out[f"{prefix}/moved"] = round(crit.moved_sum / crit.moved_n, 5) if crit.moved_n else 0.0
@@ -695,7 +697,7 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
                     + (f"; its means' modes are D = {trainer.memory_separation:.2f} apart, the forget rate capped at "
                        f"{trainer.rate_cap:.3f}" if cfg.rate_cap == "mixture" and trainer.has_peer else ""))
     if pair.criterion is not None:
-        pair.criterion.mined = pair.criterion.relabelled = 0  # mined and relabelled boxes are counted per epoch
+        pair.criterion.mined = pair.criterion.relabelled = pair.criterion.class_corrected = 0  # counted per epoch
         pair.criterion.moved_sum, pair.criterion.moved_n = 0.0, 0  # so is the share of moved boxes
 
 
