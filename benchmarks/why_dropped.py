@@ -8,7 +8,8 @@ dropped and the kept (does the selection pick the loosest?), the review's sugges
 correction, offline: the share of each tag it moves, and each tag's mean IoU with its clean box before and after the
 fix), what relabelling the dropped boxes would do (``--relabel-conf``, offline: a box either model drops whose two
 best-overlapping detections name the same other class at ≥ ``--relabel-conf``: per tag how many, and for wrong-class
-boxes how often that class is the true one), plus the share of confident unlabelled detections that are real missed
+boxes how often that class is the true one), the same reading over every box, dropped or kept (``class_correct``:
+what ``--class-correct`` at ``--class-conf`` would rename on the final pair), plus the share of confident unlabelled detections that are real missed
 objects.
 
     python benchmarks/why_dropped.py RUN_DIR DATASET_ROOT
@@ -78,12 +79,14 @@ def analyse(run: Path, root: Path, relabel_conf: float = 0.5) -> dict:
     if len(loose):
         out["loose_iou_dropped"] = round(loose[loose.dropped_f].iou_clean.mean(), 3)
         out["loose_iou_kept"] = round(loose[~loose.dropped_f].iou_clean.mean(), 3)
-    moved = (t.dropped_f | t.dropped_g) & (t.agreed_cls >= 0) & (t.agreed_cls != t.cls)
-    out["relabel"] = {"conf": relabel_conf, "by_tag": {tag: round(float(moved[g.index].mean()), 3)
-                                                       for tag, g in t.groupby("tag")}}
-    wrong = moved & t.tag.str.contains("wrong")
-    if wrong.any():  # of the wrong-class boxes it would relabel, the share given their true class
-        out["relabel"]["wrong_to_true"] = round(float((t.agreed_cls[wrong] == t.true_cls[wrong]).mean()), 3)
+    renamed = (t.agreed_cls >= 0) & (t.agreed_cls != t.cls)  # both detections name the same other class
+    # relabel: only boxes either model drops; class correction: every box
+    for key, moved in (("relabel", renamed & (t.dropped_f | t.dropped_g)), ("class_correct", renamed)):
+        out[key] = {"conf": relabel_conf, "by_tag": {tag: round(float(moved[g.index].mean()), 3)
+                                                     for tag, g in t.groupby("tag")}}
+        wrong = moved & t.tag.str.contains("wrong")
+        if wrong.any():  # of the wrong-class boxes it would rename, the share given their true class
+            out[key]["wrong_to_true"] = round(float((t.agreed_cls[wrong] == t.true_cls[wrong]).mean()), 3)
     un = df[df.kind == "unlabelled"]
     if len(un):  # is a confident unlabelled detection one of the missed objects?
         hit = 0

@@ -43,11 +43,15 @@ def test_relabel_reading_counts_dropped_boxes_both_detections_rename(tmp_path):
     # a wrong-class box (a car labelled person), a clean car, a second wrong-class box (a sign labelled car)
     head = "kind,image,box,cls,cx,cy,w,h,dropped_f,dropped_g,det_cls_f,det_conf_f,det_cls_g,det_conf_g\n"
     run, root = make_demo(
-        tmp_path, "1 0.2 0.2 0.2 0.2\n0 0.5 0.5 0.2 0.2\n0 0.8 0.8 0.1 0.1\n",
-        "0 0.2 0.2 0.2 0.2\n0 0.5 0.5 0.2 0.2\n2 0.8 0.8 0.1 0.1\n", ["wrong", "clean", "wrong"],
+        tmp_path, "1 0.2 0.2 0.2 0.2\n0 0.5 0.5 0.2 0.2\n0 0.8 0.8 0.1 0.1\n0 0.3 0.7 0.1 0.1\n",
+        "0 0.2 0.2 0.2 0.2\n0 0.5 0.5 0.2 0.2\n2 0.8 0.8 0.1 0.1\n0 0.3 0.7 0.1 0.1\n",
+        ["wrong", "clean", "wrong", "clean"],
         head + "label,a.jpg,0,1,0.2,0.2,0.2,0.2,True,False,0,0.8,0,0.7\n"  # dropped, both say car: the true class
         "label,a.jpg,1,0,0.5,0.5,0.2,0.2,True,True,0,0.9,1,0.9\n"  # dropped, the detections disagree: kept as dropped
-        "label,a.jpg,2,0,0.8,0.8,0.1,0.1,True,True,1,0.9,1,0.6\n")  # dropped, both say person: wrong again
+        "label,a.jpg,2,0,0.8,0.8,0.1,0.1,True,True,1,0.9,1,0.6\n"  # dropped, both say person: wrong again
+        "label,a.jpg,3,0,0.3,0.7,0.1,0.1,False,False,2,0.9,2,0.8\n")  # kept clean car, both say sign
     out = analyse(run, root)["relabel"]
     assert out["by_tag"] == {"clean": 0.0, "wrong": 1.0} and out["wrong_to_true"] == 0.5
+    out = analyse(run, root)["class_correct"]  # every box: the kept clean car would be renamed too
+    assert out["by_tag"] == {"clean": 0.5, "wrong": 1.0} and out["wrong_to_true"] == 0.5
     assert analyse(run, root, relabel_conf=0.65)["relabel"]["by_tag"]["wrong"] == 0.5  # g's 0.6 is too low
