@@ -9,8 +9,8 @@ correction, offline: the share of each tag it moves, and each tag's mean IoU wit
 fix), what relabelling the dropped boxes would do (``--relabel-conf``, offline: a box either model drops whose two
 best-overlapping detections name the same other class at ≥ ``--relabel-conf``: per tag how many, and for wrong-class
 boxes how often that class is the true one), the same reading over every box, dropped or kept (``class_correct``:
-what ``--class-correct`` at ``--class-conf`` would rename on the final pair), plus the share of confident unlabelled detections that are real missed
-objects.
+what ``--class-correct`` at ``--class-conf`` would rename on the final pair), plus the share of confident unlabelled
+detections that are real missed objects.
 
     python benchmarks/why_dropped.py RUN_DIR DATASET_ROOT
 """

@@ -124,8 +124,9 @@ def agreement_weights(target: torch.Tensor, own: torch.Tensor, peer: torch.Tenso
 
 def object_class_max(probs: torch.Tensor, index: torch.Tensor, n: int) -> torch.Tensor:
     """(n, C) the largest class probability over each object's positives (zeros without positives): what the model's
-    best anchor on the object, i.e. its detection, says. The mean over the positives is far lower: the assigner's positives include weak anchors, and on the demo's wrong-0.3 labels at epoch 16 no box's
-    mean reached 0.27 while the best anchors reach 0.66.
+    best anchor on the object, i.e. its detection, says. The mean over the positives is far lower: the assigner's
+    positives include weak anchors, and on the demo's wrong-0.3 labels at epoch 16 no box's mean reached 0.27 while
+    the best anchors reach 0.66.
 
     Examples:
         >>> m = object_class_max(torch.tensor([[0.2, 0.1], [0.6, 0.3], [0.1, 0.9]]), torch.tensor([0, 0, 2]), 3)

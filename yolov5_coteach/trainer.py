@@ -419,7 +419,8 @@ class CoTeachTrainer(DetectionTrainer):
             if self.coteach.relabel_conf is not None:  # dropped boxes kept under another class so far this epoch
                 out[f"{prefix}/relabelled"] = int(getattr(unwrap_model(self.model).criterion, "relabelled", 0))
             if self.coteach.class_correct > 0:  # box targets moved to the class both models name, so far this epoch
-                out[f"{prefix}/class_corrected"] = int(getattr(unwrap_model(self.model).criterion, "class_corrected", 0))
+                crit = unwrap_model(self.model).criterion
+                out[f"{prefix}/class_corrected"] = int(getattr(crit, "class_corrected", 0))
             if self.coteach.box_correct > 0:  # mean share of the batches' objects whose box target moved this epoch
                 crit = unwrap_model(self.model).criterion
                 out[f"{prefix}/moved"] = round(crit.moved_sum / crit.moved_n, 5) if crit.moved_n else 0.0
