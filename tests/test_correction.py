@@ -181,7 +181,8 @@ def test_class_correction_in_both_families():
     a = fam.assign(p, batch)
     plain = fam.masked_loss(p, a)[0]
     labels = batch["cls"].view(-1).long()
-    t, mv = corrected_classes(labels, torch.nn.functional.one_hot((labels + 1) % 3, 3).float() * 0.9, 1.0)
+    probs = torch.nn.functional.one_hot((labels + 1) % 3, 3).float() * 0.9
+    t, mv = corrected_classes(labels, probs, probs, 1.0)
     assert mv.all()
     fam.set_class_targets(a, t, mv)
     out = fam.masked_loss(p, a)[0]

@@ -138,14 +138,30 @@ def object_class_max(probs: torch.Tensor, index: torch.Tensor, n: int) -> torch.
     return out.scatter_reduce_(0, index.long()[:, None].expand_as(probs), probs, reduce="amax", include_self=True)
 
 
-def corrected_classes(labels: torch.Tensor, peer_probs: torch.Tensor, strength: float, min_conf: float = 0.3,
-                      own_probs: torch.Tensor | None = None):
-    """Soft class targets: where the peer (and, given ``own_probs``, the model itself) names *another* class with
-    probability ≥ ``min_conf``, the one-hot label moves toward that class, ``(1 − w)·onehot(label) + w·onehot(c)``
-    with ``w = strength``; elsewhere the one-hot label.
+def agreed_other_class(labels: torch.Tensor, own_probs: torch.Tensor, peer_probs: torch.Tensor,
+                       min_conf: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The class both models name for each object, and where that is *another* class than the label with at least
+    ``min_conf`` from each model (the pair's agreement that class correction and relabelling act on).
 
-    Both readings are each model's best positive on the box (``object_class_max``): what its detection says. With
-    ``own_probs`` the two models must name the same class (the pair's agreement; the criterion always passes it).
+    Args:
+        labels (torch.Tensor): (n,) labelled class per object.
+        own_probs, peer_probs (torch.Tensor): (n, C) each model's class probabilities per object, each its best
+            positive on the object (``object_class_max``): what its detection says.
+        min_conf (float): Probability both models need for the other class.
+
+    Returns:
+        classes (torch.Tensor): (n,) long, the model's most probable class per object.
+        agreed (torch.Tensor): (n,) bool, both name that class, it is not the label, both at ≥ ``min_conf``.
+    """
+    p_own, c_own = own_probs.max(1)
+    p_peer, c_peer = peer_probs.max(1)
+    return c_own, (c_own == c_peer) & (c_own != labels.long()) & (torch.minimum(p_own, p_peer) >= min_conf)
+
+
+def corrected_classes(labels: torch.Tensor, own_probs: torch.Tensor, peer_probs: torch.Tensor, strength: float,
+                      min_conf: float = 0.3):
+    """Soft class targets: where both models name the same other class (``agreed_other_class``), the one-hot label
+    moves toward it, ``(1 − w)·onehot(label) + w·onehot(c)`` with ``w = strength``; elsewhere the one-hot label.
 
     Returns:
         targets (torch.Tensor): (n, C).
@@ -153,22 +169,17 @@ def corrected_classes(labels: torch.Tensor, peer_probs: torch.Tensor, strength: 
 
     Examples:
         >>> p = torch.tensor([[0.1, 0.9], [0.2, 0.7], [0.6, 0.2]])
-        >>> t, m = corrected_classes(torch.tensor([0, 1, 0]), p, 0.25)
+        >>> t, m = corrected_classes(torch.tensor([0, 1, 0]), p, p, 0.25)
         >>> [[round(v, 2) for v in r] for r in t.tolist()], m.tolist()
         ([[0.75, 0.25], [0.0, 1.0], [1.0, 0.0]], [True, False, False])
-        >>> corrected_classes(torch.tensor([0, 1, 0]), p, 0.25, own_probs=p.flip(1))[1].tolist()  # f disagrees
+        >>> corrected_classes(torch.tensor([0, 1, 0]), p.flip(1), p, 0.25)[1].tolist()  # the two models disagree
         [False, False, False]
     """
-    labels = labels.long()
-    conf, top = peer_probs.max(1)
-    moved = (conf >= min_conf) & (top != labels)
-    if own_probs is not None:
-        c_own, t_own = own_probs.max(1)
-        moved &= (t_own == top) & (c_own >= min_conf)
+    cls, moved = agreed_other_class(labels, own_probs, peer_probs, min_conf)
     n_cls = peer_probs.shape[1]
-    onehot = torch.nn.functional.one_hot(labels, n_cls).to(peer_probs.dtype)
+    onehot = torch.nn.functional.one_hot(labels.long(), n_cls).to(peer_probs.dtype)
     w = float(strength) * moved.to(peer_probs.dtype)
-    return onehot + w[:, None] * (torch.nn.functional.one_hot(top, n_cls).to(peer_probs.dtype) - onehot), moved
+    return onehot + w[:, None] * (torch.nn.functional.one_hot(cls, n_cls).to(peer_probs.dtype) - onehot), moved
 
 
 def dropped_objects(keep: torch.Tensor, rows: torch.Tensor, n: int) -> torch.Tensor:
@@ -215,8 +226,6 @@ def relabel_dropped(labels: torch.Tensor, dropped: torch.Tensor, own_probs: torc
         >>> c.tolist(), m.tolist()
         ([1, 0, 0, 0], [True, False, False, False])
     """
-    labels = labels.long()
-    p_own, c_own = own_probs.max(1)
-    p_peer, c_peer = peer_probs.max(1)
-    moved = (dropped.bool() & (c_own == c_peer) & (c_own != labels) & (torch.minimum(p_own, p_peer) >= min_conf))
-    return torch.where(moved, c_own, labels), moved
+    cls, agreed = agreed_other_class(labels, own_probs, peer_probs, min_conf)
+    moved = dropped.bool() & agreed
+    return torch.where(moved, cls, labels.long()), moved

@@ -320,8 +320,8 @@ class CoTeachCriterion:
                 continue
             own = object_class_max(fam.peer_class_probs(d, a), a.fg_rows, a.n_targets)
             peer = object_class_max(peer_fam.peer_class_probs(d_peer, a), a.fg_rows, a.n_targets)
-            targets, moved = corrected_classes(labels.to(peer.device), peer, cfg.class_correct * ramp,
-                                               float(cfg.class_conf), own_probs=own)
+            targets, moved = corrected_classes(labels.to(peer.device), own, peer, cfg.class_correct * ramp,
+                                               float(cfg.class_conf))
             fam.set_class_targets(a, targets, moved)
             self.class_corrected += int(moved.sum())
 
