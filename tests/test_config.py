@@ -120,3 +120,22 @@ def test_class_correction_flags_reach_the_config(tmp_path):
     ov = resolve_overrides(parse(["--data", str(d), "--class-correct", "1", "--class-conf", "0.4"]))
     assert (CoTeachConfig(**split_overrides(ov)[1]).class_correct, CoTeachConfig(**split_overrides(ov)[1]).class_conf) \
         == (1.0, 0.4)
+
+
+def test_mine_pool_flag_and_its_limits(tmp_path):
+    """``--mine-pool`` is off by default, an integer reaches the config, ``off`` is None; it needs ``mine_conf`` and
+    a whole number of epochs >= 1, else a clear error naming the key."""
+    from yolov5_coteach.cli import get_args_parser, resolve_overrides
+
+    d = tmp_path / "d.yaml"
+    d.write_text("names: {0: a}\n")
+    parse = get_args_parser().parse_args
+    assert CoTeachConfig().mine_pool is None and "mine_pool" not in resolve_overrides(parse(["--data", str(d)]))
+    ov = resolve_overrides(parse(["--data", str(d), "--mine-pool", "3"]))
+    assert CoTeachConfig(**split_overrides(ov)[1]).mine_pool == 3
+    assert resolve_overrides(parse(["--data", str(d), "--mine-pool", "off"]))["mine_pool"] is None
+    with pytest.raises(SystemExit):
+        parse(["--data", str(d), "--mine-pool", "2.5"])
+    for bad in ({"mine_pool": 0}, {"mine_pool": 1.5}, {"mine_pool": True}, {"mine_pool": 2, "mine_conf": None}):
+        with pytest.raises(ValueError, match="mine_pool"):
+            CoTeachConfig(**bad)

@@ -137,3 +137,55 @@ def test_criterion_mines_for_both_models_once_the_rate_is_on():
     crit.rate = 0.1
     crit(None, None, batch)
     assert f.batches[-1]["cls"].shape[0] == 2 and g.batches[-1]["cls"].shape[0] == 2 and crit.mined == 1
+
+
+def test_pool_streaks_by_class_and_overlap_and_forgets_what_a_pass_misses():
+    from yolov5_coteach.mining import pooled_boxes, update_pool
+
+    empty = torch.zeros(0, 6)
+    car, sign = [0.0, 0.1, 0.1, 0.3, 0.3], [2.0, 0.6, 0.6, 0.8, 0.8]
+    p1 = update_pool(empty, torch.tensor([car, sign]))
+    assert p1[:, 5].tolist() == [1.0, 1.0] and pooled_boxes(p1, 2).shape == (0, 5)
+    # pass 2: the car again, shifted (IoU 0.82), the sign as class 1 (another class: a new candidate, the sign's streak ends)
+    car2 = [0.0, 0.1, 0.12, 0.3, 0.32]
+    p2 = update_pool(p1, torch.tensor([car2, [1.0, 0.6, 0.6, 0.8, 0.8]]))
+    assert p2[:, [0, 5]].tolist() == [[0.0, 2.0], [1.0, 1.0]]
+    assert torch.allclose(p2[0, 1:5], torch.tensor(car2[1:]))  # the candidate takes this pass's box
+    assert pooled_boxes(p2, 2)[:, 0].tolist() == [0.0]
+    # two found boxes on one candidate: only the better overlap continues it
+    p3 = update_pool(p2, torch.tensor([[0.0, 0.3, 0.3, 0.5, 0.5], car2]))
+    assert p3[:, 5].tolist() == [1.0, 3.0]
+    # a pass that misses the car drops it whatever its streak
+    assert update_pool(p3, torch.zeros(0, 5)).shape == (0, 6)
+    # a found box under the IoU: a new candidate
+    assert update_pool(p1[:1], torch.tensor([[0.0, 0.2, 0.2, 0.4, 0.4]]))[:, 5].tolist() == [1.0]
+
+
+def test_pooled_boxes_join_an_images_labels_with_no_box_id(tiny_demo):
+    import numpy as np
+    import yaml
+    from pathlib import Path
+
+    from ultralytics.cfg import get_cfg
+    from ultralytics.data import build_yolo_dataset
+
+    from yolov5_coteach.ignore_regions import IgnoreRegionDataset
+
+    data = yaml.safe_load(Path(tiny_demo).read_text())
+    data["nc"] = len(data["names"])
+    cfg = get_cfg(overrides={"imgsz": 64, "mosaic": 0.0, "fliplr": 0.0, "hsv_h": 0.0, "hsv_s": 0.0, "hsv_v": 0.0,
+                             "translate": 0.0, "scale": 0.0, "erasing": 0.0, "mixup": 0.0, "copy_paste": 0.0})
+    ds = IgnoreRegionDataset.from_dataset(
+        build_yolo_dataset(cfg, str(Path(data["path"]) / data["train"]), 4, data, mode="train"))
+    n_ids = ds.enable_box_ids()
+    f = ds.labels[0]["im_file"]
+    n0 = len(ds.labels[0]["cls"])
+    ds.mined_pool = {f: np.array([[2.0, 0.2, 0.3, 0.1, 0.1]], np.float32)}
+    lb = ds.get_image_and_label(0)
+    assert lb["cls"].shape == (n0 + 1, 2)  # class + box id
+    assert lb["cls"][-1].tolist() == [2.0, -1.0] and lb["cls"][:n0, 1].tolist() == list(range(n0))
+    assert np.allclose(lb["instances"].bboxes[-1], [0.2, 0.3, 0.1, 0.1])  # normalised xywh, as the labels
+    out = ds[0]  # through the (here neutral) augmentations to the collated format
+    assert out["cls"].shape == (n0 + 1, 2) and np.allclose(out["bboxes"][-1].numpy(), [0.2, 0.3, 0.1, 0.1], atol=0.02)
+    assert len(ds.labels[0]["cls"]) == n0 and n_ids == sum(len(x["cls"]) for x in ds.labels)  # labels untouched
+    assert len(ds.get_image_and_label(1)["cls"]) == len(ds.labels[1]["cls"])  # other images: nothing added

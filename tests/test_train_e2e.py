@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+import torchvision
 import yaml
 
 from yolov5_coteach.cli import get_args_parser, main, resolve_overrides
@@ -432,3 +433,48 @@ def test_judged_selection_takes_judges_at_judge_epoch_and_the_review_ranks_with_
     assert lab.judge_f.notna().any() and lab.judge_g.notna().any()
     scored = lab.score_f.notna()
     assert 0 < lab.dropped_f[scored].mean() < 0.6  # about r̂ = 0.3 of the scored boxes, on the judged ranking
+
+
+def test_mined_pool_pass_adds_what_both_find_in_a_row_and_forgets_it(coteach_run, monkeypatch):
+    """``refresh_mined_pool`` on a trained pair whose detections are replaced by one fixed box per image: the box
+    joins every image it does not overlap a label of after ``mine_pool`` passes, in original-image coordinates
+    (the pass sees letterboxed, padded inputs), and leaves after a pass without it."""
+    from yolov5_coteach.compat import unwrap_model, xywh2xyxy
+    from yolov5_coteach.trainer import refresh_mined_pool
+
+    t = coteach_run
+    crit = unwrap_model(t.model).criterion
+    nc = len(t.data["names"])
+    box = torch.tensor([0.3, 0.3, 0.5, 0.5])  # normalised xyxy of the network input
+    seen = {"on": True}
+
+    def fixed(d):
+        out = torch.zeros(d.pred_scores.shape[0], 1, 4 + nc)
+        if seen["on"]:
+            out[:, 0, :4], out[:, 0, 4 + 2] = box, 0.9  # class 2 at 0.9 for both models, every image
+        return out
+
+    monkeypatch.setattr(crit.loss_f, "detections", fixed)
+    monkeypatch.setattr(t.coteach, "mine_pool", 2)
+    ds = t.train_loader.dataset
+    monkeypatch.setattr(ds, "mined_pool", {}, raising=False)
+    for k in ("_pool_loader", "_pool", "pooled"):
+        monkeypatch.setattr(t, k, None, raising=False)
+    assert refresh_mined_pool(t) == 0 and ds.mined_pool == {}  # one pass: candidates only
+    b = next(iter(t._pool_loader))  # the letterbox geometry, by hand: original = (input pixels - pad) / ratio
+    (h, w), (oh, ow), ((r, _), (pw, ph)) = b["img"].shape[2:], b["ori_shape"][0], b["ratio_pad"][0]
+    px = box * torch.tensor([w, h, w, h]) - torch.tensor([pw, ph, pw, ph])
+    orig = px / r / torch.tensor([ow, oh, ow, oh])  # normalised xyxy of the original image
+    free = []  # images where no label overlaps it (IoU < 0.3): the only ones it may join
+    for lb in ds.labels:
+        labels = xywh2xyxy(torch.as_tensor(lb["bboxes"]).view(-1, 4))
+        if not len(labels) or float(torchvision.ops.box_iou(orig[None], labels).max()) < 0.3:
+            free.append(lb["im_file"])
+    assert 0 < len(free) < len(ds.labels)  # the case has both kinds
+    assert refresh_mined_pool(t) == len(free)
+    assert sorted(ds.mined_pool) == sorted(free)
+    want = [2.0, *((orig[:2] + orig[2:]) / 2).tolist(), *(orig[2:] - orig[:2]).tolist()]  # class, cx cy w h
+    for rows in ds.mined_pool.values():
+        assert np.allclose(rows, [want], atol=1e-4)
+    seen["on"] = False
+    assert refresh_mined_pool(t) == 0 and ds.mined_pool == {}

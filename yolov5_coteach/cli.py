@@ -97,6 +97,10 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--mine-conf", type=_conf_or_off, default=None,
                    help="beyond the paper: objects both models detect above this confidence and no label covers are "
                         "added as boxes (mining missed objects; default 0.5, 'off' for the paper's method)")
+    p.add_argument("--mine-pool", type=_epochs_or_off, default=None,
+                   help="beyond the paper: objects both EMA models find (at --mine-conf, no label covering them) on "
+                        "the unaugmented train images in this many epoch-start passes in a row join the image's labels "
+                        "until a pass misses them; off by default ('off' turns a hyp's value off)")
     p.add_argument("--rate-cap", choices=("none", "mixture"), default=None,
                    help="beyond the paper: 'mixture' caps each epoch's forget rate by the share of a separated "
                         "high-loss mode of the previous epoch's selection scores (0 without one); with "
@@ -122,6 +126,16 @@ def _conf_or_off(v: str):
         return float(v)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a confidence in (0, 1) or 'off', got {v!r}") from None
+
+
+def _epochs_or_off(v: str):
+    """An epoch-count flag's value: an integer, or ``off`` / ``none``."""
+    if v.strip().lower() in ("off", "none"):
+        return OFF
+    try:
+        return int(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of epochs (an integer >= 1) or 'off', got {v!r}") from None
 
 
 def _parse_value(v: str):
@@ -158,12 +172,12 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "missed_conf": args.missed_conf, "box_correct": args.box_correct,
         "class_correct": args.class_correct, "class_conf": args.class_conf, "rate_cap": args.rate_cap,
         "relabel_conf": args.relabel_conf,
-        "select_balance": args.select_balance, "mine_conf": args.mine_conf,
+        "select_balance": args.select_balance, "mine_conf": args.mine_conf, "mine_pool": args.mine_pool,
         "drop_rule": args.drop_rule, "box_gains": args.box_gains, "correct_gate": args.correct_gate,
         "select_judges": args.select_judges, "judge_epoch": args.judge_epoch, "select_memory": args.select_memory,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
-    ov.update({k: None for k in ("missed_conf", "mine_conf", "select_memory", "relabel_conf")
+    ov.update({k: None for k in ("missed_conf", "mine_conf", "mine_pool", "select_memory", "relabel_conf")
                if flags[k] == OFF})  # 'off' beats a hyp's value
     if args.exist_ok:
         ov["exist_ok"] = True

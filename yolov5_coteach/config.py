@@ -109,6 +109,13 @@ class CoTeachConfig:
             models detect above this confidence (same class, IoU ≥ 0.5 between them) and no label overlaps (IoU < 0.3)
             are added to the mini-batch's targets as boxes (co-mining of missed objects, ``mining.py``); ``None`` (the
             paper) turns it off. Pairs only: plain training (``none``) and ``soft`` never mine.
+        mine_pool: beyond the paper (issue 12), off (``None``) by default: at the start of every epoch with a forget
+            rate > 0 both EMA models detect on every train image without augmentation, and an object both find at
+            ``mine_conf`` that no label covers, found in this many passes in a row, joins that image's labels (in
+            memory, for every augmented view of it; no label file changes) until a pass misses it (``mining.update_pool``,
+            ``trainer.refresh_mined_pool``). The live per-batch mining only sees the current crop of a mosaic; the pool
+            keeps what the pair agrees on. Costs one augmentation-free pass of both models over the train split per
+            epoch. Not kept across ``--resume`` (rebuilt within ``mine_pool`` epochs); single-process only (no DDP).
         noise_rate: r̂, the estimated share of noisy positives (paper: 0.2).
         rate_cap: beyond the paper (issue 15): ``mixture`` caps each epoch's forget rate by the share of the high-loss
             mode of a 2-Gaussian mixture on the previous epoch's selection scores, and at 0 when the scores have no
@@ -169,6 +176,8 @@ class CoTeachConfig:
     relabel_conf: float | None = None  # keep a dropped box under the class both models give it above this (off)
     missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
     mine_conf: float | None = 0.5  # add boxes both models detect above this and no label covers (paper: None, off)
+    mine_pool: int | None = None  # mined boxes both EMA models find in this many epoch-start passes in a row join
+    #                               the image's labels (off: None)
     review: bool = True  # pairs: write review.csv (every train box's verdict, confident unlabelled detections) at the end
     review_conf: float = 0.5  # review queue: confidence both models need for an unlabelled detection to be listed
     soft_min_score: float = 0.1  # soft mode: auto labels whose best class score is below this are not targets
@@ -249,6 +258,13 @@ class CoTeachConfig:
             v = getattr(self, key)
             if v is not None and not 0.0 < float(v) < 1.0:
                 raise ValueError(f"coteach key '{key}' must be in (0, 1) or None, got {v}")
+        if self.mine_pool is not None:
+            if isinstance(self.mine_pool, bool) or int(self.mine_pool) != self.mine_pool or int(self.mine_pool) < 1:
+                raise ValueError(f"coteach key 'mine_pool' must be an integer >= 1 (epochs in a row) or None, "
+                                 f"got {self.mine_pool}")
+            if self.mine_conf is None:
+                raise ValueError("coteach key 'mine_pool' needs mine_conf (the confidence both models need), got None")
+            self.mine_pool = int(self.mine_pool)
         if self.relabel_conf is not None and self.coteach_mode == "per-object" and self.drop_terms != "all":
             raise ValueError("coteach key 'relabel_conf' needs drop_terms: all (a box is dropped or kept whole), got "
                              f"drop_terms: {self.drop_terms}")

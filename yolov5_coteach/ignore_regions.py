@@ -183,8 +183,9 @@ class IgnoreRegionDataset(YOLODataset):
         return n
 
     def update_labels_info(self, label: dict) -> dict:
-        """Append the box ids (``enable_box_ids``) and the image's regions as class ``-1`` rows before upstream builds
-        its ``Instances``."""
+        """Append the box ids (``enable_box_ids``), the image's pooled mined boxes (``mined_pool``: im_file → (q, 5)
+        class + normalised cx cy w h, set by the trainer under ``mine_pool``; box id −1) and its regions as class ``-1``
+        rows before upstream builds its ``Instances``."""
         starts = getattr(self, "box_id_start", None)
         if starts is not None:
             c0 = label["cls"]
@@ -192,6 +193,14 @@ class IgnoreRegionDataset(YOLODataset):
             start = starts.get(label.get("im_file"))  # None: an image the ids were not counted for (none expected)
             ids = np.full(len(cls), -1, np.float32) if start is None else start + np.arange(len(cls), dtype=np.float32)
             label["cls"] = np.concatenate([cls, ids[:, None]], 1).astype(np.float32)
+        pool = getattr(self, "mined_pool", {}).get(label.get("im_file"))  # (q, 5) class + cx cy w h (``mine_pool``)
+        if pool is not None and len(pool) and not len(label.get("segments", [])) and label.get("keypoints") is None:
+            c0 = label["cls"]
+            cls = c0.reshape(-1, c0.shape[-1]) if c0.ndim == 2 else c0.reshape(-1, 1)
+            rows = np.full((len(pool), cls.shape[1]), -1, np.float32)  # a mined box has no box id (−1)
+            rows[:, 0] = pool[:, 0]
+            label["cls"] = np.concatenate([cls, rows]).astype(np.float32)
+            label["bboxes"] = np.concatenate([label["bboxes"].reshape(-1, 4), pool[:, 1:5]]).astype(np.float32)
         r = self.regions.get(label.get("im_file"))
         if r is not None and len(r) and not len(label.get("segments", [])) and label.get("keypoints") is None:
             c0 = label["cls"]

@@ -133,3 +133,44 @@ def mine_batch(batch: dict, det_f: torch.Tensor, det_g: torch.Tensor, conf: floa
         reg = regions[ridx == b] if regions is not None else None
         mined.append(agreed_unlabelled(df, dg, labels[bidx == b], iou_agree, iou_label, reg))
     return append_targets(batch, mined), int(sum(len(m) for m in mined))
+
+
+def update_pool(pool: torch.Tensor, found: torch.Tensor, iou: float = 0.5) -> torch.Tensor:
+    """One image's mined pool after one more epoch's pass: ``(p, 6)`` class, xyxy, streak (``mine_pool``).
+
+    ``pool`` holds the candidates of the previous passes with the number of passes in a row that found them;
+    ``found`` (``(m, 5)`` class + xyxy, ``agreed_unlabelled``) is this pass. A found box of the same class that
+    overlaps a candidate by at least ``iou`` continues its streak (best overlap first, one candidate per box) and
+    takes this pass's box; any other found box starts a streak of 1; a candidate this pass did not find is dropped:
+    an object stays mined only while both models keep seeing it.
+
+    Examples:
+        >>> old = torch.tensor([[0.0, 0.1, 0.1, 0.3, 0.3, 2.0], [1.0, 0.5, 0.5, 0.7, 0.7, 1.0]])
+        >>> new = torch.tensor([[0.0, 0.1, 0.12, 0.3, 0.3], [2.0, 0.6, 0.1, 0.8, 0.3]])
+        >>> update_pool(old, new)[:, [0, 5]].tolist()  # the car goes on (streak 3), the person is gone, a sign starts
+        [[0.0, 3.0], [2.0, 1.0]]
+    """
+    found = found.float().view(-1, 5)
+    streak = torch.ones(len(found), device=found.device)
+    if len(pool) and len(found):
+        pool = pool.to(found)
+        ov = torchvision.ops.box_iou(found[:, 1:], pool[:, 1:5])
+        ov[found[:, :1] != pool[:, 0].view(1, -1)] = 0.0  # same class only
+        taken = torch.zeros(len(pool), dtype=torch.bool, device=found.device)
+        for i in torch.argsort(ov.max(1).values, descending=True).tolist():
+            row = ov[i].masked_fill(taken, 0.0)
+            j = int(row.argmax())
+            if float(row[j]) >= iou:
+                taken[j] = True
+                streak[i] = pool[j, 5] + 1
+    return torch.cat([found, streak[:, None]], 1)
+
+
+def pooled_boxes(pool: torch.Tensor, epochs: int) -> torch.Tensor:
+    """The candidates found in at least ``epochs`` passes in a row: ``(q, 5)`` class + xyxy (the boxes to train on).
+
+    Examples:
+        >>> pooled_boxes(torch.tensor([[0.0, 0.1, 0.1, 0.3, 0.3, 2.0], [2.0, 0.6, 0.1, 0.8, 0.3, 1.0]]), 2)[:, 0].tolist()
+        [0.0]
+    """
+    return pool[pool[:, 5] >= epochs, :5] if len(pool) else pool.new_zeros((0, 5))

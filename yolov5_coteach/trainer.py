@@ -29,10 +29,12 @@ from .compat import (
     is_end2end_head,
     load_checkpoint,
     unwrap_model,
+    xywh2xyxy,
+    xyxy2xywh,
 )
 from .config import CoTeachConfig, split_overrides
 from .anchor.upstream import is_upstream_checkpoint, load_upstream_checkpoint
-from .ignore_regions import IgnoreRegionDataset, split_ignore_rows
+from .ignore_regions import IgnoreRegionDataset, points_in_regions, split_ignore_rows
 from .memory import split_box_ids, trainer_memory
 from .soft import SoftLabelDataset, split_soft_scores
 from .resources import find_config
@@ -416,6 +418,8 @@ class CoTeachTrainer(DetectionTrainer):
                     out[f"{prefix}/separation"] = round(float(getattr(self, "memory_separation", 0.0)), 4)
             if self.coteach.mine_conf is not None:  # boxes mined so far this epoch
                 out[f"{prefix}/mined"] = int(getattr(unwrap_model(self.model).criterion, "mined", 0))
+            if self.coteach.mine_pool is not None:  # pooled mined boxes in the train labels this epoch
+                out[f"{prefix}/pooled"] = int(getattr(self, "pooled", 0))
             if self.coteach.relabel_conf is not None:  # dropped boxes kept under another class so far this epoch
                 out[f"{prefix}/relabelled"] = int(getattr(unwrap_model(self.model).criterion, "relabelled", 0))
             if self.coteach.class_correct > 0:  # box targets moved to the class both models name, so far this epoch
@@ -697,9 +701,79 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
                     f"{float(count.sum()) / n:.1f} times each on average"
                     + (f"; its means' modes are D = {trainer.memory_separation:.2f} apart, the forget rate capped at "
                        f"{trainer.rate_cap:.3f}" if cfg.rate_cap == "mixture" and trainer.has_peer else ""))
+    if cfg.mine_pool is not None and trainer.has_peer and rate > 0 and trainer.epoch > trainer.start_epoch:
+        refresh_mined_pool(trainer)
     if pair.criterion is not None:
         pair.criterion.mined = pair.criterion.relabelled = pair.criterion.class_corrected = 0  # counted per epoch
         pair.criterion.moved_sum, pair.criterion.moved_n = 0.0, 0  # so is the share of moved boxes
 
 
-__all__ = ["CoTeachTrainer", "CoTeachValidator", "atomic_write_bytes"]
+@torch.no_grad()
+def refresh_mined_pool(trainer: CoTeachTrainer) -> int:
+    """``mine_pool``: both EMA models detect on every train image without augmentation; the objects both find at
+    ``mine_conf`` that no label covers (``mining.agreed_unlabelled``, outside the ignore regions) extend each image's
+    pool (``mining.update_pool``), and those found ``mine_pool`` passes in a row become boxes of that image for the
+    coming epoch (``IgnoreRegionDataset.mined_pool``, in memory only: no label file is touched). Returns how many."""
+    from ultralytics.data import build_dataloader
+
+    from .mining import agreed_unlabelled, pooled_boxes, top_detections, update_pool
+    from .review import _to_original
+
+    cfg, crit = trainer.coteach, unwrap_model(trainer.model).criterion
+    train_ds = trainer.train_loader.dataset
+    if not isinstance(train_ds, IgnoreRegionDataset):
+        raise ValueError(f"coteach key 'mine_pool' needs a detection dataset, got {type(train_ds).__name__}")
+    if world_size() > 1:
+        raise ValueError("coteach key 'mine_pool' is not supported with several GPUs (DDP) yet; use mine_pool: null")
+    if getattr(trainer, "_pool_loader", None) is None:  # the train split as validation sees it: no augmentation
+        ds = trainer.build_dataset(trainer.data["train"], mode="val", batch=trainer.batch_size)
+        trainer._pool_loader = build_dataloader(ds, trainer.batch_size, 0, shuffle=False, rank=-1)
+        trainer._pool = {}
+    src = trainer.ema.ema if trainer.ema is not None else unwrap_model(trainer.model)
+    models = (src.model_f, src.model_g)
+    modes = [m.training for m in models]
+    for m in models:
+        m.eval()
+    fam, conf, pool = crit.loss_f, float(cfg.mine_conf), trainer._pool
+    try:
+        for batch in trainer._pool_loader:
+            batch = trainer.preprocess_batch(batch)
+            img = batch["img"]
+            hw = img.shape[2:]
+            det = [fam.detections(fam.decode(m(img))) for m in models]  # (B, A, 4 + nc) normalised input xyxy
+            bidx = batch["batch_idx"].view(-1).long().to(img.device)
+            labels = xywh2xyxy(batch["bboxes"].float().to(img.device))
+            scale = torch.tensor([hw[1], hw[0], hw[1], hw[0]], dtype=torch.float32, device=img.device)
+            for b, im_file in enumerate(batch["im_file"]):
+                d_f, d_g = (top_detections(d[b, :, :4], d[b, :, 4:], conf) for d in det)
+                found = agreed_unlabelled(d_f, d_g, labels[bidx == b])
+                if len(found):  # to the original image's normalised xyxy, where the train labels live
+                    found[:, 1:] = _to_original(found[:, 1:] * scale, hw, batch["ori_shape"][b], batch["ratio_pad"][b])
+                    regions = train_ds.regions.get(im_file)
+                    if regions is not None and len(regions):
+                        r = xywh2xyxy(torch.as_tensor(regions, dtype=torch.float32, device=found.device))
+                        centre = (found[:, 1:3] + found[:, 3:5]) / 2
+                        found = found[~points_in_regions(centre, r, torch.zeros(len(r), dtype=torch.long), 1)[0]]
+                new = update_pool(pool.get(im_file, found.new_zeros((0, 6))), found.cpu())
+                if len(new):
+                    pool[im_file] = new
+                else:
+                    pool.pop(im_file, None)
+    finally:
+        for m, t in zip(models, modes):
+            m.train(t)
+    active = {}
+    for im_file, p in pool.items():
+        q = pooled_boxes(p, int(cfg.mine_pool))
+        if len(q):
+            active[im_file] = torch.cat([q[:, :1], xyxy2xywh(q[:, 1:].clamp(0, 1))], 1).numpy().astype(np.float32)
+    train_ds.mined_pool = active
+    trainer.train_loader.reset()  # the workers hold a copy of the dataset: start them again on the new labels
+    n = int(sum(len(v) for v in active.values()))
+    trainer.pooled = n
+    LOGGER.info(f"co-teaching: mined pool holds {n} boxes found {cfg.mine_pool}+ epochs in a row "
+                f"({sum(len(v) for v in pool.values())} candidates in {len(pool)} images)")
+    return n
+
+
+__all__ = ["CoTeachTrainer", "CoTeachValidator", "atomic_write_bytes", "refresh_mined_pool"]
