@@ -8,6 +8,12 @@ are taken above ``mine_conf`` after per-class NMS; a detection of f and one of g
 sit in an ignore region make one mined box (the mean of the two boxes, class the agreed one), appended to the batch's targets for both models'
 assignment. Mined boxes then take part in the selection like any label.
 
+The mined pool (``mine_pool``, opt-in): the live mining above sees each object only in the crop of the current mosaic,
+so it forgets it at the next view. At each epoch start ``trainer.refresh_mined_pool`` runs both EMA models over the
+unaugmented train images, finds the same agreed unlabelled objects per image, and ``update_pool`` tracks how many
+passes in a row found each; ``pooled_boxes`` (those found ``mine_pool`` passes in a row) join the image's labels for
+the coming epoch, so every augmented view carries them, until a pass misses them.
+
 Pure tensor functions; the loss families only supply their detections (``detections``: ``(B, N, 4 + nc)``,
 normalised ``xyxy`` and per-class scores).
 """
