@@ -37,3 +37,16 @@ def test_selection_quality_of_a_given_verdict():
     assert q["precision"] == 1.0 and q["recall"] == 0.5  # 2 of the 4 noisy boxes
     assert q["recall_wrong"] == pytest.approx(2 / 3) and q["recall_halluc"] == 0.0 and q["recall_loose"] == 1.0
     assert q["auroc"] == selection_quality(loss, tags, 0.4)["auroc"]  # the ranking's AUROC does not depend on it
+
+
+def test_pool_quality_counts_each_missed_object_once_and_by_class():
+    from yolov5_coteach.instrument import pool_quality
+
+    missed = {"a": [[0, 0.5, 0.5, 0.2, 0.2], [1, 0.2, 0.2, 0.1, 0.1]], "b": [[2, 0.8, 0.8, 0.1, 0.1]], "c": []}
+    pool = {"a": np.array([[0.0, 0.5, 0.5, 0.2, 0.2],     # hit
+                           [0.0, 0.51, 0.5, 0.2, 0.2],    # the same object again: not a second hit
+                           [2.0, 0.2, 0.2, 0.1, 0.1]]),   # right place, wrong class
+            "c": np.array([[1.0, 0.5, 0.5, 0.3, 0.3]])}   # nothing missed in c
+    q = pool_quality(pool, missed)
+    assert q == {"pool_boxes": 4.0, "pool_precision": 0.25, "pool_recall": 1 / 3}
+    assert pool_quality({}, missed) == {"pool_boxes": 0.0, "pool_precision": 0.0, "pool_recall": 0.0}

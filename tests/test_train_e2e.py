@@ -478,3 +478,15 @@ def test_mined_pool_pass_adds_what_both_find_in_a_row_and_forgets_it(coteach_run
         assert np.allclose(rows, [want], atol=1e-4)
     seen["on"] = False
     assert refresh_mined_pool(t) == 0 and ds.mined_pool == {}
+
+
+def test_mine_pool_trains_with_workers_and_logs_its_columns(tiny_demo, tmp_path):
+    """The pass runs at every epoch start once the rate is on, restarts the loader's workers, and its count and the
+    probe's pool readings reach ``results.csv``."""
+    t = run(tmp_path, tiny_demo, "--epochs", "3", "--name", "pool", "--mine-pool", "1", "--workers", "2")
+    assert t._pool_loader is not None and isinstance(t.train_loader.dataset.mined_pool, dict)
+    rows = list(csv.DictReader(open(t.save_dir / "results.csv")))
+    assert len(rows) == 3
+    for k in ("train/pooled", "noise/pool_boxes", "noise/pool_precision", "noise/pool_recall"):
+        assert k in rows[0], k
+    assert int(float(rows[-1]["train/pooled"])) == t.pooled == sum(len(v) for v in t.train_loader.dataset.mined_pool.values())

@@ -14,6 +14,10 @@ the peer's training scores per box (``memory.py``) instead of this pass's scores
 - ``recall_<type>``: the share of each noise type dropped; ``auroc``: P(a noisy box outranks a clean one);
 - ``auroc_<other signal>``: the same AUROC with the other selection signal (``hard`` vs ``weighted``).
 
+With the mined pool (``mine_pool``) it also reads the pool's boxes against the injector's record of the removed
+objects: ``pool_boxes`` (how many), ``pool_precision`` (the share that are a missed object: same class, IoU ≥ 0.5)
+and ``pool_recall`` (the share of the missed objects pooled), from ``pool_quality``.
+
 Columns ``noise/...`` appear in ``results.csv``. Ranking is global over the train set (training ranks within each
 mini-batch; the two agree in expectation).
 """
@@ -100,6 +104,41 @@ def selection_quality(loss: np.ndarray, tags: list[str], rate: float,
     return out
 
 
+def pool_quality(pool: dict[str, np.ndarray], missed: dict[str, list], iou: float = 0.5) -> dict[str, float]:
+    """How much of the mined pool is real: ``pool``: image stem → (q, 5) class + normalised cx cy w h (the pooled
+    boxes); ``missed``: image stem → the injector's removed objects, ``[cls, cx, cy, w, h]`` each. A pooled box is a
+    hit where an unused missed object of its class overlaps it by at least ``iou`` (one object per box).
+
+    Examples:
+        >>> pool = {"a": np.array([[0.0, 0.5, 0.5, 0.2, 0.2], [1.0, 0.1, 0.1, 0.1, 0.1]])}
+        >>> pool_quality(pool, {"a": [[0, 0.5, 0.52, 0.2, 0.2]], "b": [[2, 0.3, 0.3, 0.1, 0.1]]})
+        {'pool_boxes': 2.0, 'pool_precision': 0.5, 'pool_recall': 0.5}
+    """
+    from torchvision.ops import box_iou
+
+    from .compat import xywh2xyxy
+
+    n_missed = sum(len(v) for v in missed.values())
+    n, hits = 0, 0
+    for stem, rows in pool.items():
+        rows = np.asarray(rows, np.float32).reshape(-1, 5)
+        n += len(rows)
+        m = np.asarray(missed.get(stem, []), np.float32).reshape(-1, 5)
+        if not len(rows) or not len(m):
+            continue
+        ov = box_iou(xywh2xyxy(torch.from_numpy(rows[:, 1:])), xywh2xyxy(torch.from_numpy(m[:, 1:])))
+        ov[torch.from_numpy(rows[:, :1]) != torch.from_numpy(m[:, 0])[None]] = 0.0
+        used = torch.zeros(len(m), dtype=torch.bool)
+        for i in range(len(rows)):
+            r = ov[i].masked_fill(used, 0.0)
+            j = int(r.argmax())
+            if float(r[j]) >= iou:
+                used[j] = True
+                hits += 1
+    return {"pool_boxes": float(n), "pool_precision": hits / n if n else 0.0,
+            "pool_recall": hits / n_missed if n_missed else 0.0}
+
+
 def find_noise_log(train_path: str | Path) -> Path | None:
     """``noise.json`` of a dataset made by the injector: next to ``images/`` of the train split, if any."""
     p = Path(train_path)
@@ -114,7 +153,9 @@ class NoiseProbe:
 
     def __init__(self, trainer, noise_log: Path):
         """Load the tags and build an augmentation-free loader over the train images."""
-        self.tags = {k: v["tags"] for k, v in json.loads(Path(noise_log).read_text())["images"].items()}
+        images = json.loads(Path(noise_log).read_text())["images"]
+        self.tags = {k: v["tags"] for k, v in images.items()}
+        self.missed = {k: v.get("missed", []) for k, v in images.items()}  # the removed objects (mined pool's truth)
         data = trainer.data["train"]
         ds = trainer.build_dataset(data, mode="val", batch=trainer.batch_size)
         from ultralytics.data import build_dataloader
@@ -205,4 +246,8 @@ class NoiseProbe:
             lo = np.concatenate(losses_other[r]) if losses_other[r] else np.zeros(0)
             ok = ~np.isnan(lo)
             out[f"noise/auroc_{other}_{r}"] = round(auroc(lo[ok], np.array([is_noisy(t) for t in tags])[ok]), 5)
+        if cfg.mine_pool is not None:  # the pool this epoch trained on (refreshed at its start)
+            pool = getattr(trainer.train_loader.dataset, "mined_pool", {})
+            q = pool_quality({Path(f).stem: v for f, v in pool.items()}, self.missed)
+            out.update({f"noise/{k}": round(v, 5) for k, v in q.items()})
         return out
