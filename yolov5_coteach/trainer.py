@@ -363,7 +363,13 @@ class CoTeachTrainer(DetectionTrainer):
 
     def _setup_train(self):
         """Upstream set-up; then g's metric columns exist from the first row of ``results.csv``."""
+        if self.coteach.mine_pool is not None and self.has_peer and world_size() > 1:  # before any epoch runs
+            raise ValueError("coteach key 'mine_pool' is not supported with several GPUs (DDP) yet; use mine_pool: null")
         super()._setup_train()
+        if self.coteach.mine_pool is not None and self.has_peer and not isinstance(self.train_loader.dataset,
+                                                                                    IgnoreRegionDataset):
+            raise ValueError("coteach key 'mine_pool' needs a detection dataset, got "
+                             f"{type(self.train_loader.dataset).__name__}")
         self.autoanchor_result = None
         if self.has_anchor_head and not self.resume:
             self._autoanchor()
@@ -380,6 +386,8 @@ class CoTeachTrainer(DetectionTrainer):
                 keys = list(selection_quality(np.zeros(2), ["clean", "halluc"], 0.5))
                 keys.append("auroc_" + ("weighted" if self.coteach.select_signal == "hard" else "hard"))
                 self.metrics.update({f"noise/{k}_{r}": 0.0 for r in ("f", "g") for k in keys})
+                if self.coteach.mine_pool is not None:
+                    self.metrics.update({f"noise/pool_{k}": 0.0 for k in ("boxes", "precision", "recall")})
 
     def _merge_metrics(self, mf: dict, mg: dict) -> dict:
         """f's metrics as upstream names them, then g's as ``metrics_g/...`` and ``val/g_...``."""
@@ -723,8 +731,6 @@ def refresh_mined_pool(trainer: CoTeachTrainer) -> int:
     train_ds = trainer.train_loader.dataset
     if not isinstance(train_ds, IgnoreRegionDataset):
         raise ValueError(f"coteach key 'mine_pool' needs a detection dataset, got {type(train_ds).__name__}")
-    if world_size() > 1:
-        raise ValueError("coteach key 'mine_pool' is not supported with several GPUs (DDP) yet; use mine_pool: null")
     if getattr(trainer, "_pool_loader", None) is None:  # the train split as validation sees it: no augmentation
         ds = trainer.build_dataset(trainer.data["train"], mode="val", batch=trainer.batch_size)
         trainer._pool_loader = build_dataloader(ds, trainer.batch_size, 0, shuffle=False, rank=-1)
