@@ -118,24 +118,23 @@ def get_args_parser() -> argparse.ArgumentParser:
 OFF = "off"  # a flag's explicit "turned off" (None means the flag was not given: the hyp's or the default value)
 
 
-def _conf_or_off(v: str):
-    """A confidence flag's value: a float, or ``off`` / ``none`` (the option turned off, kept apart from "not given")."""
-    if v.strip().lower() in ("off", "none"):
-        return OFF
-    try:
-        return float(v)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a confidence in (0, 1) or 'off', got {v!r}") from None
+def _number_or_off(cast, expected: str):
+    """An argparse type: a number (``cast``), or ``off`` / ``none`` (the option turned off, kept apart from "not
+    given")."""
+
+    def parse(v: str):
+        if v.strip().lower() in ("off", "none"):
+            return OFF
+        try:
+            return cast(v)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {expected} or 'off', got {v!r}") from None
+
+    return parse
 
 
-def _epochs_or_off(v: str):
-    """An epoch-count flag's value: an integer, or ``off`` / ``none``."""
-    if v.strip().lower() in ("off", "none"):
-        return OFF
-    try:
-        return int(v)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of epochs (an integer >= 1) or 'off', got {v!r}") from None
+_conf_or_off = _number_or_off(float, "a confidence in (0, 1)")
+_epochs_or_off = _number_or_off(int, "a number of epochs (an integer >= 1)")
 
 
 def _parse_value(v: str):
