@@ -6,17 +6,27 @@ set -euo pipefail
 repo=$(cd "$(dirname "$0")/.." && pwd)
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
-python3 -m venv "$work/venv"
-py="$work/venv/bin/python"
-"$work/venv/bin/pip" wheel -q --no-deps -w "$work/dist" "$repo"
-"$work/venv/bin/pip" install -q "$work"/dist/*.whl
+# With a venv given (CI passes its own .venv, which already holds torch), the wheel replaces the editable install
+# there: a second venv would be another 6.5 GB of torch, and CI's disk ran out on it (stop 31). Without one, a fresh venv.
+if [ $# -ge 1 ]; then
+  venv=$(cd "$1" && pwd)
+else
+  venv="$work/venv" && python3 -m venv "$venv"
+fi
+py="$venv/bin/python"
+"$venv/bin/pip" wheel -q --no-deps -w "$work/dist" "$repo"
+if [ $# -ge 1 ]; then
+  "$venv/bin/pip" install -q --no-deps --force-reinstall "$work"/dist/*.whl
+else
+  "$venv/bin/pip" install -q "$work"/dist/*.whl
+fi
 mkdir "$work/empty" && cd "$work/empty"
 export YOLO_CONFIG_DIR="$work/cfg" YOLO_OFFLINE=1 YOLO_AUTOINSTALL=0 ULTRALYTICS_SKIP_REQUIREMENTS_CHECKS=1 HF_HUB_OFFLINE=1
 "$py" - <<'PY'
 import yolov5_coteach, pathlib
 assert "site-packages" in yolov5_coteach.__file__, yolov5_coteach.__file__  # the wheel, not the checkout
 PY
-"$work/venv/bin/train-coteach" --data demo.yaml --cfg yolov5n.yaml --epochs 1 --imgsz 64 --batch-size 32 \
+"$venv/bin/train-coteach" --data demo.yaml --cfg yolov5n.yaml --epochs 1 --imgsz 64 --batch-size 32 \
   --device cpu --workers 0 --no-plots --set fraction=0.25
 for f in best.pt best_g.pt last.pt; do test -f "runs/coteach/exp/weights/$f"; done
 test -n "$(find datasets/coteach_demo/demo/images/train -name "*.jpg" -print -quit)"  # the demo was generated here, not in site-packages
@@ -31,10 +41,10 @@ m.train(trainer=CoTeachTrainer, data="demo.yaml", epochs=1, imgsz=64, batch=32, 
 assert m.trainer.best_g.is_file() and "metrics_g/mAP50(B)" in m.trainer.metrics
 PY
 "$py" -c "from yolov5_coteach.owl_offline import save_random_owlv2; save_random_owlv2('owl', image_size=64, tiny=True)"
-"$work/venv/bin/label-owlv2" --source datasets/coteach_demo/demo/images/val --names car,person,sign --model owl \
+"$venv/bin/label-owlv2" --source datasets/coteach_demo/demo/images/val --names car,person,sign --model owl \
   --out labelled --device cpu --workers 0 --batch-size 8
 test -f labelled/data.yaml && test -d labelled/labels/train
-if out=$("$work/venv/bin/train-coteach" --data kitti.yaml --epochs 1 --device cpu 2>&1); then
+if out=$("$venv/bin/train-coteach" --data kitti.yaml --epochs 1 --device cpu 2>&1); then
   echo "train-coteach --data kitti.yaml should fail offline without the dataset"; exit 1
 fi
 tail -n 8 <<<"$out"
