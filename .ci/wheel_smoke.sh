@@ -29,7 +29,11 @@ PY
 "$venv/bin/train-coteach" --data demo.yaml --cfg yolov5n.yaml --epochs 1 --imgsz 64 --batch-size 32 \
   --device cpu --workers 0 --no-plots --set fraction=0.25
 for f in best.pt best_g.pt last.pt; do test -f "runs/coteach/exp/weights/$f"; done
-test -n "$(find datasets/coteach_demo/demo/images/train -name "*.jpg" -print -quit)"  # the demo was generated here, not in site-packages
+# The demo goes to Ultralytics' datasets_dir: ./datasets here, or the parent of a git checkout holding the venv (CI's
+# .venv sits in the clone, so Ultralytics picks the clone's parent); never into site-packages.
+ds=$("$py" -c "from ultralytics.utils import SETTINGS; print(SETTINGS['datasets_dir'])")
+case "$ds" in *site-packages*) echo "demo dataset dir inside site-packages: $ds"; exit 1;; esac
+test -n "$(find "$ds/coteach_demo/demo/images/train" -name "*.jpg" -print -quit)"
 "$py" - <<'PY'
 # the Python API as a user would call it: Ultralytics' own train() with our trainer, by config names
 from ultralytics import YOLO
@@ -41,7 +45,7 @@ m.train(trainer=CoTeachTrainer, data="demo.yaml", epochs=1, imgsz=64, batch=32, 
 assert m.trainer.best_g.is_file() and "metrics_g/mAP50(B)" in m.trainer.metrics
 PY
 "$py" -c "from yolov5_coteach.owl_offline import save_random_owlv2; save_random_owlv2('owl', image_size=64, tiny=True)"
-"$venv/bin/label-owlv2" --source datasets/coteach_demo/demo/images/val --names car,person,sign --model owl \
+"$venv/bin/label-owlv2" --source "$ds/coteach_demo/demo/images/val" --names car,person,sign --model owl \
   --out labelled --device cpu --workers 0 --batch-size 8
 test -f labelled/data.yaml && test -d labelled/labels/train
 if out=$("$venv/bin/train-coteach" --data kitti.yaml --epochs 1 --device cpu 2>&1); then
