@@ -12,7 +12,7 @@ def test_private_symbols_import():
                  "DetectionValidator", "DetectionModel", "Ensemble", "load_checkpoint", "BboxLoss", "DFLoss", "E2ELoss",
                  "v8DetectionLoss", "bbox_iou", "bbox2dist", "make_anchors", "ModelEMA",
                  "convert_optimizer_state_dict_to_fp16", "unwrap_model", "get_cfg", "cfg2dict", "Detect",
-                 "yaml_model_load", "YOLODataset", "build_yolo_dataset", "xywh2xyxy", "xyxy2xywh"):
+                 "yaml_model_load", "YOLODataset", "build_yolo_dataset", "xywh2xyxy", "xyxy2xywh", "scale_boxes"):
         assert getattr(compat, name) is not None, name
 
 
@@ -54,3 +54,18 @@ def test_ignore_region_dataset_relies_on_these_upstream_names():
     assert list(inspect.signature(compat.YOLODataset.update_labels_info).parameters) == ["self", "label"]
     params = inspect.signature(compat.build_yolo_dataset).parameters
     assert all(k in params for k in ("cfg", "img_path", "batch", "data", "mode", "rect", "stride"))
+
+
+def test_letterbox_to_original_by_hand():
+    import torch
+
+    # a 200×100 (w×h) image letterboxed into 128×128: gain 0.64, image 128×64 at 32 px from the top
+    rp = ((0.64, 0.64), (0.0, 32.0))
+    b = torch.tensor([[64.0, 48.0, 96.0, 80.0],  # x 100..150, y 25..75 in the original
+                      [-10.0, 0.0, 20.0, 40.0]])  # runs into the padding: clipped to the image
+    out = compat.letterbox_to_original(b, (128, 128), (100, 200), rp)
+    assert torch.allclose(out[0], torch.tensor([0.5, 0.25, 0.75, 0.75]))
+    assert torch.allclose(out[1], torch.tensor([0.0, 0.0, 20 / 0.64 / 200, 8 / 0.64 / 100]))
+    assert b[0, 0] == 64.0  # the input is not modified
+    out = compat.letterbox_to_original(b.double(), [128, 128], [100, 200], rp)  # lists, other dtypes
+    assert out.dtype == torch.float32

@@ -59,7 +59,7 @@ from ultralytics.nn.tasks import DetectionModel, Ensemble, load_checkpoint, yaml
 from ultralytics.utils import LOGGER, RANK, __version__  # noqa: E402
 from ultralytics.utils.loss import BboxLoss, DFLoss, E2ELoss, v8DetectionLoss  # noqa: E402
 from ultralytics.utils.metrics import bbox_iou  # noqa: E402
-from ultralytics.utils.ops import xywh2xyxy, xyxy2xywh  # noqa: E402
+from ultralytics.utils.ops import scale_boxes, xywh2xyxy, xyxy2xywh  # noqa: E402
 from ultralytics.utils.tal import bbox2dist, make_anchors  # noqa: E402
 from ultralytics.utils.torch_utils import (  # noqa: E402
     ModelEMA,
@@ -74,6 +74,25 @@ MIRRORED = {
     "BaseTrainer._handle_nan_recovery": "ultralytics 8.4.190 engine/trainer.py:1088-1126",
     "BaseTrainer.optimizer_step": "ultralytics 8.4.190 engine/trainer.py:909-920",
 }
+
+
+def letterbox_to_original(xyxy, img_hw, ori_hw, ratio_pad):
+    """Boxes in a letterboxed batch image's pixels (xyxy) → normalised xyxy of the original image.
+
+    ``img_hw`` is the batch image's (h, w), ``ori_hw`` the original image's and ``ratio_pad`` the dataset's
+    ``((gain_h, gain_w), (pad_w, pad_h))`` of that image (Ultralytics' ``scale_boxes`` undoes the padding and the
+    gain, then clips to the original image).
+
+    Examples:
+        >>> import torch
+        >>> # a 100×50 image letterboxed into 64×64: gain 0.64, 16 px of padding above and below
+        >>> b = torch.tensor([[0.0, 16.0, 32.0, 48.0]])
+        >>> letterbox_to_original(b, (64, 64), (50, 100), ((0.64, 0.64), (0.0, 16.0))).tolist()
+        [[0.0, 0.0, 0.5, 1.0]]
+    """
+    b = scale_boxes(tuple(img_hw), xyxy.clone().float(), tuple(ori_hw), ratio_pad=ratio_pad)
+    h, w = ori_hw
+    return b / b.new_tensor([w, h, w, h])
 
 
 def is_end2end_head(model) -> bool:

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .compat import xywh2xyxy, xyxy2xywh
+from .compat import letterbox_to_original, xywh2xyxy, xyxy2xywh
 from .correction import agreement_weights, blend
 from .memory import remembered_scores, trainer_memory
 from .selection import center_per_group, normalized_rank
@@ -44,15 +44,6 @@ COLUMNS = ("kind", "image", "box", "cls", "cx", "cy", "w", "h", "score_f", "scor
            "memory_f", "memory_g",
            "dropped_f", "dropped_g", "det_cls_f", "det_conf_f", "det_iou_f", "det_cls_g", "det_conf_g", "det_iou_g",
            "det_cx", "det_cy", "det_w", "det_h", "fix_cx", "fix_cy", "fix_w", "fix_h", "fix_weight", "suspect")
-
-
-def _to_original(xyxy: torch.Tensor, img_hw, ori_hw, ratio_pad) -> torch.Tensor:
-    """Letterboxed-pixel xyxy → normalised xyxy of the original image."""
-    from ultralytics.utils import ops
-
-    b = ops.scale_boxes(tuple(img_hw), xyxy.clone().float(), tuple(ori_hw), ratio_pad=ratio_pad)
-    h, w = ori_hw
-    return b / torch.tensor([w, h, w, h], dtype=b.dtype, device=b.device)
 
 
 def rank01(x: np.ndarray) -> np.ndarray:
@@ -190,7 +181,7 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
             lab = xywh2xyxy(batch["bboxes"][rows].float().cpu()) * wh  # letterboxed pixels
             cls = batch["cls"][rows].view(-1).long().cpu()
             d = {r: dets[r][b].float().cpu() for r in models}  # (n, 6) xyxy conf cls
-            lab_n = xyxy2xywh(_to_original(lab, hw, ori, rp)) if len(lab) else lab
+            lab_n = xyxy2xywh(letterbox_to_original(lab, hw, ori, rp)) if len(lab) else lab
             mem = ({r: remembered_scores(*memory[0][r], memory[1], im_file, len(rows)) for r in ("f", "g")}
                    if memory is not None else None)
             for j in range(len(rows)):
@@ -211,10 +202,10 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
                         if best_box is None or float(d[r][k, 4]) > best_box[0]:
                             best_box = (float(d[r][k, 4]), d[r][k:k + 1, :4])
                 if best_box is not None:
-                    bx = xyxy2xywh(_to_original(best_box[1], hw, ori, rp))[0].tolist()
+                    bx = xyxy2xywh(letterbox_to_original(best_box[1], hw, ori, rp))[0].tolist()
                     rec.update(dict(zip(("det_cx", "det_cy", "det_w", "det_h"), bx)))
                 fix, wt = suggested_fix(lab[j:j + 1], match, crit.cfg.agree_margin, crit.cfg.agree_floor)
-                bx = xyxy2xywh(_to_original(fix, hw, ori, rp))[0].tolist()
+                bx = xyxy2xywh(letterbox_to_original(fix, hw, ori, rp))[0].tolist()
                 rec.update({**dict(zip(("fix_cx", "fix_cy", "fix_w", "fix_h"), bx)), "fix_weight": float(wt[0])})
                 recs.append(rec)
             # confident unlabelled detections: both models agree on an object no label covers
@@ -227,7 +218,7 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
                     if len(lab) and float(torchvision.ops.box_iou(df[k:k + 1, :4], lab).max()) >= 0.3:
                         continue
                     gk = int(best.indices[k])
-                    bx = xyxy2xywh(_to_original(df[k:k + 1, :4], hw, ori, rp))[0].tolist()
+                    bx = xyxy2xywh(letterbox_to_original(df[k:k + 1, :4], hw, ori, rp))[0].tolist()
                     recs.append({"kind": "unlabelled", "image": rel, "box": -1, "cls": int(df[k, 5]),
                                  **dict(zip(("cx", "cy", "w", "h"), bx)),
                                  "det_cls_f": int(df[k, 5]), "det_conf_f": float(df[k, 4]),

@@ -27,6 +27,7 @@ from .compat import (
     __version__,
     convert_optimizer_state_dict_to_fp16,
     is_end2end_head,
+    letterbox_to_original,
     load_checkpoint,
     unwrap_model,
     xywh2xyxy,
@@ -725,7 +726,6 @@ def refresh_mined_pool(trainer: CoTeachTrainer) -> int:
     from ultralytics.data import build_dataloader
 
     from .mining import agreed_unlabelled, pooled_boxes, top_detections, update_pool
-    from .review import _to_original
 
     cfg, crit = trainer.coteach, unwrap_model(trainer.model).criterion
     train_ds = trainer.train_loader.dataset
@@ -754,7 +754,8 @@ def refresh_mined_pool(trainer: CoTeachTrainer) -> int:
                 d_f, d_g = (top_detections(d[b, :, :4], d[b, :, 4:], conf) for d in det)
                 found = agreed_unlabelled(d_f, d_g, labels[bidx == b])
                 if len(found):  # to the original image's normalised xyxy, where the train labels live
-                    found[:, 1:] = _to_original(found[:, 1:] * scale, hw, batch["ori_shape"][b], batch["ratio_pad"][b])
+                    found[:, 1:] = letterbox_to_original(found[:, 1:] * scale, hw, batch["ori_shape"][b],
+                                                         batch["ratio_pad"][b])
                     regions = train_ds.regions.get(im_file)
                     if regions is not None and len(regions):
                         r = xywh2xyxy(torch.as_tensor(regions, dtype=torch.float32, device=found.device))
