@@ -480,6 +480,37 @@ def test_mined_pool_pass_adds_what_both_find_in_a_row_and_forgets_it(coteach_run
     assert refresh_mined_pool(t) == 0 and ds.mined_pool == {}
 
 
+def test_mined_pool_streaks_survive_resume(tiny_demo, tmp_path):
+    """``last.pt`` (only it) carries each image's pool candidates and streaks, and a resumed run starts from them."""
+    args = get_args_parser().parse_args(["--data", str(tiny_demo), "--project", str(tmp_path), *COMMON,
+                                         "--epochs", "3", "--name", "pr", "--mine-pool", "2"])
+    t = CoTeachTrainer(overrides=resolve_overrides(args))
+    cand = torch.tensor([[1.0, 0.1, 0.2, 0.3, 0.4, 1.0]])  # class, original xyxy, streak 1: one more pass to join
+
+    def plant(tr):
+        tr._pool = {tr.train_loader.dataset.im_files[0]: cand.clone()}
+
+    def interrupt(tr):
+        raise KeyboardInterrupt
+
+    t.add_callback("on_train_epoch_end", plant)
+    t.add_callback("on_model_save", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        t.train()
+    w = t.save_dir / "weights"
+    ck = torch.load(w / "last.pt", weights_only=False)
+    assert list(ck["mined_pool"]) == [t.train_loader.dataset.im_files[0]]
+    assert torch.equal(ck["mined_pool"][t.train_loader.dataset.im_files[0]], cand)
+    for f in ("best.pt", "last_g.pt"):  # the shipped models carry no training state
+        assert "mined_pool" not in torch.load(w / f, weights_only=False), f
+    t2 = CoTeachTrainer(overrides={"resume": str(w / "last.pt")})
+    seen = {}
+    t2.add_callback("on_train_start", lambda tr: seen.update(pool={k: v.clone() for k, v in tr._pool.items()}))
+    t2.add_callback("on_train_start", lambda tr: setattr(tr, "stop", True))
+    t2.train()
+    assert list(seen["pool"]) == list(ck["mined_pool"]) and torch.equal(next(iter(seen["pool"].values())), cand)
+
+
 def test_mine_pool_trains_with_workers_and_logs_its_columns(tiny_demo, tmp_path):
     """The pass runs at every epoch start once the rate is on, restarts the loader's workers, and its count and the
     probe's pool readings reach ``results.csv``."""

@@ -115,7 +115,8 @@ class CoTeachConfig:
             memory, for every augmented view of it; no label file changes) until a pass misses it (``mining.update_pool``,
             ``trainer.refresh_mined_pool``). The live per-batch mining only sees the current crop of a mosaic; the pool
             keeps what the pair agrees on. Costs one augmentation-free pass of both models over the train split per
-            epoch. Not kept across ``--resume`` (rebuilt within ``mine_pool`` epochs); single-process only (no DDP).
+            epoch. ``last.pt`` carries the candidates and their streaks (``--resume`` goes on from them);
+            single-process only (no DDP).
         noise_rate: r̂, the estimated share of noisy positives (paper: 0.2).
         rate_cap: beyond the paper (issue 15): ``mixture`` caps each epoch's forget rate by the share of the high-loss
             mode of a 2-Gaussian mixture on the previous epoch's selection scores, and at 0 when the scores have no

@@ -539,8 +539,10 @@ class CoTeachTrainer(DetectionTrainer):
         live = unwrap_model(self.model)
         judges = live.judges  # judges and selection memory: only last.pt (the resume file) carries them
         memory = live.criterion.memory if live.criterion is not None else None
+        pool = getattr(self, "_pool", None) if self.coteach.mine_pool is not None else None  # the streaks so far
         resume_only = {**({} if judges is None else {"judges": tuple(self._snapshot(j) for j in judges)}),
-                       **({} if memory is None else {"select_memory": {k: m.state_dict() for k, m in memory.items()}})}
+                       **({} if memory is None else {"select_memory": {k: m.state_dict() for k, m in memory.items()}}),
+                       **({} if not pool else {"mined_pool": dict(pool)})}
         last = _serialize({**ckpt_f, **resume_only})
         atomic_write_bytes(self.last, last)
         data = None if resume_only else last  # the resume-only-free bytes, serialised only if a file below needs them
@@ -584,6 +586,8 @@ class CoTeachTrainer(DetectionTrainer):
             unwrap_model(self.model).freeze_judges(*ckpt["judges"])
         if self.has_peer and ckpt.get("select_memory") is not None and self.uses_memory:  # the readings so far
             unwrap_model(self.model).memory_state = ckpt["select_memory"]  # loaded with the criterion
+        if self.has_peer and ckpt.get("mined_pool") is not None and self.coteach.mine_pool is not None:
+            self._pool = dict(ckpt["mined_pool"])  # each image's candidates and streaks: the next pass goes on from them
 
     def resume_training(self, ckpt):
         """Resume epoch and state of both models (upstream 8.4.190 minus its end-to-end head branch)."""
@@ -710,7 +714,7 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
                     f"{float(count.sum()) / n:.1f} times each on average"
                     + (f"; its means' modes are D = {trainer.memory_separation:.2f} apart, the forget rate capped at "
                        f"{trainer.rate_cap:.3f}" if cfg.rate_cap == "mixture" and trainer.has_peer else ""))
-    if cfg.mine_pool is not None and trainer.has_peer and rate > 0 and trainer.epoch > trainer.start_epoch:
+    if cfg.mine_pool is not None and trainer.has_peer and rate > 0 and trainer.epoch > 0:  # resumed: as unbroken
         refresh_mined_pool(trainer)
     if pair.criterion is not None:
         pair.criterion.mined = pair.criterion.relabelled = pair.criterion.class_corrected = 0  # counted per epoch
@@ -727,13 +731,17 @@ def refresh_mined_pool(trainer: CoTeachTrainer) -> int:
 
     from .mining import agreed_unlabelled, pooled_boxes, top_detections, update_pool
 
-    cfg, crit = trainer.coteach, unwrap_model(trainer.model).criterion
+    cfg, live = trainer.coteach, unwrap_model(trainer.model)
+    if live.criterion is None:  # a resumed run's first epoch starts before its first loss builds it
+        live.criterion = live.init_criterion()
+    crit = live.criterion
     train_ds = trainer.train_loader.dataset
     if not isinstance(train_ds, IgnoreRegionDataset):
         raise ValueError(f"coteach key 'mine_pool' needs a detection dataset, got {type(train_ds).__name__}")
     if getattr(trainer, "_pool_loader", None) is None:  # the train split as validation sees it: no augmentation
         ds = trainer.build_dataset(trainer.data["train"], mode="val", batch=trainer.batch_size)
         trainer._pool_loader = build_dataloader(ds, trainer.batch_size, 0, shuffle=False, rank=-1)
+    if getattr(trainer, "_pool", None) is None:  # a resumed run has last.pt's
         trainer._pool = {}
     src = trainer.ema.ema if trainer.ema is not None else unwrap_model(trainer.model)
     models = (src.model_f, src.model_g)
