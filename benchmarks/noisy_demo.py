@@ -34,6 +34,9 @@ RUNS = {
     "per-object/anchor": ["--mode", "per-object", "--select", "anchor", *_PAPER],
     "per-object/object": ["--mode", "per-object", "--select", "object", *_PAPER],
     "per-object/split": ["--mode", "per-object", "--select", "object", "--drop-terms", "split", *_PAPER],
+    # the package's own defaults, nothing pinned: what `train-coteach` does with no flag (--extra adds options to it,
+    # so an option measured "on the defaults" cannot silently run on the paper's ranking instead)
+    "defaults": ["--mode", "per-object"],
 }
 # noise profiles: the demo's default mix, one noise type at a time (same images and clean labels), and "harsh", a mix
 # like the independent benchmark of issue 15 (every box loose, many misses, random background boxes). "miss" uses the
