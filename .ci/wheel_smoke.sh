@@ -9,17 +9,13 @@ trap 'rm -rf "$work"' EXIT
 # With a venv given (CI passes its own .venv, which already holds torch), the wheel replaces the editable install
 # there: a second venv would be another 6.5 GB of torch, and CI's disk ran out on it (stop 31). Without one, a fresh venv.
 if [ $# -ge 1 ]; then
-  venv=$(cd "$1" && pwd)
+  venv=$(cd "$1" && pwd) && install=(--no-deps --force-reinstall)
 else
-  venv="$work/venv" && python3 -m venv "$venv"
+  venv="$work/venv" && python3 -m venv "$venv" && install=()
 fi
 py="$venv/bin/python"
 "$venv/bin/pip" wheel -q --no-deps -w "$work/dist" "$repo"
-if [ $# -ge 1 ]; then
-  "$venv/bin/pip" install -q --no-deps --force-reinstall "$work"/dist/*.whl
-else
-  "$venv/bin/pip" install -q "$work"/dist/*.whl
-fi
+"$venv/bin/pip" install -q "${install[@]}" "$work"/dist/*.whl
 mkdir "$work/empty" && cd "$work/empty"
 export YOLO_CONFIG_DIR="$work/cfg" YOLO_OFFLINE=1 YOLO_AUTOINSTALL=0 ULTRALYTICS_SKIP_REQUIREMENTS_CHECKS=1 HF_HUB_OFFLINE=1
 "$py" - <<'PY'

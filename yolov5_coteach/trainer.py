@@ -743,7 +743,7 @@ def refresh_mined_pool(trainer: CoTeachTrainer) -> int:
         trainer._pool_loader = build_dataloader(ds, trainer.batch_size, 0, shuffle=False, rank=-1)
     if getattr(trainer, "_pool", None) is None:  # a resumed run has last.pt's
         trainer._pool = {}
-    src = trainer.ema.ema if trainer.ema is not None else unwrap_model(trainer.model)
+    src = trainer.ema.ema if trainer.ema is not None else live
     models = (src.model_f, src.model_g)
     modes = [m.training for m in models]
     for m in models:
