@@ -188,6 +188,8 @@ class CoTeachTrainer(DetectionTrainer):
             torch.set_num_threads(self.coteach.cpu_threads or os.cpu_count() or 1)
         self.best_fitness_g = self.fitness_g = None
         self.validator_g = None
+        # mine_pool: each image's candidates and streaks, the unaugmented loader, the boxes pooled this epoch
+        self._pool, self._pool_loader, self.pooled = None, None, 0
         self.last_g, self.best_g = self.wdir / "last_g.pt", self.wdir / "best_g.pt"
         if RANK in {-1, 0}:
             from ultralytics.utils import YAML
@@ -428,7 +430,7 @@ class CoTeachTrainer(DetectionTrainer):
             if self.coteach.mine_conf is not None:  # boxes mined so far this epoch
                 out[f"{prefix}/mined"] = int(getattr(unwrap_model(self.model).criterion, "mined", 0))
             if self.coteach.mine_pool is not None:  # pooled mined boxes in the train labels this epoch
-                out[f"{prefix}/pooled"] = int(getattr(self, "pooled", 0))
+                out[f"{prefix}/pooled"] = int(self.pooled)
             if self.coteach.relabel_conf is not None:  # dropped boxes kept under another class so far this epoch
                 out[f"{prefix}/relabelled"] = int(getattr(unwrap_model(self.model).criterion, "relabelled", 0))
             if self.coteach.class_correct > 0:  # box targets moved to the class both models name, so far this epoch
@@ -539,7 +541,7 @@ class CoTeachTrainer(DetectionTrainer):
         live = unwrap_model(self.model)
         judges = live.judges  # judges and selection memory: only last.pt (the resume file) carries them
         memory = live.criterion.memory if live.criterion is not None else None
-        pool = getattr(self, "_pool", None) if self.coteach.mine_pool is not None else None  # the streaks so far
+        pool = self._pool if self.coteach.mine_pool is not None else None  # the streaks so far
         resume_only = {**({} if judges is None else {"judges": tuple(self._snapshot(j) for j in judges)}),
                        **({} if memory is None else {"select_memory": {k: m.state_dict() for k, m in memory.items()}}),
                        **({} if not pool else {"mined_pool": dict(pool)})}
@@ -738,10 +740,10 @@ def refresh_mined_pool(trainer: CoTeachTrainer) -> int:
     train_ds = trainer.train_loader.dataset
     if not isinstance(train_ds, IgnoreRegionDataset):
         raise ValueError(f"coteach key 'mine_pool' needs a detection dataset, got {type(train_ds).__name__}")
-    if getattr(trainer, "_pool_loader", None) is None:  # the train split as validation sees it: no augmentation
+    if trainer._pool_loader is None:  # the train split as validation sees it: no augmentation
         ds = trainer.build_dataset(trainer.data["train"], mode="val", batch=trainer.batch_size)
         trainer._pool_loader = build_dataloader(ds, trainer.batch_size, 0, shuffle=False, rank=-1)
-    if getattr(trainer, "_pool", None) is None:  # a resumed run has last.pt's
+    if trainer._pool is None:  # a resumed run has last.pt's
         trainer._pool = {}
     src = trainer.ema.ema if trainer.ema is not None else live
     models = (src.model_f, src.model_g)
