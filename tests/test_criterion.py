@@ -1,7 +1,5 @@
 """The criterion's peer masking with fake loss families: f is trained on what g finds clean, and vice versa."""
 
-import math
-
 import torch
 
 from yolov5_coteach.config import CoTeachConfig
@@ -113,28 +111,6 @@ def test_median_balance_drops_what_is_bad_for_its_class_without_a_quota():
                                  None if balance == "none" else groups)
         dropped[balance] = (~keep).nonzero().view(-1).tolist()
     assert dropped == {"none": [14, 15], "class": [7, 15], "median": [6, 7]}
-
-
-def test_mad_balance_takes_a_wide_class_spread_out_before_one_ranking():
-    # 18 boxes, rate 0.12 -> keep ceil(15.84) = 16, drop 2. In log2, class 0 (tight) deviates from its median by
-    # [-2, -1, -1, 0, 0, 0, 1, 3, 3.5] (median absolute deviation 1: two real outliers, boxes 7 and 8); class 1 (hard
-    # and wide, 8x the scores) by [-6, -3, -3, 0, 0, 0, 3, 4, 4.5] (deviation 3: its tail is ordinary for it).
-    # Over the class medians (2^dev) class 1's tail is largest (22.6, 16 against 11.3, 8): median drops 16 and 17 like
-    # the raw ranking; divided by the spread too (z: 3.5, 3 against 1.5, 1.33) mad drops the two outliers; a quota per
-    # class drops one of each (8, 17).
-    from yolov5_coteach.criterion import select_over_batch
-
-    dev = torch.tensor([-2.0, -1, -1, 0, 0, 0, 1, 3, 3.5] + [-6.0, -3, -3, 0, 0, 0, 3, 4, 4.5])
-    cls_loss = 2.0 ** (dev + torch.tensor([0.0] * 9 + [3.0] * 9))
-    groups = torch.tensor([0] * 9 + [1] * 9)
-    valid = torch.ones(18, dtype=torch.bool)
-    dropped = {}
-    for balance in ("none", "class", "median", "mad"):
-        cfg = CoTeachConfig(select_balance=balance)
-        keep = select_over_batch({"box": torch.zeros(18), "cls": cls_loss}, valid, 0.12, cfg,
-                                 None if balance == "none" else groups)
-        dropped[balance] = (~keep).nonzero().view(-1).tolist()
-    assert dropped == {"none": [16, 17], "class": [8, 17], "median": [16, 17], "mad": [7, 8]}
 
 
 def test_judged_selection_drops_what_either_the_peer_or_the_frozen_judge_finds_costly():
@@ -352,16 +328,3 @@ def test_rate_cap_records_the_centred_scores_under_median_balance():
     crit.rate = 0.0
     crit(None, None, {"cls": torch.tensor([[0.0], [0.0], [1.0], [1.0]])})
     assert torch.allclose(crit.pop_scores()[:4], torch.tensor([0.5, 1.0, 1.5, 2.0]))
-
-
-def test_rate_cap_records_the_spread_centred_scores_under_mad_balance():
-    # as above (scores 0.3, 0.6, 0.9, 1.2, all over the batch's median 0.6), with the spread taken out too: the
-    # log-deviations log(0.5), 0, log(1.5), log(2) have absolute values whose lower middle is log(1.5), so each
-    # score becomes exp(log-deviation / log(1.5)), e.g. 1.5 -> e
-    f = FakeFamily(torch.tensor([0.0, 0.0, 0.0, 0.0]))
-    g = FakeFamily(torch.tensor([1.0, 2.0, 3.0, 4.0]))
-    crit = CoTeachCriterion(f, g, _cfg(rate_cap="mixture", select_balance="mad"))
-    crit.rate = 0.0
-    crit(None, None, {"cls": torch.tensor([[0.0], [0.0], [1.0], [1.0]])})
-    want = (torch.tensor([0.5, 1.0, 1.5, 2.0]).log() / torch.tensor(1.5).log()).exp()
-    assert torch.allclose(crit.pop_scores()[:4], want, atol=1e-5) and abs(float(want[2]) - math.e) < 1e-5

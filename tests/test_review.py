@@ -79,16 +79,3 @@ def test_drop_verdicts_follow_the_selection_balance():
     assert not drop_verdicts(s, c, 0.0).any()
     s[3] = np.nan  # no positive: never dropped, and out of the medians and the quantile
     assert drop_verdicts(s, c, 0.25, "median").nonzero()[0].tolist() == [2, 7]
-
-
-def test_drop_verdicts_under_mad_balance_take_each_class_spread_out():
-    from yolov5_coteach.review import drop_verdicts
-
-    # in log2 class 0 (tight) deviates [-1, 0, 0, 3] from its median 1 (median |dev| 0: the spread of all eight,
-    # 1, is used), class 1 (wide, 8x larger) [-4, 0, 2, 4] (median |dev| 2). Over the medians class 1's tail is the
-    # largest (2^4 = 16 against 2^3); with the spread out, 3 / 1 against 4 / 2: class 0's outlier goes.
-    dev = np.array([-1.0, 0, 0, 3, -4, 0, 2, 4])
-    s = 2.0 ** (dev + np.array([0.0] * 4 + [3.0] * 4))
-    c = np.array([0, 0, 0, 0, 1, 1, 1, 1])
-    assert drop_verdicts(s, c, 1 / 8, "median").nonzero()[0].tolist() == [7]
-    assert drop_verdicts(s, c, 1 / 8, "mad").nonzero()[0].tolist() == [3]

@@ -52,11 +52,10 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="aggregation of each l_sel term over an object's anchors")
     p.add_argument("--drop-terms", choices=("all", "split"), default=None,
                    help="per-object mode: a dropped object loses all terms (paper), or box and class are judged apart")
-    p.add_argument("--select-balance", choices=("none", "class", "median", "mad"), default=None,
+    p.add_argument("--select-balance", choices=("none", "class", "median"), default=None,
                    help="beyond the paper: 'median' (default) ranks the mini-batch on scores divided by their class's "
                         "median; 'class' ranks each labelled class's boxes apart, so every class loses the forget rate of "
-                        "its own boxes; 'mad': like 'median', each class's log-scores also divided by their median absolute "
-                        "deviation (a robust z-score per class); 'none': the paper's one raw ranking over the mini-batch")
+                        "its own boxes; 'none': the paper's one raw ranking over the mini-batch")
     p.add_argument("--drop-rule", choices=("peer", "both"), default=None,
                    help="per-object, object selection: 'peer' (paper) drops what the peer ranks worst; 'both' (beyond "
                         "the paper) drops a box only when both models rank it among the worst")

@@ -24,8 +24,7 @@ COMBINES = ("sum", "max-rank")
 DROP_OBJ = ("ignore", "background", "positive")
 DROP_TERMS = ("all", "split")
 RATE_CAPS = ("none", "mixture")
-BALANCES = ("none", "class", "median", "mad")
-CENTRED_BALANCES = ("median", "mad")  # the balances that centre each class's scores (``selection.center_per_group``)
+BALANCES = ("none", "class", "median")
 DROP_RULES = ("peer", "both")
 CORRECT_GATES = ("conf", "agree", "agree-median", "agree-frozen")
 SELECT_JUDGES = ("none", "max")
@@ -94,9 +93,6 @@ class CoTeachConfig:
             scores, which on the demo drops most boxes of its hardest (smallest) class even when no box is noisy;
             ``class`` ranks each labelled class apart (every class loses ``r_e`` of its own). Per-image mode ranks
             images and ignores it. Without the batch's classes ``median`` is the paper's ranking (one class).
-            ``mad`` (issue 12, opt-in): like ``median``, and each class's log-scores are also divided by their median
-            absolute deviation (a robust z-score per class, ``center_per_group(spread=True)``), so a class whose
-            scores spread wide (the demo's persons) does not take most of the budget.
         drop_rule: who decides that an object is dropped (per-object mode, ``select=object``): ``peer`` (the paper:
             each model loses what its peer ranks among the worst) or ``both`` (beyond the paper, issue 15: an object is
             dropped, for both models, only when each model ranks it among the worst; where one model has no positive
@@ -147,7 +143,7 @@ class CoTeachConfig:
     select_combine: str = "sum"  # sum (paper: λ-weighted) | max-rank (worst per-term rank)
     object_reduce: str = "mean"  # mean | min | max | sum over an object's anchors
     drop_terms: str = "all"  # all (paper) | split (box and class terms selected apart)
-    select_balance: str = "median"  # median (beyond the paper, issue 15) | none (paper: one raw ranking) | class | mad
+    select_balance: str = "median"  # median (beyond the paper, issue 15) | none (paper: one raw ranking) | class
     drop_rule: str = "peer"  # peer (paper: the peer's ranking drops) | both (dropped only if both models rank it worst)
     box_gains: str = "ultralytics"  # anchor-free head, unless box/dfl are given: ultralytics (7.5, 1.5) | noisy (3, 3)
     noise_rate: float = 0.2  # r̂ (paper 0.2)

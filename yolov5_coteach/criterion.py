@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 
 from .compat import xywh2xyxy
-from .config import BOX_TERMS, CENTRED_BALANCES, CLASS_TERMS, CoTeachConfig
+from .config import BOX_TERMS, CLASS_TERMS, CoTeachConfig
 from .correction import (
     agreement_weights,
     blend,
@@ -51,8 +51,7 @@ def select_over_batch(per_term: dict[str, torch.Tensor], valid: torch.Tensor, ra
         cfg (CoTeachConfig): ``weights`` and ``select_combine``.
         groups (torch.Tensor, optional): (n,) the candidates' labelled classes: each class is ranked apart
             (``select_balance=class``) or its scores divided by the class's median before one ranking
-            (``select_balance=median``; ``mad``: also by its spread, ``center_per_group(spread=True)``); None ranks
-            them all together.
+            (``select_balance=median``); None ranks them all together.
         judge_term (dict[str, torch.Tensor], optional): A frozen judge's terms on the same candidates
             (``select_judges=max``): the peer's and the judge's scores are each divided by their (class's) median
             and ranked in the batch, and a candidate is ranked by the larger rank, so what either finds unusually
@@ -85,16 +84,15 @@ def select_over_batch(per_term: dict[str, torch.Tensor], valid: torch.Tensor, ra
     else:
         def recall(s):
             return s
-    spread = cfg.select_balance == "mad"
     if jnames:  # two rankers: each centred on its (class) median and ranked, the worse rank counts
         judged = combine_terms({t: values[:, len(names) + i] for i, t in enumerate(jnames)}, cfg.weights, valid_all,
                                cfg.select_combine)
-        score = torch.maximum(normalized_rank(recall(center_per_group(score, valid_all, g, spread=spread)), valid_all),
-                              normalized_rank(center_per_group(judged, valid_all, g, spread=spread), valid_all))
-        if cfg.select_balance in CENTRED_BALANCES:
+        score = torch.maximum(normalized_rank(recall(center_per_group(score, valid_all, g)), valid_all),
+                              normalized_rank(center_per_group(judged, valid_all, g), valid_all))
+        if cfg.select_balance == "median":
             g = None
-    elif cfg.select_balance in CENTRED_BALANCES and g is not None:  # one overall median cannot change the ranking
-        score, g = recall(center_per_group(score, valid_all, g, spread=spread)), None
+    elif cfg.select_balance == "median" and g is not None:  # one overall median cannot change the ranking
+        score, g = recall(center_per_group(score, valid_all, g)), None
     else:
         score = recall(score)
     return select_small_loss_per_group(score, rate, valid=valid_all, groups=g)[mine]
@@ -184,7 +182,7 @@ class CoTeachCriterion:
         _check_terms(peer_terms, cfg)
         groups = None
         # without the batch's classes, median centring is over one class: the paper's ranking
-        balanced = cfg.select_balance == "class" or (cfg.select_balance in CENTRED_BALANCES and classes is not None)
+        balanced = cfg.select_balance == "class" or (cfg.select_balance == "median" and classes is not None)
         if balanced:
             if classes is None:
                 raise ValueError(f"select_balance={cfg.select_balance} needs the batch's classes")
@@ -238,13 +236,13 @@ class CoTeachCriterion:
     def candidate_scores(self, peer_terms: dict[str, torch.Tensor], a, classes: torch.Tensor | None = None):
         """The peer's one score per candidate (object, anchor or image, as the selection ranks them), valid ones.
 
-        With ``select_balance=median`` (or ``mad``) and the batch's ``classes``, each score is centred on its class's
-        median in the batch (this process's part of it under DDP), as the selection ranks them (per-image mode: images have no
+        With ``select_balance=median`` and the batch's ``classes``, each score is divided by its class's median in
+        the batch (this process's part of it under DDP), as the selection ranks them (per-image mode: images have no
         class, scores as they are).
         """
         cfg = self.cfg
         groups = None
-        if classes is not None and cfg.select_balance in CENTRED_BALANCES and cfg.coteach_mode != "per-image":
+        if classes is not None and cfg.select_balance == "median" and cfg.coteach_mode != "per-image":
             classes = _box_classes(classes, a.fg.device)
             groups = classes if cfg.select == "object" else classes[a.fg_rows]
         if cfg.coteach_mode == "per-image":
@@ -255,7 +253,7 @@ class CoTeachCriterion:
             per_term, has = aggregate_terms(peer_terms, cfg.weights)
         score = combine_terms(per_term, cfg.weights, has, cfg.select_combine)
         if groups is not None:
-            score = center_per_group(score, has, groups, spread=cfg.select_balance == "mad")
+            score = center_per_group(score, has, groups)
         return score[has]
 
     def record_scores(self, peer_terms: dict[str, torch.Tensor], a, classes: torch.Tensor | None = None) -> None:

@@ -30,7 +30,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config import CENTRED_BALANCES
 from .criterion import object_scores
 from .memory import remembered_scores, trainer_memory
 from .selection import center_per_group
@@ -228,7 +227,7 @@ class NoiseProbe:
         balance = cfg.select_balance
         if memory is not None:  # the running means (already class-centred under median) replace this pass's scores
             scores = {r: np.concatenate(remembered[r]) if remembered[r] else np.zeros(0) for r in ("f", "g")}
-            balance = "none" if balance in CENTRED_BALANCES else balance
+            balance = "none" if balance == "median" else balance
         if judges is not None:  # as the judged selection ranks them: each ranker centred, the worse verdict counts
             for r in ("f", "g"):
                 scores[r], b = judged_scores(scores[r], np.concatenate(judged[r]), cls, cfg.select_balance)
@@ -239,9 +238,9 @@ class NoiseProbe:
         out = {}
         for r in ("f", "g"):
             ranked = scores[r]  # the AUROC of the scores as the selection ranks them
-            if balance in CENTRED_BALANCES and len(ranked):
-                ranked = center_per_group(torch.from_numpy(ranked), groups=torch.from_numpy(cls), min_count=1,
-                                          spread=balance == "mad").double().numpy()
+            if balance == "median" and len(ranked):
+                ranked = center_per_group(torch.from_numpy(ranked), groups=torch.from_numpy(cls),
+                                          min_count=1).double().numpy()
             q = selection_quality(ranked, tags, rate, dropped[r])
             out.update({f"noise/{k}_{r}": round(v, 5) for k, v in q.items()})
             lo = np.concatenate(losses_other[r]) if losses_other[r] else np.zeros(0)

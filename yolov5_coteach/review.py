@@ -36,7 +36,6 @@ import numpy as np
 import torch
 
 from .compat import letterbox_to_original, xywh2xyxy, xyxy2xywh
-from .config import CENTRED_BALANCES
 from .correction import agreement_weights, blend
 from .memory import remembered_scores, trainer_memory
 from .selection import center_per_group, normalized_rank
@@ -62,8 +61,7 @@ def rank01(x: np.ndarray) -> np.ndarray:
 
 def judged_scores(live: np.ndarray, judge: np.ndarray, cls: np.ndarray, balance: str = "none"):
     """``select_judges=max`` over a whole set of boxes: the peer's and the judge's scores, each divided by its class's
-    median (``balance`` ``median`` or ``class``, by its spread too under ``mad``; one median for ``none``) and ranked
-    in [0, 1], the larger rank kept,
+    median (``balance`` ``median`` or ``class``; one median for ``none``) and ranked in [0, 1], the larger rank kept,
     as the selection ranks them. Returns the scores and the ``balance`` to give ``drop_verdicts`` for them (already
     centred: ``none``, or ``class`` to keep the quota per class).
 
@@ -76,8 +74,7 @@ def judged_scores(live: np.ndarray, judge: np.ndarray, cls: np.ndarray, balance:
     ranks = []
     for x in (live, judge):
         x = torch.from_numpy(np.asarray(x, float))
-        ranks.append(normalized_rank(center_per_group(x, groups=groups, min_count=1, spread=balance == "mad"),
-                                     ~x.isnan()))
+        ranks.append(normalized_rank(center_per_group(x, groups=groups, min_count=1), ~x.isnan()))
     s = torch.maximum(*ranks).double().numpy()
     s[np.isnan(np.asarray(live, float))] = np.nan  # a box with no positive stays unscored
     return s, ("class" if balance == "class" else "none")
@@ -89,8 +86,7 @@ def drop_verdicts(scores: np.ndarray, cls: np.ndarray, rate: float, balance: str
 
     The boxes whose score is above the ``1 − rate`` quantile: of all boxes (``balance="none"``, the paper), of each
     labelled class apart (``"class"``), or of all boxes on scores divided by their class's median (``"median"``,
-    ``selection.center_per_group``; every class its own median, however few its boxes; ``"mad"``: by its spread too),
-    as the selection ranks them
+    ``selection.center_per_group``; every class its own median, however few its boxes), as the selection ranks them
     in training. A NaN score (a box with no positive) is never dropped.
 
     Examples:
@@ -106,9 +102,8 @@ def drop_verdicts(scores: np.ndarray, cls: np.ndarray, rate: float, balance: str
     dropped = np.zeros(len(s), bool)
     if rate <= 0 or not len(s):
         return dropped
-    if balance in CENTRED_BALANCES:
-        s = center_per_group(torch.from_numpy(s), groups=torch.from_numpy(np.asarray(cls)), min_count=1,
-                             spread=balance == "mad").double().numpy()
+    if balance == "median":
+        s = center_per_group(torch.from_numpy(s), groups=torch.from_numpy(np.asarray(cls)), min_count=1).double().numpy()
     groups = [cls == c for c in np.unique(cls)] if balance == "class" else [np.ones(len(s), bool)]
     for m in groups:
         if (~np.isnan(s[m])).any():
@@ -237,7 +232,7 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
         for role in ("f", "g"):
             for r in labels:
                 r[f"score_{role}"] = r[f"memory_{role}"]
-        balance = "none" if balance in CENTRED_BALANCES else balance
+        balance = "none" if balance == "median" else balance
     if judges is not None and labels:  # as the judged selection ranks them
         for role in ("f", "g"):
             s, b = judged_scores(np.array([r[f"score_{role}"] for r in labels], float),

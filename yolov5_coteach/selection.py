@@ -81,8 +81,7 @@ def select_small_loss_per_group(
 
 
 def center_per_group(
-    loss: torch.Tensor, valid: torch.Tensor | None = None, groups: torch.Tensor | None = None, min_count: int = 8,
-    spread: bool = False,
+    loss: torch.Tensor, valid: torch.Tensor | None = None, groups: torch.Tensor | None = None, min_count: int = 8
 ) -> torch.Tensor:
     """Each entry's loss divided by the median of its group's valid losses (a class's typical loss becomes 1).
 
@@ -92,18 +91,11 @@ def center_per_group(
     A group with fewer than ``min_count`` valid entries, too few for a median, is divided by the median of all valid
     entries instead. A NaN loss stays NaN (it ranks as the noisiest).
 
-    With ``spread`` (``select_balance=mad``) the centring also takes each group's spread out: ``loss / median`` is
-    ``exp(log loss − median log loss)``, and the log-deviation is further divided by the group's median absolute
-    log-deviation (a robust z-score of the log loss, exponentiated so the result stays positive, 1 at the median), so
-    a class whose losses spread wide (a hard class: its clean boxes range from easy to very hard) is not the first to
-    go either. A group whose spread is 0 uses the spread of all valid entries (1 if that is 0 too).
-
     Args:
         loss (torch.Tensor): Non-negative selection loss of any shape.
         valid (torch.Tensor, optional): Bool mask of the candidates.
         groups (torch.Tensor, optional): Integer group of every entry, ``loss``'s shape; None: one group.
-        min_count (int): Fewest valid entries for a group to use its own median (and spread).
-        spread (bool): Also divide each log-deviation by its group's median absolute log-deviation.
+        min_count (int): Fewest valid entries for a group to use its own median.
 
     Returns:
         (torch.Tensor): Float tensor of ``loss``'s shape (entries that are not valid: unchanged).
@@ -117,11 +109,6 @@ def center_per_group(
         [0.5, 1.0, 1.5, 0.5, 1.0, 4.5]
         >>> select_small_loss(center_per_group(loss, groups=groups, min_count=3), 1 / 3).tolist()
         [True, True, False, True, True, False]
-        >>> wide = torch.tensor([1.0, 2.0, 4.0, 1.0, 4.0, 16.0])  # class 1 spreads twice as wide (in log) as class 0
-        >>> center_per_group(wide, groups=groups, min_count=3).tolist()
-        [0.5, 1.0, 2.0, 0.25, 1.0, 4.0]
-        >>> [round(x, 3) for x in center_per_group(wide, groups=groups, min_count=3, spread=True).tolist()]
-        [0.368, 1.0, 2.718, 0.368, 1.0, 2.718]
     """
     flat = loss.detach().reshape(-1).float()
     v = torch.ones_like(flat, dtype=torch.bool) if valid is None else valid.reshape(-1).bool()
@@ -130,30 +117,16 @@ def center_per_group(
     if not v.any():
         return out.view(loss.shape)
     eps = 1e-12
-    logs = flat.clamp(min=eps).log() if spread else None
-
-    def stats(m):  # the group's median (of the log loss with ``spread``, and its median absolute log-deviation)
-        if not spread:
-            return flat[m].median().clamp(min=eps), None
-        med = logs[m].median()
-        return med, (logs[m] - med).abs().median()
-
-    overall = stats(v)
-    overall_mad = overall[1] if spread and overall[1] > 1e-6 else 1.0
-
-    def centred(m, med, mad):
-        if not spread:
-            return flat[m] / med
-        mad = mad if mad > 1e-6 else overall_mad
-        return ((logs[m] - med) / mad).clamp(-60.0, 60.0).exp()
-
+    overall = flat[v].median().clamp(min=eps)
     if groups is None:
-        out[v] = centred(v, *overall)
+        out[v] = flat[v] / overall
         return out.view(loss.shape)
     g = groups.reshape(-1)
     for c in torch.unique(g[v]).tolist():
         m = v & (g == c)
-        out[m] = centred(m, *(stats(m) if int(m.sum()) >= min_count else overall))
+        n = int(m.sum())
+        med = flat[m].median().clamp(min=eps) if n >= min_count else overall
+        out[m] = flat[m] / med
     return out.view(loss.shape)
 
 
