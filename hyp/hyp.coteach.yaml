@@ -39,6 +39,11 @@ box_gains: ultralytics # ultralytics (box 7.5, dfl 1.5 unless given) | noisy (3.
 # Beyond the paper (issues 12, 15): objects both models detect at >= 0.5 that no label covers become boxes once the
 # forget rate is on (missed objects are no longer taught as background); null is the paper. README "Why these defaults".
 mine_conf: 0.5 # null (paper) | a confidence in (0, 1)
+# Beyond the paper (issue 12): where both models name the same other class for a box at >= class_conf, its class
+# target moves that far toward it, ramped like the forget rate (wrong-class labels: +58 % of their gap vs +22 %
+# without; README "Why these defaults"). 0 is the paper.
+class_correct: 1.0 # 0 (paper) | strength in (0, 1]
+class_conf: 0.5 # the probability both models need for the other class
 noise_rate: 0.2 # r_hat
 # ramp_epochs: T_k. Unset here so it defaults to half of --epochs (the paper's 150 of 300).
 sel_box: 0.05 # lambda_box in l_sel (select_combine: sum; max-rank needs no lambda)

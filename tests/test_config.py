@@ -116,10 +116,15 @@ def test_class_correction_flags_reach_the_config(tmp_path):
     d = tmp_path / "d.yaml"
     d.write_text("names: {0: a}\n")
     parse = get_args_parser().parse_args
-    assert (CoTeachConfig().class_correct, CoTeachConfig().class_conf) == (0.0, 0.3)
-    ov = resolve_overrides(parse(["--data", str(d), "--class-correct", "1", "--class-conf", "0.4"]))
+    # on by default since session 22 (relabel at the 0.5 gate), in the dataclass and in the CLI's hyp alike
+    assert (CoTeachConfig().class_correct, CoTeachConfig().class_conf) == (1.0, 0.5)
+    ct = CoTeachConfig(**split_overrides(resolve_overrides(parse(["--data", str(d)])))[1])
+    assert (ct.class_correct, ct.class_conf) == (1.0, 0.5)
+    ov = resolve_overrides(parse(["--data", str(d), "--class-correct", "0.5", "--class-conf", "0.4"]))
     assert (CoTeachConfig(**split_overrides(ov)[1]).class_correct, CoTeachConfig(**split_overrides(ov)[1]).class_conf) \
-        == (1.0, 0.4)
+        == (0.5, 0.4)
+    ov = resolve_overrides(parse(["--data", str(d), "--class-correct", "0"]))  # the paper: off
+    assert CoTeachConfig(**split_overrides(ov)[1]).class_correct == 0.0
 
 
 def test_mine_pool_flag_and_its_limits(tmp_path):

@@ -408,7 +408,8 @@ def test_criterion_keeps_dropped_boxes_both_models_name_as_another_class(family)
         return torch.where(first | (torch.bincount(rows)[rows] == 1), 1.0, 0.05)
 
     def run(relabel_conf, own_probs):
-        cfg = CoTeachConfig(noise_rate=0.5, mine_conf=None, select_balance="none", relabel_conf=relabel_conf)
+        cfg = CoTeachConfig(noise_rate=0.5, mine_conf=None, select_balance="none", relabel_conf=relabel_conf,
+                            class_correct=0.0)
         crit = CoTeachCriterion(Fam(f), Fam(g), cfg)
         crit.rate = 0.5  # half of the objects with positives are dropped for each model
         seen = {}

@@ -38,8 +38,9 @@ class FakeFamily:
 
 
 def _cfg(**kw) -> CoTeachConfig:
-    """Settings for the fake families, which have no detections to mine (mining on a real pair: test_mining.py)."""
-    return CoTeachConfig(**{"mine_conf": None, **kw})
+    """Settings for the fake families, which have no detections to mine nor class probabilities to correct with
+    (mining on a real pair: test_mining.py; class correction: test_correction.py)."""
+    return CoTeachConfig(**{"mine_conf": None, "class_correct": 0.0, **kw})
 
 
 def test_each_model_is_masked_by_its_peer():

@@ -16,8 +16,8 @@ def test_tables_follow_the_paper():
     by = {r.name: r for r in main_rows}
     assert by["Per-object co-teaching"].paper == (46.61, 22.05)
     assert by["Soft distillation"].flags == ["--mode", "soft", "--box-gains", "ultralytics"]
-    # the paper's rows rank as the paper does and mine nothing, whatever the package's defaults
-    paper = ["--select-balance", "none", "--mine-conf", "off", "--box-gains", "ultralytics"]
+    # the paper's rows rank as the paper does, mine nothing and move no class, whatever the package's defaults
+    paper = ["--select-balance", "none", "--mine-conf", "off", "--class-correct", "0", "--box-gains", "ultralytics"]
     assert by["Per-object co-teaching"].flags == ["--mode", "per-object", *paper]
     assert by["Standard co-teaching"].flags == ["--mode", "per-image", *paper]
     assert by["Per-object co-teaching (package defaults)"].paper is None  # beyond the paper: no number to compare
@@ -101,13 +101,14 @@ def test_method_rows_resolve_through_the_cli(tmp_path):
     cfg = lambda row: CoTeachConfig(**split_overrides(resolve_overrides(get_args_parser().parse_args(  # noqa: E731
         ["--data", str(d), *by[row].flags])))[1])
     paper, ours = cfg("Per-object co-teaching"), cfg("Per-object co-teaching (package defaults)")
-    assert (paper.coteach_mode, paper.select_balance, paper.mine_conf, paper.box_gains) == (
-        "per-object", "none", None, "ultralytics")
-    assert (ours.coteach_mode, ours.select_balance, ours.mine_conf, ours.box_gains) == (
-        "per-object", "median", 0.5, "ultralytics")
+    assert (paper.coteach_mode, paper.select_balance, paper.mine_conf, paper.class_correct, paper.box_gains) == (
+        "per-object", "none", None, 0.0, "ultralytics")
+    assert (ours.coteach_mode, ours.select_balance, ours.mine_conf, ours.class_correct, ours.box_gains) == (
+        "per-object", "median", 0.5, 1.0, "ultralytics")
     for row in ("Base", "Soft distillation", "Data distillation", "Base (ground truth)"):  # the paper's plain training
         assert cfg(row).box_gains == "ultralytics", row
     base = cfg("Base (package defaults)")
     assert base.coteach_mode == "none" and base.box_gains == "ultralytics"
     assert cfg("Standard co-teaching").coteach_mode == "per-image" and cfg("Standard co-teaching").mine_conf is None
+    assert cfg("Standard co-teaching").class_correct == 0.0
 

@@ -65,7 +65,7 @@ def test_criterion_remembers_boxes_by_id_not_by_position():
     # id 13 (row 0) fine. Alone that drops row 2; the means (id 13: 4, id 12: 1.5) drop row 0, i.e. id 13 again.
     f = FakeFamily(torch.zeros(4))
     g = FakeFamily(torch.tensor([0.0, 0.0, 0.0, 8.0]))
-    crit = CoTeachCriterion(f, g, CoTeachConfig(mine_conf=None, select_memory=1.0))
+    crit = CoTeachCriterion(f, g, CoTeachConfig(mine_conf=None, class_correct=0.0, select_memory=1.0))
     crit.rate = 0.25
     crit(None, None, {"box_id": torch.tensor([10, 11, 12, 13])})
     assert f.seen[0].tolist() == [[True, True, False, False], [True, False, False, False]]  # row 3: image 1 anchor 2
@@ -83,7 +83,8 @@ def test_capped_to_rate_zero_the_memory_still_reads_every_box_and_nothing_is_dro
     # lift again: at rate 0 the peer's scores are still folded in (0.3 x its cls loss), no box is dropped
     f = FakeFamily(torch.tensor([1.0, 2.0, 3.0, 4.0]))
     g = FakeFamily(torch.tensor([2.0, 4.0, 6.0, 8.0]))
-    crit = CoTeachCriterion(f, g, CoTeachConfig(mine_conf=None, select_memory=1.0, rate_cap="mixture"))
+    crit = CoTeachCriterion(f, g, CoTeachConfig(mine_conf=None, class_correct=0.0, select_memory=1.0,
+                                                  rate_cap="mixture"))
     crit.rate = 0.0
     crit(None, None, {"box_id": torch.tensor([0, 1, 2, 3])})
     assert f.seen == (None, None) and g.seen == (None, None)

@@ -130,7 +130,7 @@ def test_criterion_mines_for_both_models_once_the_rate_is_on():
     det[1, 0] = torch.tensor([0.1, 0.1, 0.3, 0.3, 0.1, 0.9])
     batch = {"batch_idx": torch.tensor([0.0]), "cls": torch.tensor([[0.0]]), "bboxes": torch.tensor([[0.5, 0.5, 0.2, 0.2]])}
     f, g = _Fam(det), _Fam(det.clone())
-    crit = CoTeachCriterion(f, g, CoTeachConfig(mine_conf=0.5))
+    crit = CoTeachCriterion(f, g, CoTeachConfig(mine_conf=0.5, class_correct=0.0))
     crit.rate = 0.0
     crit(None, None, batch)
     assert f.batches[-1]["cls"].shape[0] == 1 and crit.mined == 0  # rate 0: nothing mined yet

@@ -85,9 +85,9 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--class-correct", type=float, default=None,
                    help="beyond the paper: where both models name the same other class for a box (their best "
                         "anchor on it, probability >= --class-conf), move its class target that far toward that class "
-                        "(ramped like the forget rate; 1 = relabel; 0 = off)")
+                        "(ramped like the forget rate; 1 = relabel, the default; 0 = off, the paper)")
     p.add_argument("--class-conf", type=float, default=None,
-                   help="class correction: the probability both models need for the other class (default 0.3)")
+                   help="class correction: the probability both models need for the other class (default 0.5)")
     p.add_argument("--relabel-conf", type=_conf_or_off, default=None,
                    help="beyond the paper: a box the selection drops is kept, as another class, where both models "
                         "give that same class at least this probability (wrong-class boxes); off by default")

@@ -78,7 +78,9 @@ class CoTeachConfig:
         class_correct, class_conf: beyond the paper (issue 12): where *both* models name the same other class for a
             box (each its best positive on it, probability ≥ ``class_conf``), its class target becomes
             ``(1 − w)·onehot(label) + w·onehot(that class)``, ``w = class_correct · ramp``
-            (``correction.corrected_classes``). 0 turns it off.
+            (``correction.corrected_classes``). 0 turns it off (the paper). Default on, 1.0 at 0.5 (session 22,
+            README "Why these defaults": wrong-class labels +58 % of their gap on 3 seeds, the default mix +28 %, clean
+            labels within 0.002 of the pair without it); a 0.3 gate moves more boxes and cost the mix 0.002–0.008.
         relabel_conf: beyond the paper (issue 12): an object the selection drops is kept, and trained as another
             class, where *both* models name that same class with at least this probability (a wrong-class box has the
             right extent; each model reads its best positive on the box, ``correction.relabel_dropped``); ``None``
@@ -161,9 +163,9 @@ class CoTeachConfig:
     autoanchor: bool = True  # anchor head: re-fit anchors when the best possible recall < 0.98 (never on resume)
     drop_obj: str = "ignore"  # anchor head: a dropped positive's objectness: ignore | background | positive
     box_correct: float = 0.0  # box correction by the peer: blend strength at full ramp and confidence (0 = off)
-    class_correct: float = 0.0  # class correction by the peer: soft-target strength (0 = off)
+    class_correct: float = 1.0  # class correction by the peer: soft-target strength (0 = off, the paper)
     correct_conf: float = 0.5  # box correction (conf gate): the peer's mean confidence needed to move a box
-    class_conf: float = 0.3  # class correction: the probability both models need for the other class
+    class_conf: float = 0.5  # class correction: the probability both models need for the other class
     correct_gate: str = "conf"  # box correction: conf (peer sure of the class) | agree (models agree off the label)
     #                             | agree-median (that agreement measured from the batch's median)
     #                             | agree-frozen (the agreement of frozen snapshots of both models, taken at T_k)
