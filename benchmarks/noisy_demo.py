@@ -88,20 +88,27 @@ def run_one(name: str, seed: int, args) -> dict:
         tag += f"_{args.tag}"
     out = ROOT / "benchmarks" / "out" / "noisy_demo" / f"{name.replace('/', '_')}{tag}_s{seed}"
     done = out / "metrics.json"
-    if done.exists() and not args.force:  # resumable: a finished run is not redone
-        return with_last_epochs(json.loads(done.read_text()), out)
+    data = profile_yaml(args.profile, clean=name == "clean")
+    flags = ["--data", data, *RUNS[name], "--cfg", args.cfg, "--imgsz", str(args.imgsz),
+             "--epochs", str(args.epochs), "--batch-size", str(args.batch), "--seed", str(seed), "--device", "cpu",
+             "--workers", str(args.workers), *(["--threads", str(args.threads)] if args.threads else []),
+             "--project", str(out.parent), "--name", out.name, "--exist-ok", "--no-plots",
+             *([] if name in ("clean", "noisy") else args.extra)]
+    if done.exists() and not args.force:  # resumable: a finished run is not redone, unless its settings are not these
+        changed = stale_keys(out, flags, args.epochs)
+        if not changed:
+            return with_last_epochs(json.loads(done.read_text()), out)
+        aside = out.with_name(f"{out.name}.stale{len(list(out.parent.glob(out.name + '.stale*')))}")
+        print(f"{out.name}: trained with other settings ({', '.join(changed)}; the package's defaults changed?), "
+              f"moved to {aside.name} and run again", flush=True)
+        out.rename(aside)  # never lose a finished run; and Ultralytics would append to its results.csv
     if getattr(args, "cached_only", False):
         raise RuntimeError(f"{name} seed {seed}: not run yet ({out.name})")
     code = (
         "import json,sys; from yolov5_coteach.cli import get_args_parser, main, summary;"
         "t = main(get_args_parser().parse_args(sys.argv[1:])); print('@@' + json.dumps(summary(t)))"
     )
-    data = profile_yaml(args.profile, clean=name == "clean")
-    cmd = [sys.executable, "-c", code, "--data", data, *RUNS[name], "--cfg", args.cfg, "--imgsz", str(args.imgsz),
-           "--epochs", str(args.epochs), "--batch-size", str(args.batch), "--seed", str(seed), "--device", "cpu",
-           "--workers", str(args.workers), *(["--threads", str(args.threads)] if args.threads else []),
-           "--project", str(out.parent), "--name", out.name, "--exist-ok", "--no-plots",
-           *([] if name in ("clean", "noisy") else args.extra)]
+    cmd = [sys.executable, "-c", code, *flags]
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     (out.parent / f"{out.name}.log").write_text(res.stdout[-20000:] + res.stderr[-20000:])
     line = [x for x in res.stdout.splitlines() if x.startswith("@@")]
@@ -113,6 +120,32 @@ def run_one(name: str, seed: int, args) -> dict:
         m["g"] = {k: s["g"][k] for k in ("metrics/mAP50(B)", "metrics/mAP50-95(B)")}
     done.write_text(json.dumps(m))
     return with_last_epochs(m, out)
+
+
+# what a run without a peer (--mode none / soft) reads of the co-teaching settings: its other keys may differ freely
+_PEERLESS = ("coteach_mode", "box_gains", "obj", "anchor_t", "autoanchor", "cpu_threads", "soft_min_score")
+
+
+def stale_keys(out: Path, flags: list[str], epochs: int) -> list[str]:
+    """Co-teaching settings on which the finished run in ``out`` (its ``coteach.yaml``) differs from what ``flags``
+    resolve to today, with the package's current defaults; ``[]`` when it is the same run.
+
+    A run is cached by its name, and a name such as ``defaults`` means "the package's defaults" of the day it ran:
+    after a default changes, its old folder is another method. A run without ``coteach.yaml`` cannot be checked and
+    counts as stale."""
+    import yaml
+
+    from yolov5_coteach.cli import get_args_parser, resolve_overrides
+    from yolov5_coteach.config import CoTeachConfig, split_overrides
+
+    saved = out / "coteach.yaml"
+    if not saved.exists():
+        return ["coteach.yaml missing"]
+    was = yaml.safe_load(saved.read_text()) or {}
+    ct = split_overrides(resolve_overrides(get_args_parser().parse_args(flags)))[1]
+    now = CoTeachConfig.from_dict(ct).resolve_ramp(epochs).to_dict()
+    keys = _PEERLESS if now["coteach_mode"] in ("none", "soft") else now
+    return [k for k in keys if was.get(k) != now[k]]
 
 
 LAST = 5  # epochs averaged by the second estimate (issue 15's independent benchmark reads the mean of the last 5)

@@ -1,0 +1,64 @@
+"""benchmarks/noisy_demo.py: a cached run is reused only while its settings are what its flags mean today."""
+
+import argparse
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import noisy_demo  # noqa: E402
+
+from yolov5_coteach.cli import get_args_parser, resolve_overrides  # noqa: E402
+from yolov5_coteach.config import CoTeachConfig, split_overrides  # noqa: E402
+
+
+def _flags(name: str, *extra: str) -> list[str]:
+    return ["--data", "data/demo.yaml", *noisy_demo.RUNS[name], "--cfg", "yolov5n.yaml", "--epochs", "25", *extra]
+
+
+def _finished(out: Path, flags: list[str], **changed) -> Path:
+    """A finished run's folder whose ``coteach.yaml`` is what ``flags`` resolve to, with ``changed`` keys edited."""
+    ct = split_overrides(resolve_overrides(get_args_parser().parse_args(flags)))[1]
+    saved = {**CoTeachConfig.from_dict(ct).resolve_ramp(25).to_dict(), **changed}
+    out.mkdir(parents=True)
+    (out / "coteach.yaml").write_text(yaml.safe_dump(saved))
+    (out / "metrics.json").write_text('{"f": {"metrics/mAP50-95(B)": 0.5}}')
+    return out
+
+
+def test_stale_keys_names_what_changed(tmp_path):
+    flags = _flags("defaults")
+    assert noisy_demo.stale_keys(_finished(tmp_path / "a", flags), flags, 25) == []
+    # a run of the defaults from before class correction was one: another method under the same name
+    old = _finished(tmp_path / "b", flags, class_correct=0.0, class_conf=0.3)
+    assert noisy_demo.stale_keys(old, flags, 25) == ["class_correct", "class_conf"]
+    # the same flags with that option pinned off are that old run
+    assert noisy_demo.stale_keys(old, [*flags, "--class-correct", "0", "--class-conf", "0.3"], 25) == []
+    assert noisy_demo.stale_keys(old, flags, 50) == ["ramp_epochs", "class_correct", "class_conf"]
+    # plain training reads none of the selection's or the corrections' keys: a change of those does not touch it
+    base = _flags("noisy")
+    assert noisy_demo.stale_keys(_finished(tmp_path / "c", base, class_correct=0.0, select_balance="none"), base,
+                                 25) == []
+    assert noisy_demo.stale_keys(_finished(tmp_path / "d", base, box_gains="noisy"), base, 25) == ["box_gains"]
+    (tmp_path / "e").mkdir()
+    assert noisy_demo.stale_keys(tmp_path / "e", flags, 25) == ["coteach.yaml missing"]
+
+
+def test_a_stale_run_is_moved_aside_not_reused(tmp_path, monkeypatch):
+    monkeypatch.setattr(noisy_demo, "ROOT", tmp_path)
+    args = argparse.Namespace(cfg="yolov5n.yaml", profile="default", epochs=25, imgsz=128, batch=32, workers=2,
+                              threads=1, tag="", extra=[], force=False, cached_only=True)
+    out = tmp_path / "benchmarks" / "out" / "noisy_demo" / "defaults_e25_i128_s0"
+    flags = ["--data", "data/demo.yaml", *noisy_demo.RUNS["defaults"], "--cfg", "yolov5n.yaml", "--imgsz", "128",
+             "--epochs", "25", "--threads", "1"]
+    _finished(out, flags)
+    assert noisy_demo.run_one("defaults", 0, args)["f"]["metrics/mAP50-95(B)"] == 0.5  # the same settings: reused
+    out.joinpath("coteach.yaml").write_text(out.joinpath("coteach.yaml").read_text().replace(
+        "class_correct: 1.0", "class_correct: 0.0"))
+    with pytest.raises(RuntimeError, match="not run yet"):  # cached_only: it would be trained again
+        noisy_demo.run_one("defaults", 0, args)
+    aside = out.with_name(out.name + ".stale0")
+    assert not out.exists() and (aside / "metrics.json").exists()  # the old run is kept, beside
+    assert yaml.safe_load((aside / "coteach.yaml").read_text())["class_correct"] == 0.0
