@@ -98,9 +98,11 @@ def run_one(name: str, seed: int, args) -> dict:
         changed = stale_keys(out, flags, args.epochs)
         if not changed:
             return with_last_epochs(json.loads(done.read_text()), out)
+        why = f"{out.name}: trained with other settings ({', '.join(changed)}; the package's defaults changed?)"
+        if getattr(args, "cached_only", False):  # a re-tabulation touches nothing
+            raise RuntimeError(f"{name} seed {seed}: {why}; run it again without --cached-only")
         aside = out.with_name(f"{out.name}.stale{len(list(out.parent.glob(out.name + '.stale*')))}")
-        print(f"{out.name}: trained with other settings ({', '.join(changed)}; the package's defaults changed?), "
-              f"moved to {aside.name} and run again", flush=True)
+        print(f"{why}, moved to {aside.name} and run again", flush=True)
         out.rename(aside)  # never lose a finished run; and Ultralytics would append to its results.csv
     if getattr(args, "cached_only", False):
         raise RuntimeError(f"{name} seed {seed}: not run yet ({out.name})")
@@ -124,6 +126,10 @@ def run_one(name: str, seed: int, args) -> dict:
 
 # what a run without a peer (--mode none / soft) reads of the co-teaching settings: its other keys may differ freely
 _PEERLESS = ("coteach_mode", "box_gains", "obj", "anchor_t", "autoanchor", "cpu_threads", "soft_min_score")
+# settings of an option that nothing reads while the option is off (0, None, "none", False)
+_GATED = {"class_conf": "class_correct", "correct_conf": "box_correct", "correct_gate": "box_correct",
+          "agree_margin": "box_correct", "agree_floor": "box_correct", "judge_epoch": "select_judges",
+          "review_conf": "review"}
 
 
 def stale_keys(out: Path, flags: list[str], epochs: int) -> list[str]:
@@ -132,7 +138,9 @@ def stale_keys(out: Path, flags: list[str], epochs: int) -> list[str]:
 
     A run is cached by its name, and a name such as ``defaults`` means "the package's defaults" of the day it ran:
     after a default changes, its old folder is another method. A run without ``coteach.yaml`` cannot be checked and
-    counts as stale."""
+    counts as stale. Not compared: a key the saved file lacks (the run predates it; a new key's default keeps the old
+    behaviour), a setting of an option that is off in both (``_GATED``: ``class_conf`` without class correction), and
+    for runs without a peer everything but ``_PEERLESS``."""
     import yaml
 
     from yolov5_coteach.cli import get_args_parser, resolve_overrides
@@ -144,8 +152,10 @@ def stale_keys(out: Path, flags: list[str], epochs: int) -> list[str]:
     was = yaml.safe_load(saved.read_text()) or {}
     ct = split_overrides(resolve_overrides(get_args_parser().parse_args(flags)))[1]
     now = CoTeachConfig.from_dict(ct).resolve_ramp(epochs).to_dict()
+    off = lambda d, k: d.get(k) in (0, None, "none", False)  # noqa: E731
     keys = _PEERLESS if now["coteach_mode"] in ("none", "soft") else now
-    return [k for k in keys if was.get(k) != now[k]]
+    return [k for k in keys if k in was and was[k] != now[k]
+            and not (k in _GATED and off(was, _GATED[k]) and off(now, _GATED[k]))]
 
 
 LAST = 5  # epochs averaged by the second estimate (issue 15's independent benchmark reads the mean of the last 5)

@@ -1,6 +1,7 @@
 """benchmarks/noisy_demo.py: a cached run is reused only while its settings are what its flags mean today."""
 
 import argparse
+import subprocess
 import sys
 from pathlib import Path
 
@@ -42,6 +43,14 @@ def test_stale_keys_names_what_changed(tmp_path):
     assert noisy_demo.stale_keys(_finished(tmp_path / "c", base, class_correct=0.0, select_balance="none"), base,
                                  25) == []
     assert noisy_demo.stale_keys(_finished(tmp_path / "d", base, box_gains="noisy"), base, 25) == ["box_gains"]
+    # the paper's rows pin class correction off: its gate's default moving from 0.3 to 0.5 changes nothing there
+    paper = _flags("per-object/object")
+    assert noisy_demo.stale_keys(_finished(tmp_path / "f", paper, class_conf=0.3), paper, 25) == []
+    assert noisy_demo.stale_keys(_finished(tmp_path / "g", flags, class_conf=0.3), flags, 25) == ["class_conf"]
+    # a run from before a key existed is not stale for lacking it
+    g = tmp_path / "g" / "coteach.yaml"
+    g.write_text("\n".join(x for x in g.read_text().splitlines() if not x.startswith("class_conf")))
+    assert noisy_demo.stale_keys(tmp_path / "g", flags, 25) == []
     (tmp_path / "e").mkdir()
     assert noisy_demo.stale_keys(tmp_path / "e", flags, 25) == ["coteach.yaml missing"]
 
@@ -57,8 +66,20 @@ def test_a_stale_run_is_moved_aside_not_reused(tmp_path, monkeypatch):
     assert noisy_demo.run_one("defaults", 0, args)["f"]["metrics/mAP50-95(B)"] == 0.5  # the same settings: reused
     out.joinpath("coteach.yaml").write_text(out.joinpath("coteach.yaml").read_text().replace(
         "class_correct: 1.0", "class_correct: 0.0"))
-    with pytest.raises(RuntimeError, match="not run yet"):  # cached_only: it would be trained again
+    with pytest.raises(RuntimeError, match="other settings .class_correct"):  # a re-tabulation moves nothing
+        noisy_demo.run_one("defaults", 0, args)
+    assert (out / "metrics.json").exists()
+    trained = []
+
+    def fake_run(cmd, **kw):  # the training it would start: record its flags, fail fast
+        trained.append(cmd)
+        return subprocess.CompletedProcess(cmd, 1, "", "")
+
+    monkeypatch.setattr(noisy_demo.subprocess, "run", fake_run)
+    args.cached_only = False
+    with pytest.raises(RuntimeError, match="failed"):
         noisy_demo.run_one("defaults", 0, args)
     aside = out.with_name(out.name + ".stale0")
-    assert not out.exists() and (aside / "metrics.json").exists()  # the old run is kept, beside
-    assert yaml.safe_load((aside / "coteach.yaml").read_text())["class_correct"] == 0.0
+    assert len(trained) == 1 and not (out / "metrics.json").exists()  # trained again, in a fresh folder
+    assert yaml.safe_load((aside / "coteach.yaml").read_text())["class_correct"] == 0.0  # the old run kept beside
+    assert (aside / "metrics.json").exists()
