@@ -97,6 +97,10 @@ def run_one(name: str, seed: int, args) -> dict:
     if done.exists() and not args.force:  # resumable: a finished run is not redone, unless its settings are not these
         changed = stale_keys(out, flags, args.epochs)
         if not changed:
+            moved = environment_changes(out)
+            if moved:  # same settings, other machine: comparable at 25 epochs, less so on long runs (README)
+                print(f"{out.name}: reused, but trained in another environment ({', '.join(moved)}); runs repeat "
+                      f"exactly only on one machine", flush=True)
             return with_last_epochs(json.loads(done.read_text()), out)
         why = f"{out.name}: trained with other settings ({', '.join(changed)}; the package's defaults changed?)"
         if getattr(args, "cached_only", False):  # a re-tabulation touches nothing
@@ -120,8 +124,55 @@ def run_one(name: str, seed: int, args) -> dict:
     m = {"f": {k: s["f"][k] for k in ("metrics/mAP50(B)", "metrics/mAP50-95(B)")}}
     if "g" in s:
         m["g"] = {k: s["g"][k] for k in ("metrics/mAP50(B)", "metrics/mAP50-95(B)")}
+    (out / "env.json").write_text(json.dumps(environment()))  # before metrics.json, the mark of a finished run
     done.write_text(json.dumps(m))
     return with_last_epochs(m, out)
+
+
+def environment() -> dict:
+    """What a run's numbers depend on besides its code and its settings: the libraries and the CPU.
+
+    On one machine a run repeats exactly (every epoch's losses and metrics, bit for bit; session 23 reran the
+    session-12 commit and today's at 50 epochs). Across machines it does not: the same code and flags gave
+    0.581 / 0.570 mAP50-95 on the machine of sessions 11-12 and 0.568 / 0.565 on this one (README). Each run
+    records this beside its metrics, and a cached run from another environment is reported when it is reused.
+    """
+    import platform
+    from importlib import metadata
+
+    def version(*dists: str) -> str:
+        for d in dists:
+            try:
+                return metadata.version(d)
+            except metadata.PackageNotFoundError:
+                continue
+        return "none"
+
+    model, flags = "", set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, val = (x.strip() for x in line.partition(":"))
+            model = model or (val if key == "model name" else "")
+            flags = flags or (set(val.split()) if key == "flags" else set())
+            if model and flags:
+                break
+    except OSError:  # not Linux: the processor string is all there is
+        pass
+    cpu = model or platform.processor() or "unknown"
+    simd = sorted(flags & {"avx", "avx2", "fma", "avx512f", "avx512_bf16", "avx512_vnni", "amx_tile"})
+    return {"python": platform.python_version(), "torch": version("torch"), "torchvision": version("torchvision"),
+            "ultralytics": version("ultralytics"), "numpy": version("numpy"),
+            "opencv": version("opencv-python-headless", "opencv-python"), "machine": platform.machine(),
+            "cpu": cpu, "simd": " ".join(simd) or "none"}
+
+
+def environment_changes(out: Path) -> list[str]:
+    """Keys of ``environment()`` on which the finished run in ``out`` differs from this machine (``env.json``)."""
+    saved = out / "env.json"
+    if not saved.exists():
+        return ["env.json missing"]
+    was, now = json.loads(saved.read_text()), environment()
+    return [f"{k} {was.get(k)} -> {now[k]}" for k in now if was.get(k) != now[k]]
 
 
 # what a run without a peer (--mode none / soft) reads of the co-teaching settings: its other keys may differ freely

@@ -83,3 +83,37 @@ def test_a_stale_run_is_moved_aside_not_reused(tmp_path, monkeypatch):
     assert len(trained) == 1 and not (out / "metrics.json").exists()  # trained again, in a fresh folder
     assert yaml.safe_load((aside / "coteach.yaml").read_text())["class_correct"] == 0.0  # the old run kept beside
     assert (aside / "metrics.json").exists()
+
+
+def test_environment_is_recorded_and_a_run_from_another_is_reported(tmp_path, monkeypatch, capsys):
+    env = noisy_demo.environment()
+    import torch
+
+    assert env["torch"] == torch.__version__.split("+")[0] and env["machine"] and env["cpu"]
+    monkeypatch.setattr(noisy_demo, "ROOT", tmp_path)
+    args = argparse.Namespace(cfg="yolov5n.yaml", profile="default", epochs=25, imgsz=128, batch=32, workers=2,
+                              threads=1, tag="", extra=[], force=False, cached_only=False)
+    out = tmp_path / "benchmarks" / "out" / "noisy_demo" / "defaults_e25_i128_s0"
+    summary = '@@{"f": {"metrics/mAP50(B)": 0.7, "metrics/mAP50-95(B)": 0.4}}'
+
+    def fake_run(cmd, **kw):  # a training that finishes: the folder holds what a real one leaves for the cache
+        flags = cmd[cmd.index("--data"):]
+        ct = split_overrides(resolve_overrides(get_args_parser().parse_args(flags)))[1]
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "coteach.yaml").write_text(yaml.safe_dump(CoTeachConfig.from_dict(ct).resolve_ramp(25).to_dict()))
+        return subprocess.CompletedProcess(cmd, 0, summary, "")
+
+    monkeypatch.setattr(noisy_demo.subprocess, "run", fake_run)
+    assert noisy_demo.run_one("defaults", 0, args)["f"]["metrics/mAP50-95(B)"] == 0.4
+    assert yaml.safe_load((out / "env.json").read_text()) == env  # written with the metrics
+    capsys.readouterr()
+    monkeypatch.setattr(noisy_demo.subprocess, "run", lambda *a, **k: pytest.fail("a cached run was retrained"))
+    assert noisy_demo.run_one("defaults", 0, args)["f"]["metrics/mAP50-95(B)"] == 0.4
+    assert "another environment" not in capsys.readouterr().out  # same machine: reused silently
+    (out / "env.json").write_text(noisy_demo.json.dumps({**env, "torch": "0.0.1", "simd": "avx512f"}))
+    assert noisy_demo.run_one("defaults", 0, args)["f"]["metrics/mAP50-95(B)"] == 0.4  # still reused
+    said = capsys.readouterr().out
+    assert "another environment" in said and "torch 0.0.1 -> " in said and "simd avx512f -> " in said
+    (out / "env.json").unlink()  # a run from before the record: its environment is unknown
+    noisy_demo.run_one("defaults", 0, args)
+    assert "env.json missing" in capsys.readouterr().out
