@@ -148,22 +148,22 @@ def environment() -> dict:
                 continue
         return "none"
 
-    model, flags = "", set()
-    try:
+    from ultralytics.utils.cpu import CPUInfo  # the CPU's model name on every OS (Ultralytics' own reading)
+
+    flags = set()
+    try:  # the SIMD set decides which kernels run; Linux only (elsewhere it reads "none")
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            key, _, val = (x.strip() for x in line.partition(":"))
-            model = model or (val if key == "model name" else "")
-            flags = flags or (set(val.split()) if key == "flags" else set())
-            if model and flags:
+            key, _, val = line.partition(":")
+            if key.strip() == "flags":
+                flags = set(val.split())
                 break
-    except OSError:  # not Linux: the processor string is all there is
+    except OSError:
         pass
-    cpu = model or platform.processor() or "unknown"
     simd = sorted(flags & {"avx", "avx2", "fma", "avx512f", "avx512_bf16", "avx512_vnni", "amx_tile"})
     return {"python": platform.python_version(), "torch": version("torch"), "torchvision": version("torchvision"),
             "ultralytics": version("ultralytics"), "numpy": version("numpy"),
             "opencv": version("opencv-python-headless", "opencv-python"), "machine": platform.machine(),
-            "cpu": cpu, "simd": " ".join(simd) or "none"}
+            "cpu": CPUInfo.name(), "simd": " ".join(simd) or "none"}
 
 
 def environment_changes(out: Path) -> list[str]:
