@@ -92,21 +92,23 @@ def test_cli_mining_default_on_and_off(tmp_path):
         parse(["--data", str(d), "--mine-conf", "high"])
 
 
-def test_relabel_conf_flag_and_its_limits(tmp_path):
-    """``--relabel-conf`` is off by default, a number reaches the config, ``off`` is None; out of (0, 1) or with
-    ``drop_terms: split`` (no whole-box verdict to undo) it is a clear error naming the key."""
+@pytest.mark.parametrize("key", ["relabel_conf", "rebox_conf"])
+def test_dropped_box_rescue_flags_and_their_limits(tmp_path, key):
+    """``--relabel-conf`` / ``--rebox-conf`` are off by default, a number reaches the config, ``off`` is None; out of
+    (0, 1) or with ``drop_terms: split`` (no whole-box verdict to undo) it is a clear error naming the key."""
     from yolov5_coteach.cli import get_args_parser, resolve_overrides
     from yolov5_coteach.config import split_overrides
 
     d = tmp_path / "d.yaml"
     d.write_text("names: {0: a}\n")
     parse = get_args_parser().parse_args
-    assert CoTeachConfig().relabel_conf is None and "relabel_conf" not in resolve_overrides(parse(["--data", str(d)]))
-    ov = resolve_overrides(parse(["--data", str(d), "--relabel-conf", "0.6"]))
-    assert CoTeachConfig(**split_overrides(ov)[1]).relabel_conf == 0.6
-    assert resolve_overrides(parse(["--data", str(d), "--relabel-conf", "off"]))["relabel_conf"] is None
-    for bad in ({"relabel_conf": 1.0}, {"relabel_conf": 0.0}, {"relabel_conf": 0.5, "drop_terms": "split"}):
-        with pytest.raises(ValueError, match="relabel_conf"):
+    flag = "--" + key.replace("_", "-")
+    assert getattr(CoTeachConfig(), key) is None and key not in resolve_overrides(parse(["--data", str(d)]))
+    ov = resolve_overrides(parse(["--data", str(d), flag, "0.6"]))
+    assert getattr(CoTeachConfig(**split_overrides(ov)[1]), key) == 0.6
+    assert resolve_overrides(parse(["--data", str(d), flag, "off"]))[key] is None
+    for bad in ({key: 1.0}, {key: 0.0}, {key: 0.5, "drop_terms": "split"}):
+        with pytest.raises(ValueError, match=key):
             CoTeachConfig(**bad)
 
 

@@ -443,3 +443,88 @@ def test_criterion_keeps_dropped_boxes_both_models_name_as_another_class(family)
     crit, seen = run(0.5, torch.nn.functional.one_hot(labels, 3).float() * 0.9)
     a, keep = seen["f"]
     assert not keep[a.fg].all() and crit.relabelled == 0
+
+
+def test_best_positive_boxes_and_rebox_by_hand():
+    from yolov5_coteach.correction import best_positive_boxes, rebox_dropped
+
+    boxes = torch.tensor([[0.0, 0, 4, 4], [1.0, 1, 9, 9], [0.0, 0, 2, 2], [5.0, 5, 6, 6]])
+    box, conf = best_positive_boxes(boxes, torch.tensor([0.3, 0.8, 0.8, 0.1]), torch.tensor([0, 0, 2, 2]), 3)
+    # object 0: its second positive is the best (0.8); object 1: no positive; object 2: its first (0.8 > 0.1)
+    assert box.tolist() == [[1.0, 1, 9, 9], [0.0, 0, 0, 0], [0.0, 0, 2, 2]] and conf.tolist() == pytest.approx(
+        [0.8, 0.0, 0.8])
+    t = torch.tensor([[0.0, 0.0, 10.0, 10.0]]).repeat(6, 1)
+    own = torch.tensor([[1.0, 1, 9, 9], [1.0, 1, 9, 9], [1.0, 1, 9, 9], [1.0, 1, 9, 9], [0.0, 0, 5, 5], [1.0, 1, 9, 9]])
+    peer = torch.tensor([[1.0, 1, 9, 9], [1.0, 1, 9, 9], [1.0, 1, 9, 9], [1.0, 1, 9, 7], [0.0, 0, 5, 5], [1.0, 1, 9, 9]])
+    c_own = torch.tensor([0.9, 0.9, 0.4, 0.9, 0.9, 0.9])
+    c_peer = torch.tensor([0.6, 0.9, 0.9, 0.9, 0.9, 0.9])
+    dropped = torch.tensor([True, False, True, True, True, True])
+    new, moved = rebox_dropped(t, dropped, own, c_own, peer, c_peer, min_conf=0.5)
+    # 0: dropped, both detect its class (0.9 / 0.6), same box (IoU 1), IoU 0.64 with the label: moved
+    # 1: kept, never moved; 2: the model itself only at 0.4; 3: IoU(own, peer) 48 / 64 = 0.75 >= 0.7: moved to the mean
+    # 4: both on the label's corner, IoU 0.25 with it < 0.4: another object; 5: moved
+    assert moved.tolist() == [True, False, False, True, False, True]
+    assert new[0].tolist() == [1.0, 1, 9, 9] and new[3].tolist() == [1.0, 1, 9, 8] and torch.equal(new[1], t[1])
+    peer[5] = torch.tensor([1.0, 1, 9, 6])  # IoU 40 / 64 = 0.625 < 0.7: the two disagree on the extent
+    assert not rebox_dropped(t, dropped, own, c_own, peer, c_peer, min_conf=0.5)[1][5]
+
+
+@pytest.mark.parametrize("family", ["anchor-free", "anchor"])
+def test_criterion_keeps_dropped_boxes_on_the_box_both_models_detect(family):
+    from tests.test_anchor import _batch, _model
+    from tests.test_loss import make_batch, make_model
+    from yolov5_coteach.anchor.loss import AnchorLoss
+    from yolov5_coteach.config import CoTeachConfig
+    from yolov5_coteach.criterion import CoTeachCriterion
+    from yolov5_coteach.loss import AnchorFreeLoss
+
+    if family == "anchor":
+        f, g, batch, Fam = _model(3), _model(3), _batch(3), AnchorLoss
+    else:
+        f, g, batch, Fam = make_model(0), make_model(1), make_batch(), AnchorFreeLoss
+    label, shrunk = label_and_shrunk(batch)  # both models' detection: 80 % of each label's width, IoU 0.8
+
+    def run(rebox_conf, prob):
+        cfg = CoTeachConfig(noise_rate=0.5, mine_conf=None, select_balance="none", rebox_conf=rebox_conf,
+                            class_correct=0.0)
+        crit = CoTeachCriterion(Fam(f), Fam(g), cfg)
+        crit.rate = 0.5  # half of the objects with positives are dropped for each model
+        seen, moves = {}, {}
+        for side in ("f", "g"):
+            fam = getattr(crit, f"loss_{side}")
+
+            def detected(d, a, b):  # each object's first positive is its detection; the others weak and elsewhere
+                first = torch.ones(len(a.fg_rows), dtype=torch.bool)
+                first[1:] = a.fg_rows[1:] != a.fg_rows[:-1]
+                return (torch.where(first[:, None], shrunk[a.fg_rows], label[a.fg_rows] + 0.3),
+                        torch.where(first, prob, 0.05))
+
+            fam.peer_boxes = detected
+            orig_set, orig_loss = fam.set_target_boxes, fam.masked_loss
+            fam.set_target_boxes = lambda d, a, boxes, moved, o=orig_set, s=side: (
+                moves.setdefault(s, (boxes.clone(), moved.clone())) and o(d, a, boxes, moved))
+            fam.masked_loss = lambda d, a, keep, *r, o=orig_loss, s=side: (
+                seen.setdefault(s, (a, keep)) and o(d, a, keep, *r))
+        crit(f(batch["img"]), g(batch["img"]), batch)
+        return crit, seen, moves
+
+    crit, seen, moves = run(None, 0.9)
+    a, keep = seen["f"]
+    assert not keep[a.fg].all() and crit.reboxed == 0 and not moves  # off: dropped boxes are ignored
+    dropped = torch.zeros(a.n_targets, dtype=torch.bool)
+    dropped[a.fg_rows[~keep[a.fg]]] = True
+    crit, seen, moves = run(0.5, 0.9)
+    for side in ("f", "g"):
+        a, keep = seen[side]
+        assert keep[a.fg].all()  # every dropped object is back ...
+    boxes, moved = moves["f"]
+    assert torch.equal(moved, dropped)  # ... and exactly those were moved, to the two models' (equal) detection
+    assert torch.allclose(boxes[moved], shrunk[moved]) and torch.equal(boxes[~moved], label[~moved].float())
+    if family == "anchor-free":
+        a, _ = seen["f"]
+        m = moved[a.fg_rows]
+        assert torch.allclose(a.target_bboxes[a.fg][m], shrunk[a.fg_rows][m] * 64, atol=1e-3)
+    assert crit.reboxed >= int(dropped.sum())  # f's, plus g's
+    crit, seen, moves = run(0.5, 0.3)  # neither model is sure of the labelled class: the drops stand
+    a, keep = seen["f"]
+    assert not keep[a.fg].all() and crit.reboxed == 0 and not moves

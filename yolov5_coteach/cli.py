@@ -91,6 +91,10 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--relabel-conf", type=_conf_or_off, default=None,
                    help="beyond the paper: a box the selection drops is kept, as another class, where both models "
                         "give that same class at least this probability (wrong-class boxes); off by default")
+    p.add_argument("--rebox-conf", type=_conf_or_off, default=None,
+                   help="beyond the paper: a box the selection drops is kept, on the two models' mean box, where both "
+                        "detect its labelled class with at least this probability and their boxes agree (loose "
+                        "boxes); off by default")
     p.add_argument("--missed-conf", type=_conf_or_off, default=None,
                    help="beyond the paper: background where both models see an object above this confidence is not "
                         "taught as background (missed objects); off by default ('off' turns a hyp's value off)")
@@ -170,13 +174,14 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "cpu_threads": args.threads, "drop_obj": args.drop_obj, "drop_terms": args.drop_terms,
         "missed_conf": args.missed_conf, "box_correct": args.box_correct,
         "class_correct": args.class_correct, "class_conf": args.class_conf, "rate_cap": args.rate_cap,
-        "relabel_conf": args.relabel_conf,
+        "relabel_conf": args.relabel_conf, "rebox_conf": args.rebox_conf,
         "select_balance": args.select_balance, "mine_conf": args.mine_conf, "mine_pool": args.mine_pool,
         "drop_rule": args.drop_rule, "box_gains": args.box_gains, "correct_gate": args.correct_gate,
         "select_judges": args.select_judges, "judge_epoch": args.judge_epoch, "select_memory": args.select_memory,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
-    ov.update({k: None for k in ("missed_conf", "mine_conf", "mine_pool", "select_memory", "relabel_conf")
+    ov.update({k: None for k in ("missed_conf", "mine_conf", "mine_pool", "select_memory", "relabel_conf",
+                                 "rebox_conf")
                if flags[k] == OFF})  # 'off' beats a hyp's value
     if args.exist_ok:
         ov["exist_ok"] = True

@@ -86,6 +86,12 @@ class CoTeachConfig:
             right extent; each model reads its best positive on the box, ``correction.relabel_dropped``); ``None``
             (the paper) ignores every dropped object.
             Per-object mode with ``drop_terms: all`` only.
+        rebox_conf: beyond the paper (issue 12): an object the selection drops is kept, and trained on the pair's mean
+            box, where *both* models detect its labelled class with at least this probability (each its best positive
+            on the box) and their two boxes agree (IoU ≥ 0.7) and still cover the label (IoU ≥ 0.4): what they doubt
+            is then the box's extent, not the object (a loose box; ``correction.rebox_dropped``). ``None`` (the
+            paper) ignores every dropped object. Runs after ``relabel_conf``. Per-object mode with ``drop_terms: all``
+            only.
         missed_conf: beyond the paper (issue 12): background anchors (anchor head: cells) where *both* models
             predict an object with confidence above this are left out of the background term, as a missed object
             there would be (never taught as background); ``None`` turns it off. Active once the forget rate is > 0.
@@ -177,6 +183,7 @@ class CoTeachConfig:
     select_memory: float | None = None  # per-object selection: rank each box on the running mean of its peer's
     #                                     scores over the run, decay β in (0, 1] (1: plain mean); None: this batch's
     relabel_conf: float | None = None  # keep a dropped box under the class both models give it above this (off)
+    rebox_conf: float | None = None  # keep a dropped box on the pair's box where both detect its class above this
     missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
     mine_conf: float | None = 0.5  # add boxes both models detect above this and no label covers (paper: None, off)
     mine_pool: int | None = None  # mined boxes both EMA models find in this many epoch-start passes in a row join
@@ -257,7 +264,7 @@ class CoTeachConfig:
                 raise ValueError("coteach key 'select_memory' needs select: object and drop_terms: all (one score per "
                                  f"train box), got select: {self.select}, drop_terms: {self.drop_terms}")
             self.select_memory = float(self.select_memory)
-        for key in ("missed_conf", "mine_conf", "relabel_conf"):
+        for key in ("missed_conf", "mine_conf", "relabel_conf", "rebox_conf"):
             v = getattr(self, key)
             if v is not None and not 0.0 < float(v) < 1.0:
                 raise ValueError(f"coteach key '{key}' must be in (0, 1) or None, got {v}")
@@ -268,9 +275,10 @@ class CoTeachConfig:
             if self.mine_conf is None:
                 raise ValueError("coteach key 'mine_pool' needs mine_conf (the confidence both models need), got None")
             self.mine_pool = int(self.mine_pool)
-        if self.relabel_conf is not None and self.coteach_mode == "per-object" and self.drop_terms != "all":
-            raise ValueError("coteach key 'relabel_conf' needs drop_terms: all (a box is dropped or kept whole), got "
-                             f"drop_terms: {self.drop_terms}")
+        for key in ("relabel_conf", "rebox_conf"):
+            if getattr(self, key) is not None and self.coteach_mode == "per-object" and self.drop_terms != "all":
+                raise ValueError(f"coteach key '{key}' needs drop_terms: all (a box is dropped or kept whole), got "
+                                 f"drop_terms: {self.drop_terms}")
         if not 0.0 < float(self.review_conf) < 1.0:
             raise ValueError(f"coteach key 'review_conf' must be in (0, 1), got {self.review_conf}")
         if not 0.0 <= float(self.soft_min_score) < 1.0:

@@ -229,3 +229,70 @@ def relabel_dropped(labels: torch.Tensor, dropped: torch.Tensor, own_probs: torc
     cls, agreed = agreed_other_class(labels, own_probs, peer_probs, min_conf)
     moved = dropped.bool() & agreed
     return torch.where(moved, cls, labels.long()), moved
+
+
+def best_positive_boxes(boxes: torch.Tensor, prob: torch.Tensor, index: torch.Tensor, n: int):
+    """Each object's box at its best positive (the one with the highest ``prob``, its detection) and that ``prob``.
+
+    Args:
+        boxes (torch.Tensor): (M, 4) a model's predicted box at each positive.
+        prob (torch.Tensor): (M,) its probability of the positive's labelled class.
+        index (torch.Tensor): (M,) long, object of each positive.
+        n (int): Number of objects.
+
+    Returns:
+        box (torch.Tensor): (n, 4), zeros for objects without positives; a tie goes to the later positive.
+        conf (torch.Tensor): (n,) the best probability, 0 without positives.
+
+    Examples:
+        >>> b = torch.tensor([[0.0, 0.0, 2.0, 2.0], [0.0, 0.0, 4.0, 4.0], [1.0, 1.0, 3.0, 3.0]])
+        >>> box, conf = best_positive_boxes(b, torch.tensor([0.2, 0.7, 0.4]), torch.tensor([0, 0, 2]), 3)
+        >>> box.tolist(), [round(c, 2) for c in conf.tolist()]
+        ([[0.0, 0.0, 4.0, 4.0], [0.0, 0.0, 0.0, 0.0], [1.0, 1.0, 3.0, 3.0]], [0.7, 0.0, 0.4])
+    """
+    boxes, prob, index = boxes.detach().float(), prob.detach().float(), index.long()
+    conf = torch.zeros(n, device=prob.device).scatter_reduce_(0, index, prob, reduce="amax", include_self=True)
+    pos = torch.arange(len(prob), device=prob.device)
+    best = torch.where(prob >= conf[index], pos, torch.full_like(pos, -1))  # deterministic: the last of the best
+    at = torch.full((n,), -1, dtype=torch.long, device=prob.device).scatter_reduce_(0, index, best, reduce="amax")
+    box = torch.where((at >= 0)[:, None], boxes[at.clamp(min=0)] if len(boxes) else torch.zeros(n, 4, device=prob.device), 0.0)
+    return box, conf
+
+
+def rebox_dropped(target: torch.Tensor, dropped: torch.Tensor, own_box: torch.Tensor, own_conf: torch.Tensor,
+                  peer_box: torch.Tensor, peer_conf: torch.Tensor, min_conf: float = 0.5, agree_iou: float = 0.7,
+                  min_iou: float = 0.4) -> tuple[torch.Tensor, torch.Tensor]:
+    """New boxes for dropped objects that *both* models detect as their labelled class (``rebox_conf``).
+
+    The per-object selection drops a box for its class term or for its box term. Where both models detect the
+    labelled class on it with at least ``min_conf`` (each its best positive, ``best_positive_boxes``), the class is not
+    what they doubt: the box's extent is (a loose box, mostly right). Such a box is kept, trained on the pair's mean
+    box instead of being ignored, where the two detections agree with each other (IoU ≥ ``agree_iou``) and their mean
+    still covers the label (IoU ≥ ``min_iou``: the same object). A box neither detects, or one they disagree on, stays
+    dropped; a kept box is never moved.
+
+    Args:
+        target (torch.Tensor): (n, 4) labelled boxes, xyxy.
+        dropped (torch.Tensor): (n,) bool, the objects the selection dropped (``dropped_objects``).
+        own_box, peer_box (torch.Tensor): (n, 4) each model's detection of each object (``best_positive_boxes``).
+        own_conf, peer_conf (torch.Tensor): (n,) each model's probability of the labelled class there.
+        min_conf, agree_iou, min_iou: The gates above.
+
+    Returns:
+        boxes (torch.Tensor): (n, 4) the targets: the pair's mean box where moved, the label elsewhere.
+        moved (torch.Tensor): (n,) bool, the objects kept with a new box.
+
+    Examples:
+        >>> t = torch.tensor([[0.0, 0.0, 10.0, 10.0], [0.0, 0.0, 10.0, 10.0]])
+        >>> b = torch.tensor([[1.0, 1.0, 9.0, 9.0], [1.0, 1.0, 9.0, 9.0]])
+        >>> c = torch.tensor([0.8, 0.8])
+        >>> boxes, moved = rebox_dropped(t, torch.tensor([True, False]), b, c, b, c)
+        >>> boxes.tolist(), moved.tolist()
+        ([[1.0, 1.0, 9.0, 9.0], [0.0, 0.0, 10.0, 10.0]], [True, False])
+    """
+    iou = lambda u, v: bbox_iou(u, v, xywh=False).view(-1)  # row i with row i  # noqa: E731
+    mean = (own_box.float() + peer_box.float()) / 2
+    target = target.float()
+    moved = (dropped.bool() & (torch.minimum(own_conf, peer_conf) >= min_conf)
+             & (iou(own_box.float(), peer_box.float()) >= agree_iou) & (iou(mean, target) >= min_iou))
+    return torch.where(moved[:, None], mean, target), moved

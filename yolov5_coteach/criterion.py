@@ -12,12 +12,14 @@ from .compat import xywh2xyxy
 from .config import BOX_TERMS, CLASS_TERMS, CoTeachConfig
 from .correction import (
     agreement_weights,
+    best_positive_boxes,
     blend,
     corrected_classes,
     corrected_targets,
     dropped_objects,
     object_boxes,
     object_class_max,
+    rebox_dropped,
     relabel_dropped,
 )
 from .distributed import gather_candidates
@@ -127,6 +129,7 @@ class CoTeachCriterion:
         self.rate = 0.0
         self.mined = 0  # boxes added by mining (mine_conf) since the trainer last reset it (each epoch)
         self.relabelled = 0  # dropped boxes kept under another class (relabel_conf), counted like ``mined``
+        self.reboxed = 0  # dropped boxes kept on the pair's box (rebox_conf), likewise
         self.class_corrected = 0  # class correction: box targets moved to another class (both models), likewise
         self.moved_share = 0.0  # box correction: share of the last side's objects moved in the last batch
         self.moved_sum, self.moved_n = 0.0, 0  # ... and the sum of the batches' shares and their count (each epoch)
@@ -351,6 +354,32 @@ class CoTeachCriterion:
             out.append(k)
         return out
 
+    def rebox(self, batch: dict, keep, *sides):
+        """``rebox_conf``: each side's dropped objects that both models detect as their labelled class become kept
+        positives, trained on the pair's mean box (``correction.rebox_dropped``); returns the sides' keep masks.
+
+        ``keep`` and ``sides`` as in ``relabel`` (which runs first: a relabelled object is no longer dropped).
+        """
+        label = xywh2xyxy(batch["bboxes"].float())
+        out = []
+        for k, (fam, d, a, peer_fam, d_peer) in zip(keep, sides):
+            if k is None or a.n_targets == 0:
+                out.append(k)
+                continue
+            rows = a.fg_rows
+            own, own_c = best_positive_boxes(*fam.peer_boxes(d, a, batch), rows, a.n_targets)
+            peer, peer_c = best_positive_boxes(*peer_fam.peer_boxes(d_peer, a, batch), rows, a.n_targets)
+            dropped = dropped_objects(k[a.fg], rows, a.n_targets)
+            new, moved = rebox_dropped(label.to(own.device), dropped, own, own_c, peer, peer_c,
+                                       float(self.cfg.rebox_conf))
+            if moved.any():
+                fam.set_target_boxes(d, a, new, moved)
+                k = k.clone()
+                k[a.fg] = k[a.fg] | moved[rows]
+                self.reboxed += int(moved.sum())
+            out.append(k)
+        return out
+
     def __call__(self, preds_f, preds_g, batch: dict, judge_preds=None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Loss of both models on one mini-batch.
 
@@ -411,6 +440,9 @@ class CoTeachCriterion:
             elif self.cfg.relabel_conf is not None and self.cfg.coteach_mode == "per-object":
                 keep_f, keep_g = self.relabel(batch, (keep_f, keep_g), (lf_fam, d_f, a_f, lg_fam, d_g),
                                               (lg_fam, d_g, a_g, lf_fam, d_f))
+            if not read_only and self.cfg.rebox_conf is not None and self.cfg.coteach_mode == "per-object":
+                keep_f, keep_g = self.rebox(batch, (keep_f, keep_g), (lf_fam, d_f, a_f, lg_fam, d_g),
+                                            (lg_fam, d_g, a_g, lf_fam, d_f))
         if self.rate > 0 and self.cfg.box_correct > 0:  # after the selection, which judges the labels as given
             self.correct_boxes(batch, (lf_fam, d_f, a_f, lg_fam, d_g), (lg_fam, d_g, a_g, lf_fam, d_f), judges=judges)
         if self.rate > 0 and self.cfg.class_correct > 0:

@@ -433,6 +433,8 @@ class CoTeachTrainer(DetectionTrainer):
                 out[f"{prefix}/pooled"] = int(self.pooled)
             if self.coteach.relabel_conf is not None:  # dropped boxes kept under another class so far this epoch
                 out[f"{prefix}/relabelled"] = int(getattr(unwrap_model(self.model).criterion, "relabelled", 0))
+            if self.coteach.rebox_conf is not None:  # dropped boxes kept on the pair's box so far this epoch
+                out[f"{prefix}/reboxed"] = int(getattr(unwrap_model(self.model).criterion, "reboxed", 0))
             if self.coteach.class_correct > 0:  # box targets moved to the class both models name, so far this epoch
                 crit = unwrap_model(self.model).criterion
                 out[f"{prefix}/class_corrected"] = int(getattr(crit, "class_corrected", 0))
@@ -719,7 +721,8 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
     if cfg.mine_pool is not None and trainer.has_peer and rate > 0 and trainer.epoch > 0:  # resumed: as unbroken
         refresh_mined_pool(trainer)
     if pair.criterion is not None:
-        pair.criterion.mined = pair.criterion.relabelled = pair.criterion.class_corrected = 0  # counted per epoch
+        crit = pair.criterion  # counted per epoch
+        crit.mined = crit.relabelled = crit.reboxed = crit.class_corrected = 0
         pair.criterion.moved_sum, pair.criterion.moved_n = 0.0, 0  # so is the share of moved boxes
 
 
