@@ -9,7 +9,9 @@ correction, offline: the share of each tag it moves, and each tag's mean IoU wit
 fix), what relabelling the dropped boxes would do (``--relabel-conf``, offline: a box either model drops whose two
 best-overlapping detections name the same other class at ≥ ``--relabel-conf``: per tag how many, and for wrong-class
 boxes how often that class is the true one), the same reading over every box, dropped or kept (``class_correct``:
-what ``--class-correct`` at ``--class-conf`` would rename on the final pair), plus the share of confident unlabelled
+what ``--class-correct`` at ``--class-conf`` would rename on the final pair), what reboxing the dropped boxes would
+do (``--rebox-conf``, offline: a box either model drops that the review's ``rebox_*`` box would keep: per tag how
+many, and each tag's mean IoU with its clean box before and after), plus the share of confident unlabelled
 detections that are real missed objects.
 
     python benchmarks/why_dropped.py RUN_DIR DATASET_ROOT
@@ -58,11 +60,14 @@ def analyse(run: Path, root: Path, relabel_conf: float = 0.5) -> dict:
         iou = iou_xywh(noisy[j][1:], kept_clean[j][1:]) if twin else float("nan")
         fixed = (iou_xywh((r["fix_cx"], r["fix_cy"], r["fix_w"], r["fix_h"]), kept_clean[j][1:])
                  if twin and "fix_cx" in r and not pd.isna(r["fix_cx"]) else float("nan"))
+        rebox = (iou_xywh((r["rebox_cx"], r["rebox_cy"], r["rebox_w"], r["rebox_h"]), kept_clean[j][1:])
+                 if twin and "rebox_cx" in r and not pd.isna(r["rebox_cx"]) else float("nan"))
+        reboxable = "rebox_cx" in r and not pd.isna(r["rebox_cx"])
         agreed = _agreed_class(r, relabel_conf)
         rows.append({"tag": tags[j] if j < len(tags) else "?", "cls": int(r["cls"]),
                      "true_cls": int(kept_clean[j][0]) if twin else -1, "agreed_cls": agreed,
                      "dropped_f": bool(r["dropped_f"]), "dropped_g": bool(r["dropped_g"]),
-                     "iou_clean": iou, "iou_fixed": fixed,
+                     "iou_clean": iou, "iou_fixed": fixed, "iou_rebox": rebox, "reboxable": reboxable,
                      "fix_weight": float(r.get("fix_weight", float("nan")))})
     t = pd.DataFrame(rows)
     out = {"boxes": len(t), "by_tag": {}}
@@ -87,6 +92,16 @@ def analyse(run: Path, root: Path, relabel_conf: float = 0.5) -> dict:
         wrong = moved & t.tag.str.contains("wrong")
         if wrong.any():  # of the wrong-class boxes it would rename, the share given their true class
             out[key]["wrong_to_true"] = round(float((t.agreed_cls[wrong] == t.true_cls[wrong]).mean()), 3)
+    if "rebox_cx" in df:  # rebox: only boxes either model drops, kept on the pair's box
+        moved = t.reboxable & (t.dropped_f | t.dropped_g)
+        out["rebox"] = {"by_tag": {}}
+        for tag, g in t.groupby("tag"):
+            m = moved[g.index]
+            row = {"n": int(m.sum()), "share": round(float(m.mean()), 3)}
+            if m.any() and g.iou_rebox[m].notna().any():  # boxes with a clean twin: closer to it, or not
+                row.update({"iou_clean_label": round(float(g.iou_clean[m].mean()), 3),
+                            "iou_clean_rebox": round(float(g.iou_rebox[m].mean()), 3)})
+            out["rebox"]["by_tag"][tag] = row
     un = df[df.kind == "unlabelled"]
     if len(un):  # is a confident unlabelled detection one of the missed objects?
         hit = 0

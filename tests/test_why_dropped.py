@@ -55,3 +55,18 @@ def test_relabel_reading_counts_dropped_boxes_both_detections_rename(tmp_path):
     out = analyse(run, root)["class_correct"]  # every box: the kept clean car would be renamed too
     assert out["by_tag"] == {"clean": 0.5, "wrong": 1.0} and out["wrong_to_true"] == 0.5
     assert analyse(run, root, relabel_conf=0.65)["relabel"]["by_tag"]["wrong"] == 0.5  # g's 0.6 is too low
+
+
+def test_rebox_reading_counts_dropped_boxes_the_pair_would_keep_and_how_close_to_clean(tmp_path):
+    # a loose car (its clean twin narrower), a clean car, a hallucinated sign; the review's rebox box where given
+    head = "kind,image,box,cls,cx,cy,w,h,dropped_f,dropped_g,rebox_cx,rebox_cy,rebox_w,rebox_h\n"
+    run, root = make_demo(
+        tmp_path, "0 0.2 0.2 0.4 0.2\n0 0.6 0.6 0.2 0.2\n2 0.8 0.2 0.1 0.1\n",
+        "0 0.2 0.2 0.2 0.2\n0 0.6 0.6 0.2 0.2\n", ["loose", "clean", "halluc"],
+        head + "label,a.jpg,0,0,0.2,0.2,0.4,0.2,True,False,0.2,0.2,0.25,0.2\n"  # dropped, kept on a tighter box
+        "label,a.jpg,1,0,0.6,0.6,0.2,0.2,False,False,0.6,0.6,0.2,0.2\n"  # kept anyway: nothing to rebox
+        "label,a.jpg,2,2,0.8,0.2,0.1,0.1,True,True,,,,\n")  # dropped, no agreed detection: stays dropped
+    out = analyse(run, root)["rebox"]["by_tag"]
+    assert out["clean"] == {"n": 0, "share": 0.0} and out["halluc"] == {"n": 0, "share": 0.0}
+    # the loose box: IoU 0.5 with its clean twin as labelled (0.04 / 0.08), 0.8 on the rebox box (0.04 / 0.05)
+    assert out["loose"] == {"n": 1, "share": 1.0, "iou_clean_label": 0.5, "iou_clean_rebox": 0.8}

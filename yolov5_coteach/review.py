@@ -14,7 +14,10 @@ box — what that selection ranks — and ``score_*`` and the verdicts follow th
 detection (class, confidence, IoU with the label, box): a suggested correction. ``fix_*`` is the label moved by the
 ``agree`` gate of box correction (``correction.agreement_weights``, full strength, ``agree_margin`` of the run)
 toward the mean of both models' detections where both name the labelled class: ``fix_weight`` 0 where the models
-fit the label, up to 1 where they agree with each other well away from it (a loose box). It also lists every
+fit the label, up to 1 where they agree with each other well away from it (a loose box). ``rebox_*`` is the box that
+``--rebox-conf`` keeps a *dropped* label on (``correction.rebox_dropped`` on the two detections, at the run's
+``rebox_conf``, 0.5 when it is off), given for every label the rule would accept, dropped or not; empty elsewhere.
+It also lists every
 *confident unlabelled detection*: both models detect the same class there (confidence ≥ ``review_conf``, IoU ≥ 0.5
 between them) and no label overlaps it (IoU < 0.3): a likely missed object.
 
@@ -36,14 +39,15 @@ import numpy as np
 import torch
 
 from .compat import letterbox_to_original, xywh2xyxy, xyxy2xywh
-from .correction import agreement_weights, blend
+from .correction import agreement_weights, blend, rebox_dropped
 from .memory import remembered_scores, trainer_memory
 from .selection import center_per_group, normalized_rank
 
 COLUMNS = ("kind", "image", "box", "cls", "cx", "cy", "w", "h", "score_f", "score_g", "judge_f", "judge_g",
            "memory_f", "memory_g",
            "dropped_f", "dropped_g", "det_cls_f", "det_conf_f", "det_iou_f", "det_cls_g", "det_conf_g", "det_iou_g",
-           "det_cx", "det_cy", "det_w", "det_h", "fix_cx", "fix_cy", "fix_w", "fix_h", "fix_weight", "suspect")
+           "det_cx", "det_cy", "det_w", "det_h", "fix_cx", "fix_cy", "fix_w", "fix_h", "fix_weight",
+           "rebox_cx", "rebox_cy", "rebox_w", "rebox_h", "suspect")
 
 
 def rank01(x: np.ndarray) -> np.ndarray:
@@ -131,6 +135,29 @@ def suggested_fix(label: torch.Tensor, match: dict, margin: float, floor: float 
     return blend(label, (match["f"] + match["g"]) / 2, w), w
 
 
+def rebox_suggestion(label: torch.Tensor, match: dict, conf: dict, min_conf: float) -> torch.Tensor | None:
+    """The box ``--rebox-conf`` would keep the label on if it were dropped (``correction.rebox_dropped``), or None.
+
+    Args:
+        label (torch.Tensor): (1, 4) xyxy.
+        match (dict): ``{"f": (1, 4), "g": (1, 4)}``, each model's best-overlapping detection of the labelled class.
+        conf (dict): Each model's confidence of that detection.
+        min_conf (float): The confidence both need.
+
+    Examples:
+        >>> t, b = torch.tensor([[0.0, 0, 10, 10]]), torch.tensor([[1.0, 1, 9, 9]])
+        >>> rebox_suggestion(t, {"f": b, "g": b}, {"f": 0.9, "g": 0.6}, 0.5).tolist()
+        [[1.0, 1.0, 9.0, 9.0]]
+        >>> rebox_suggestion(t, {"f": b}, {"f": 0.9}, 0.5) is None  # g has no detection of the labelled class
+        True
+    """
+    if len(match) < 2:
+        return None
+    box, ok = rebox_dropped(label, torch.ones(1, dtype=torch.bool), match["f"], torch.tensor([float(conf["f"])]),
+                            match["g"], torch.tensor([float(conf["g"])]), min_conf)
+    return box if bool(ok[0]) else None
+
+
 def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
     """Score every train box with both EMA models and write ``review.csv`` (see the module docstring)."""
     import torchvision
@@ -204,6 +231,11 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
                 if best_box is not None:
                     bx = xyxy2xywh(letterbox_to_original(best_box[1], hw, ori, rp))[0].tolist()
                     rec.update(dict(zip(("det_cx", "det_cy", "det_w", "det_h"), bx)))
+                rb = rebox_suggestion(lab[j:j + 1], match, {r: rec[f"det_conf_{r}"] for r in match},
+                                      crit.cfg.rebox_conf or 0.5)
+                if rb is not None:
+                    bx = xyxy2xywh(letterbox_to_original(rb, hw, ori, rp))[0].tolist()
+                    rec.update(dict(zip(("rebox_cx", "rebox_cy", "rebox_w", "rebox_h"), bx)))
                 fix, wt = suggested_fix(lab[j:j + 1], match, crit.cfg.agree_margin, crit.cfg.agree_floor)
                 bx = xyxy2xywh(letterbox_to_original(fix, hw, ori, rp))[0].tolist()
                 rec.update({**dict(zip(("fix_cx", "fix_cy", "fix_w", "fix_h"), bx)), "fix_weight": float(wt[0])})
