@@ -528,3 +528,10 @@ def test_criterion_keeps_dropped_boxes_on_the_box_both_models_detect(family):
     crit, seen, moves = run(0.5, 0.3)  # neither model is sure of the labelled class: the drops stand
     a, keep = seen["f"]
     assert not keep[a.fg].all() and crit.reboxed == 0 and not moves
+
+
+def test_best_positive_boxes_without_positives():
+    from yolov5_coteach.correction import best_positive_boxes
+
+    box, conf = best_positive_boxes(torch.zeros(0, 4), torch.zeros(0), torch.zeros(0, dtype=torch.long), 2)
+    assert box.shape == (2, 4) and not box.any() and conf.tolist() == [0.0, 0.0]

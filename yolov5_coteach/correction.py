@@ -252,11 +252,12 @@ def best_positive_boxes(boxes: torch.Tensor, prob: torch.Tensor, index: torch.Te
     """
     boxes, prob, index = boxes.detach().float(), prob.detach().float(), index.long()
     conf = torch.zeros(n, device=prob.device).scatter_reduce_(0, index, prob, reduce="amax", include_self=True)
+    if len(prob) == 0:
+        return torch.zeros(n, 4, device=prob.device), conf
     pos = torch.arange(len(prob), device=prob.device)
     best = torch.where(prob >= conf[index], pos, torch.full_like(pos, -1))  # deterministic: the last of the best
     at = torch.full((n,), -1, dtype=torch.long, device=prob.device).scatter_reduce_(0, index, best, reduce="amax")
-    box = torch.where((at >= 0)[:, None], boxes[at.clamp(min=0)] if len(boxes) else torch.zeros(n, 4, device=prob.device), 0.0)
-    return box, conf
+    return torch.where((at >= 0)[:, None], boxes[at.clamp(min=0)], 0.0), conf
 
 
 def rebox_dropped(target: torch.Tensor, dropped: torch.Tensor, own_box: torch.Tensor, own_conf: torch.Tensor,

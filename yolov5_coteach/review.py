@@ -17,9 +17,8 @@ toward the mean of both models' detections where both name the labelled class: `
 fit the label, up to 1 where they agree with each other well away from it (a loose box). ``rebox_*`` is the box that
 ``--rebox-conf`` keeps a *dropped* label on (``correction.rebox_dropped`` on the two detections, at the run's
 ``rebox_conf``, 0.5 when it is off), given for every label the rule would accept, dropped or not; empty elsewhere.
-It also lists every
-*confident unlabelled detection*: both models detect the same class there (confidence ≥ ``review_conf``, IoU ≥ 0.5
-between them) and no label overlaps it (IoU < 0.3): a likely missed object.
+It also lists every *confident unlabelled detection*: both models detect the same class there (confidence ≥
+``review_conf``, IoU ≥ 0.5 between them) and no label overlaps it (IoU < 0.3): a likely missed object.
 
 ``review.csv`` (pandas-readable, image paths relative to the dataset root, boxes normalised ``cx cy w h`` of the
 original image) is sorted by ``suspect`` (the mean of both peer-score ranks for labels; the pair's mean confidence for
