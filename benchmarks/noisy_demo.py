@@ -98,7 +98,7 @@ def run_one(name: str, seed: int, args) -> dict:
         changed = stale_keys(out, flags, args.epochs)
         if not changed:
             moved = environment_changes(out)
-            if moved:  # same settings, other machine: comparable at 25 epochs, less so on long runs (benchmarks/README.md)
+            if moved:  # same settings, other machine: comparable at 25 epochs, less so on long runs (README)
                 print(f"{out.name}: reused, but trained in another environment ({', '.join(moved)}); runs repeat "
                       f"exactly only on one machine", flush=True)
             return with_last_epochs(json.loads(done.read_text()), out)
@@ -134,8 +134,8 @@ def environment() -> dict:
 
     On one machine a run repeats exactly (every epoch's losses and metrics, bit for bit; session 23 reran the
     session-12 commit and today's at 50 epochs). Across machines it does not: the same code and flags gave
-    0.581 / 0.570 mAP50-95 on the machine of sessions 11-12 and 0.568 / 0.565 on this one (benchmarks/README.md). Each run
-    records this beside its metrics, and a cached run from another environment is reported when it is reused.
+    0.581 / 0.570 mAP50-95 on the machine of sessions 11-12 and 0.568 / 0.565 on this one (benchmarks/README.md).
+    Each run records this beside its metrics, and a cached run from another environment is reported when it is reused.
     """
     import platform
     from importlib import metadata

@@ -111,8 +111,8 @@ class CoTeachConfig:
             ``box`` 3.0, ``dfl`` 3.0, i.e. less weight on the CIoU term, which fits each loose box as drawn, and more
             on the distribution-focal term). ``noisy`` converges faster on noisy boxes and pays on short schedules
             (25 epochs on the demo) but is neutral at 50 epochs and costs at 100 (benchmarks/README.md, "Training
-            length"), so it is opt-in since session 12. A ``box`` or ``dfl`` the user gives always wins; the anchor head keeps its own
-            gains (the paper's) either way.
+            length"), so it is opt-in since session 12. A ``box`` or ``dfl`` the user gives always wins; the anchor
+            head keeps its own gains (the paper's) either way.
         mine_conf: beyond the paper (issues 12, 15), default 0.5: once the forget rate is > 0, objects that *both*
             models detect above this confidence (same class, IoU ≥ 0.5 between them) and no label overlaps (IoU < 0.3)
             are added to the mini-batch's targets as boxes (co-mining of missed objects, ``mining.py``); ``None`` (the
@@ -225,7 +225,7 @@ class CoTeachConfig:
         _in("object_reduce", REDUCES)
         _in("drop_obj", DROP_OBJ)
         _in("drop_terms", DROP_TERMS)
-        if self.rate_cap is None:  # the memory's own budget: drop only what its means separate (benchmarks/README.md)
+        if self.rate_cap is None:  # the memory's own budget: drop only what its means separate (benchmarks)
             self.rate_cap = "mixture" if self.select_memory is not None and self.coteach_mode == "per-object" else "none"
         _in("rate_cap", RATE_CAPS)
         _in("select_balance", BALANCES)

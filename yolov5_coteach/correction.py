@@ -19,10 +19,10 @@ two models that land on the same place away from it, gap > 0, and it moves towar
 make the two agree more, so the gap opens on clean boxes too (benchmarks/README.md, "Box correction by
 agreement"). ``agree-median`` measures each gap from the batch's median gap instead (when that is positive): only a
 box whose two models agree with each other unusually well *for this batch* moves, and models that agree everywhere
-move nothing. ``agree-frozen``
-breaks the loop: the gap is measured between two *judges*, frozen snapshots of both EMA models taken when the forget
-rate reaches r̂, and the target moves toward the judges' mean box; the judges never see a moved target. A ``floor``
-on the gap (``gap − floor``) keeps the many small positive gaps of clean boxes from moving them a little each.
+move nothing. ``agree-frozen`` breaks the loop: the gap is measured between two *judges*, frozen snapshots of both
+EMA models taken when the forget rate reaches r̂, and the target moves toward the judges' mean box; the judges never
+see a moved target. A ``floor`` on the gap (``gap − floor``) keeps the many small positive gaps of clean boxes
+from moving them a little each.
 """
 
 from __future__ import annotations

@@ -656,8 +656,9 @@ class CoTeachTrainer(DetectionTrainer):
 
 ANCHOR_GAINS = {"box": 0.05, "cls": 0.3}  # the paper's (= YOLOv5 hyp.scratch-high) gains of the anchor head
 # the anchor-free head's gains for noisy labels (``box_gains: noisy``, opt-in; Ultralytics: box 7.5, dfl 1.5). Measured
-# on the demo (benchmarks/README.md, "Loss gains for noisy boxes", "Training length"): at 25 epochs plain training on the default mix
-# +0.021 mAP50-95, harsh +0.079; at 50 epochs neutral, at 100 epochs −0.010 for the pair (mean of the last 5 epochs)
+# on the demo (benchmarks/README.md, "Loss gains for noisy boxes", "Training length"): at 25 epochs plain training on
+# the default mix +0.021 mAP50-95, harsh +0.079; at 50 epochs neutral, at 100 epochs −0.010 for the pair (mean of the
+# last 5 epochs)
 NOISY_LABEL_GAINS = {"box": 3.0, "dfl": 3.0}
 
 
