@@ -225,7 +225,7 @@ class CoTeachConfig:
         _in("object_reduce", REDUCES)
         _in("drop_obj", DROP_OBJ)
         _in("drop_terms", DROP_TERMS)
-        if self.rate_cap is None:  # the memory's own budget: drop only what its means separate (benchmarks)
+        if self.rate_cap is None:  # the memory's budget: drop only what its means separate (benchmarks/README.md)
             self.rate_cap = "mixture" if self.select_memory is not None and self.coteach_mode == "per-object" else "none"
         _in("rate_cap", RATE_CAPS)
         _in("select_balance", BALANCES)
