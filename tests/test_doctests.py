@@ -5,7 +5,7 @@ import importlib
 
 import pytest
 
-PURE = ["selection", "schedule", "mining", "correction", "review", "score_target"]
+PURE = ["selection", "schedule", "mining", "correction", "review"]
 
 
 @pytest.mark.parametrize("name", PURE)

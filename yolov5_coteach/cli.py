@@ -63,10 +63,6 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="anchor-free head, where --set box/dfl are not given: 'ultralytics' (default) 7.5, 1.5; 'noisy' "
                         "(beyond the paper) box 3.0, dfl 3.0: less CIoU, more distribution-focal loss, faster on noisy "
                         "boxes in short runs (25 epochs), no better from 50 epochs on")
-    p.add_argument("--score-target", choices=("iou", "object"), default=None,
-                   help="beyond the paper, every mode, both heads: 'iou' (default, Ultralytics / YOLOv5) teaches the "
-                        "score each positive's IoU with its label; 'object' removes each object's own label-fit factor "
-                        "(a loose label no longer lowers its object's score target)")
     p.add_argument("--box-correct", type=float, default=None,
                    help="beyond the paper: move box targets toward the peer's box where it sees the object, with this "
                         "strength (0 = off, the default; 0.5 = halfway at full confidence)")
@@ -180,8 +176,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "class_correct": args.class_correct, "class_conf": args.class_conf, "rate_cap": args.rate_cap,
         "relabel_conf": args.relabel_conf, "rebox_conf": args.rebox_conf,
         "select_balance": args.select_balance, "mine_conf": args.mine_conf, "mine_pool": args.mine_pool,
-        "drop_rule": args.drop_rule, "box_gains": args.box_gains, "score_target": args.score_target,
-        "correct_gate": args.correct_gate,
+        "drop_rule": args.drop_rule, "box_gains": args.box_gains, "correct_gate": args.correct_gate,
         "select_judges": args.select_judges, "judge_epoch": args.judge_epoch, "select_memory": args.select_memory,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})

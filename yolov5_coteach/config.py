@@ -29,7 +29,6 @@ DROP_RULES = ("peer", "both")
 CORRECT_GATES = ("conf", "agree", "agree-median", "agree-frozen")
 SELECT_JUDGES = ("none", "max")
 BOX_GAINS = ("noisy", "ultralytics")
-SCORE_TARGETS = ("iou", "object")
 BOX_TERMS = ("box", "dfl")  # where the object is: dropped together under drop_terms=split
 CLASS_TERMS = ("cls", "obj")  # what (and whether) it is
 
@@ -114,11 +113,6 @@ class CoTeachConfig:
             (25 epochs on the demo) but is neutral at 50 epochs and costs at 100 (benchmarks/README.md, "Training
             length"), so it is opt-in since session 12. A ``box`` or ``dfl`` the user gives always wins; the anchor
             head keeps its own gains (the paper's) either way.
-        score_target: beyond the paper (issue 12), every mode, both heads: what the IoU-aware score is taught at a
-            positive. ``iou`` (the default: Ultralytics' task-aligned target, whose best positive on each object gets its
-            IoU with the label; the anchor head's objectness target, the positive's IoU) or ``object``: each target
-            divided by its object's largest and multiplied by the batch's mean of those, so a loose label no longer
-            lowers its object's score target (``score_target.object_level_factors``); the box regression is unchanged.
         mine_conf: beyond the paper (issues 12, 15), default 0.5: once the forget rate is > 0, objects that *both*
             models detect above this confidence (same class, IoU ≥ 0.5 between them) and no label overlaps (IoU < 0.3)
             are added to the mini-batch's targets as boxes (co-mining of missed objects, ``mining.py``); ``None`` (the
@@ -160,8 +154,6 @@ class CoTeachConfig:
     select_balance: str = "median"  # median (beyond the paper, issue 15) | none (paper: one raw ranking) | class
     drop_rule: str = "peer"  # peer (paper: the peer's ranking drops) | both (dropped only if both models rank it worst)
     box_gains: str = "ultralytics"  # anchor-free head, unless box/dfl are given: ultralytics (7.5, 1.5) | noisy (3, 3)
-    score_target: str = "iou"  # the score's target: iou (Ultralytics / YOLOv5) | object (each object's label-fit
-    #                            factor replaced by the batch's mean, score_target.py)
     noise_rate: float = 0.2  # r̂ (paper 0.2)
     rate_cap: str | None = None  # none (paper) | mixture (cap r_e by the high-loss mode's share, 0 without one);
     # None: mixture with select_memory in per-object mode (the cap on the memory's means), else none
@@ -239,7 +231,6 @@ class CoTeachConfig:
         _in("select_balance", BALANCES)
         _in("drop_rule", DROP_RULES)
         _in("box_gains", BOX_GAINS)
-        _in("score_target", SCORE_TARGETS)
         if self.drop_rule == "both" and self.coteach_mode == "per-object" and self.select != "object":
             raise ValueError("coteach key 'drop_rule: both' needs select: object (the two models must rank the same "
                              f"candidates, ground-truth boxes; their positive anchors differ), got select: {self.select}")

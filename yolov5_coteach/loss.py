@@ -21,7 +21,6 @@ import torch
 import torch.nn.functional as F
 
 from .ignore_regions import points_in_regions, regions_to_pixels
-from .score_target import object_level_factors
 from .compat import DFLoss, bbox2dist, bbox_iou, is_end2end_head, make_anchors, v8DetectionLoss
 
 
@@ -115,7 +114,6 @@ class AnchorFreeLoss(v8DetectionLoss):
             )
         super().__init__(model, tal_topk=tal_topk)
         self.dfl = DFLoss(self.reg_max) if self.use_dfl else None
-        self.score_target = "iou"  # the criterion sets CoTeachConfig.score_target
 
     def decode(self, preds) -> Decoded:
         """Lay out raw head outputs per anchor and decode boxes (grid units)."""
@@ -301,7 +299,7 @@ class AnchorFreeLoss(v8DetectionLoss):
             tss_cls = (ts * kept_cls[..., None]).sum().clamp_(min=1)
         if a.region is not None:  # background inside an ignore region: not taught as background
             ignore = a.region if ignore is None else ignore | a.region
-        bce = self.bce(d.pred_scores, self.class_targets(a).to(dtype))  # (b, a, nc)
+        bce = self.bce(d.pred_scores, ts.to(dtype))  # (b, a, nc)
         if self.class_weights is not None:
             bce = bce * self.class_weights
         if ignore is not None:
@@ -322,18 +320,6 @@ class AnchorFreeLoss(v8DetectionLoss):
         loss[1] *= self.hyp.cls
         loss[2] *= self.hyp.dfl
         return loss, dict(zip(self.loss_names, loss.detach()))
-
-    def class_targets(self, a: Assignment) -> torch.Tensor:
-        """(B, A, nc) the classification term's targets: the assigner's, or with ``score_target`` ``object`` each
-        object's label-fit factor replaced by the batch's mean (``score_target.object_level_factors``)."""
-        ts = a.target_scores
-        if self.score_target == "iou" or not a.fg.any():
-            return ts
-        q = ts[a.fg].sum(-1)  # one-hot (or soft) class x normalised alignment -> the positive's score target
-        scale = object_level_factors(q, a.fg_rows, a.n_targets)
-        out = ts.clone()
-        out[a.fg] = ts[a.fg] * scale[:, None].to(ts.dtype)
-        return out
 
     def __call__(self, preds, batch):
         """Upstream-compatible call: full loss x batch size and items, nothing dropped."""

@@ -25,7 +25,6 @@ from torch import nn
 
 from ..compat import bbox_iou
 from ..ignore_regions import points_in_regions, regions_to_pixels
-from ..score_target import object_level_factors
 
 UPSTREAM_HYP = {"obj": 0.7, "anchor_t": 4.0, "obj_pw": 1.0, "cls_pw": 1.0}  # hyp.scratch-high values not in Ultralytics
 BALANCE = {3: [4.0, 1.0, 0.4]}  # objectness weight per level (P3-P5); upstream's default for other level counts below
@@ -82,7 +81,6 @@ class ComputeLoss:
         self.anchors = m.anchor_wh
         self.device = device
         self.drop_obj = h.get("drop_obj", "ignore")  # co-teaching only (AnchorLoss.masked_loss)
-        self.score_target = "iou"  # objectness target; the criterion sets CoTeachConfig.score_target
 
     @staticmethod
     def targets_from_batch(batch: dict, device) -> torch.Tensor:
@@ -374,20 +372,6 @@ class AnchorLoss(ComputeLoss):
                 cls.append(torch.zeros_like(ps[:, 4]))
         return {"box": torch.cat(box), "cls": torch.cat(cls), "obj": torch.cat(obj)}
 
-    @torch.no_grad()
-    def _object_scales(self, p, a: AnchorAssignment, kept: torch.Tensor, sizes: list[int]) -> list[torch.Tensor]:
-        """Per level, each kept positive's factor on its objectness target (its IoU) under ``score_target=object``
-        (``score_target.object_level_factors``, each object's largest IoU taken over every level)."""
-        ious, rows, counts = [], [], []
-        for i, pi, ps in self._level_preds(p, a):
-            k = kept[sum(sizes[:i]): sum(sizes[: i + 1])]
-            ious.append(self.pred_iou(ps[k], a.pos.anchors[i][k], a.pos.tbox[i][k]).detach().clamp(0).float())
-            rows.append(a.pos.rows[i][k])
-            counts.append(int(k.sum()))
-        q = torch.cat(ious)
-        scale = object_level_factors(q, torch.cat(rows), a.n_targets)
-        return list(scale.split(counts))
-
     def masked_loss(self, p, a: AnchorAssignment, keep: torch.Tensor | None = None, ignore: torch.Tensor | None = None,
                     keep_cls: torch.Tensor | None = None):
         """``ComputeLoss`` on the kept positives; ``ignore`` (B,) drops whole images (per-image co-teaching).
@@ -409,7 +393,6 @@ class AnchorLoss(ComputeLoss):
         if ignore is not None:
             kept_all = kept_all & ~ignore[a.fg_images]
             box_all = box_all & ~ignore[a.fg_images]
-        scales = self._object_scales(p, a, kept_all, sizes) if self.score_target == "object" else None
         for i, pi, ps in self._level_preds(p, a):
             b, an, gj, gi = a.pos.indices[i]
             lo, hi = sum(sizes[:i]), sum(sizes[: i + 1])
@@ -447,8 +430,6 @@ class AnchorLoss(ComputeLoss):
                     iou = (1.0 - self.gr) + self.gr * iou
                 if a.soft is not None and a.soft_obj:  # soft distillation: objectness × the teacher's confidence
                     iou = iou * a.soft[a.pos.rows[i][kept]].amax(-1).type(iou.dtype)
-                if scales is not None:  # score_target=object: the object's label-fit factor -> the batch's mean
-                    iou = iou * scales[i].type(iou.dtype)
                 weight[bk, ak, gjk, gik] = 1.0  # ... unless a kept positive shares it
                 tobj[bk, ak, gjk, gik] = iou
                 if self.nc > 1:
