@@ -58,12 +58,18 @@ def summarise(m: dict[str, np.ndarray]) -> dict[str, float]:
 def evaluate(weights: str, data: str, imgsz: int, conf: float) -> dict[str, float]:
     """Validator mAPs and the matched-object summary of one model on ``data``'s val split."""
     from ultralytics import YOLO
-    from ultralytics.data.utils import check_det_dataset, img2label_paths
+    from ultralytics.data.utils import IMG_FORMATS, check_det_dataset, img2label_paths
 
     model = YOLO(weights)
     r = model.val(data=data, imgsz=imgsz, batch=32, device="cpu", plots=False, verbose=False, workers=0)
     val = check_det_dataset(data)["val"]
-    images = sorted(p for p in Path(val).iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png", ".bmp"))
+    images = []
+    for v in map(Path, val if isinstance(val, list) else [val]):  # folders or .txt image lists, as Ultralytics reads
+        if v.is_dir():
+            images += sorted(p for p in v.rglob("*") if p.suffix[1:].lower() in IMG_FORMATS)
+        else:
+            images += [Path(x.strip()) if Path(x.strip()).is_absolute() else v.parent / x.strip()
+                       for x in v.read_text().splitlines() if x.strip()]
     parts = {k: [] for k in ("iou", "log_w", "log_h", "dx", "dy", "conf")}
     for res in model.predict([str(p) for p in images], imgsz=imgsz, conf=conf, device="cpu", verbose=False,
                              stream=True):
