@@ -28,12 +28,12 @@ def match_objects(det: torch.Tensor, cls: torch.Tensor, conf: torch.Tensor, gt: 
         det (torch.Tensor): (N, 4) detections, xyxy. cls, conf: (N,) their classes and confidences.
         gt (torch.Tensor): (M, 4) the objects, xyxy, same units. gt_cls: (M,) their classes.
     """
-    from yolov5_coteach.compat import bbox_iou
+    from torchvision.ops import box_iou
 
     keys = ("iou", "log_w", "log_h", "dx", "dy", "conf")
     if not len(det) or not len(gt):
         return {k: np.zeros(0) for k in keys}
-    iou = torch.stack([bbox_iou(g[None], det.float(), xywh=False).view(-1) for g in gt.float()])
+    iou = box_iou(gt.float(), det.float())  # (M, N)
     iou = iou * (gt_cls.view(-1, 1) == cls.view(1, -1))
     best, j = iou.max(1)
     ok = best >= min_iou

@@ -98,7 +98,7 @@ def run_one(name: str, seed: int, args) -> dict:
         changed = stale_keys(out, flags, args.epochs)
         if not changed:
             moved = environment_changes(out)
-            if moved:  # same settings, other machine: comparable at 25 epochs, less so on long runs (README)
+            if moved:  # same settings, other machine: fine at 25 epochs, less so on long runs (benchmarks/README.md)
                 print(f"{out.name}: reused, but trained in another environment ({', '.join(moved)}); runs repeat "
                       f"exactly only on one machine", flush=True)
             return with_last_epochs(json.loads(done.read_text()), out)
