@@ -445,6 +445,47 @@ def test_criterion_keeps_dropped_boxes_both_models_name_as_another_class(family)
     assert not keep[a.fg].all() and crit.relabelled == 0
 
 
+@pytest.mark.parametrize("family", ["anchor-free", "anchor"])
+def test_relabel_and_class_correction_read_the_class_probabilities_once(family):
+    """With ``relabel_conf`` and ``class_correct`` both on, each model's class probabilities on each side's positives
+    are read once per mini-batch (shared by the two steps), and the result is the same as reading them twice."""
+    from tests.test_anchor import _batch, _model
+    from tests.test_loss import make_batch, make_model
+    from yolov5_coteach.anchor.loss import AnchorLoss
+    from yolov5_coteach.config import CoTeachConfig
+    from yolov5_coteach.criterion import CoTeachCriterion
+    from yolov5_coteach.loss import AnchorFreeLoss
+
+    if family == "anchor":
+        f, g, batch, Fam = _model(3), _model(3), _batch(3), AnchorLoss
+    else:
+        f, g, batch, Fam = make_model(0), make_model(1), make_batch(), AnchorFreeLoss
+    preds_f, preds_g = f(batch["img"]), g(batch["img"])
+    labels = batch["cls"].view(-1).long()
+    other = torch.nn.functional.one_hot((labels + 1) % 3, 3).float() * 0.9  # both sure of the next class
+
+    def run(share: bool):
+        cfg = CoTeachConfig(noise_rate=0.5, mine_conf=None, select_balance="none", relabel_conf=0.5, class_correct=1.0)
+        crit = CoTeachCriterion(Fam(f), Fam(g), cfg)
+        crit.rate = 0.5
+        calls = []
+        for side in ("f", "g"):
+            fam = getattr(crit, f"loss_{side}")
+            fam.peer_class_probs = lambda d, a, s=side: calls.append(s) or other[a.fg_rows]
+        if not share:  # the reference: every step reads its own
+            plain = crit._class_maxes
+            crit._class_maxes = lambda side, cache: plain(side, None)
+        loss, _ = crit(preds_f, preds_g, batch)
+        return loss, calls, crit
+
+    loss, calls, crit = run(True)
+    ref, ref_calls, ref_crit = run(False)
+    assert sorted(calls) == ["f", "f", "g", "g"] and len(ref_calls) == 8  # own + peer, per side; twice as many before
+    assert crit.relabelled == ref_crit.relabelled and crit.class_corrected == ref_crit.class_corrected
+    assert crit.class_corrected > 0 and crit.relabelled > 0
+    assert torch.equal(loss, ref)
+
+
 def test_best_positive_boxes_and_rebox_by_hand():
     from yolov5_coteach.correction import best_positive_boxes, rebox_dropped
 

@@ -310,40 +310,54 @@ class CoTeachCriterion:
             return blend(t, ob, w), moved
         return corrected_targets(t, ob, oc, strength, cfg.correct_conf)
 
-    def correct_classes(self, batch: dict, *sides) -> None:
+    @staticmethod
+    def _class_maxes(side, cache: dict | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each object's class probabilities at its best positive, by the model itself and by its peer
+        (``correction.object_class_max``); read once per side and mini-batch when ``cache`` (a dict keyed by the side's
+        assignment) is shared by ``relabel`` and ``correct_classes`` (the predictions do not change in between)."""
+        fam, d, a, peer_fam, d_peer = side
+        if cache is not None and id(a) in cache:
+            return cache[id(a)]
+        out = (object_class_max(fam.peer_class_probs(d, a), a.fg_rows, a.n_targets),
+               object_class_max(peer_fam.peer_class_probs(d_peer, a), a.fg_rows, a.n_targets))
+        if cache is not None:
+            cache[id(a)] = out
+        return out
+
+    def correct_classes(self, batch: dict, *sides, cache: dict | None = None) -> None:
         """Class targets moved toward the class both models name on a box (``correction.corrected_classes``, each
         model's best positive, ≥ ``class_conf``), with the strength ramped like the forget rate.
 
-        ``sides``: ``(fam, d, a, peer_fam, d_peer)`` per model."""
+        ``sides``: ``(fam, d, a, peer_fam, d_peer)`` per model; ``cache``: see ``_class_maxes``."""
         cfg = self.cfg
         ramp = min(1.0, self.rate / cfg.noise_rate) if cfg.noise_rate > 0 else 1.0
         labels = batch["cls"].view(-1).long()
-        for fam, d, a, peer_fam, d_peer in sides:
+        for side in sides:
+            fam, d, a, peer_fam, d_peer = side
             if a.n_targets == 0:
                 continue
-            own = object_class_max(fam.peer_class_probs(d, a), a.fg_rows, a.n_targets)
-            peer = object_class_max(peer_fam.peer_class_probs(d_peer, a), a.fg_rows, a.n_targets)
+            own, peer = self._class_maxes(side, cache)
             targets, moved = corrected_classes(labels.to(peer.device), own, peer, cfg.class_correct * ramp,
                                                float(cfg.class_conf))
             fam.set_class_targets(a, targets, moved)
             self.class_corrected += int(moved.sum())
 
-    def relabel(self, batch: dict, keep, *sides):
+    def relabel(self, batch: dict, keep, *sides, cache: dict | None = None):
         """``relabel_conf``: each side's dropped objects that both models name as the same other class become kept
         positives of that class (``correction.relabel_dropped``); returns the sides' keep masks.
 
         ``keep``: each side's keep mask over its positives (None: nothing dropped); ``sides``: ``(fam, d, a, peer_fam,
-        d_peer)`` per model, in the order of ``keep``.
+        d_peer)`` per model, in the order of ``keep``; ``cache``: see ``_class_maxes``.
         """
         labels = _box_classes(batch["cls"], keep[0].device if keep[0] is not None else batch["cls"].device)
         out = []
-        for k, (fam, d, a, peer_fam, d_peer) in zip(keep, sides):
+        for k, side in zip(keep, sides):
+            fam, d, a, peer_fam, d_peer = side
             if k is None or a.n_targets == 0:
                 out.append(k)
                 continue
             rows = a.fg_rows
-            own = object_class_max(fam.peer_class_probs(d, a), rows, a.n_targets)  # each model's best positive
-            peer = object_class_max(peer_fam.peer_class_probs(d_peer, a), rows, a.n_targets)
+            own, peer = self._class_maxes(side, cache)  # each model's best positive
             dropped = dropped_objects(k[a.fg], rows, a.n_targets)
             new, moved = relabel_dropped(labels.to(own.device), dropped, own, peer, float(self.cfg.relabel_conf))
             if moved.any():
@@ -412,6 +426,7 @@ class CoTeachCriterion:
             a_f = lf_fam.with_background_ignored(a_f, seen)
             a_g = lg_fam.with_background_ignored(a_g, seen)
         cls_f = cls_g = None
+        class_maxes = {}  # each side's object class maxima, shared by relabel and correct_classes (_class_maxes)
         judges = None if judge_preds is None else (lf_fam.decode(judge_preds[0]), lg_fam.decode(judge_preds[1]))
         collect = self.cfg.rate_cap != "none"  # the scores are needed even at rate 0, to set the next epoch's cap
         if self.rate > 0 or collect:
@@ -439,14 +454,15 @@ class CoTeachCriterion:
                 keep_f = ignore_f = cls_f = keep_g = ignore_g = cls_g = None
             elif self.cfg.relabel_conf is not None and self.cfg.coteach_mode == "per-object":
                 keep_f, keep_g = self.relabel(batch, (keep_f, keep_g), (lf_fam, d_f, a_f, lg_fam, d_g),
-                                              (lg_fam, d_g, a_g, lf_fam, d_f))
+                                              (lg_fam, d_g, a_g, lf_fam, d_f), cache=class_maxes)
             if not read_only and self.cfg.rebox_conf is not None and self.cfg.coteach_mode == "per-object":
                 keep_f, keep_g = self.rebox(batch, (keep_f, keep_g), (lf_fam, d_f, a_f, lg_fam, d_g),
                                             (lg_fam, d_g, a_g, lf_fam, d_f))
         if self.rate > 0 and self.cfg.box_correct > 0:  # after the selection, which judges the labels as given
             self.correct_boxes(batch, (lf_fam, d_f, a_f, lg_fam, d_g), (lg_fam, d_g, a_g, lf_fam, d_f), judges=judges)
         if self.rate > 0 and self.cfg.class_correct > 0:
-            self.correct_classes(batch, (lf_fam, d_f, a_f, lg_fam, d_g), (lg_fam, d_g, a_g, lf_fam, d_f))
+            self.correct_classes(batch, (lf_fam, d_f, a_f, lg_fam, d_g), (lg_fam, d_g, a_g, lf_fam, d_f),
+                                 cache=class_maxes)
         # keep_cls only when split: a family without it (the interface before drop_terms) still works for "all"
         loss_f, items_f = lf_fam.masked_loss(d_f, a_f, keep_f, ignore_f, *([cls_f] if cls_f is not None else []))
         loss_g, items_g = lg_fam.masked_loss(d_g, a_g, keep_g, ignore_g, *([cls_g] if cls_g is not None else []))
