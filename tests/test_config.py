@@ -129,6 +129,25 @@ def test_class_correction_flags_reach_the_config(tmp_path):
     assert CoTeachConfig(**split_overrides(ov)[1]).class_correct == 0.0
 
 
+def test_agree_floor_and_margin_default_to_the_gate_they_were_measured_with(tmp_path):
+    """Unset, the frozen-judge gate takes floor 0.1 and margin 0.1 (the one setting it was measured with), the live
+    gates and conf 0.0 and 0.2; a value given wins, and ``--correct-gate agree-frozen`` alone reaches (0.1, 0.1)."""
+    from yolov5_coteach.cli import get_args_parser, resolve_overrides
+
+    gate = lambda g, **kw: (lambda c: (c.agree_floor, c.agree_margin))(CoTeachConfig(correct_gate=g, **kw))  # noqa: E731
+    assert gate("agree-frozen") == (0.1, 0.1)
+    assert gate("agree") == gate("agree-median") == gate("conf") == (0.0, 0.2)
+    assert gate("agree-frozen", agree_floor=0.0) == (0.0, 0.1) and gate("agree", agree_margin=0.3) == (0.0, 0.3)
+    d = tmp_path / "d.yaml"
+    d.write_text("names: {0: a}\n")
+    ov = resolve_overrides(get_args_parser().parse_args(["--data", str(d), "--box-correct", "1", "--correct-gate",
+                                                         "agree-frozen"]))
+    ct = CoTeachConfig(**split_overrides(ov)[1])
+    assert (ct.agree_floor, ct.agree_margin) == (0.1, 0.1)
+    # saved resolved: a run's coteach.yaml and checkpoint read back the same, whatever the defaults become
+    assert CoTeachConfig.from_dict(ct.to_dict()).to_dict() == ct.to_dict() and ct.to_dict()["agree_floor"] == 0.1
+
+
 def test_mine_pool_flag_and_its_limits(tmp_path):
     """``--mine-pool`` is off by default, an integer reaches the config, ``off`` is None; it needs ``mine_conf`` and
     a whole number of epochs >= 1, else a clear error naming the key."""

@@ -70,7 +70,9 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="box correction: which boxes move: 'conf' (default) where the peer is confident in the class; "
                         "'agree' where the two models agree with each other more than with the label (loose boxes); "
                         "'agree-median' where they do so more than is usual in the batch; 'agree-frozen' where two "
-                        "frozen snapshots of the pair (taken when the forget rate reaches r̂) do so, moving toward them")
+                        "frozen snapshots of the pair (taken when the forget rate reaches r̂) do so, moving toward them "
+                        "(a gap under agree_floor moves nothing, full strength at agree_floor + agree_margin: 0.1 and "
+                        "0.1 for agree-frozen, 0.0 and 0.2 for the live gates, unless given with --set)")
     p.add_argument("--select-judges", choices=("none", "max"), default=None,
                    help="beyond the paper: 'max' ranks each object by the larger of its peer's and its peer's frozen "
                         "judge's class-centred score (judges: snapshots of both EMA models, see --judge-epoch), so a "

@@ -27,6 +27,10 @@ RATE_CAPS = ("none", "mixture")
 BALANCES = ("none", "class", "median")
 DROP_RULES = ("peer", "both")
 CORRECT_GATES = ("conf", "agree", "agree-median", "agree-frozen")
+# (agree_floor, agree_margin) of each gate when unset: the frozen judges with a floor were measured only as (0.1, 0.1)
+# (benchmarks/README.md, "Frozen judges and a floor"); the live gates, and the review queue's suggested fix under the
+# conf gate, keep the (0.0, 0.2) they were measured with
+AGREE_DEFAULTS = {"agree": (0.0, 0.2), "agree-median": (0.0, 0.2), "agree-frozen": (0.1, 0.1)}
 SELECT_JUDGES = ("none", "max")
 BOX_GAINS = ("noisy", "ultralytics")
 BOX_TERMS = ("box", "dfl")  # where the object is: dropped together under drop_terms=split
@@ -63,7 +67,8 @@ class CoTeachConfig:
             the batch's median gap, when positive) or ``agree-frozen`` (the gap of two *frozen* judges, snapshots of
             both EMA models taken when the forget rate reaches r̂, and the target moves toward their mean box: the
             judges never learn from the moved targets, so the gate cannot feed itself). ``agree_floor``: a gap up to
-            this moves nothing (the weight is ``min(1, (gap − floor) / margin)``).
+            this moves nothing (the weight is ``min(1, (gap − floor) / margin)``). Unset, both come from the gate
+            (``AGREE_DEFAULTS``): floor 0.1 and margin 0.1 for ``agree-frozen``, 0.0 and 0.2 otherwise.
         select_judges, judge_epoch: beyond the paper (issue 12): ``max`` ranks each candidate (per-object mode) by
             the larger of two ranks in the mini-batch, each of a score divided by its class's median: its peer's, and
             that of the peer's *judge*, a frozen snapshot of the peer's EMA model taken at the start of epoch
@@ -175,8 +180,9 @@ class CoTeachConfig:
     correct_gate: str = "conf"  # box correction: conf (peer sure of the class) | agree (models agree off the label)
     #                             | agree-median (that agreement measured from the batch's median)
     #                             | agree-frozen (the agreement of frozen snapshots of both models, taken at T_k)
-    agree_margin: float = 0.2  # box correction, agree gate: the IoU gap at which the full strength is reached
-    agree_floor: float = 0.0  # box correction, agree gates: a gap up to this moves nothing (full at floor + margin)
+    agree_margin: float | None = None  # box correction, agree gates: the IoU gap above the floor at which the full
+    #                                    strength is reached; None: the gate's own (AGREE_DEFAULTS)
+    agree_floor: float | None = None  # box correction, agree gates: a gap up to this moves nothing; None: the gate's own
     select_judges: str = "none"  # per-object selection: none (the live peer ranks) | max (the live peer's or the
     #                              frozen judge's rank of the class-centred score, whichever is worse)
     judge_epoch: int | None = None  # epoch whose start freezes the judges; None: when the forget rate reaches r̂
@@ -249,6 +255,9 @@ class CoTeachConfig:
             if not 0.0 <= float(getattr(self, k)) <= 1.0:
                 raise ValueError(f"coteach key '{k}' must be in [0, 1], got {getattr(self, k)}")
         _in("correct_gate", CORRECT_GATES)
+        floor, margin = AGREE_DEFAULTS.get(self.correct_gate, AGREE_DEFAULTS["agree"])
+        self.agree_floor = floor if self.agree_floor is None else float(self.agree_floor)
+        self.agree_margin = margin if self.agree_margin is None else float(self.agree_margin)
         if not 0.0 < float(self.agree_margin) <= 1.0:
             raise ValueError(f"coteach key 'agree_margin' must be in (0, 1], got {self.agree_margin}")
         if not 0.0 <= float(self.agree_floor) < 1.0:
