@@ -108,6 +108,14 @@ def test_resume_refuses_corrupt_and_foreign_checkpoints(api_run, tmp_path):
         CoTeachTrainer(overrides={"resume": str(foreign)})
     with pytest.raises(ValueError, match="last_g.pt: not resumable"):
         CoTeachTrainer(overrides={"resume": str(t.last_g)})
+    other = tmp_path / "other.pt"
+    ck = read_checkpoint(t.last)
+    ck["coteach"] = {**ck["coteach"], "score_target": "object"}  # a key of another version (session 26's, reverted)
+    ck.update(epoch=0, optimizer={"state": {}})  # as a run's last.pt mid-training (the finished file is refused first)
+    torch.save(ck, other)
+    with pytest.raises(ValueError, match=r"other.pt: written with co-teaching keys .* \(score_target; saved values "
+                                         r"score_target='object'\)"):
+        CoTeachTrainer(overrides={"resume": str(other)})
 
 
 def test_full_disk_while_saving_keeps_the_previous_checkpoint(api_run, monkeypatch):
