@@ -318,12 +318,17 @@ class CoTeachConfig:
         return {f.name for f in dataclasses.fields(cls)}
 
     @classmethod
+    def unknown_keys(cls, d: dict[str, Any]) -> list[str]:
+        """Keys of ``d`` that are no co-teaching key (a checkpoint's legacy ``mode`` counts as known), sorted."""
+        return sorted(set(d) - cls.keys() - ({"mode"} if "coteach_mode" not in d else set()))
+
+    @classmethod
     def from_dict(cls, d: dict[str, Any]) -> CoTeachConfig:
         """Build from a dict, rejecting unknown keys by name (a checkpoint's legacy ``mode`` is read as ``coteach_mode``)."""
         d = dict(d)
         if "mode" in d and "coteach_mode" not in d:
             d["coteach_mode"] = d.pop("mode")
-        unknown = set(d) - cls.keys()
+        unknown = cls.unknown_keys(d)
         if unknown:
             raise ValueError(f"unknown coteach keys {sorted(unknown)}; valid keys are {sorted(cls.keys())}")
         return cls(**d)

@@ -98,7 +98,7 @@ def _read_coteach_from_ckpt(resume) -> dict | None:
             f"{p}: not resumable (a finished or single-model file: role {role!r}, epoch {ckpt.get('epoch')}); "
             f"resume from the run's weights/last.pt"
         )
-    unknown = sorted(set(ct) - CoTeachConfig.keys() - {"mode"})  # "mode": read as coteach_mode (from_dict)
+    unknown = CoTeachConfig.unknown_keys(ct)
     if unknown:  # written by another version of this package: its settings cannot be honoured here
         raise ValueError(
             f"{p}: written with co-teaching keys this version of yolov5_coteach does not know ({', '.join(unknown)}; "
