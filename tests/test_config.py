@@ -148,6 +148,26 @@ def test_agree_floor_and_margin_default_to_the_gate_they_were_measured_with(tmp_
     assert CoTeachConfig.from_dict(ct.to_dict()).to_dict() == ct.to_dict() and ct.to_dict()["agree_floor"] == 0.1
 
 
+def test_a_config_object_with_overrides_resolves_the_derived_keys_for_the_new_settings(tiny_demo, tmp_path):
+    """``CoTeachTrainer(coteach=CoTeachConfig(...), overrides=...)``: the floor, margin and rate cap the object filled in
+    for its own settings are not carried over, so an override of the gate (or of the memory) gets its own, as the CLI
+    and dicts do; values the user gave are carried, and a derived value changed by hand counts as given."""
+    from yolov5_coteach.trainer import CoTeachTrainer
+
+    c = CoTeachConfig(box_correct=1.0)  # gate conf: floor 0.0, margin 0.2, rate cap none, all filled in
+    assert (c.agree_floor, c.agree_margin, c.rate_cap) == (0.0, 0.2, "none")
+    assert not {"agree_floor", "agree_margin", "rate_cap"} & set(c.given()) and c.given()["box_correct"] == 1.0
+    moved = CoTeachConfig.from_dict({**c.given(), "correct_gate": "agree-frozen", "select_memory": 1.0})
+    assert (moved.agree_floor, moved.agree_margin, moved.rate_cap) == (0.1, 0.1, "mixture")
+    assert CoTeachConfig(agree_floor=0.0).given()["agree_floor"] == 0.0  # given: kept under any gate
+    c.agree_margin = 0.3
+    assert c.given()["agree_margin"] == 0.3 and "agree_floor" not in c.given()
+    t = CoTeachTrainer(coteach=CoTeachConfig(box_correct=1.0, agree_floor=0.05), overrides=dict(
+        model="yolov5n.yaml", data=str(tiny_demo), epochs=1, imgsz=64, device="cpu", workers=0, plots=False,
+        project=str(tmp_path), name="run", correct_gate="agree-frozen"))
+    assert (t.coteach.correct_gate, t.coteach.agree_floor, t.coteach.agree_margin) == ("agree-frozen", 0.05, 0.1)
+
+
 def test_mine_pool_flag_and_its_limits(tmp_path):
     """``--mine-pool`` is off by default, an integer reaches the config, ``off`` is None; it needs ``mine_conf`` and
     a whole number of epochs >= 1, else a clear error naming the key."""

@@ -231,8 +231,10 @@ class CoTeachConfig:
         _in("object_reduce", REDUCES)
         _in("drop_obj", DROP_OBJ)
         _in("drop_terms", DROP_TERMS)
+        derived = self.__dict__.setdefault("_derived", {})  # key -> the value validate filled in for an unset key
         if self.rate_cap is None:  # the memory's budget: drop only what its means separate (benchmarks/README.md)
             self.rate_cap = "mixture" if self.select_memory is not None and self.coteach_mode == "per-object" else "none"
+            derived["rate_cap"] = self.rate_cap
         _in("rate_cap", RATE_CAPS)
         _in("select_balance", BALANCES)
         _in("drop_rule", DROP_RULES)
@@ -256,8 +258,10 @@ class CoTeachConfig:
                 raise ValueError(f"coteach key '{k}' must be in [0, 1], got {getattr(self, k)}")
         _in("correct_gate", CORRECT_GATES)
         floor, margin = AGREE_DEFAULTS.get(self.correct_gate, AGREE_DEFAULTS["agree"])
-        self.agree_floor = floor if self.agree_floor is None else float(self.agree_floor)
-        self.agree_margin = margin if self.agree_margin is None else float(self.agree_margin)
+        for key, default in (("agree_floor", floor), ("agree_margin", margin)):
+            if getattr(self, key) is None:
+                derived[key] = default
+            setattr(self, key, default if getattr(self, key) is None else float(getattr(self, key)))
         if not 0.0 < float(self.agree_margin) <= 1.0:
             raise ValueError(f"coteach key 'agree_margin' must be in (0, 1], got {self.agree_margin}")
         if not 0.0 <= float(self.agree_floor) < 1.0:
@@ -311,6 +315,13 @@ class CoTeachConfig:
     def to_dict(self) -> dict[str, Any]:
         """Plain dict of all fields (saved next to the run and inside checkpoints)."""
         return dataclasses.asdict(self)
+
+    def given(self) -> dict[str, Any]:
+        """``to_dict`` without the values ``validate`` filled in for unset keys (``rate_cap``, ``agree_floor``,
+        ``agree_margin``), so that merging other keys into it and building anew resolves those for the new settings,
+        e.g. the ``agree-frozen`` gate's own floor when an override switches the gate."""
+        derived = self.__dict__.get("_derived", {})
+        return {k: v for k, v in self.to_dict().items() if not (k in derived and derived[k] == v)}
 
     @classmethod
     def keys(cls) -> set[str]:

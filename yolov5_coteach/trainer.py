@@ -163,7 +163,7 @@ class CoTeachTrainer(DetectionTrainer):
         """Split co-teaching keys off, validate them, and initialise the upstream trainer."""
         ul, ct = split_overrides(dict(overrides or {}))
         if coteach is not None:
-            ct = {**(coteach.to_dict() if isinstance(coteach, CoTeachConfig) else dict(coteach)), **ct}
+            ct = {**(coteach.given() if isinstance(coteach, CoTeachConfig) else dict(coteach)), **ct}
         if ul.get("resume"):
             saved = _read_coteach_from_ckpt(ul["resume"])
             if saved is not None:
