@@ -179,8 +179,8 @@ def environment_changes(out: Path) -> list[str]:
 _PEERLESS = ("coteach_mode", "box_gains", "obj", "anchor_t", "autoanchor", "cpu_threads", "soft_min_score")
 # settings of an option that nothing reads while the option is off (0, None, "none", False)
 _GATED = {"class_conf": "class_correct", "correct_conf": "box_correct", "correct_gate": "box_correct",
-          "agree_margin": "box_correct", "agree_floor": "box_correct", "score_follows_box": "box_correct",
-          "judge_epoch": "select_judges", "review_conf": "review"}
+          "agree_margin": "box_correct", "agree_floor": "box_correct", "judge_epoch": "select_judges",
+          "review_conf": "review"}
 
 
 def stale_keys(out: Path, flags: list[str], epochs: int) -> list[str]:

@@ -24,7 +24,6 @@ def test_defaults_are_the_papers():
         ({"sel_cls": -1}, "sel_cls"),
         ({"agree_floor": 1.0}, "agree_floor"),
         ({"correct_gate": "frozen"}, "correct_gate"),
-        ({"score_follows_box": 2}, "score_follows_box"),
         ({"select_judges": "min"}, "select_judges"),
         ({"judge_epoch": 0}, "judge_epoch"),
         ({"class_conf": 1.5}, "class_conf"),
@@ -167,20 +166,6 @@ def test_a_config_object_with_overrides_resolves_the_derived_keys_for_the_new_se
         model="yolov5n.yaml", data=str(tiny_demo), epochs=1, imgsz=64, device="cpu", workers=0, plots=False,
         project=str(tmp_path), name="run", correct_gate="agree-frozen"))
     assert (t.coteach.correct_gate, t.coteach.agree_floor, t.coteach.agree_margin) == ("agree-frozen", 0.05, 0.1)
-
-
-def test_score_follows_box_flag(tmp_path):
-    """``--score-follows-box`` is off unless given; 1 and 0 reach the config as true and false."""
-    from yolov5_coteach.cli import get_args_parser, resolve_overrides
-
-    d = tmp_path / "d.yaml"
-    d.write_text("names: {0: a}\n")
-    parse = get_args_parser().parse_args
-    assert CoTeachConfig().score_follows_box is False
-    assert "score_follows_box" not in resolve_overrides(parse(["--data", str(d)]))
-    for v, want in (("1", True), ("0", False)):
-        ov = resolve_overrides(parse(["--data", str(d), "--score-follows-box", v]))
-        assert CoTeachConfig(**split_overrides(ov)[1]).score_follows_box is want
 
 
 def test_mine_pool_flag_and_its_limits(tmp_path):

@@ -88,34 +88,6 @@ def test_anchor_free_targets_round_trip_through_normalised_boxes():
     assert ((prob > 0) & (prob < 1)).all()
 
 
-def test_anchor_free_score_targets_follow_the_moved_box():
-    """``rescore_targets`` is the assigner's IoU-aware score target against the current box target: against the label
-    itself it gives back Ultralytics' own targets; against a box one positive predicts exactly, the object's best
-    target is that positive's CIoU, 1.0, whatever the label's; objects not moved keep theirs, and so does the class."""
-    from tests.test_loss import decoded_and_assigned
-
-    _, fam, batch, d, a = decoded_and_assigned()
-    labels = batch["cls"].view(-1).long()
-    before = a.target_scores.clone()
-    assert before[a.fg].sum() > 0  # the check below is not one of zeros
-    fam.rescore_targets(d, a, labels, torch.ones(a.n_targets, dtype=torch.bool))
-    assert torch.allclose(a.target_scores, before, atol=1e-5)
-    before = a.target_scores.clone()
-    boxes, _ = fam.peer_boxes(d, a, batch)
-    xywh = batch["bboxes"]
-    new = torch.cat([xywh[:, :2] - xywh[:, 2:] / 2, xywh[:, :2] + xywh[:, 2:] / 2], 1)
-    row = int(a.fg_rows[0])
-    new[row] = boxes[0]  # object `row` moves onto its first positive's own prediction
-    moved = torch.arange(a.n_targets) == row
-    fam.set_target_boxes(d, a, new, moved)
-    fam.rescore_targets(d, a, labels, moved)
-    ts, rows = a.target_scores[a.fg], a.fg_rows
-    assert abs(float(ts[rows == row].sum(-1).max()) - 1.0) < 1e-4
-    assert float(before[a.fg][rows == row].sum(-1).max()) < 0.9  # the label's fit was worse: the target rose
-    assert torch.equal(ts[rows != row], before[a.fg][rows != row])
-    assert (ts[rows == row].argmax(-1) == labels[row]).all()
-
-
 def test_anchor_head_targets_round_trip_in_each_positive_frame():
     from tests.test_anchor import _batch, _model
     from yolov5_coteach.anchor.loss import AnchorLoss
@@ -179,26 +151,6 @@ def test_criterion_moves_boxes_only_where_the_peer_sees_them():
     a = captured["a"]
     want = (label + 0.9 * (shifted - label))[a.fg_rows] * 64
     assert torch.allclose(a.target_bboxes[a.fg], want, atol=1e-3)
-    # score_follows_box: each moved object's score targets are now the assigner's s^α·CIoU^β, normalised to the
-    # object's best CIoU, against the moved box, not the label; off, they stay the label's
-    for follows in (False, True):
-        crit = CoTeachCriterion(AnchorFreeLoss(f), AnchorFreeLoss(g),
-                                CoTeachConfig(box_correct=1.0, noise_rate=0.2, score_follows_box=follows))
-        crit.rate = 0.2
-        crit.loss_g.peer_boxes = g_sees
-        crit.loss_f.masked_loss = lambda d, a, *rest, o=crit.loss_f.masked_loss: (captured.update(a=a, d=d), o(d, a, *rest))[1]
-        crit(f(batch["img"]), g(batch["img"]), batch)
-        a, d = captured["a"], captured["d"]
-        tal = crit.loss_f.assigner
-        pred = (d.pred_bboxes * d.stride_tensor)[a.fg].detach()
-        iou = bbox_iou(a.target_bboxes[a.fg], pred, xywh=False, CIoU=True).view(-1).clamp(0)
-        s = d.pred_scores[a.fg].detach().sigmoid()[torch.arange(len(iou)), batch["cls"].view(-1).long()[a.fg_rows]]
-        align = s ** tal.alpha * iou ** tal.beta
-        want = torch.zeros_like(iou)
-        for r in a.fg_rows.unique():
-            j = a.fg_rows == r
-            want[j] = align[j] * iou[j].max() / (align[j].max() + tal.eps)
-        assert torch.allclose(a.target_scores[a.fg].sum(-1), want, rtol=1e-3, atol=1e-9) == follows
 
 
 def test_class_correction_in_both_families():

@@ -73,9 +73,6 @@ def get_args_parser() -> argparse.ArgumentParser:
                         "frozen snapshots of the pair (taken when the forget rate reaches r̂) do so, moving toward them "
                         "(a gap under agree_floor moves nothing, full strength at agree_floor + agree_margin: 0.1 and "
                         "0.1 for agree-frozen, 0.0 and 0.2 for the live gates, unless given with --set)")
-    p.add_argument("--score-follows-box", type=int, choices=(0, 1), default=None,
-                   help="box correction, anchor-free head: 1 recomputes a moved box's score target against the moved "
-                        "box (the assigner's IoU-aware target), 0 (default) keeps the label's")
     p.add_argument("--select-judges", choices=("none", "max"), default=None,
                    help="beyond the paper: 'max' ranks each object by the larger of its peer's and its peer's frozen "
                         "judge's class-centred score (judges: snapshots of both EMA models, see --judge-epoch), so a "
@@ -182,9 +179,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "relabel_conf": args.relabel_conf, "rebox_conf": args.rebox_conf,
         "select_balance": args.select_balance, "mine_conf": args.mine_conf, "mine_pool": args.mine_pool,
         "drop_rule": args.drop_rule, "box_gains": args.box_gains, "correct_gate": args.correct_gate,
-        "select_judges": args.select_judges,
-        "judge_epoch": args.judge_epoch, "select_memory": args.select_memory,
-        "score_follows_box": None if args.score_follows_box is None else bool(args.score_follows_box),
+        "select_judges": args.select_judges, "judge_epoch": args.judge_epoch, "select_memory": args.select_memory,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
     ov.update({k: None for k in ("missed_conf", "mine_conf", "mine_pool", "select_memory", "relabel_conf",

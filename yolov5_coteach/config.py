@@ -69,11 +69,6 @@ class CoTeachConfig:
             judges never learn from the moved targets, so the gate cannot feed itself). ``agree_floor``: a gap up to
             this moves nothing (the weight is ``min(1, (gap − floor) / margin)``). Unset, both come from the gate
             (``AGREE_DEFAULTS``): floor 0.1 and margin 0.1 for ``agree-frozen``, 0.0 and 0.2 otherwise.
-        score_follows_box: beyond the paper (issue 12), anchor-free head: where box correction moves a box, the
-            score target of its positives is recomputed as the task-aligned assigner computes it (``s^α · IoU^β``,
-            scaled so that the object's best positive gets its best IoU), with the IoU taken against the moved box
-            instead of the label. Off, the score still reads how well the predictions fit the loose label. The anchor
-            head's objectness target is the IoU with the box target at loss time, so it follows the moved box always.
         select_judges, judge_epoch: beyond the paper (issue 12): ``max`` ranks each candidate (per-object mode) by
             the larger of two ranks in the mini-batch, each of a score divided by its class's median: its peer's, and
             that of the peer's *judge*, a frozen snapshot of the peer's EMA model taken at the start of epoch
@@ -188,8 +183,6 @@ class CoTeachConfig:
     agree_margin: float | None = None  # box correction, agree gates: the IoU gap above the floor at which the full
     #                                    strength is reached; None: the gate's own (AGREE_DEFAULTS)
     agree_floor: float | None = None  # box correction, agree gates: a gap up to this moves nothing; None: the gate's own
-    score_follows_box: bool = False  # box correction, anchor-free head: a moved box's score target is its positives'
-    #                                  task-aligned IoU with the moved box, not with the label (the anchor head's is)
     select_judges: str = "none"  # per-object selection: none (the live peer ranks) | max (the live peer's or the
     #                              frozen judge's rank of the class-centred score, whichever is worse)
     judge_epoch: int | None = None  # epoch whose start freezes the judges; None: when the forget rate reaches r̂
@@ -273,9 +266,6 @@ class CoTeachConfig:
             raise ValueError(f"coteach key 'agree_margin' must be in (0, 1], got {self.agree_margin}")
         if not 0.0 <= float(self.agree_floor) < 1.0:
             raise ValueError(f"coteach key 'agree_floor' must be in [0, 1), got {self.agree_floor}")
-        if not isinstance(self.score_follows_box, bool) and self.score_follows_box not in (0, 1):
-            raise ValueError(f"coteach key 'score_follows_box' must be true or false, got {self.score_follows_box!r}")
-        self.score_follows_box = bool(self.score_follows_box)
         _in("select_judges", SELECT_JUDGES)
         if self.judge_epoch is not None and int(self.judge_epoch) < 1:
             raise ValueError(f"coteach key 'judge_epoch' must be >= 1 (or None), got {self.judge_epoch}")

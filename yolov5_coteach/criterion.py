@@ -291,18 +291,11 @@ class CoTeachCriterion:
                 new = blend(t, (jf + jg) / 2, w)
             else:
                 new, moved = self._peer_corrected(batch, label, strength, fam, d, a, peer_fam, d_peer)
-            self._move_boxes(batch, fam, d, a, new, moved)
+            fam.set_target_boxes(d, a, new, moved)
             shares.append(float(moved.float().mean()) if len(moved) else 0.0)
         self.moved_share = shares[-1] if shares else 0.0
         self.moved_sum += sum(shares) / max(len(shares), 1)
         self.moved_n += 1
-
-    def _move_boxes(self, batch, fam, d, a, new, moved) -> None:
-        """Set the box targets of ``moved`` objects to ``new``; with ``score_follows_box`` their score targets are
-        recomputed against the moved boxes (the anchor head's objectness target follows its box target anyway)."""
-        fam.set_target_boxes(d, a, new, moved)
-        if self.cfg.score_follows_box and not fam.has_objectness:
-            fam.rescore_targets(d, a, _box_classes(batch["cls"], a.fg.device), moved)
 
     def _peer_corrected(self, batch, label, strength, fam, d, a, peer_fam, d_peer):
         """One model's box targets under the live gates (``conf``, ``agree``, ``agree-median``): toward its peer."""
@@ -394,7 +387,7 @@ class CoTeachCriterion:
             new, moved = rebox_dropped(label.to(own.device), dropped, own, own_c, peer, peer_c,
                                        float(self.cfg.rebox_conf))
             if moved.any():
-                self._move_boxes(batch, fam, d, a, new, moved)
+                fam.set_target_boxes(d, a, new, moved)
                 k = k.clone()
                 k[a.fg] = k[a.fg] | moved[rows]
                 self.reboxed += int(moved.sum())

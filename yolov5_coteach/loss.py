@@ -175,32 +175,6 @@ class AnchorFreeLoss(v8DetectionLoss):
         return a
 
     @torch.no_grad()
-    def rescore_targets(self, d: Decoded, a: Assignment, labels: torch.Tensor, moved: torch.Tensor) -> Assignment:
-        """The score target of every positive of a ``moved`` object, recomputed as the task-aligned assigner computes
-        it (ultralytics/utils/tal.py, ``TaskAlignedAssigner.forward``) but against its current box target (the moved
-        box): ``s^α · CIoU^β``, scaled so that the object's best positive gets the object's best CIoU. The class
-        distribution of each target (one-hot, or soft) is kept; ``labels``: (N,) class of each target row."""
-        m = moved[a.fg_rows]
-        if not m.any():
-            return a
-        rows = a.fg_rows
-        pred = (d.pred_bboxes.detach() * d.stride_tensor)[a.fg].float()
-        iou = bbox_iou(a.target_bboxes[a.fg].float(), pred, xywh=False, CIoU=True).squeeze(-1).clamp(0)
-        s = d.pred_scores.detach()[a.fg].float().sigmoid().gather(1, labels.to(rows.device)[rows][:, None]).view(-1)
-        align = s.pow(self.assigner.alpha) * iou.pow(self.assigner.beta)
-        best_iou = iou.new_zeros(a.n_targets).scatter_reduce(0, rows, iou, "amax")
-        best_align = align.new_zeros(a.n_targets).scatter_reduce(0, rows, align, "amax")
-        score = align * best_iou[rows] / (best_align[rows] + self.assigner.eps)
-        ts = a.target_scores.clone()
-        cur = ts[a.fg].float()
-        mass = cur.sum(-1, keepdim=True)
-        onehot = F.one_hot(labels.to(rows.device)[rows], cur.shape[-1]).float()
-        dist = torch.where(mass > 0, cur / mass.clamp(min=1e-12), onehot)
-        ts[a.fg] = torch.where(m[:, None], dist * score[:, None], cur).to(ts.dtype)
-        a.target_scores = ts
-        return a
-
-    @torch.no_grad()
     def peer_class_probs(self, d: Decoded, a: Assignment) -> torch.Tensor:
         """(M, C) ``d``'s class probabilities at ``a``'s positives (class correction)."""
         return d.pred_scores.detach()[a.fg].float().sigmoid()
