@@ -147,7 +147,8 @@ class CoTeachTrainer(DetectionTrainer):
         overrides (dict): Ultralytics keys and co-teaching keys together (``CoTeachConfig`` fields such as
             ``mode``, ``select``, ``noise_rate``, ``ramp_epochs``); ours are split off and never reach Ultralytics.
         _callbacks (dict, optional): Ultralytics callbacks.
-        coteach (CoTeachConfig | dict, optional): Co-teaching settings (keys in ``overrides`` win).
+        coteach (CoTeachConfig | dict, optional): Co-teaching settings (keys in ``overrides`` win; a config object's
+            values filled in for unset keys, ``CoTeachConfig.given``, are resolved again for the merged settings).
 
     Outputs in ``save_dir``: ``args.yaml`` and ``coteach.yaml`` (resolved settings), ``results.csv`` (both
     models' losses and metrics, ``rate`` and the kept shares ``keep_f``/``keep_g``), ``weights/{best,last}.pt``
