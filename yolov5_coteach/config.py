@@ -259,9 +259,10 @@ class CoTeachConfig:
         _in("correct_gate", CORRECT_GATES)
         floor, margin = AGREE_DEFAULTS.get(self.correct_gate, AGREE_DEFAULTS["agree"])
         for key, default in (("agree_floor", floor), ("agree_margin", margin)):
-            if getattr(self, key) is None:
-                derived[key] = default
-            setattr(self, key, default if getattr(self, key) is None else float(getattr(self, key)))
+            value = getattr(self, key)
+            if value is None:
+                value = derived[key] = default
+            setattr(self, key, float(value))
         if not 0.0 < float(self.agree_margin) <= 1.0:
             raise ValueError(f"coteach key 'agree_margin' must be in (0, 1], got {self.agree_margin}")
         if not 0.0 <= float(self.agree_floor) < 1.0:
@@ -341,7 +342,7 @@ class CoTeachConfig:
             d["coteach_mode"] = d.pop("mode")
         unknown = cls.unknown_keys(d)
         if unknown:
-            raise ValueError(f"unknown coteach keys {sorted(unknown)}; valid keys are {sorted(cls.keys())}")
+            raise ValueError(f"unknown coteach keys {unknown}; valid keys are {sorted(cls.keys())}")
         return cls(**d)
 
 
