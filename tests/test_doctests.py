@@ -5,7 +5,7 @@ import importlib
 
 import pytest
 
-PURE = ["selection", "schedule", "mining", "correction", "review"]
+PURE = ["selection", "schedule", "mining", "correction", "review", "mutual"]
 
 
 @pytest.mark.parametrize("name", PURE)

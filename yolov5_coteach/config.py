@@ -97,6 +97,9 @@ class CoTeachConfig:
             is then the box's extent, not the object (a loose box; ``correction.rebox_dropped``). ``None`` (the
             paper) ignores every dropped object. Runs after ``relabel_conf``. Per-object mode with ``drop_terms: all``
             only.
+        mutual: beyond the paper (issue 12): mutual learning; each model's predictions are also pulled toward its
+            peer's detached ones at every anchor (class scores, objectness, the anchor-free head's edge distributions
+            at its positives; ``mutual.py``), with this weight × the forget-rate ramp. 0 (the paper) turns it off.
         missed_conf: beyond the paper (issue 12): background anchors (anchor head: cells) where *both* models
             predict an object with confidence above this are left out of the background term, as a missed object
             there would be (never taught as background); ``None`` turns it off. Active once the forget rate is > 0.
@@ -194,6 +197,7 @@ class CoTeachConfig:
     mine_conf: float | None = 0.5  # add boxes both models detect above this and no label covers (paper: None, off)
     mine_pool: int | None = None  # mined boxes both EMA models find in this many epoch-start passes in a row join
     #                               the image's labels (off: None)
+    mutual: float = 0.0  # mutual learning: weight of the pull toward the peer's predictions (0 = off, the paper)
     review: bool = True  # pairs: write review.csv (every train box's verdict, confident unlabelled detections) at the end
     review_conf: float = 0.5  # review queue: confidence both models need for an unlabelled detection to be listed
     soft_min_score: float = 0.1  # soft mode: auto labels whose best class score is below this are not targets
@@ -278,6 +282,8 @@ class CoTeachConfig:
                 raise ValueError("coteach key 'select_memory' needs select: object and drop_terms: all (one score per "
                                  f"train box), got select: {self.select}, drop_terms: {self.drop_terms}")
             self.select_memory = float(self.select_memory)
+        if not 0.0 <= float(self.mutual) <= 10.0:
+            raise ValueError(f"coteach key 'mutual' must be in [0, 10] (0 = off), got {self.mutual}")
         for key in ("missed_conf", "mine_conf", "relabel_conf", "rebox_conf"):
             v = getattr(self, key)
             if v is not None and not 0.0 < float(v) < 1.0:

@@ -466,6 +466,11 @@ class CoTeachCriterion:
         # keep_cls only when split: a family without it (the interface before drop_terms) still works for "all"
         loss_f, items_f = lf_fam.masked_loss(d_f, a_f, keep_f, ignore_f, *([cls_f] if cls_f is not None else []))
         loss_g, items_g = lg_fam.masked_loss(d_g, a_g, keep_g, ignore_g, *([cls_g] if cls_g is not None else []))
+        if self.rate > 0 and self.cfg.mutual > 0:  # each model also learns from its peer's predictions
+            ramp = min(1.0, self.rate / self.cfg.noise_rate) if self.cfg.noise_rate > 0 else 1.0
+            w = float(self.cfg.mutual) * ramp
+            loss_f = loss_f + w * lf_fam.mutual_loss(d_f, d_g, a_f)
+            loss_g = loss_g + w * lg_fam.mutual_loss(d_g, d_f, a_g)
         items = dict(items_f)
         items.update({f"g_{k}": v for k, v in items_g.items()})
         # the kept share: of positives with every term kept (split: a positive losing only one group counts as half)

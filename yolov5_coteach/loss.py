@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 
 from .ignore_regions import points_in_regions, regions_to_pixels
+from .mutual import bernoulli_kl, categorical_kl
 from .compat import DFLoss, bbox2dist, bbox_iou, is_end2end_head, make_anchors, v8DetectionLoss
 
 
@@ -320,6 +321,24 @@ class AnchorFreeLoss(v8DetectionLoss):
         loss[1] *= self.hyp.cls
         loss[2] *= self.hyp.dfl
         return loss, dict(zip(self.loss_names, loss.detach()))
+
+    def mutual_loss(self, d: Decoded, peer: Decoded, a: Assignment) -> torch.Tensor:
+        """(3,) box, cls, dfl terms pulling ``d`` toward its ``peer``'s detached predictions (``mutual.py``).
+
+        cls: the Bernoulli KL of every anchor's class scores, summed like the BCE; dfl: the KL of the four edge
+        distributions at this model's positives, weighted by their target score like the DFL term. Both are
+        normalised by the target-score mass and carry the cls / dfl gains; the box term is 0 (the edges are the
+        DFL term's). Zero where the two models agree.
+        """
+        tss = a.target_scores.sum().clamp(min=1)
+        loss = torch.zeros(3, device=self.device)
+        loss[1] = bernoulli_kl(d.pred_scores, peer.pred_scores).sum() / tss * self.hyp.cls
+        if self.use_dfl and a.fg.any():
+            w = a.target_scores.sum(-1)[a.fg]  # (M,)
+            kl = categorical_kl(d.pred_distri[a.fg].view(-1, 4, self.reg_max),
+                                peer.pred_distri[a.fg].view(-1, 4, self.reg_max)).mean(-1)
+            loss[2] = (kl * w).sum() / tss * self.hyp.dfl
+        return loss
 
     def __call__(self, preds, batch):
         """Upstream-compatible call: full loss x batch size and items, nothing dropped."""

@@ -25,6 +25,7 @@ from torch import nn
 
 from ..compat import bbox_iou
 from ..ignore_regions import points_in_regions, regions_to_pixels
+from ..mutual import bernoulli_kl
 
 UPSTREAM_HYP = {"obj": 0.7, "anchor_t": 4.0, "obj_pw": 1.0, "cls_pw": 1.0}  # hyp.scratch-high values not in Ultralytics
 BALANCE = {3: [4.0, 1.0, 0.4]}  # objectness weight per level (P3-P5); upstream's default for other level counts below
@@ -450,3 +451,19 @@ class AnchorLoss(ComputeLoss):
         lcls *= self.cls_gain
         loss = torch.cat((lbox, lobj, lcls))
         return loss, dict(zip(self.loss_names, loss.detach()))
+
+    def mutual_loss(self, p, peer, a: AnchorAssignment) -> torch.Tensor:
+        """(3,) box, obj, cls terms pulling ``p`` toward its ``peer``'s detached predictions (``mutual.py``).
+
+        obj: the Bernoulli KL of every cell's objectness, a mean per level with the level's balance, as the
+        objectness BCE; cls: the KL of the class scores at the positives, a mean per level, as the class BCE (none
+        for one class). The box term is 0. Gains as the loss's; zero where the two models agree.
+        """
+        lobj, lcls = torch.zeros(1, device=self.device), torch.zeros(1, device=self.device)
+        for i, pi, ps in self._level_preds(p, a):
+            qi = peer[i]
+            lobj += bernoulli_kl(pi[..., 4], qi[..., 4]).mean() * self.balance[i]
+            if self.nc > 1 and ps.shape[0]:
+                b, an, gj, gi = a.pos.indices[i]
+                lcls += bernoulli_kl(ps[:, 5:], qi[b, an, gj, gi][:, 5:]).mean()
+        return torch.cat((torch.zeros(1, device=self.device), lobj * self.obj_gain, lcls * self.cls_gain))
