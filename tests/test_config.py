@@ -185,3 +185,14 @@ def test_mine_pool_flag_and_its_limits(tmp_path):
     for bad in ({"mine_pool": 0}, {"mine_pool": 1.5}, {"mine_pool": True}, {"mine_pool": 2, "mine_conf": None}):
         with pytest.raises(ValueError, match="mine_pool"):
             CoTeachConfig(**bad)
+
+
+def test_mutual_flag_reaches_the_config_and_is_off_by_default(tmp_path):
+    from yolov5_coteach.cli import get_args_parser, resolve_overrides
+
+    d = tmp_path / "d.yaml"
+    d.write_text("names: {0: a}\n")
+    parse = get_args_parser().parse_args
+    assert CoTeachConfig(**split_overrides(resolve_overrides(parse(["--data", str(d)])))[1]).mutual == 0.0
+    ov = resolve_overrides(parse(["--data", str(d), "--mutual", "0.5"]))
+    assert CoTeachConfig(**split_overrides(ov)[1]).mutual == 0.5

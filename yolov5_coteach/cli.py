@@ -107,6 +107,10 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="beyond the paper: objects both EMA models find (at --mine-conf, no label covering them) on "
                         "the unaugmented train images in this many epoch-start passes in a row join the image's labels "
                         "until a pass misses them; off by default ('off' turns a hyp's value off)")
+    p.add_argument("--mutual", type=float, default=None,
+                   help="beyond the paper: mutual learning, each model's predictions pulled toward its peer's (class "
+                        "scores, objectness, box-edge distributions) with this weight, ramped like the forget rate; "
+                        "0 = off (the paper), the default")
     p.add_argument("--rate-cap", choices=("none", "mixture"), default=None,
                    help="beyond the paper: 'mixture' caps each epoch's forget rate by the share of a separated "
                         "high-loss mode of the previous epoch's selection scores (0 without one); with "
@@ -180,6 +184,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "select_balance": args.select_balance, "mine_conf": args.mine_conf, "mine_pool": args.mine_pool,
         "drop_rule": args.drop_rule, "box_gains": args.box_gains, "correct_gate": args.correct_gate,
         "select_judges": args.select_judges, "judge_epoch": args.judge_epoch, "select_memory": args.select_memory,
+        "mutual": args.mutual,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
     ov.update({k: None for k in ("missed_conf", "mine_conf", "mine_pool", "select_memory", "relabel_conf",
