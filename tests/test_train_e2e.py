@@ -521,3 +521,12 @@ def test_mine_pool_trains_with_workers_and_logs_its_columns(tiny_demo, tmp_path)
     for k in ("train/pooled", "noise/pool_boxes", "noise/pool_precision", "noise/pool_recall"):
         assert k in rows[0], k
     assert int(float(rows[-1]["train/pooled"])) == t.pooled == sum(len(v) for v in t.train_loader.dataset.mined_pool.values())
+
+
+@pytest.mark.parametrize("cfg", ["yolov5n.yaml", "yolov5n-anchor.yaml"])
+def test_mutual_learning_trains_both_heads(tiny_demo, tmp_path, cfg):
+    """``--mutual``: a real pair of either head trains with the peer term on (forget rate > 0 from epoch 1)."""
+    t = run(tmp_path, tiny_demo, "--epochs", "1", "--name", "mutual", "--cfg", cfg, "--mutual", "1")
+    assert float(t.model.rate) > 0 and np.isfinite(float(t.loss))
+    assert yaml.safe_load((t.save_dir / "coteach.yaml").read_text())["mutual"] == 1.0
+    assert t.best.is_file() and t.best_g.is_file()
