@@ -114,3 +114,35 @@ def test_criterion_adds_the_ramped_term_once_the_forget_rate_is_on():
 def test_mutual_out_of_range_is_refused(value):
     with pytest.raises(ValueError, match="'mutual'"):
         CoTeachConfig(mutual=value)
+
+
+def test_background_only_leaves_this_models_positives_to_their_labels():
+    from yolov5_coteach.anchor.loss import AnchorLoss
+
+    f, g = make_model(0), make_model(1)
+    fam = AnchorFreeLoss(f)
+    batch = make_batch()
+    d_f, d_g = fam.decode(f(batch["img"])), AnchorFreeLoss(g).decode(g(batch["img"]))
+    a = fam.assign(d_f, batch)
+    full, bg = fam.mutual_loss(d_f, d_g, a), fam.mutual_loss(d_f, d_g, a, "background")
+    tss = a.target_scores.sum().clamp(min=1)
+    on_fg = (bernoulli_kl(d_f.pred_scores, d_g.pred_scores) * a.fg[..., None]).sum() / tss * fam.hyp.cls
+    assert bg[1].item() == pytest.approx((full[1] - on_fg).item(), rel=1e-5) and bg[1] < full[1]
+    assert bg[2] == full[2]  # the edge term is not a class term: unchanged
+    # anchor head: no class term, objectness only off the positive cells
+    fa = anchor_model(3)
+    torch.manual_seed(1)
+    ga = type(fa)("yolov5n-anchor.yaml", nc=3, verbose=False)
+    ga.args = fa.args
+    ab = anchor_batch(3)
+    afam = AnchorLoss(fa)
+    p_f, p_g = afam.decode(fa(ab["img"])), afam.decode(ga(ab["img"]))
+    aa = afam.assign(p_f, ab)
+    m = afam.mutual_loss(p_f, p_g, aa, "background")
+    assert m[2] == 0 and 0 < m[1] < afam.mutual_loss(p_f, p_g, aa)[1]
+    b, an, gj, gi = aa.pos.indices[0]
+    q = [t.detach().clone() for t in p_g]
+    q[0][b[0], an[0], gj[0], gi[0], 4] += 5.0  # the peer changes its mind on a positive cell: nothing moves
+    assert afam.mutual_loss(p_f, q, aa, "background")[1].item() == pytest.approx(m[1].item(), rel=1e-6)
+    with pytest.raises(ValueError, match="mutual_where"):
+        CoTeachConfig(mutual_where="positives")

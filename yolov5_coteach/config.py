@@ -33,6 +33,7 @@ CORRECT_GATES = ("conf", "agree", "agree-median", "agree-frozen")
 AGREE_DEFAULTS = {"agree": (0.0, 0.2), "agree-median": (0.0, 0.2), "agree-frozen": (0.1, 0.1)}
 SELECT_JUDGES = ("none", "max")
 BOX_GAINS = ("noisy", "ultralytics")
+MUTUAL_WHERE = ("all", "background")
 BOX_TERMS = ("box", "dfl")  # where the object is: dropped together under drop_terms=split
 CLASS_TERMS = ("cls", "obj")  # what (and whether) it is
 
@@ -100,6 +101,8 @@ class CoTeachConfig:
         mutual: beyond the paper (issue 12): mutual learning; each model's predictions are also pulled toward its
             peer's detached ones at every anchor (class scores, objectness, the anchor-free head's edge distributions
             at its positives; ``mutual.py``), with this weight × the forget-rate ramp. 0 (the paper) turns it off.
+            ``mutual_where``: ``all`` (every anchor) or ``background`` (the class and objectness terms only where this
+            model has no positive, i.e. where the label says nothing is there; the edge term is unchanged).
         missed_conf: beyond the paper (issue 12): background anchors (anchor head: cells) where *both* models
             predict an object with confidence above this are left out of the background term, as a missed object
             there would be (never taught as background); ``None`` turns it off. Active once the forget rate is > 0.
@@ -198,6 +201,7 @@ class CoTeachConfig:
     mine_pool: int | None = None  # mined boxes both EMA models find in this many epoch-start passes in a row join
     #                               the image's labels (off: None)
     mutual: float = 0.0  # mutual learning: weight of the pull toward the peer's predictions (0 = off, the paper)
+    mutual_where: str = "all"  # mutual learning's class terms: all anchors | background (off this model's positives)
     review: bool = True  # pairs: write review.csv (every train box's verdict, confident unlabelled detections) at the end
     review_conf: float = 0.5  # review queue: confidence both models need for an unlabelled detection to be listed
     soft_min_score: float = 0.1  # soft mode: auto labels whose best class score is below this are not targets
@@ -282,6 +286,7 @@ class CoTeachConfig:
                 raise ValueError("coteach key 'select_memory' needs select: object and drop_terms: all (one score per "
                                  f"train box), got select: {self.select}, drop_terms: {self.drop_terms}")
             self.select_memory = float(self.select_memory)
+        _in("mutual_where", MUTUAL_WHERE)
         if not 0.0 <= float(self.mutual) <= 10.0:
             raise ValueError(f"coteach key 'mutual' must be in [0, 10] (0 = off), got {self.mutual}")
         for key in ("missed_conf", "mine_conf", "relabel_conf", "rebox_conf"):

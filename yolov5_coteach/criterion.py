@@ -469,8 +469,9 @@ class CoTeachCriterion:
         if self.rate > 0 and self.cfg.mutual > 0:  # each model also learns from its peer's predictions
             ramp = min(1.0, self.rate / self.cfg.noise_rate) if self.cfg.noise_rate > 0 else 1.0
             w = float(self.cfg.mutual) * ramp
-            loss_f = loss_f + w * lf_fam.mutual_loss(d_f, d_g, a_f)
-            loss_g = loss_g + w * lg_fam.mutual_loss(d_g, d_f, a_g)
+            where = self.cfg.mutual_where
+            loss_f = loss_f + w * lf_fam.mutual_loss(d_f, d_g, a_f, where)
+            loss_g = loss_g + w * lg_fam.mutual_loss(d_g, d_f, a_g, where)
         items = dict(items_f)
         items.update({f"g_{k}": v for k, v in items_g.items()})
         # the kept share: of positives with every term kept (split: a positive losing only one group counts as half)

@@ -322,17 +322,21 @@ class AnchorFreeLoss(v8DetectionLoss):
         loss[2] *= self.hyp.dfl
         return loss, dict(zip(self.loss_names, loss.detach()))
 
-    def mutual_loss(self, d: Decoded, peer: Decoded, a: Assignment) -> torch.Tensor:
+    def mutual_loss(self, d: Decoded, peer: Decoded, a: Assignment, where: str = "all") -> torch.Tensor:
         """(3,) box, cls, dfl terms pulling ``d`` toward its ``peer``'s detached predictions (``mutual.py``).
 
         cls: the Bernoulli KL of every anchor's class scores, summed like the BCE; dfl: the KL of the four edge
         distributions at this model's positives, weighted by their target score like the DFL term. Both are
         normalised by the target-score mass and carry the cls / dfl gains; the box term is 0 (the edges are the
-        DFL term's). Zero where the two models agree.
+        DFL term's). Zero where the two models agree. ``where="background"``: the class term only off this model's
+        positives (where the label says nothing is there).
         """
         tss = a.target_scores.sum().clamp(min=1)
         loss = torch.zeros(3, device=self.device)
-        loss[1] = bernoulli_kl(d.pred_scores, peer.pred_scores).sum() / tss * self.hyp.cls
+        kl = bernoulli_kl(d.pred_scores, peer.pred_scores)
+        if where == "background":
+            kl = kl * (~a.fg)[..., None].to(kl.dtype)
+        loss[1] = kl.sum() / tss * self.hyp.cls
         if self.use_dfl and a.fg.any():
             w = a.target_scores.sum(-1)[a.fg]  # (M,)
             kl = categorical_kl(d.pred_distri[a.fg].view(-1, 4, self.reg_max),

@@ -452,18 +452,24 @@ class AnchorLoss(ComputeLoss):
         loss = torch.cat((lbox, lobj, lcls))
         return loss, dict(zip(self.loss_names, loss.detach()))
 
-    def mutual_loss(self, p, peer, a: AnchorAssignment) -> torch.Tensor:
+    def mutual_loss(self, p, peer, a: AnchorAssignment, where: str = "all") -> torch.Tensor:
         """(3,) box, obj, cls terms pulling ``p`` toward its ``peer``'s detached predictions (``mutual.py``).
 
         obj: the Bernoulli KL of every cell's objectness, a mean per level with the level's balance, as the
         objectness BCE; cls: the KL of the class scores at the positives, a mean per level, as the class BCE (none
         for one class). The box term is 0. Gains as the loss's; zero where the two models agree.
+        ``where="background"``: objectness only at the cells that are no positive, and no class term.
         """
         lobj, lcls = torch.zeros(1, device=self.device), torch.zeros(1, device=self.device)
         for i, pi, ps in self._level_preds(p, a):
             qi = peer[i]
-            lobj += bernoulli_kl(pi[..., 4], qi[..., 4]).mean() * self.balance[i]
-            if self.nc > 1 and ps.shape[0]:
-                b, an, gj, gi = a.pos.indices[i]
+            b, an, gj, gi = a.pos.indices[i]
+            kl = bernoulli_kl(pi[..., 4], qi[..., 4])
+            if where == "background":
+                off = torch.ones_like(kl)
+                off[b, an, gj, gi] = 0.0
+                kl = kl * off
+            lobj += kl.mean() * self.balance[i]
+            if where == "all" and self.nc > 1 and ps.shape[0]:
                 lcls += bernoulli_kl(ps[:, 5:], qi[b, an, gj, gi][:, 5:]).mean()
         return torch.cat((torch.zeros(1, device=self.device), lobj * self.obj_gain, lcls * self.cls_gain))
