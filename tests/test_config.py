@@ -196,3 +196,6 @@ def test_mutual_flag_reaches_the_config_and_is_off_by_default(tmp_path):
     assert CoTeachConfig(**split_overrides(resolve_overrides(parse(["--data", str(d)])))[1]).mutual == 0.0
     ov = resolve_overrides(parse(["--data", str(d), "--mutual", "0.5"]))
     assert CoTeachConfig(**split_overrides(ov)[1]).mutual == 0.5
+    ov = resolve_overrides(parse(["--data", str(d), "--mutual", "1", "--mutual-where", "background"]))
+    assert CoTeachConfig(**split_overrides(ov)[1]).mutual_where == "background"
+    assert CoTeachConfig().mutual_where == "all"

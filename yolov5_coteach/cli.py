@@ -111,6 +111,10 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="beyond the paper: mutual learning, each model's predictions pulled toward its peer's (class "
                         "scores, objectness, box-edge distributions) with this weight, ramped like the forget rate; "
                         "0 = off (the paper), the default")
+    p.add_argument("--mutual-where", choices=("all", "background"), default=None,
+                   help="mutual learning: pull the class scores / objectness toward the peer's at every anchor ('all', "
+                        "the default) or only where this model has no positive ('background': where the label says "
+                        "nothing is there); the edge distributions are pulled at the positives either way")
     p.add_argument("--rate-cap", choices=("none", "mixture"), default=None,
                    help="beyond the paper: 'mixture' caps each epoch's forget rate by the share of a separated "
                         "high-loss mode of the previous epoch's selection scores (0 without one); with "
@@ -184,7 +188,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "select_balance": args.select_balance, "mine_conf": args.mine_conf, "mine_pool": args.mine_pool,
         "drop_rule": args.drop_rule, "box_gains": args.box_gains, "correct_gate": args.correct_gate,
         "select_judges": args.select_judges, "judge_epoch": args.judge_epoch, "select_memory": args.select_memory,
-        "mutual": args.mutual,
+        "mutual": args.mutual, "mutual_where": args.mutual_where,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
     ov.update({k: None for k in ("missed_conf", "mine_conf", "mine_pool", "select_memory", "relabel_conf",
