@@ -14,6 +14,29 @@ from yolov5_coteach.mutual import bernoulli_kl, categorical_kl
 from yolov5_coteach.pair import CoTeachPair
 
 
+def _free_pair():
+X
+    f, g = make_model(0), make_model(1)
+    fam = AnchorFreeLoss(f)
+    batch = make_batch()
+    d_f, d_g = fam.decode(f(batch["img"])), AnchorFreeLoss(g).decode(g(batch["img"]))
+    return f, g, fam, batch, d_f, d_g, fam.assign(d_f, batch)
+
+
+def _anchor_pair():
+    """Two anchor-head models (seeds 0, 1) on the anchor tests' batch: (f's family, f's and g's outputs, assignment)."""
+    from yolov5_coteach.anchor.loss import AnchorLoss
+
+    f = anchor_model(3)
+    torch.manual_seed(1)
+    g = type(f)("yolov5n-anchor.yaml", nc=3, verbose=False)
+    g.args = f.args
+    batch = anchor_batch(3)
+    fam = AnchorLoss(f)
+    p_f, p_g = fam.decode(f(batch["img"])), fam.decode(g(batch["img"]))
+    return fam, p_f, p_g, fam.assign(p_f, batch)
+
+
 def test_bernoulli_kl_by_hand_and_its_gradient_is_the_gap_of_the_probabilities():
     x = torch.tensor([0.0, 2.0, -1.0], requires_grad=True)
     y = torch.tensor([0.0, 0.0, 1.0], requires_grad=True)
@@ -40,11 +63,7 @@ def test_categorical_kl_by_hand_and_refuses_different_shapes():
 
 
 def test_anchor_free_term_is_zero_on_itself_and_trains_only_the_model_on_its_positives():
-    f, g = make_model(0), make_model(1)
-    fam = AnchorFreeLoss(f)
-    batch = make_batch()
-    d_f, d_g = fam.decode(f(batch["img"])), AnchorFreeLoss(g).decode(g(batch["img"]))
-    a = fam.assign(d_f, batch)
+    f, g, fam, _, d_f, d_g, a = _free_pair()
     assert torch.count_nonzero(fam.mutual_loss(d_f, d_f, a)) == 0
     m = fam.mutual_loss(d_f, d_g, a)
     assert m[0] == 0 and m[1] > 0 and m[2] > 0
@@ -65,16 +84,7 @@ def test_anchor_free_term_is_zero_on_itself_and_trains_only_the_model_on_its_pos
 
 
 def test_anchor_term_is_zero_on_itself_and_reads_objectness_everywhere_and_classes_at_positives():
-    from yolov5_coteach.anchor.loss import AnchorLoss
-
-    f = anchor_model(3)
-    torch.manual_seed(1)
-    g = type(f)("yolov5n-anchor.yaml", nc=3, verbose=False)
-    g.args = f.args
-    batch = anchor_batch(3)
-    fam = AnchorLoss(f)
-    p_f, p_g = fam.decode(f(batch["img"])), fam.decode(g(batch["img"]))
-    a = fam.assign(p_f, batch)
+    fam, p_f, p_g, a = _anchor_pair()
     assert torch.count_nonzero(fam.mutual_loss(p_f, p_f, a)) == 0
     m = fam.mutual_loss(p_f, p_g, a)
     assert m[0] == 0 and m[1] > 0 and m[2] > 0
@@ -117,27 +127,14 @@ def test_mutual_out_of_range_is_refused(value):
 
 
 def test_background_only_leaves_this_models_positives_to_their_labels():
-    from yolov5_coteach.anchor.loss import AnchorLoss
-
-    f, g = make_model(0), make_model(1)
-    fam = AnchorFreeLoss(f)
-    batch = make_batch()
-    d_f, d_g = fam.decode(f(batch["img"])), AnchorFreeLoss(g).decode(g(batch["img"]))
-    a = fam.assign(d_f, batch)
+    _, _, fam, _, d_f, d_g, a = _free_pair()
     full, bg = fam.mutual_loss(d_f, d_g, a), fam.mutual_loss(d_f, d_g, a, "background")
     tss = a.target_scores.sum().clamp(min=1)
     on_fg = (bernoulli_kl(d_f.pred_scores, d_g.pred_scores) * a.fg[..., None]).sum() / tss * fam.hyp.cls
     assert bg[1].item() == pytest.approx((full[1] - on_fg).item(), rel=1e-5) and bg[1] < full[1]
     assert bg[2] == full[2]  # the edge term is not a class term: unchanged
     # anchor head: no class term, objectness only off the positive cells
-    fa = anchor_model(3)
-    torch.manual_seed(1)
-    ga = type(fa)("yolov5n-anchor.yaml", nc=3, verbose=False)
-    ga.args = fa.args
-    ab = anchor_batch(3)
-    afam = AnchorLoss(fa)
-    p_f, p_g = afam.decode(fa(ab["img"])), afam.decode(ga(ab["img"]))
-    aa = afam.assign(p_f, ab)
+    afam, p_f, p_g, aa = _anchor_pair()
     m = afam.mutual_loss(p_f, p_g, aa, "background")
     assert m[2] == 0 and 0 < m[1] < afam.mutual_loss(p_f, p_g, aa)[1]
     b, an, gj, gi = aa.pos.indices[0]

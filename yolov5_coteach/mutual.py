@@ -23,6 +23,14 @@ import torch
 import torch.nn.functional as F
 
 
+def _peer(logits: torch.Tensor, peer_logits: torch.Tensor) -> torch.Tensor:
+    """The peer's logits, detached and in the model's dtype; refused when the two models' outputs differ in shape."""
+    if logits.shape != peer_logits.shape:
+        raise ValueError(f"mutual: the peers' predictions differ in shape, {tuple(logits.shape)} vs "
+                         f"{tuple(peer_logits.shape)} (mutual learning needs two models of the same architecture)")
+    return peer_logits.detach().to(logits.dtype)
+
+
 def bernoulli_kl(logits: torch.Tensor, peer_logits: torch.Tensor) -> torch.Tensor:
     """Elementwise ``KL(Bern(σ(peer)) ‖ Bern(σ(logits)))``; the peer side is detached.
 
@@ -30,10 +38,7 @@ def bernoulli_kl(logits: torch.Tensor, peer_logits: torch.Tensor) -> torch.Tenso
     >>> [round(v, 4) for v in bernoulli_kl(x, y).tolist()]  # equal: 0; σ(2) = 0.8808 vs 0.5: ln(.5/.8808)/2 + ln(.5/.1192)/2
     [0.0, 0.4338]
     """
-    if logits.shape != peer_logits.shape:
-        raise ValueError(f"mutual: the peers' predictions differ in shape, {tuple(logits.shape)} vs "
-                         f"{tuple(peer_logits.shape)} (mutual learning needs two models of the same architecture)")
-    y = peer_logits.detach().to(logits.dtype)
+    y = _peer(logits, peer_logits)
     q = y.sigmoid()
     return F.binary_cross_entropy_with_logits(logits, q, reduction="none") - F.binary_cross_entropy_with_logits(
         y, q, reduction="none")
@@ -46,8 +51,5 @@ def categorical_kl(logits: torch.Tensor, peer_logits: torch.Tensor, dim: int = -
     >>> round(float(categorical_kl(x, y)), 4)  # p = (0.1192, 0.8808) against q = (0.5, 0.5): Σ p ln(p / q)
     0.3278
     """
-    if logits.shape != peer_logits.shape:
-        raise ValueError(f"mutual: the peers' predictions differ in shape, {tuple(logits.shape)} vs "
-                         f"{tuple(peer_logits.shape)} (mutual learning needs two models of the same architecture)")
-    lp = peer_logits.detach().to(logits.dtype).log_softmax(dim)
+    lp = _peer(logits, peer_logits).log_softmax(dim)
     return (lp.exp() * (lp - logits.log_softmax(dim))).sum(dim)
