@@ -15,7 +15,7 @@ from yolov5_coteach.pair import CoTeachPair
 
 
 def _free_pair():
-X
+    """Two anchor-free models (seeds 0, 1) on ``make_batch()``: f, g, f's family, batch, both decoded, assignment."""
     f, g = make_model(0), make_model(1)
     fam = AnchorFreeLoss(f)
     batch = make_batch()
