@@ -92,9 +92,9 @@ def test_cli_mining_default_on_and_off(tmp_path):
         parse(["--data", str(d), "--mine-conf", "high"])
 
 
-@pytest.mark.parametrize("key", ["relabel_conf", "rebox_conf"])
+@pytest.mark.parametrize("key", ["relabel_conf", "rebox_conf", "extent_iou"])
 def test_dropped_box_rescue_flags_and_their_limits(tmp_path, key):
-    """``--relabel-conf`` / ``--rebox-conf`` are off by default, a number reaches the config, ``off`` is None; out of
+    """``--relabel-conf`` / ``--rebox-conf`` / ``--extent-iou`` are off by default, a number reaches the config, ``off`` is None; out of
     (0, 1) or with ``drop_terms: split`` (no whole-box verdict to undo) it is a clear error naming the key."""
     from yolov5_coteach.cli import get_args_parser, resolve_overrides
     from yolov5_coteach.config import split_overrides
@@ -110,6 +110,22 @@ def test_dropped_box_rescue_flags_and_their_limits(tmp_path, key):
     for bad in ({key: 1.0}, {key: 0.0}, {key: 0.5, "drop_terms": "split"}):
         with pytest.raises(ValueError, match=key):
             CoTeachConfig(**bad)
+
+
+def test_extent_conf_flag_and_its_limits(tmp_path):
+    from yolov5_coteach.cli import get_args_parser, resolve_overrides
+    from yolov5_coteach.config import split_overrides
+
+    d = tmp_path / "d.yaml"
+    d.write_text("names: {0: a}\n")
+    parse = get_args_parser().parse_args
+    assert CoTeachConfig().extent_conf == 0.5
+    ov = resolve_overrides(parse(["--data", str(d), "--extent-iou", "0.7", "--extent-conf", "0.4"]))
+    assert (CoTeachConfig(**split_overrides(ov)[1]).extent_iou, CoTeachConfig(**split_overrides(ov)[1]).extent_conf) == (
+        0.7, 0.4)
+    for bad in (0.0, 1.0):
+        with pytest.raises(ValueError, match="extent_conf"):
+            CoTeachConfig(extent_conf=bad)
 
 
 def test_class_correction_flags_reach_the_config(tmp_path):

@@ -571,6 +571,86 @@ def test_criterion_keeps_dropped_boxes_on_the_box_both_models_detect(family):
     assert not keep[a.fg].all() and crit.reboxed == 0 and not moves
 
 
+def test_confirmed_extents_by_hand():
+    from yolov5_coteach.correction import confirmed_extents
+
+    t = torch.tensor([[0.0, 0.0, 10.0, 10.0]]).repeat(6, 1)
+    own = torch.tensor([[0.0, 0, 10, 8]] * 6)  # IoU 0.8 with the label
+    peer = own.clone()
+    peer[3] = torch.tensor([0.0, 0, 10, 6])  # IoU 0.6: the peer's detection does not cover the label tightly
+    c_own = torch.tensor([0.9, 0.9, 0.4, 0.9, 0.9, 0.5])
+    c_peer = torch.tensor([0.6, 0.9, 0.9, 0.9, 0.9, 0.5])
+    dropped = torch.tensor([True, False, True, True, True, True])
+    own[4] = torch.tensor([20.0, 20, 30, 30])  # the model itself detects something elsewhere
+    # 0: dropped, both confident (0.9 / 0.6) and both at IoU 0.8: confirmed; 1: kept, nothing to confirm;
+    # 2: the model itself only at 0.4; 3: the peer at IoU 0.6; 4: the model's detection elsewhere; 5: 0.5 is enough
+    ok = confirmed_extents(t, dropped, own, c_own, peer, c_peer, min_conf=0.5, min_iou=0.7)
+    assert ok.tolist() == [True, False, False, False, False, True]
+    assert confirmed_extents(t, dropped, own, c_own, peer, c_peer, min_conf=0.5, min_iou=0.85).sum() == 0
+
+
+@pytest.mark.parametrize("family", ["anchor-free", "anchor"])
+def test_criterion_keeps_the_box_terms_of_dropped_boxes_both_models_detect(family):
+    from tests.test_anchor import _batch, _model
+    from tests.test_loss import make_batch, make_model
+    from yolov5_coteach.anchor.loss import AnchorLoss
+    from yolov5_coteach.config import CoTeachConfig
+    from yolov5_coteach.criterion import CoTeachCriterion
+    from yolov5_coteach.loss import AnchorFreeLoss
+
+    if family == "anchor":
+        f, g, batch, Fam = _model(3), _model(3), _batch(3), AnchorLoss
+    else:
+        f, g, batch, Fam = make_model(0), make_model(1), make_batch(), AnchorFreeLoss
+    label, shrunk = label_and_shrunk(batch)  # both models' detection: 80 % of each label's width, IoU 0.8
+
+    def run(extent_iou, conf):
+        cfg = CoTeachConfig(noise_rate=0.5, mine_conf=None, select_balance="none", extent_iou=extent_iou,
+                            class_correct=0.0)
+        crit = CoTeachCriterion(Fam(f), Fam(g), cfg)
+        crit.rate = 0.5  # half of the objects with positives are dropped for each model
+        seen = {}
+        for side in ("f", "g"):
+            fam = getattr(crit, f"loss_{side}")
+
+            def first(a):  # each object's first positive is its detection; the others weak and elsewhere
+                out = torch.ones(len(a.fg_rows), dtype=torch.bool)
+                out[1:] = a.fg_rows[1:] != a.fg_rows[:-1]
+                return out
+
+            fam.peer_boxes = lambda d, a, b: (torch.where(first(a)[:, None], shrunk[a.fg_rows], label[a.fg_rows] + 0.3),
+                                              torch.full((len(a.fg_rows),), 0.05))
+            fam.peer_confidence = lambda d, a: torch.where(first(a), conf, 0.05)
+            orig_loss = fam.masked_loss
+            fam.masked_loss = lambda d, a, keep, ignore=None, keep_cls=None, o=orig_loss, s=side: (
+                seen.setdefault(s, (a, keep, keep_cls)) and o(d, a, keep, ignore, keep_cls))
+        loss, _ = crit(f(batch["img"]), g(batch["img"]), batch)
+        return crit, seen, loss
+
+    from yolov5_coteach.correction import dropped_objects
+
+    crit, seen_off, off = run(None, 0.9)
+    a, keep, keep_cls = seen_off["f"]
+    assert not keep[a.fg].all() and keep_cls is None and crit.extents_kept == 0  # off: dropped boxes are ignored
+    n_dropped = sum(int(dropped_objects(k[a.fg], a.fg_rows, a.n_targets).sum()) for a, k, _ in seen_off.values())
+    crit, seen, on = run(0.7, 0.9)
+    for side in ("f", "g"):
+        a, box, cls = seen[side]
+        assert box[a.fg].all()  # every dropped object's box terms are back ...
+        assert torch.equal(cls[a.fg], seen_off[side][1][a.fg])  # ... its class terms: exactly the selection's verdict
+    assert crit.extents_kept == n_dropped  # f's and g's, each counted once
+    # (box, cls, dfl) per model, or (box, obj, cls) on the anchor head: only the box terms change
+    box_terms, class_terms = ([0, 2], [1]) if family == "anchor-free" else ([0], [1, 2])
+    for i in range(2):
+        assert not torch.allclose(on[[3 * i + j for j in box_terms]], off[[3 * i + j for j in box_terms]])
+        assert torch.allclose(on[[3 * i + j for j in class_terms]], off[[3 * i + j for j in class_terms]])
+    for extent_iou, conf in ((0.7, 0.3), (0.85, 0.9)):  # not confident enough / the detections not tight enough
+        crit, seen, loss = run(extent_iou, conf)
+        a, keep_again, keep_cls = seen["f"]
+        assert keep_cls is None and torch.equal(keep_again, keep) and crit.extents_kept == 0
+        assert torch.equal(loss, off)
+
+
 def test_best_positive_boxes_without_positives():
     from yolov5_coteach.correction import best_positive_boxes
 

@@ -97,6 +97,12 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="beyond the paper: a box the selection drops is kept, on the two models' mean box, where both "
                         "detect its labelled class with at least this probability and their boxes agree (loose "
                         "boxes); off by default")
+    p.add_argument("--extent-iou", type=_conf_or_off, default=None,
+                   help="beyond the paper: a box the selection drops keeps its box terms (its class stays ignored) "
+                        "where both models detect an object of any class on it (>= --extent-conf) covering it at "
+                        "this IoU (wrong-class boxes have the right extent); off by default")
+    p.add_argument("--extent-conf", type=float, default=None,
+                   help="--extent-iou: the confidence each model's detection needs, in any class (default 0.5)")
     p.add_argument("--missed-conf", type=_conf_or_off, default=None,
                    help="beyond the paper: background where both models see an object above this confidence is not "
                         "taught as background (missed objects); off by default ('off' turns a hyp's value off)")
@@ -185,6 +191,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "missed_conf": args.missed_conf, "box_correct": args.box_correct,
         "class_correct": args.class_correct, "class_conf": args.class_conf, "rate_cap": args.rate_cap,
         "relabel_conf": args.relabel_conf, "rebox_conf": args.rebox_conf,
+        "extent_iou": args.extent_iou, "extent_conf": args.extent_conf,
         "select_balance": args.select_balance, "mine_conf": args.mine_conf, "mine_pool": args.mine_pool,
         "drop_rule": args.drop_rule, "box_gains": args.box_gains, "correct_gate": args.correct_gate,
         "select_judges": args.select_judges, "judge_epoch": args.judge_epoch, "select_memory": args.select_memory,
@@ -192,7 +199,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
     ov.update({k: None for k in ("missed_conf", "mine_conf", "mine_pool", "select_memory", "relabel_conf",
-                                 "rebox_conf")
+                                 "rebox_conf", "extent_iou")
                if flags[k] == OFF})  # 'off' beats a hyp's value
     if args.exist_ok:
         ov["exist_ok"] = True

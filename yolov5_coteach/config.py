@@ -98,6 +98,13 @@ class CoTeachConfig:
             is then the box's extent, not the object (a loose box; ``correction.rebox_dropped``). ``None`` (the
             paper) ignores every dropped object. Runs after ``relabel_conf``. Per-object mode with ``drop_terms: all``
             only.
+        extent_iou, extent_conf: beyond the paper (issue 12): an object the selection drops keeps its *box* terms (its
+            class terms stay ignored) where each model's most confident positive on it, in any class, is at least
+            ``extent_conf`` and covers the label at IoU ≥ ``extent_iou`` (``correction.confirmed_extents``): both see
+            an object with that extent, so what is in doubt is its class (a wrong-class box) or nothing (a clean box
+            dropped for being hard). A hallucinated or loose box stays dropped whole. ``None`` (the paper) ignores
+            every dropped object whole. Runs after ``relabel_conf`` and ``rebox_conf``. Per-object mode with
+            ``drop_terms: all`` only.
         mutual: beyond the paper (issue 12): mutual learning; each model's predictions are also pulled toward its
             peer's detached ones at every anchor (class scores, objectness, the anchor-free head's edge distributions
             at its positives; ``mutual.py``), with this weight × the forget-rate ramp. 0 (the paper) turns it off.
@@ -196,6 +203,8 @@ class CoTeachConfig:
     #                                     scores over the run, decay β in (0, 1] (1: plain mean); None: this batch's
     relabel_conf: float | None = None  # keep a dropped box under the class both models give it above this (off)
     rebox_conf: float | None = None  # keep a dropped box on the pair's box where both detect its class above this
+    extent_iou: float | None = None  # keep a dropped box's box terms where both models' detections cover it this well
+    extent_conf: float = 0.5  # ... each detection's confidence in any class at least this
     missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
     mine_conf: float | None = 0.5  # add boxes both models detect above this and no label covers (paper: None, off)
     mine_pool: int | None = None  # mined boxes both EMA models find in this many epoch-start passes in a row join
@@ -289,7 +298,7 @@ class CoTeachConfig:
         _in("mutual_where", MUTUAL_WHERE)
         if not 0.0 <= float(self.mutual) <= 10.0:
             raise ValueError(f"coteach key 'mutual' must be in [0, 10] (0 = off), got {self.mutual}")
-        for key in ("missed_conf", "mine_conf", "relabel_conf", "rebox_conf"):
+        for key in ("missed_conf", "mine_conf", "relabel_conf", "rebox_conf", "extent_iou"):
             v = getattr(self, key)
             if v is not None and not 0.0 < float(v) < 1.0:
                 raise ValueError(f"coteach key '{key}' must be in (0, 1) or None, got {v}")
@@ -300,7 +309,9 @@ class CoTeachConfig:
             if self.mine_conf is None:
                 raise ValueError("coteach key 'mine_pool' needs mine_conf (the confidence both models need), got None")
             self.mine_pool = int(self.mine_pool)
-        for key in ("relabel_conf", "rebox_conf"):
+        if not 0.0 < float(self.extent_conf) < 1.0:
+            raise ValueError(f"coteach key 'extent_conf' must be in (0, 1), got {self.extent_conf}")
+        for key in ("relabel_conf", "rebox_conf", "extent_iou"):
             if getattr(self, key) is not None and self.coteach_mode == "per-object" and self.drop_terms != "all":
                 raise ValueError(f"coteach key '{key}' needs drop_terms: all (a box is dropped or kept whole), got "
                                  f"drop_terms: {self.drop_terms}")

@@ -298,3 +298,35 @@ def rebox_dropped(target: torch.Tensor, dropped: torch.Tensor, own_box: torch.Te
     moved = (dropped.bool() & (torch.minimum(own_conf, peer_conf) >= min_conf)
              & (iou(own_box.float(), peer_box.float()) >= agree_iou) & (iou(mean, target) >= min_iou))
     return torch.where(moved[:, None], mean, target), moved
+
+
+def confirmed_extents(target: torch.Tensor, dropped: torch.Tensor, own_box: torch.Tensor, own_conf: torch.Tensor,
+                      peer_box: torch.Tensor, peer_conf: torch.Tensor, min_conf: float = 0.5,
+                      min_iou: float = 0.7) -> torch.Tensor:
+    """(n,) bool, the dropped objects whose *extent* both models confirm (``extent_iou``).
+
+    A dropped box is ignored whole, but a wrong-class box has the right extent, and a clean box the selection drops
+    for being hard is right in both. Where each model's most confident positive on the object (``best_positive_boxes``
+    on its confidence in *any* class) is at least ``min_conf`` and its box covers the label at IoU ≥ ``min_iou``, both
+    see an object there with that extent: the box terms are kept, the class terms stay ignored (the class is what is
+    in doubt). A hallucinated box (nothing there to be confident of) or a loose one (the detections do not cover the
+    label tightly) stays dropped whole.
+
+    Args:
+        target (torch.Tensor): (n, 4) labelled boxes, xyxy.
+        dropped (torch.Tensor): (n,) bool, the objects the selection dropped (``dropped_objects``).
+        own_box, peer_box (torch.Tensor): (n, 4) each model's detection of each object, xyxy.
+        own_conf, peer_conf (torch.Tensor): (n,) each model's confidence there, in any class.
+        min_conf, min_iou: The gates above.
+
+    Examples:
+        >>> t = torch.tensor([[0.0, 0.0, 10.0, 10.0]]).repeat(3, 1)
+        >>> b = torch.tensor([[0.0, 0.0, 10.0, 9.0], [0.0, 0.0, 10.0, 9.0], [0.0, 0.0, 10.0, 6.0]])
+        >>> c = torch.tensor([0.9, 0.3, 0.9])
+        >>> confirmed_extents(t, torch.tensor([True, True, True]), b, c, b, c).tolist()  # IoU 0.9 / 0.9 / 0.6
+        [True, False, False]
+    """
+    iou = lambda u, v: bbox_iou(u, v, xywh=False).view(-1)  # row i with row i  # noqa: E731
+    target = target.float()
+    return (dropped.bool() & (torch.minimum(own_conf, peer_conf) >= min_conf)
+            & (iou(own_box.float(), target) >= min_iou) & (iou(peer_box.float(), target) >= min_iou))

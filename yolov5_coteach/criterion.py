@@ -14,6 +14,7 @@ from .correction import (
     agreement_weights,
     best_positive_boxes,
     blend,
+    confirmed_extents,
     corrected_classes,
     corrected_targets,
     dropped_objects,
@@ -130,6 +131,7 @@ class CoTeachCriterion:
         self.mined = 0  # boxes added by mining (mine_conf) since the trainer last reset it (each epoch)
         self.relabelled = 0  # dropped boxes kept under another class (relabel_conf), counted like ``mined``
         self.reboxed = 0  # dropped boxes kept on the pair's box (rebox_conf), likewise
+        self.extents_kept = 0  # dropped boxes whose box terms are kept (extent_iou), likewise
         self.class_corrected = 0  # class correction: box targets moved to another class (both models), likewise
         self.moved_share = 0.0  # box correction: share of the last side's objects moved in the last batch
         self.moved_sum, self.moved_n = 0.0, 0  # ... and the sum of the batches' shares and their count (each epoch)
@@ -394,6 +396,36 @@ class CoTeachCriterion:
             out.append(k)
         return out
 
+    def keep_extents(self, batch: dict, keep, *sides):
+        """``extent_iou``: each side's dropped objects whose extent both models confirm keep their box terms, their
+        class terms stay ignored (``correction.confirmed_extents``); returns each side's (box keep, class keep), the
+        class keep None where nothing was confirmed (then one mask governs every term, as without the option).
+
+        ``keep`` and ``sides`` as in ``relabel`` (which, with ``rebox``, runs first: what they keep is not dropped).
+        """
+        label = xywh2xyxy(batch["bboxes"].float())
+        out = []
+        for k, (fam, d, a, peer_fam, d_peer) in zip(keep, sides):
+            if k is None or a.n_targets == 0:
+                out.append((k, None))
+                continue
+            rows = a.fg_rows
+            own, own_c = best_positive_boxes(fam.peer_boxes(d, a, batch)[0], fam.peer_confidence(d, a), rows,
+                                             a.n_targets)
+            peer, peer_c = best_positive_boxes(peer_fam.peer_boxes(d_peer, a, batch)[0],
+                                               peer_fam.peer_confidence(d_peer, a), rows, a.n_targets)
+            dropped = dropped_objects(k[a.fg], rows, a.n_targets)
+            ok = confirmed_extents(label.to(own.device), dropped, own, own_c, peer, peer_c,
+                                   float(self.cfg.extent_conf), float(self.cfg.extent_iou))
+            if not ok.any():
+                out.append((k, None))
+                continue
+            box = k.clone()
+            box[a.fg] = k[a.fg] | ok[rows]
+            self.extents_kept += int(ok.sum())
+            out.append((box, k))
+        return out
+
     def __call__(self, preds_f, preds_g, batch: dict, judge_preds=None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Loss of both models on one mini-batch.
 
@@ -458,6 +490,10 @@ class CoTeachCriterion:
             if not read_only and self.cfg.rebox_conf is not None and self.cfg.coteach_mode == "per-object":
                 keep_f, keep_g = self.rebox(batch, (keep_f, keep_g), (lf_fam, d_f, a_f, lg_fam, d_g),
                                             (lg_fam, d_g, a_g, lf_fam, d_f))
+            if (not read_only and self.cfg.extent_iou is not None and self.cfg.coteach_mode == "per-object"
+                    and self.cfg.drop_terms == "all"):
+                (keep_f, cls_f), (keep_g, cls_g) = self.keep_extents(
+                    batch, (keep_f, keep_g), (lf_fam, d_f, a_f, lg_fam, d_g), (lg_fam, d_g, a_g, lf_fam, d_f))
         if self.rate > 0 and self.cfg.box_correct > 0:  # after the selection, which judges the labels as given
             self.correct_boxes(batch, (lf_fam, d_f, a_f, lg_fam, d_g), (lg_fam, d_g, a_g, lf_fam, d_f), judges=judges)
         if self.rate > 0 and self.cfg.class_correct > 0:

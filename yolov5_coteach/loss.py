@@ -180,6 +180,11 @@ class AnchorFreeLoss(v8DetectionLoss):
         """(M, C) ``d``'s class probabilities at ``a``'s positives (class correction)."""
         return d.pred_scores.detach()[a.fg].float().sigmoid()
 
+    def peer_confidence(self, d: Decoded, a: Assignment) -> torch.Tensor:
+        """(M,) ``d``'s confidence that an object of any class is at each of ``a``'s positives (its best class
+        probability; ``extent_iou``)."""
+        return self.peer_class_probs(d, a).amax(1)
+
     @staticmethod
     def set_class_targets(a: Assignment, targets: torch.Tensor, moved: torch.Tensor) -> Assignment:
         """Class targets of the positives of ``moved`` objects become ``alignment × targets[row]`` (soft)."""

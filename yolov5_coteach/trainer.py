@@ -443,6 +443,8 @@ class CoTeachTrainer(DetectionTrainer):
                 out[f"{prefix}/relabelled"] = int(getattr(unwrap_model(self.model).criterion, "relabelled", 0))
             if self.coteach.rebox_conf is not None:  # dropped boxes kept on the pair's box so far this epoch
                 out[f"{prefix}/reboxed"] = int(getattr(unwrap_model(self.model).criterion, "reboxed", 0))
+            if self.coteach.extent_iou is not None:  # dropped boxes whose box terms were kept so far this epoch
+                out[f"{prefix}/extents_kept"] = int(getattr(unwrap_model(self.model).criterion, "extents_kept", 0))
             if self.coteach.class_correct > 0:  # box targets moved to the class both models name, so far this epoch
                 crit = unwrap_model(self.model).criterion
                 out[f"{prefix}/class_corrected"] = int(getattr(crit, "class_corrected", 0))
@@ -731,7 +733,7 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
         refresh_mined_pool(trainer)
     if pair.criterion is not None:
         crit = pair.criterion  # counted per epoch
-        crit.mined = crit.relabelled = crit.reboxed = crit.class_corrected = 0
+        crit.mined = crit.relabelled = crit.reboxed = crit.extents_kept = crit.class_corrected = 0
         pair.criterion.moved_sum, pair.criterion.moved_n = 0.0, 0  # so is the share of moved boxes
 
 

@@ -302,6 +302,16 @@ class AnchorLoss(ComputeLoss):
         """(M, C) the judging model's class probabilities at ``a``'s positives (class correction)."""
         return torch.cat([ps.detach().float()[:, 5:].sigmoid() for _, _, ps in self._level_preds(p, a)])
 
+    def peer_confidence(self, p, a: AnchorAssignment) -> torch.Tensor:
+        """(M,) the judging model's confidence that an object of any class is at each of ``a``'s positives:
+        objectness × its best class probability (objectness alone with one class; ``extent_iou``)."""
+        out = []
+        for _, _, ps in self._level_preds(p, a):
+            ps = ps.detach().float()
+            c = ps[:, 4].sigmoid()
+            out.append(c * ps[:, 5:].sigmoid().amax(1) if self.nc > 1 else c)
+        return torch.cat(out)
+
     def set_class_targets(self, a: AnchorAssignment, targets: torch.Tensor, moved: torch.Tensor) -> AnchorAssignment:
         """Per target row soft class targets (``a.soft``): ``targets`` for ``moved`` objects, one-hot elsewhere (or
         the soft-distillation scores already there)."""
