@@ -11,7 +11,9 @@ best-overlapping detections name the same other class at ≥ ``--relabel-conf``:
 boxes how often that class is the true one), the same reading over every box, dropped or kept (``class_correct``:
 what ``--class-correct`` at ``--class-conf`` would rename on the final pair), what reboxing the dropped boxes would
 do (``--rebox-conf``, offline: a box either model drops that the review's ``rebox_*`` box would keep: per tag how
-many, and each tag's mean IoU with its clean box before and after), plus the share of confident unlabelled
+many, and each tag's mean IoU with its clean box before and after), which dropped boxes would keep their box terms
+(``--extent-iou``, offline: a box either model drops whose two best-overlapping detections, of any class, are each at
+≥ ``--extent-conf`` and cover it at IoU ≥ ``--extent-iou``: per tag how many), plus the share of confident unlabelled
 detections that are real missed objects.
 
     python benchmarks/why_dropped.py RUN_DIR DATASET_ROOT
@@ -40,7 +42,7 @@ def read_boxes(p: Path) -> list[tuple[float, ...]]:
     return [tuple(float(x) for x in ln.split()) for ln in p.read_text().splitlines() if ln.strip()] if p.exists() else []
 
 
-def analyse(run: Path, root: Path, relabel_conf: float = 0.5) -> dict:
+def analyse(run: Path, root: Path, relabel_conf: float = 0.5, extent_iou: float = 0.7, extent_conf: float = 0.5) -> dict:
     """Per-tag drop shares, IoU-to-clean of dropped vs kept loose boxes, and what the unlabelled detections are."""
     df = pd.read_csv(run / "review.csv")
     log = json.loads((root / "noise.json").read_text())["images"]
@@ -64,10 +66,12 @@ def analyse(run: Path, root: Path, relabel_conf: float = 0.5) -> dict:
                  if twin and "rebox_cx" in r and not pd.isna(r["rebox_cx"]) else float("nan"))
         reboxable = "rebox_cx" in r and not pd.isna(r["rebox_cx"])
         agreed = _agreed_class(r, relabel_conf)
+        extent = _confirmed_extent(r, extent_iou, extent_conf)
         rows.append({"tag": tags[j] if j < len(tags) else "?", "cls": int(r["cls"]),
                      "true_cls": int(kept_clean[j][0]) if twin else -1, "agreed_cls": agreed,
                      "dropped_f": bool(r["dropped_f"]), "dropped_g": bool(r["dropped_g"]),
                      "iou_clean": iou, "iou_fixed": fixed, "iou_rebox": rebox, "reboxable": reboxable,
+                     "extent": extent,
                      "fix_weight": float(r.get("fix_weight", float("nan")))})
     t = pd.DataFrame(rows)
     out = {"boxes": len(t), "by_tag": {}}
@@ -102,6 +106,12 @@ def analyse(run: Path, root: Path, relabel_conf: float = 0.5) -> dict:
                 row.update({"iou_clean_label": round(float(g.iou_clean[m].mean()), 3),
                             "iou_clean_rebox": round(float(g.iou_rebox[m].mean()), 3)})
             out["rebox"]["by_tag"][tag] = row
+    if {"det_iou_f", "det_iou_g"} <= set(df.columns):  # extent: only boxes either model drops keep their box terms
+        kept_box = t.extent & (t.dropped_f | t.dropped_g)
+        out["extent"] = {"iou": extent_iou, "conf": extent_conf,
+                         "by_tag": {tag: {"n": int(kept_box[g.index].sum()),
+                                          "of_dropped": int((g.dropped_f | g.dropped_g).sum())}
+                                    for tag, g in t.groupby("tag")}}
     un = df[df.kind == "unlabelled"]
     if len(un):  # is a confident unlabelled detection one of the missed objects?
         hit = 0
@@ -123,10 +133,23 @@ def _agreed_class(r, conf: float) -> int:
     return kf if kf == kg and min(cf, cg) >= conf else -1
 
 
+def _confirmed_extent(r, min_iou: float, min_conf: float) -> bool:
+    """Both models' best-overlapping detections of a label, whatever their class, at >= ``min_conf`` and covering it
+    at IoU >= ``min_iou`` (``correction.confirmed_extents`` on the final pair's detections)."""
+    try:
+        conf = min(float(r["det_conf_f"]), float(r["det_conf_g"]))
+        iou = min(float(r["det_iou_f"]), float(r["det_iou_g"]))
+    except (KeyError, TypeError, ValueError):
+        return False
+    return conf >= min_conf and iou >= min_iou  # NaN (no detection) compares False
+
+
 if __name__ == "__main__":
     p = argparse.ArgumentParser()
     p.add_argument("run", type=Path)
     p.add_argument("root", type=Path)
     p.add_argument("--relabel-conf", type=float, default=0.5, help="confidence both detections need (relabel reading)")
+    p.add_argument("--extent-iou", type=float, default=0.7, help="IoU both detections need (extent reading)")
+    p.add_argument("--extent-conf", type=float, default=0.5, help="confidence both detections need (extent reading)")
     a = p.parse_args()
-    print(json.dumps(analyse(a.run, a.root, a.relabel_conf), indent=1))
+    print(json.dumps(analyse(a.run, a.root, a.relabel_conf, a.extent_iou, a.extent_conf), indent=1))

@@ -70,3 +70,21 @@ def test_rebox_reading_counts_dropped_boxes_the_pair_would_keep_and_how_close_to
     assert out["clean"] == {"n": 0, "share": 0.0} and out["halluc"] == {"n": 0, "share": 0.0}
     # the loose box: IoU 0.5 with its clean twin as labelled (0.04 / 0.08), 0.8 on the rebox box (0.04 / 0.05)
     assert out["loose"] == {"n": 1, "share": 1.0, "iou_clean_label": 0.5, "iou_clean_rebox": 0.8}
+
+
+def test_extent_reading_counts_dropped_boxes_both_detections_cover(tmp_path):
+    # a wrong-class car (labelled person), a hallucinated sign, a loose car, a clean car; the final pair's detections
+    head = "kind,image,box,cls,cx,cy,w,h,dropped_f,dropped_g,det_cls_f,det_conf_f,det_iou_f,det_cls_g,det_conf_g,det_iou_g\n"
+    run, root = make_demo(
+        tmp_path, "1 0.2 0.2 0.2 0.2\n0 0.5 0.5 0.2 0.2\n0 0.8 0.5 0.1 0.1\n2 0.8 0.2 0.1 0.1\n",
+        "0 0.2 0.2 0.2 0.2\n0 0.5 0.5 0.1 0.2\n0 0.8 0.5 0.1 0.1\n", ["wrong", "loose", "clean", "halluc"],
+        head + "label,a.jpg,0,1,0.2,0.2,0.2,0.2,True,False,0,0.8,0.9,0,0.6,0.75\n"  # both see a car on it: kept
+        "label,a.jpg,1,0,0.5,0.5,0.2,0.2,True,True,0,0.9,0.5,0,0.9,0.55\n"  # loose: not covered at 0.7
+        "label,a.jpg,2,0,0.8,0.5,0.1,0.1,False,False,0,0.9,0.9,0,0.9,0.9\n"  # kept by the selection: not counted
+        "label,a.jpg,3,2,0.8,0.2,0.1,0.1,True,True,,,,2,0.2,0.8\n")  # hallucinated: f detects nothing there
+    out = analyse(run, root)["extent"]
+    assert (out["iou"], out["conf"]) == (0.7, 0.5)
+    assert out["by_tag"] == {"clean": {"n": 0, "of_dropped": 0}, "halluc": {"n": 0, "of_dropped": 1},
+                             "loose": {"n": 0, "of_dropped": 1}, "wrong": {"n": 1, "of_dropped": 1}}
+    assert analyse(run, root, extent_conf=0.65)["extent"]["by_tag"]["wrong"]["n"] == 0  # g's 0.6 is too low
+    assert analyse(run, root, extent_iou=0.5)["extent"]["by_tag"]["loose"]["n"] == 1  # 0.5 / 0.55 cover it at 0.5
