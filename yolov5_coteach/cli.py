@@ -56,6 +56,10 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="beyond the paper: 'median' (default) ranks the mini-batch on scores divided by their class's "
                         "median; 'class' ranks each labelled class's boxes apart, so every class loses the forget rate of "
                         "its own boxes; 'none': the paper's one raw ranking over the mini-batch")
+    p.add_argument("--size-strata", type=int, default=None,
+                   help="beyond the paper: with --select-balance median or class, rank each box within its class "
+                        "and size stratum (the train labels cut into this many equal-count strata by box size), so "
+                        "the forget rate is not spent on each class's smallest boxes; default 1 (classes only)")
     p.add_argument("--drop-rule", choices=("peer", "both"), default=None,
                    help="per-object, object selection: 'peer' (paper) drops what the peer ranks worst; 'both' (beyond "
                         "the paper) drops a box only when both models rank it among the worst")
@@ -192,7 +196,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "class_correct": args.class_correct, "class_conf": args.class_conf, "rate_cap": args.rate_cap,
         "relabel_conf": args.relabel_conf, "rebox_conf": args.rebox_conf,
         "extent_iou": args.extent_iou, "extent_conf": args.extent_conf,
-        "select_balance": args.select_balance, "mine_conf": args.mine_conf, "mine_pool": args.mine_pool,
+        "select_balance": args.select_balance, "size_strata": args.size_strata, "mine_conf": args.mine_conf, "mine_pool": args.mine_pool,
         "drop_rule": args.drop_rule, "box_gains": args.box_gains, "correct_gate": args.correct_gate,
         "select_judges": args.select_judges, "judge_epoch": args.judge_epoch, "select_memory": args.select_memory,
         "mutual": args.mutual, "mutual_where": args.mutual_where,

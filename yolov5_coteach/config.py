@@ -119,6 +119,12 @@ class CoTeachConfig:
             scores, which on the demo drops most boxes of its hardest (smallest) class even when no box is noisy;
             ``class`` ranks each labelled class apart (every class loses ``r_e`` of its own). Per-image mode ranks
             images and ignores it. Without the batch's classes ``median`` is the paper's ranking (one class).
+        size_strata: beyond the paper (issue 12): with ``select_balance`` ``median`` or ``class``, the groups are
+            (class, size stratum) instead of classes: the train labels are cut into this many equal-count strata by
+            the square root of their area (``selection.size_edges``, once at the start), and each box is compared
+            with boxes of its class and size (``selection.strata_groups``). Small boxes have larger losses whatever
+            their labels, so a median per class alone spends the forget rate on each class's smallest boxes. 1 (the
+            default): classes only.
         drop_rule: who decides that an object is dropped (per-object mode, ``select=object``): ``peer`` (the paper:
             each model loses what its peer ranks among the worst) or ``both`` (beyond the paper, issue 15: an object is
             dropped, for both models, only when each model ranks it among the worst; where one model has no positive
@@ -170,6 +176,7 @@ class CoTeachConfig:
     object_reduce: str = "mean"  # mean | min | max | sum over an object's anchors
     drop_terms: str = "all"  # all (paper) | split (box and class terms selected apart)
     select_balance: str = "median"  # median (beyond the paper, issue 15) | none (paper: one raw ranking) | class
+    size_strata: int = 1  # select_balance median / class: groups are (class, size stratum) with this many strata
     drop_rule: str = "peer"  # peer (paper: the peer's ranking drops) | both (dropped only if both models rank it worst)
     box_gains: str = "ultralytics"  # anchor-free head, unless box/dfl are given: ultralytics (7.5, 1.5) | noisy (3, 3)
     noise_rate: float = 0.2  # r̂ (paper 0.2)
@@ -295,6 +302,11 @@ class CoTeachConfig:
                 raise ValueError("coteach key 'select_memory' needs select: object and drop_terms: all (one score per "
                                  f"train box), got select: {self.select}, drop_terms: {self.drop_terms}")
             self.select_memory = float(self.select_memory)
+        if isinstance(self.size_strata, bool) or int(self.size_strata) != self.size_strata or self.size_strata < 1:
+            raise ValueError(f"coteach key 'size_strata' must be an integer >= 1, got {self.size_strata}")
+        self.size_strata = int(self.size_strata)
+        if self.size_strata > 1 and self.select_balance == "none":
+            raise ValueError("coteach key 'size_strata' needs select_balance median or class (groups to cut), got none")
         _in("mutual_where", MUTUAL_WHERE)
         if not 0.0 <= float(self.mutual) <= 10.0:
             raise ValueError(f"coteach key 'mutual' must be in [0, 10] (0 = off), got {self.mutual}")

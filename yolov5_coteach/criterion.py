@@ -33,6 +33,7 @@ from .selection import (
     combine_terms,
     keep_unless_both_drop,
     normalized_rank,
+    strata_groups,
     select_small_loss_per_group,
 )
 
@@ -139,8 +140,18 @@ class CoTeachCriterion:
         self.memory = ({side: SelectionMemory(cfg.select_memory) for side in ("f", "g")}
                        if cfg.select_memory is not None and loss_g is not None and cfg.coteach_mode == "per-object"
                        else None)
+        self.size_edges = None  # size_strata: the train labels' size edges, set by the trainer (selection.size_edges)
         names = tuple(loss_f.loss_names)
         self.loss_names = names + (tuple(f"g_{n}" for n in names) + ("keep_f", "keep_g") if loss_g else ())
+
+    def selection_groups(self, batch: dict) -> torch.Tensor | None:
+        """Each target row's group for the balanced ranking: ``batch["cls"]`` as it is, or with ``size_strata`` its
+        class crossed with its size stratum (``selection.strata_groups`` at the trainer's ``size_edges``)."""
+        classes = batch.get("cls")
+        if classes is None or self.size_edges is None or self.cfg.size_strata <= 1:
+            return classes
+        classes = _box_classes(classes, batch["bboxes"].device)
+        return strata_groups(classes, batch["bboxes"][:, 2:4], self.size_edges)
 
     def keep_masks(self, peer_terms: dict[str, torch.Tensor], a, classes: torch.Tensor | None = None,
                    judge_terms: dict[str, torch.Tensor] | None = None, ids: torch.Tensor | None = None,
@@ -463,11 +474,12 @@ class CoTeachCriterion:
         collect = self.cfg.rate_cap != "none"  # the scores are needed even at rate 0, to set the next epoch's cap
         if self.rate > 0 or collect:
             sig = self.cfg.select_signal
+            groups = self.selection_groups(batch)  # the labelled classes (size_strata: × size strata)
             peer_on_f = lg_fam.selection_terms(d_g, a_f, batch, sig)  # g judges f's positives
             peer_on_g = lf_fam.selection_terms(d_f, a_g, batch, sig)  # f judges g's positives
             if collect and self.memory is None:  # with the memory the trainer fits the cap on its means instead
-                self.record_scores(peer_on_f, a_f, batch.get("cls"))
-                self.record_scores(peer_on_g, a_g, batch.get("cls"))
+                self.record_scores(peer_on_f, a_f, groups)
+                self.record_scores(peer_on_g, a_g, groups)
             judge_on_f = judge_on_g = None
             if judges is not None and self.cfg.select_judges != "none":  # the frozen g judges f's boxes, and back
                 judge_on_f = lg_fam.selection_terms(judges[1], a_f, batch, sig)
@@ -476,12 +488,12 @@ class CoTeachCriterion:
             read_only = self.rate == 0 and self.memory is not None
             if (self.rate > 0 or read_only) and self.cfg.drop_rule == "both" and self.cfg.coteach_mode == "per-object":
                 (keep_f, ignore_f, cls_f), (keep_g, ignore_g, cls_g) = self.joint_keep_masks(
-                    peer_on_f, a_f, peer_on_g, a_g, batch.get("cls"), judge_on_f, judge_on_g, batch.get("box_id"))
+                    peer_on_f, a_f, peer_on_g, a_g, groups, judge_on_f, judge_on_g, batch.get("box_id"))
             elif self.rate > 0 or read_only:
                 ids = batch.get("box_id")
                 mem_f, mem_g = self.memories(ids)
-                keep_f, ignore_f, cls_f = self.keep_masks(peer_on_f, a_f, batch.get("cls"), judge_on_f, ids, mem_f)
-                keep_g, ignore_g, cls_g = self.keep_masks(peer_on_g, a_g, batch.get("cls"), judge_on_g, ids, mem_g)
+                keep_f, ignore_f, cls_f = self.keep_masks(peer_on_f, a_f, groups, judge_on_f, ids, mem_f)
+                keep_g, ignore_g, cls_g = self.keep_masks(peer_on_g, a_g, groups, judge_on_g, ids, mem_g)
             if read_only:  # nothing is dropped at rate 0
                 keep_f = ignore_f = cls_f = keep_g = ignore_g = cls_g = None
             elif self.cfg.relabel_conf is not None and self.cfg.coteach_mode == "per-object":

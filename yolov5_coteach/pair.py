@@ -41,6 +41,7 @@ class CoTeachPair(nn.Module):
         self.rate = 0.0  # forget rate r_e, set by the trainer at each epoch start
         self.judges = None  # (f, g) frozen snapshots (agree-frozen gate, select_judges); a tuple, so not submodules
         self.memory_state = None  # select_memory: the readings of a resumed run, loaded when the criterion is built
+        self.size_edges = None  # size_strata: the train labels' size edges (the trainer sets them)
         for k in ("stride", "names", "nc", "yaml", "args"):
             if hasattr(model_f, k):
                 setattr(self, k, getattr(model_f, k))
@@ -67,6 +68,7 @@ class CoTeachPair(nn.Module):
         cfg = CoTeachConfig.from_dict(self.coteach)
         loss_g = build_loss_family(self.model_g) if self.model_g is not None else None
         criterion = CoTeachCriterion(build_loss_family(self.model_f), loss_g, cfg)
+        criterion.size_edges = self.size_edges
         if self.memory_state is not None and criterion.memory is not None:
             for side, state in self.memory_state.items():
                 criterion.memory[side].load_state_dict(state)

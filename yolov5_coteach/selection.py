@@ -130,6 +130,46 @@ def center_per_group(
     return out.view(loss.shape)
 
 
+def size_edges(wh: torch.Tensor, strata: int) -> torch.Tensor:
+    """(strata − 1,) edges splitting boxes into ``strata`` equal-count size strata by the square root of their area.
+
+    Computed once on the train labels (normalised ``w h``), so every mini-batch, every DDP rank and the review cut
+    at the same sizes.
+
+    Examples:
+        >>> size_edges(torch.tensor([[0.1, 0.1], [0.2, 0.2], [0.3, 0.3], [0.4, 0.4]]), 2).tolist()
+        [0.25]
+    """
+    side = (wh[:, 0].float() * wh[:, 1].float()).clamp(min=0).sqrt()
+    if strata <= 1 or not len(side):
+        return torch.zeros(0)
+    return torch.quantile(side, torch.arange(1, strata, dtype=torch.float32) / strata)
+
+
+def strata_groups(classes: torch.Tensor, wh: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
+    """(n,) long group of each box for the class-centred ranking: its class crossed with its size stratum.
+
+    Small boxes of any class have larger losses (a few pixels off is a large share of their IoU, and the models are
+    less sure of them), so a median per class alone still spends the forget rate on a class's smallest boxes; a
+    median per (class, size stratum) compares each box with boxes of its class *and* size.
+
+    Args:
+        classes (torch.Tensor): (n,) labelled classes.
+        wh (torch.Tensor): (n, 2) normalised box widths and heights.
+        edges (torch.Tensor): Size edges (``size_edges``); empty: the classes unchanged.
+
+    Examples:
+        >>> wh = torch.tensor([[0.1, 0.1], [0.3, 0.3], [0.1, 0.1], [0.3, 0.3]])
+        >>> strata_groups(torch.tensor([0, 0, 1, 1]), wh, torch.tensor([0.25])).tolist()
+        [0, 1, 2, 3]
+    """
+    classes = classes.long()
+    if not len(edges):
+        return classes
+    side = (wh[:, 0].float() * wh[:, 1].float()).clamp(min=0).sqrt()
+    return classes * (len(edges) + 1) + torch.bucketize(side, edges.to(side.device))
+
+
 def keep_unless_both_drop(keep_a: torch.Tensor, valid_a: torch.Tensor, keep_b: torch.Tensor,
                           valid_b: torch.Tensor) -> torch.Tensor:
     """Joint verdict of two judges on the same candidates: a candidate is dropped only when *both* drop it.

@@ -44,6 +44,7 @@ from .instrument import NoiseProbe, find_noise_log, selection_quality
 from .pair import CoTeachPair, models_identical
 from .distributed import world_size
 from .schedule import MEMORY_SEPARATION, forget_rate, mixture_cap, mixture_separation, separation_cap
+from .selection import size_edges
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file and ``os.replace``, so a crash never leaves half a file."""
@@ -372,6 +373,20 @@ class CoTeachTrainer(DetectionTrainer):
             self.test_loader, save_dir=self.save_dir, args=copy(self.args), _callbacks=self.callbacks, role="model_f"
         )
 
+    def _set_size_edges(self) -> None:
+        """``size_strata``: cut the train labels into equal-count size strata (``selection.size_edges``) and give the
+        edges to the pair, whose criterion ranks each box within its (class, size stratum)."""
+        labels = getattr(self.train_loader.dataset, "labels", None) or []
+        wh = [np.asarray(lb["bboxes"], dtype=np.float32).reshape(-1, 4)[:, 2:4] for lb in labels]
+        wh = torch.from_numpy(np.concatenate(wh)) if wh else torch.zeros(0, 2)
+        edges = size_edges(wh, self.coteach.size_strata)
+        pair = unwrap_model(self.model)
+        pair.size_edges = edges
+        if getattr(pair, "criterion", None) is not None:
+            pair.criterion.size_edges = edges
+        LOGGER.info(f"co-teaching: {self.coteach.size_strata} size strata per class, cut at box side "
+                    f"{', '.join(f'{float(e):.3f}' for e in edges)} of the image ({len(wh)} train boxes)")
+
     def _setup_train(self):
         """Upstream set-up; then g's metric columns exist from the first row of ``results.csv``."""
         if self.coteach.mine_pool is not None and self.has_peer and world_size() > 1:  # before any epoch runs
@@ -381,6 +396,8 @@ class CoTeachTrainer(DetectionTrainer):
                                                                                     IgnoreRegionDataset):
             raise ValueError("coteach key 'mine_pool' needs a detection dataset, got "
                              f"{type(self.train_loader.dataset).__name__}")
+        if self.coteach.size_strata > 1 and self.has_peer:  # the same edges for every batch, rank and the review
+            self._set_size_edges()
         self.autoanchor_result = None
         if self.has_anchor_head and not self.resume:
             self._autoanchor()
