@@ -215,3 +215,19 @@ def test_mutual_flag_reaches_the_config_and_is_off_by_default(tmp_path):
     ov = resolve_overrides(parse(["--data", str(d), "--mutual", "1", "--mutual-where", "background"]))
     assert CoTeachConfig(**split_overrides(ov)[1]).mutual_where == "background"
     assert CoTeachConfig().mutual_where == "all"
+
+
+def test_size_strata_flag_and_its_limits(tmp_path):
+    from yolov5_coteach.cli import get_args_parser, resolve_overrides
+    from yolov5_coteach.config import split_overrides
+
+    d = tmp_path / "d.yaml"
+    d.write_text("names: {0: a}\n")
+    parse = get_args_parser().parse_args
+    assert CoTeachConfig().size_strata == 1 and "size_strata" not in resolve_overrides(parse(["--data", str(d)]))
+    ov = resolve_overrides(parse(["--data", str(d), "--size-strata", "3"]))
+    assert CoTeachConfig(**split_overrides(ov)[1]).size_strata == 3
+    for bad in ({"size_strata": 0}, {"size_strata": 1.5}, {"size_strata": True},
+                {"size_strata": 3, "select_balance": "none"}):  # no groups to cut
+        with pytest.raises(ValueError, match="size_strata"):
+            CoTeachConfig(**bad)

@@ -1,5 +1,6 @@
 """The criterion's peer masking with fake loss families: f is trained on what g finds clean, and vice versa."""
 
+import pytest
 import torch
 
 from yolov5_coteach.config import CoTeachConfig
@@ -329,3 +330,41 @@ def test_rate_cap_records_the_centred_scores_under_median_balance():
     crit.rate = 0.0
     crit(None, None, {"cls": torch.tensor([[0.0], [0.0], [1.0], [1.0]])})
     assert torch.allclose(crit.pop_scores()[:4], torch.tensor([0.5, 1.0, 1.5, 2.0]))
+
+
+def test_size_strata_groups_reach_the_selection():
+    """``size_strata``: the balanced ranking's groups are class × size stratum at the trainer's edges; without edges
+    (or at 1 stratum) they are the labelled classes, as before."""
+    from tests.test_loss import make_batch, make_model
+    from yolov5_coteach.loss import AnchorFreeLoss
+
+    f, g, batch = make_model(0), make_model(1), make_batch()
+    # the boxes' sides sqrt(w·h): 0.346, 0.3, 0.5, 0.2; classes 0, 2, 1, 1; one edge at 0.3 (0.3 itself is stratum 0)
+    seen = []
+
+    def build(strata, edges):
+        crit = CoTeachCriterion(AnchorFreeLoss(f), AnchorFreeLoss(g),
+                                CoTeachConfig(size_strata=strata, mine_conf=None, class_correct=0.0))
+        crit.rate, crit.size_edges = 0.3, edges
+        orig = crit.keep_masks
+        crit.keep_masks = lambda terms, a, classes=None, *r: seen.append(classes) or orig(terms, a, classes, *r)
+        return crit
+
+    crit = build(2, torch.tensor([0.3]))
+    assert crit.selection_groups(batch).tolist() == [1, 4, 3, 2]  # class * 2 + stratum
+    crit(f(batch["img"]), g(batch["img"]), batch)
+    assert [s.tolist() for s in seen] == [[1, 4, 3, 2]] * 2  # f's and g's selection
+    seen.clear()
+    build(1, None)(f(batch["img"]), g(batch["img"]), batch)
+    assert all(torch.equal(s, batch["cls"]) for s in seen) and len(seen) == 2
+
+
+def test_size_edges_and_strata_by_hand():
+    from yolov5_coteach.selection import size_edges, strata_groups
+
+    wh = torch.tensor([[0.1, 0.1], [0.2, 0.2], [0.4, 0.1], [0.3, 0.3], [0.6, 0.6], [0.8, 0.2]])  # sides .1 .2 .2 .3 .6 .4
+    edges = size_edges(wh, 3)
+    assert edges.tolist() == pytest.approx([0.2, 0.3 + (0.4 - 0.3) / 3])  # the 1/3 and 2/3 quantiles of the sides
+    assert strata_groups(torch.tensor([0, 0, 0, 1, 1, 1]), wh, edges).tolist() == [0, 0, 0, 4, 5, 5]
+    assert size_edges(wh, 1).numel() == 0 and torch.equal(strata_groups(torch.tensor([2]), wh[:1], torch.zeros(0)),
+                                                          torch.tensor([2]))

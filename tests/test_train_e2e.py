@@ -530,3 +530,18 @@ def test_mutual_learning_trains_both_heads(tiny_demo, tmp_path, cfg):
     assert float(t.model.rate) > 0 and np.isfinite(float(t.loss))
     assert yaml.safe_load((t.save_dir / "coteach.yaml").read_text())["mutual"] == 1.0
     assert t.best.is_file() and t.best_g.is_file()
+
+
+def test_size_strata_edges_come_from_the_train_labels(tiny_demo, tmp_path):
+    """``--size-strata``: the trainer cuts the train labels into equal-count size strata once, and the pair's
+    criterion ranks with those edges for a whole epoch."""
+    from yolov5_coteach.selection import size_edges
+
+    t = run(tmp_path, tiny_demo, "--epochs", "1", "--name", "strata", "--size-strata", "3")
+    wh = np.concatenate([np.asarray(lb["bboxes"], np.float32).reshape(-1, 4)[:, 2:4]
+                         for lb in t.train_loader.dataset.labels])
+    expected = size_edges(torch.from_numpy(wh), 3)
+    assert len(expected) == 2 and expected[0] < expected[1]
+    assert torch.equal(t.model.size_edges, expected) and torch.equal(t.model.criterion.size_edges, expected)
+    assert float(t.model.rate) > 0 and np.isfinite(float(t.loss))
+    assert yaml.safe_load((t.save_dir / "coteach.yaml").read_text())["size_strata"] == 3
