@@ -545,3 +545,6 @@ def test_size_strata_edges_come_from_the_train_labels(tiny_demo, tmp_path):
     assert torch.equal(t.model.size_edges, expected) and torch.equal(t.model.criterion.size_edges, expected)
     assert float(t.model.rate) > 0 and np.isfinite(float(t.loss))
     assert yaml.safe_load((t.save_dir / "coteach.yaml").read_text())["size_strata"] == 3
+    rows = list(csv.DictReader(open(t.save_dir / "results.csv")))  # the noise probe ranked on the same groups
+    assert any(c.strip().startswith("noise/") for c in rows[0])
+    assert (t.save_dir / "review.csv").is_file()  # ... and so did the review

@@ -204,7 +204,7 @@ class NoiseProbe:
                 if memory is not None:
                     for r in ("f", "g"):
                         remembered[r].append(remembered_scores(*memory[0][r], memory[1], batch["im_file"][b], len(rows)))
-            classes.append(batch["cls"].view(-1).long().cpu().numpy()[valid_rows])
+            classes.append(crit.selection_groups(batch).view(-1).long().cpu().numpy()[valid_rows])  # size_strata
             for me, peer in (("f", "g"), ("g", "f")):
                 a = crit.loss_f.assign(dec[me], batch)
                 for sig, store in ((crit.cfg.select_signal, losses), (other, losses_other)):

@@ -40,7 +40,7 @@ import torch
 from .compat import letterbox_to_original, xywh2xyxy, xyxy2xywh
 from .correction import agreement_weights, blend, rebox_dropped
 from .memory import remembered_scores, trainer_memory
-from .selection import center_per_group, normalized_rank
+from .selection import center_per_group, normalized_rank, strata_groups
 
 COLUMNS = ("kind", "image", "box", "cls", "cx", "cy", "w", "h", "score_f", "score_g", "judge_f", "judge_g",
            "memory_f", "memory_g",
@@ -258,6 +258,9 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
     labels = [r for r in recs if r["kind"] == "label"]
     rate = float(crit.rate)
     cls = np.array([r["cls"] for r in labels])
+    edges = getattr(crit, "size_edges", None)
+    if edges is not None and crit.cfg.size_strata > 1 and labels:  # grouped as the selection groups them
+        cls = strata_groups(torch.from_numpy(cls), torch.tensor([[r["w"], r["h"]] for r in labels]), edges).numpy()
     balance = crit.cfg.select_balance
     if memory is not None and labels:  # the selection ranks the running means (class-centred under median)
         for role in ("f", "g"):
