@@ -8,7 +8,8 @@ highest-scoring share — as the selection ranks them: divided by each class's m
 per class under ``class`` (per class and size stratum with ``size_strata``), and only where both models' readings
 drop a box under ``drop_rule=both`` (``review.drop_verdicts``), and with ``select_judges=max`` on the larger of the
 peer's and the peer's frozen judge's class-centred ranks (``review.judged_scores``), once the judges exist; with
-``select_memory`` on the running means of the peer's training scores per box (``memory.py``) instead of this pass's scores — and reports, per model:
+``select_memory`` on the running means of the peer's training scores per box (``memory.py``) instead of this pass's
+scores — and reports, per model:
 
 - ``precision``: of the dropped boxes, the share truly noisy; ``recall``: of the noisy boxes, the share dropped;
 - ``recall_<type>``: the share of each noise type dropped; ``auroc``: P(a noisy box outranks a clean one);
