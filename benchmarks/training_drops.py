@@ -74,7 +74,8 @@ def training_drops(run: Path, rate: float = 0.2, batches: int = 4, batch_size: i
         lf, lg = crit.loss_f, crit.loss_g
         d_f, d_g = lf.decode(f(batch["img"])), lg.decode(g(batch["img"]))
         a = lf.assign(d_f, batch)
-        keep, _, _ = crit.keep_masks(lg.selection_terms(d_g, a, batch, cfg.select_signal), a, crit.selection_groups(batch))
+        terms = lg.selection_terms(d_g, a, batch, cfg.select_signal)
+        keep, _, _ = crit.keep_masks(terms, a, crit.selection_groups(batch))
         label = xywh2xyxy(batch["bboxes"].float())
         dropped = dropped_objects(keep[a.fg], a.fg_rows, a.n_targets)
         has = torch.zeros(a.n_targets, dtype=torch.bool)

@@ -13,8 +13,8 @@ what ``--class-correct`` at ``--class-conf`` would rename on the final pair), wh
 do (``--rebox-conf``, offline: a box either model drops that the review's ``rebox_*`` box would keep: per tag how
 many, and each tag's mean IoU with its clean box before and after), which dropped boxes would keep their box terms
 (``--extent-iou``, offline: a box either model drops whose two best-overlapping detections, of any class, are each at
-≥ ``--extent-conf`` and cover it at IoU ≥ ``--extent-iou``: per tag how many), plus the share of confident unlabelled
-detections that are real missed objects.
+≥ ``--extent-conf`` and cover it at IoU ≥ ``--extent-iou``: per tag how many), plus the share of confident
+unlabelled detections that are real missed objects.
 
     python benchmarks/why_dropped.py RUN_DIR DATASET_ROOT
 """
@@ -42,7 +42,8 @@ def read_boxes(p: Path) -> list[tuple[float, ...]]:
     return [tuple(float(x) for x in ln.split()) for ln in p.read_text().splitlines() if ln.strip()] if p.exists() else []
 
 
-def analyse(run: Path, root: Path, relabel_conf: float = 0.5, extent_iou: float = 0.7, extent_conf: float = 0.5) -> dict:
+def analyse(run: Path, root: Path, relabel_conf: float = 0.5, extent_iou: float = 0.7,
+            extent_conf: float = 0.5) -> dict:
     """Per-tag drop shares, IoU-to-clean of dropped vs kept loose boxes, and what the unlabelled detections are."""
     df = pd.read_csv(run / "review.csv")
     log = json.loads((root / "noise.json").read_text())["images"]
