@@ -25,7 +25,9 @@ import yaml
 def _load(path: Path):
     from ultralytics.cfg import get_cfg
 
-    ck = torch.load(path, map_location="cpu", weights_only=False)
+    from yolov5_coteach.trainer import read_checkpoint
+
+    ck = read_checkpoint(path)  # an error naming the file when it is missing or damaged
     m = (ck.get("ema") or ck["model"]).float()
     m.args = get_cfg()
     for p in m.parameters():

@@ -486,6 +486,39 @@ def test_relabel_and_class_correction_read_the_class_probabilities_once(family):
     assert torch.equal(loss, ref)
 
 
+def _pair_on_a_batch(family: str):
+    """Two models of one head, a batch, its labels (xyxy) and each label cut to 80 % of its width (IoU 0.8)."""
+    from tests.test_anchor import _batch, _model
+    from tests.test_loss import make_batch, make_model
+    from yolov5_coteach.anchor.loss import AnchorLoss
+    from yolov5_coteach.loss import AnchorFreeLoss
+
+    if family == "anchor":
+        f, g, batch, Fam = _model(3), _model(3), _batch(3), AnchorLoss
+    else:
+        f, g, batch, Fam = make_model(0), make_model(1), make_batch(), AnchorFreeLoss
+    return (f, g, batch, Fam, *label_and_shrunk(batch))
+
+
+def _dropping_criterion(Fam, f, g, **keys):
+    """A pair's criterion that drops half of the objects with positives for each model (raw ranking, no mining, no
+    class correction), with the dropped-box rescue under test in ``keys``."""
+    from yolov5_coteach.config import CoTeachConfig
+    from yolov5_coteach.criterion import CoTeachCriterion
+
+    cfg = CoTeachConfig(noise_rate=0.5, mine_conf=None, select_balance="none", class_correct=0.0, **keys)
+    crit = CoTeachCriterion(Fam(f), Fam(g), cfg)
+    crit.rate = 0.5
+    return crit
+
+
+def _first_positives(a) -> torch.Tensor:
+    """(M,) bool, the positives that start a run of one object's positives (every object's first among them)."""
+    first = torch.ones(len(a.fg_rows), dtype=torch.bool)
+    first[1:] = a.fg_rows[1:] != a.fg_rows[:-1]
+    return first
+
+
 def test_best_positive_boxes_and_rebox_by_hand():
     from yolov5_coteach.correction import best_positive_boxes, rebox_dropped
 
@@ -512,31 +545,16 @@ def test_best_positive_boxes_and_rebox_by_hand():
 
 @pytest.mark.parametrize("family", ["anchor-free", "anchor"])
 def test_criterion_keeps_dropped_boxes_on_the_box_both_models_detect(family):
-    from tests.test_anchor import _batch, _model
-    from tests.test_loss import make_batch, make_model
-    from yolov5_coteach.anchor.loss import AnchorLoss
-    from yolov5_coteach.config import CoTeachConfig
-    from yolov5_coteach.criterion import CoTeachCriterion
-    from yolov5_coteach.loss import AnchorFreeLoss
-
-    if family == "anchor":
-        f, g, batch, Fam = _model(3), _model(3), _batch(3), AnchorLoss
-    else:
-        f, g, batch, Fam = make_model(0), make_model(1), make_batch(), AnchorFreeLoss
-    label, shrunk = label_and_shrunk(batch)  # both models' detection: 80 % of each label's width, IoU 0.8
+    f, g, batch, Fam, label, shrunk = _pair_on_a_batch(family)
 
     def run(rebox_conf, prob):
-        cfg = CoTeachConfig(noise_rate=0.5, mine_conf=None, select_balance="none", rebox_conf=rebox_conf,
-                            class_correct=0.0)
-        crit = CoTeachCriterion(Fam(f), Fam(g), cfg)
-        crit.rate = 0.5  # half of the objects with positives are dropped for each model
+        crit = _dropping_criterion(Fam, f, g, rebox_conf=rebox_conf)
         seen, moves = {}, {}
         for side in ("f", "g"):
             fam = getattr(crit, f"loss_{side}")
 
             def detected(d, a, b):  # each object's first positive is its detection; the others weak and elsewhere
-                first = torch.ones(len(a.fg_rows), dtype=torch.bool)
-                first[1:] = a.fg_rows[1:] != a.fg_rows[:-1]
+                first = _first_positives(a)
                 return (torch.where(first[:, None], shrunk[a.fg_rows], label[a.fg_rows] + 0.3),
                         torch.where(first, prob, 0.05))
 
@@ -591,36 +609,18 @@ def test_confirmed_extents_by_hand():
 
 @pytest.mark.parametrize("family", ["anchor-free", "anchor"])
 def test_criterion_keeps_the_box_terms_of_dropped_boxes_both_models_detect(family):
-    from tests.test_anchor import _batch, _model
-    from tests.test_loss import make_batch, make_model
-    from yolov5_coteach.anchor.loss import AnchorLoss
-    from yolov5_coteach.config import CoTeachConfig
-    from yolov5_coteach.criterion import CoTeachCriterion
-    from yolov5_coteach.loss import AnchorFreeLoss
-
-    if family == "anchor":
-        f, g, batch, Fam = _model(3), _model(3), _batch(3), AnchorLoss
-    else:
-        f, g, batch, Fam = make_model(0), make_model(1), make_batch(), AnchorFreeLoss
-    label, shrunk = label_and_shrunk(batch)  # both models' detection: 80 % of each label's width, IoU 0.8
+    f, g, batch, Fam, label, shrunk = _pair_on_a_batch(family)
 
     def run(extent_iou, conf):
-        cfg = CoTeachConfig(noise_rate=0.5, mine_conf=None, select_balance="none", extent_iou=extent_iou,
-                            class_correct=0.0)
-        crit = CoTeachCriterion(Fam(f), Fam(g), cfg)
-        crit.rate = 0.5  # half of the objects with positives are dropped for each model
+        crit = _dropping_criterion(Fam, f, g, extent_iou=extent_iou)
         seen = {}
         for side in ("f", "g"):
             fam = getattr(crit, f"loss_{side}")
-
-            def first(a):  # each object's first positive is its detection; the others weak and elsewhere
-                out = torch.ones(len(a.fg_rows), dtype=torch.bool)
-                out[1:] = a.fg_rows[1:] != a.fg_rows[:-1]
-                return out
-
-            fam.peer_boxes = lambda d, a, b: (torch.where(first(a)[:, None], shrunk[a.fg_rows], label[a.fg_rows] + 0.3),
-                                              torch.full((len(a.fg_rows),), 0.05))
-            fam.peer_confidence = lambda d, a: torch.where(first(a), conf, 0.05)
+            # each object's first positive is its detection; the others weak and elsewhere
+            fam.peer_boxes = lambda d, a, b: (
+                torch.where(_first_positives(a)[:, None], shrunk[a.fg_rows], label[a.fg_rows] + 0.3),
+                torch.full((len(a.fg_rows),), 0.05))
+            fam.peer_confidence = lambda d, a: torch.where(_first_positives(a), conf, 0.05)
             orig_loss = fam.masked_loss
             fam.masked_loss = lambda d, a, keep, ignore=None, keep_cls=None, o=orig_loss, s=side: (
                 seen.setdefault(s, (a, keep, keep_cls)) and o(d, a, keep, ignore, keep_cls))
