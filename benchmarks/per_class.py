@@ -1,9 +1,11 @@
-"""Per-class mAP50-95 of finished runs (issue 15): which class does a method lose or win?
+"""Per-class AP50 and mAP50-95 of finished runs (issues 15, 12): which class does a method lose or win, and how?
 
 The demo's overall mAP is the mean of three classes of very different difficulty (the thin "person" is far harder
 than "car" and "sign"), and a selection that concentrates its drops on one class shows in that class's AP long before
 it shows in the mean. Each run's ``best.pt`` (and ``best_g.pt`` for a pair) is validated again on the run's own val
-split, same image size, offline; the pair's number is the mean of f and g.
+split, same image size, offline; the pair's number is the mean of f and g. Each cell is ``AP50 / AP50-95``: a
+class that loses both lost detections (missed or misnamed objects); one that keeps its AP50 and loses its AP50-95 lost
+localisation (its boxes are found but drawn worse).
 
     python benchmarks/per_class.py benchmarks/out/noisy_demo/noisy_miss-0.3_e25_i128_s0 \
         benchmarks/out/noisy_demo/per-object_object_miss-0.3_e25_i128_balance_s0
@@ -17,22 +19,36 @@ from pathlib import Path
 import yaml
 
 
-def per_class(run: Path, device: str = "cpu") -> dict[str, float]:
-    """Mean over the run's models of each class's mAP50-95, plus ``all``."""
+def class_aps(all_ap, ap_class_index, names: dict[int, str]) -> dict[str, tuple[float, float]]:
+    """``{class name: (AP50, AP50-95)}`` from a validator's ``box.all_ap`` (row j: class ``ap_class_index[j]``;
+    columns: IoU 0.50, 0.55, …, 0.95) and its ``names``.
+
+    Examples:
+        >>> class_aps([[0.8, 0.6, 0.4], [0.5, 0.2, 0.2]], [2, 0], {0: "car", 1: "person", 2: "sign"})
+        {'sign': (0.8, 0.6), 'car': (0.5, 0.3)}
+    """
+    return {names[int(i)]: (float(row[0]), float(sum(row) / len(row))) for i, row in zip(ap_class_index, all_ap)}
+
+
+def per_class(run: Path, device: str = "cpu") -> dict[str, tuple[float, float]]:
+    """Mean over the run's models of each class's ``(AP50, AP50-95)``, plus ``all``.
+
+    A class with no val object is left out (Ultralytics has no AP for it).
+    """
     from ultralytics import YOLO
 
     args = yaml.safe_load((run / "args.yaml").read_text())
-    out: dict[str, list[float]] = {}
+    out: dict[str, list[tuple[float, float]]] = {}
     for w in ("best.pt", "best_g.pt"):
         p = run / "weights" / w
         if not p.is_file():
             continue
         m = YOLO(str(p)).val(data=args["data"], imgsz=args["imgsz"], batch=args.get("batch", 32), device=device,
                              plots=False, verbose=False, workers=0, project=str(run / "per_class"), exist_ok=True)
-        for i, name in m.names.items():
-            out.setdefault(name, []).append(float(m.box.maps[i]))
-        out.setdefault("all", []).append(float(m.box.map))
-    return {k: sum(v) / len(v) for k, v in out.items()}
+        for name, aps in class_aps(m.box.all_ap.tolist(), m.box.ap_class_index, m.names).items():
+            out.setdefault(name, []).append(aps)
+        out.setdefault("all", []).append((float(m.box.map50), float(m.box.map)))
+    return {k: (sum(a for a, _ in v) / len(v), sum(b for _, b in v) / len(v)) for k, v in out.items()}
 
 
 def main():
@@ -45,9 +61,10 @@ def main():
     offline_env()  # before ultralytics is imported
     rows = {r.name: per_class(r, args.device) for r in args.runs}
     names = list(dict.fromkeys(k for v in rows.values() for k in v))
-    print("| run | " + " | ".join(names) + " |\n|---|" + "---|" * len(names))
+    nan = (float("nan"), float("nan"))
+    print("AP50 / AP50-95\n| run | " + " | ".join(names) + " |\n|---|" + "---|" * len(names))
     for r, v in rows.items():
-        print(f"| {r} | " + " | ".join(f"{v.get(n, float('nan')):.3f}" for n in names) + " |")
+        print(f"| {r} | " + " | ".join("{:.3f} / {:.3f}".format(*v.get(n, nan)) for n in names) + " |")
 
 
 if __name__ == "__main__":
