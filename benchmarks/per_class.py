@@ -19,15 +19,10 @@ from pathlib import Path
 import yaml
 
 
-def class_aps(all_ap, ap_class_index, names: dict[int, str]) -> dict[str, tuple[float, float]]:
-    """``{class name: (AP50, AP50-95)}`` from a validator's ``box.all_ap`` (row j: class ``ap_class_index[j]``;
-    columns: IoU 0.50, 0.55, …, 0.95) and its ``names``.
-
-    Examples:
-        >>> class_aps([[0.8, 0.6, 0.4], [0.5, 0.2, 0.2]], [2, 0], {0: "car", 1: "person", 2: "sign"})
-        {'sign': (0.8, 0.6), 'car': (0.5, 0.3)}
-    """
-    return {names[int(i)]: (float(row[0]), float(sum(row) / len(row))) for i, row in zip(ap_class_index, all_ap)}
+def class_aps(box, names: dict[int, str]) -> dict[str, tuple[float, float]]:
+    """``{class name: (AP50, AP50-95)}`` from a validator's ``box`` metric (Ultralytics' ``Metric``: its ``ap50`` and
+    ``ap`` are per row j, and row j is class ``ap_class_index[j]``) and its ``names``."""
+    return {names[int(c)]: (float(box.ap50[j]), float(box.ap[j])) for j, c in enumerate(box.ap_class_index)}
 
 
 def per_class(run: Path, device: str = "cpu") -> dict[str, tuple[float, float]]:
@@ -45,7 +40,7 @@ def per_class(run: Path, device: str = "cpu") -> dict[str, tuple[float, float]]:
             continue
         m = YOLO(str(p)).val(data=args["data"], imgsz=args["imgsz"], batch=args.get("batch", 32), device=device,
                              plots=False, verbose=False, workers=0, project=str(run / "per_class"), exist_ok=True)
-        for name, aps in class_aps(m.box.all_ap.tolist(), m.box.ap_class_index, m.names).items():
+        for name, aps in class_aps(m.box, m.names).items():
             out.setdefault(name, []).append(aps)
         out.setdefault("all", []).append((float(m.box.map50), float(m.box.map)))
     return {k: (sum(a for a, _ in v) / len(v), sum(b for _, b in v) / len(v)) for k, v in out.items()}

@@ -3,6 +3,7 @@
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
@@ -11,8 +12,11 @@ from per_class import class_aps, per_class  # noqa: E402
 
 def test_class_aps_reads_the_first_column_and_the_row_mean_of_each_class():
     # row j is class ap_class_index[j]; AP50 is the IoU-0.50 column, AP50-95 the mean of the ten columns
-    table = [[0.9] + [0.4] * 9, [0.5] * 5 + [0.0] * 5]
-    out = class_aps(table, [1, 0], {0: "car", 1: "person", 2: "sign"})
+    from ultralytics.utils.metrics import Metric
+
+    box = Metric()  # what a validator fills: all_ap (rows: classes with a val object; columns: IoU 0.50 … 0.95)
+    box.all_ap, box.ap_class_index = np.array([[0.9] + [0.4] * 9, [0.5] * 5 + [0.0] * 5]), np.array([1, 0])
+    out = class_aps(box, {0: "car", 1: "person", 2: "sign"})
     assert list(out) == ["person", "car"]  # sign has no val object: no row, no entry
     assert out["person"] == pytest.approx((0.9, 0.45))
     assert out["car"] == pytest.approx((0.5, 0.25))
