@@ -128,6 +128,22 @@ def test_extent_conf_flag_and_its_limits(tmp_path):
             CoTeachConfig(extent_conf=bad)
 
 
+def test_extent_class_flag_and_its_choices(tmp_path):
+    from yolov5_coteach.cli import get_args_parser, resolve_overrides
+    from yolov5_coteach.config import split_overrides
+
+    d = tmp_path / "d.yaml"
+    d.write_text("names: {0: a}\n")
+    parse = get_args_parser().parse_args
+    assert CoTeachConfig().extent_class == "any"  # session 30's behaviour unless asked
+    ov = resolve_overrides(parse(["--data", str(d), "--extent-iou", "0.01", "--extent-class", "other"]))
+    assert CoTeachConfig(**split_overrides(ov)[1]).extent_class == "other"
+    with pytest.raises(SystemExit):
+        parse(["--data", str(d), "--extent-class", "same"])
+    with pytest.raises(ValueError, match="extent_class"):
+        CoTeachConfig(extent_class="same")
+
+
 def test_class_correction_flags_reach_the_config(tmp_path):
     from yolov5_coteach.cli import get_args_parser, resolve_overrides
 

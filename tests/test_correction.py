@@ -651,6 +651,58 @@ def test_criterion_keeps_the_box_terms_of_dropped_boxes_both_models_detect(famil
         assert torch.equal(loss, off)
 
 
+@pytest.mark.parametrize("family", ["anchor-free", "anchor"])
+def test_extent_class_other_keeps_only_the_boxes_both_models_name_as_another_class(family):
+    """``extent_class: other``: of the dropped boxes whose extent both models confirm, only those both name as one
+    class other than the label keep their box terms; one that either names as labelled, or that the two name
+    differently, stays dropped whole."""
+    f, g, batch, Fam, label, shrunk = _pair_on_a_batch(family)
+    labels = batch["cls"].view(-1).long()
+    nc = 3
+    n = len(labels)
+    other = torch.arange(n) % 2 == 0  # even objects: both models name (label + 1) % nc; odd ones: the label
+
+    def run(extent_class, g_disagrees=False):
+        crit = _dropping_criterion(Fam, f, g, extent_iou=0.7, extent_class=extent_class)
+        seen = {}
+        for side in ("f", "g"):
+            fam = getattr(crit, f"loss_{side}")
+            fam.peer_boxes = lambda d, a, b: (
+                torch.where(_first_positives(a)[:, None], shrunk[a.fg_rows], label[a.fg_rows] + 0.3),
+                torch.full((len(a.fg_rows),), 0.05))
+            fam.peer_confidence = lambda d, a: torch.where(_first_positives(a), 0.9, 0.05)
+            shift = 2 if (side == "g" and g_disagrees) else 1  # g names (label + 2) % nc: the two disagree
+
+            def probs(d, a, shift=shift):
+                named = torch.where(other, (labels + shift) % nc, labels)[a.fg_rows]
+                return torch.nn.functional.one_hot(named, nc).float() * 0.9 + 0.01
+            fam.peer_class_probs = probs
+            orig_loss = fam.masked_loss
+            fam.masked_loss = lambda d, a, keep, ignore=None, keep_cls=None, o=orig_loss, s=side: (
+                seen.setdefault(s, (a, keep, keep_cls)) and o(d, a, keep, ignore, keep_cls))
+        crit(f(batch["img"]), g(batch["img"]), batch)
+        return crit, seen
+
+    from yolov5_coteach.correction import dropped_objects
+
+    crit_any, seen_any = run("any")
+    crit, seen = run("other")
+    expected_kept = 0
+    for side in ("f", "g"):
+        a, box_any, verdict = seen_any[side]
+        _, box, cls = seen[side]
+        assert box_any[a.fg].all()  # "any": every dropped box (all confirmed here) keeps its box terms
+        dropped = dropped_objects(verdict[a.fg], a.fg_rows, a.n_targets)
+        assert (dropped & other).any() and (dropped & ~other).any()  # the test drops both kinds
+        assert torch.equal(box[a.fg], verdict[a.fg] | (dropped & other)[a.fg_rows])  # only the "other" ones are back
+        assert torch.equal(cls[a.fg], verdict[a.fg])  # class terms: the selection's verdict
+        expected_kept += int((dropped & other).sum())
+    assert crit.extents_kept == expected_kept < crit_any.extents_kept
+    crit, seen = run("other", g_disagrees=True)  # another class each, but not the same one: nothing is confirmed
+    a, keep, keep_cls = seen["f"]
+    assert keep_cls is None and crit.extents_kept == 0 and torch.equal(keep[a.fg], seen_any["f"][2][a.fg])
+
+
 def test_best_positive_boxes_without_positives():
     from yolov5_coteach.correction import best_positive_boxes
 

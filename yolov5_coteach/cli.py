@@ -107,6 +107,9 @@ def get_args_parser() -> argparse.ArgumentParser:
                         "this IoU (wrong-class boxes have the right extent); off by default")
     p.add_argument("--extent-conf", type=float, default=None,
                    help="--extent-iou: the confidence each model's detection needs, in any class (default 0.5)")
+    p.add_argument("--extent-class", choices=("any", "other"), default=None,
+                   help="--extent-iou: keep the box terms of every confirmed extent (any, default) or only where both "
+                        "models also name the same class other than the label (other: wrong-class boxes)")
     p.add_argument("--missed-conf", type=_conf_or_off, default=None,
                    help="beyond the paper: background where both models see an object above this confidence is not "
                         "taught as background (missed objects); off by default ('off' turns a hyp's value off)")
@@ -196,6 +199,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "class_correct": args.class_correct, "class_conf": args.class_conf, "rate_cap": args.rate_cap,
         "relabel_conf": args.relabel_conf, "rebox_conf": args.rebox_conf,
         "extent_iou": args.extent_iou, "extent_conf": args.extent_conf,
+        "extent_class": args.extent_class,
         "select_balance": args.select_balance, "size_strata": args.size_strata, "mine_conf": args.mine_conf,
         "mine_pool": args.mine_pool,
         "drop_rule": args.drop_rule, "box_gains": args.box_gains, "correct_gate": args.correct_gate,

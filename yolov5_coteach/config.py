@@ -34,6 +34,7 @@ AGREE_DEFAULTS = {"agree": (0.0, 0.2), "agree-median": (0.0, 0.2), "agree-frozen
 SELECT_JUDGES = ("none", "max")
 BOX_GAINS = ("noisy", "ultralytics")
 MUTUAL_WHERE = ("all", "background")
+EXTENT_CLASSES = ("any", "other")
 BOX_TERMS = ("box", "dfl")  # where the object is: dropped together under drop_terms=split
 CLASS_TERMS = ("cls", "obj")  # what (and whether) it is
 
@@ -105,6 +106,10 @@ class CoTeachConfig:
             dropped for being hard). A hallucinated or loose box stays dropped whole. ``None`` (the paper) ignores
             every dropped object whole. Runs after ``relabel_conf`` and ``rebox_conf``. Per-object mode with
             ``drop_terms: all`` only.
+        extent_class: which confirmed extents keep their box terms: ``any`` (every one, session 30) or ``other`` (only
+            where both models also name the same class other than the label, ``correction.agreed_other_class`` at
+            ``extent_conf``: a wrong-class box, whose extent is right; a clean box dropped for being hard, which the
+            pair names as labelled, stays dropped whole, session 32).
         mutual: beyond the paper (issue 12): mutual learning; each model's predictions are also pulled toward its
             peer's detached ones at every anchor (class scores, objectness, the anchor-free head's edge distributions
             at its positives; ``mutual.py``), with this weight × the forget-rate ramp. 0 (the paper) turns it off.
@@ -212,6 +217,7 @@ class CoTeachConfig:
     rebox_conf: float | None = None  # keep a dropped box on the pair's box where both detect its class above this
     extent_iou: float | None = None  # keep a dropped box's box terms where both models' detections cover it this well
     extent_conf: float = 0.5  # ... each detection's confidence in any class at least this
+    extent_class: str = "any"  # ... for every such box (any) | only where both name one other class (other)
     missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
     mine_conf: float | None = 0.5  # add boxes both models detect above this and no label covers (paper: None, off)
     mine_pool: int | None = None  # mined boxes both EMA models find in this many epoch-start passes in a row join
@@ -308,6 +314,7 @@ class CoTeachConfig:
         if self.size_strata > 1 and self.select_balance == "none":
             raise ValueError("coteach key 'size_strata' needs select_balance median or class (groups to cut), got none")
         _in("mutual_where", MUTUAL_WHERE)
+        _in("extent_class", EXTENT_CLASSES)
         if not 0.0 <= float(self.mutual) <= 10.0:
             raise ValueError(f"coteach key 'mutual' must be in [0, 10] (0 = off), got {self.mutual}")
         for key in ("missed_conf", "mine_conf", "relabel_conf", "rebox_conf", "extent_iou"):

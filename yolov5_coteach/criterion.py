@@ -11,6 +11,7 @@ import torch
 from .compat import xywh2xyxy
 from .config import BOX_TERMS, CLASS_TERMS, CoTeachConfig
 from .correction import (
+    agreed_other_class,
     agreement_weights,
     best_positive_boxes,
     blend,
@@ -407,16 +408,21 @@ class CoTeachCriterion:
             out.append(k)
         return out
 
-    def keep_extents(self, batch: dict, keep, *sides):
+    def keep_extents(self, batch: dict, keep, *sides, cache: dict | None = None):
         """``extent_iou``: each side's dropped objects whose extent both models confirm keep their box terms, their
-        class terms stay ignored (``correction.confirmed_extents``); returns each side's (box keep, class keep), the
-        class keep None where nothing was confirmed (then one mask governs every term, as without the option).
+        class terms stay ignored (``correction.confirmed_extents``); with ``extent_class: other`` only those both
+        models also name as one other class (``correction.agreed_other_class``). Returns each side's (box keep,
+        class keep), the class keep None where nothing was confirmed (then one mask governs every term, as without
+        the option).
 
-        ``keep`` and ``sides`` as in ``relabel`` (which, with ``rebox``, runs first: what they keep is not dropped).
+        ``keep`` and ``sides`` as in ``relabel`` (which, with ``rebox``, runs first: what they keep is not dropped);
+        ``cache``: see ``_class_maxes``.
         """
         label = xywh2xyxy(batch["bboxes"].float())
+        classes = _box_classes(batch["cls"], label.device)
         out = []
-        for k, (fam, d, a, peer_fam, d_peer) in zip(keep, sides):
+        for k, side in zip(keep, sides):
+            fam, d, a, peer_fam, d_peer = side
             if k is None or a.n_targets == 0:
                 out.append((k, None))
                 continue
@@ -428,6 +434,9 @@ class CoTeachCriterion:
             dropped = dropped_objects(k[a.fg], rows, a.n_targets)
             ok = confirmed_extents(label.to(own.device), dropped, own, own_c, peer, peer_c,
                                    float(self.cfg.extent_conf), float(self.cfg.extent_iou))
+            if self.cfg.extent_class == "other" and ok.any():  # only where the pair doubts the class, not the box
+                own_p, peer_p = self._class_maxes(side, cache)
+                ok = ok & agreed_other_class(classes.to(own_p.device), own_p, peer_p, float(self.cfg.extent_conf))[1]
             if not ok.any():
                 out.append((k, None))
                 continue
@@ -505,7 +514,8 @@ class CoTeachCriterion:
             if (not read_only and self.cfg.extent_iou is not None and self.cfg.coteach_mode == "per-object"
                     and self.cfg.drop_terms == "all"):
                 (keep_f, cls_f), (keep_g, cls_g) = self.keep_extents(
-                    batch, (keep_f, keep_g), (lf_fam, d_f, a_f, lg_fam, d_g), (lg_fam, d_g, a_g, lf_fam, d_f))
+                    batch, (keep_f, keep_g), (lf_fam, d_f, a_f, lg_fam, d_g), (lg_fam, d_g, a_g, lf_fam, d_f),
+                    cache=class_maxes)
         if self.rate > 0 and self.cfg.box_correct > 0:  # after the selection, which judges the labels as given
             self.correct_boxes(batch, (lf_fam, d_f, a_f, lg_fam, d_g), (lg_fam, d_g, a_g, lf_fam, d_f), judges=judges)
         if self.rate > 0 and self.cfg.class_correct > 0:
