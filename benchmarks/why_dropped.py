@@ -13,7 +13,8 @@ what ``--class-correct`` at ``--class-conf`` would rename on the final pair), wh
 do (``--rebox-conf``, offline: a box either model drops that the review's ``rebox_*`` box would keep: per tag how
 many, and each tag's mean IoU with its clean box before and after), which dropped boxes would keep their box terms
 (``--extent-iou``, offline: a box either model drops whose two best-overlapping detections, of any class, are each at
-≥ ``--extent-conf`` and cover it at IoU ≥ ``--extent-iou``: per tag how many), plus the share of confident
+≥ ``--extent-conf`` and cover it at IoU ≥ ``--extent-iou``: per tag how many, and how many of those both detections
+also name as one other class, ``--extent-class other``), plus the share of confident
 unlabelled detections that are real missed objects.
 
     python benchmarks/why_dropped.py RUN_DIR DATASET_ROOT
@@ -68,11 +69,12 @@ def analyse(run: Path, root: Path, relabel_conf: float = 0.5, extent_iou: float 
         reboxable = "rebox_cx" in r and not pd.isna(r["rebox_cx"])
         agreed = _agreed_class(r, relabel_conf)
         extent = _confirmed_extent(r, extent_iou, extent_conf)
+        named_other = _named_other(r)
         rows.append({"tag": tags[j] if j < len(tags) else "?", "cls": int(r["cls"]),
                      "true_cls": int(kept_clean[j][0]) if twin else -1, "agreed_cls": agreed,
                      "dropped_f": bool(r["dropped_f"]), "dropped_g": bool(r["dropped_g"]),
                      "iou_clean": iou, "iou_fixed": fixed, "iou_rebox": rebox, "reboxable": reboxable,
-                     "extent": extent,
+                     "extent": extent, "named_other": named_other,
                      "fix_weight": float(r.get("fix_weight", float("nan")))})
     t = pd.DataFrame(rows)
     out = {"boxes": len(t), "by_tag": {}}
@@ -111,6 +113,7 @@ def analyse(run: Path, root: Path, relabel_conf: float = 0.5, extent_iou: float 
         kept_box = t.extent & (t.dropped_f | t.dropped_g)
         out["extent"] = {"iou": extent_iou, "conf": extent_conf,
                          "by_tag": {tag: {"n": int(kept_box[g.index].sum()),
+                                          "other": int((kept_box & t.named_other)[g.index].sum()),
                                           "of_dropped": int((g.dropped_f | g.dropped_g).sum())}
                                     for tag, g in t.groupby("tag")}}
     un = df[df.kind == "unlabelled"]
@@ -132,6 +135,16 @@ def _agreed_class(r, conf: float) -> int:
     except (KeyError, TypeError, ValueError):  # no detection (NaN) or an old queue without the columns
         return -1
     return kf if kf == kg and min(cf, cg) >= conf else -1
+
+
+def _named_other(r) -> bool:
+    """Both models' best-overlapping detections of a label name one class, and not the label's (the reading of
+    ``--extent-class other``; ``correction.agreed_other_class``, its confidence gate left to the extent's)."""
+    try:
+        kf, kg = int(r["det_cls_f"]), int(r["det_cls_g"])
+    except (KeyError, TypeError, ValueError):  # no detection (NaN) or an old queue without the columns
+        return False
+    return kf == kg != int(r["cls"])
 
 
 def _confirmed_extent(r, min_iou: float, min_conf: float) -> bool:

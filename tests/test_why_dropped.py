@@ -84,7 +84,11 @@ def test_extent_reading_counts_dropped_boxes_both_detections_cover(tmp_path):
         "label,a.jpg,3,2,0.8,0.2,0.1,0.1,True,True,,,,2,0.2,0.8\n")  # hallucinated: f detects nothing there
     out = analyse(run, root)["extent"]
     assert (out["iou"], out["conf"]) == (0.7, 0.5)
-    assert out["by_tag"] == {"clean": {"n": 0, "of_dropped": 0}, "halluc": {"n": 0, "of_dropped": 1},
-                             "loose": {"n": 0, "of_dropped": 1}, "wrong": {"n": 1, "of_dropped": 1}}
+    # the wrong-class box: both detections name class 0 against its label 1, so --extent-class other keeps it too
+    assert out["by_tag"] == {"clean": {"n": 0, "other": 0, "of_dropped": 0},
+                             "halluc": {"n": 0, "other": 0, "of_dropped": 1},
+                             "loose": {"n": 0, "other": 0, "of_dropped": 1},
+                             "wrong": {"n": 1, "other": 1, "of_dropped": 1}}
     assert analyse(run, root, extent_conf=0.65)["extent"]["by_tag"]["wrong"]["n"] == 0  # g's 0.6 is too low
-    assert analyse(run, root, extent_iou=0.5)["extent"]["by_tag"]["loose"]["n"] == 1  # 0.5 / 0.55 cover it at 0.5
+    loose = analyse(run, root, extent_iou=0.5)["extent"]["by_tag"]["loose"]
+    assert loose == {"n": 1, "other": 0, "of_dropped": 1}  # 0.5 / 0.55 cover it at 0.5; both name it as labelled
