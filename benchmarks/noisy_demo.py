@@ -180,7 +180,10 @@ _PEERLESS = ("coteach_mode", "box_gains", "obj", "anchor_t", "autoanchor", "cpu_
 # settings of an option that nothing reads while the option is off (0, None, "none", False)
 _GATED = {"class_conf": "class_correct", "correct_conf": "box_correct", "correct_gate": "box_correct",
           "agree_margin": "box_correct", "agree_floor": "box_correct", "judge_epoch": "select_judges",
-          "review_conf": "review"}
+          "review_conf": "review", "extent_conf": "extent_iou", "extent_class": "extent_iou"}
+# a key whose default is not the behaviour of the runs that predate it: what those runs did (session 32 made
+# extent_class "other" the default; the extent runs of sessions 30-31 kept every confirmed extent)
+_BEFORE_THE_KEY = {"extent_class": "any"}
 
 
 def stale_keys(out: Path, flags: list[str], epochs: int) -> list[str]:
@@ -190,8 +193,8 @@ def stale_keys(out: Path, flags: list[str], epochs: int) -> list[str]:
     A run is cached by its name, and a name such as ``defaults`` means "the package's defaults" of the day it ran:
     after a default changes, its old folder is another method. A run without ``coteach.yaml`` cannot be checked and
     counts as stale. Not compared: a key the saved file lacks (the run predates it; a new key's default keeps the old
-    behaviour), a setting of an option that is off in both (``_GATED``: ``class_conf`` without class correction), and
-    for runs without a peer everything but ``_PEERLESS``."""
+    behaviour, unless ``_BEFORE_THE_KEY`` says what the old behaviour was), a setting of an option that is off in both
+    (``_GATED``: ``class_conf`` without class correction), and for runs without a peer everything but ``_PEERLESS``."""
     import yaml
 
     from yolov5_coteach.cli import get_args_parser, resolve_overrides
@@ -200,7 +203,7 @@ def stale_keys(out: Path, flags: list[str], epochs: int) -> list[str]:
     saved = out / "coteach.yaml"
     if not saved.exists():
         return ["coteach.yaml missing"]
-    was = yaml.safe_load(saved.read_text()) or {}
+    was = {**_BEFORE_THE_KEY, **(yaml.safe_load(saved.read_text()) or {})}
     ct = split_overrides(resolve_overrides(get_args_parser().parse_args(flags)))[1]
     now = CoTeachConfig.from_dict(ct).resolve_ramp(epochs).to_dict()
     off = lambda d, k: d.get(k) in (0, None, "none", False)  # noqa: E731

@@ -135,9 +135,9 @@ def test_extent_class_flag_and_its_choices(tmp_path):
     d = tmp_path / "d.yaml"
     d.write_text("names: {0: a}\n")
     parse = get_args_parser().parse_args
-    assert CoTeachConfig().extent_class == "any"  # session 30's behaviour unless asked
-    ov = resolve_overrides(parse(["--data", str(d), "--extent-iou", "0.01", "--extent-class", "other"]))
-    assert CoTeachConfig(**split_overrides(ov)[1]).extent_class == "other"
+    assert CoTeachConfig().extent_class == "other"  # session 32's default; "any" is sessions 30-31's behaviour
+    ov = resolve_overrides(parse(["--data", str(d), "--extent-iou", "0.01", "--extent-class", "any"]))
+    assert CoTeachConfig(**split_overrides(ov)[1]).extent_class == "any"
     with pytest.raises(SystemExit):
         parse(["--data", str(d), "--extent-class", "same"])
     with pytest.raises(ValueError, match="extent_class"):

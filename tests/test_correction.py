@@ -612,7 +612,7 @@ def test_criterion_keeps_the_box_terms_of_dropped_boxes_both_models_detect(famil
     f, g, batch, Fam, label, shrunk = _pair_on_a_batch(family)
 
     def run(extent_iou, conf):
-        crit = _dropping_criterion(Fam, f, g, extent_iou=extent_iou)
+        crit = _dropping_criterion(Fam, f, g, extent_iou=extent_iou, extent_class="any")
         seen = {}
         for side in ("f", "g"):
             fam = getattr(crit, f"loss_{side}")

@@ -55,6 +55,22 @@ def test_stale_keys_names_what_changed(tmp_path):
     assert noisy_demo.stale_keys(tmp_path / "e", flags, 25) == ["coteach.yaml missing"]
 
 
+def test_stale_keys_reads_a_run_from_before_extent_class_as_any(tmp_path):
+    """The extent runs of sessions 30-31 predate ``extent_class`` and kept every confirmed extent (``any``); since its
+    default is ``other`` they are another method under the same flags, while runs without extents are not touched."""
+    ext = [*_flags("defaults"), "--extent-iou", "0.01", "--extent-conf", "0.001"]
+    old = _finished(tmp_path / "a", ext)
+    y = old / "coteach.yaml"
+    y.write_text("\n".join(x for x in y.read_text().splitlines() if not x.startswith("extent_class")))
+    assert noisy_demo.stale_keys(old, ext, 25) == ["extent_class"]
+    assert noisy_demo.stale_keys(old, [*ext, "--extent-class", "any"], 25) == []
+    flags = _flags("defaults")  # extents off in both: the key is gated, old runs stay the defaults' runs
+    plain = _finished(tmp_path / "b", flags)
+    y = plain / "coteach.yaml"
+    y.write_text("\n".join(x for x in y.read_text().splitlines() if not x.startswith("extent_class")))
+    assert noisy_demo.stale_keys(plain, flags, 25) == []
+
+
 def test_a_stale_run_is_moved_aside_not_reused(tmp_path, monkeypatch):
     monkeypatch.setattr(noisy_demo, "ROOT", tmp_path)
     args = argparse.Namespace(cfg="yolov5n.yaml", profile="default", epochs=25, imgsz=128, batch=32, workers=2,

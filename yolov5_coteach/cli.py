@@ -108,8 +108,8 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--extent-conf", type=float, default=None,
                    help="--extent-iou: the confidence each model's detection needs, in any class (default 0.5)")
     p.add_argument("--extent-class", choices=("any", "other"), default=None,
-                   help="--extent-iou: keep the box terms of every confirmed extent (any, default) or only where both "
-                        "models also name the same class other than the label (other: wrong-class boxes)")
+                   help="--extent-iou: keep the box terms only where both models also name the same class other "
+                        "than the label (other, default: wrong-class boxes) or of every confirmed extent (any)")
     p.add_argument("--missed-conf", type=_conf_or_off, default=None,
                    help="beyond the paper: background where both models see an object above this confidence is not "
                         "taught as background (missed objects); off by default ('off' turns a hyp's value off)")

@@ -106,10 +106,11 @@ class CoTeachConfig:
             dropped for being hard). A hallucinated or loose box stays dropped whole. ``None`` (the paper) ignores
             every dropped object whole. Runs after ``relabel_conf`` and ``rebox_conf``. Per-object mode with
             ``drop_terms: all`` only.
-        extent_class: which confirmed extents keep their box terms: ``any`` (every one, session 30) or ``other`` (only
+        extent_class: which confirmed extents keep their box terms: ``other`` (the default since session 32: only
             where both models also name the same class other than the label, ``correction.agreed_other_class`` at
             ``extent_conf``: a wrong-class box, whose extent is right; a clean box dropped for being hard, which the
-            pair names as labelled, stays dropped whole, session 32).
+            pair names as labelled, stays dropped whole) or ``any`` (every one, sessions 30-31). Measured in
+            benchmarks/README.md, "Keeping the box terms only where the pair names another class".
         mutual: beyond the paper (issue 12): mutual learning; each model's predictions are also pulled toward its
             peer's detached ones at every anchor (class scores, objectness, the anchor-free head's edge distributions
             at its positives; ``mutual.py``), with this weight × the forget-rate ramp. 0 (the paper) turns it off.
@@ -217,7 +218,7 @@ class CoTeachConfig:
     rebox_conf: float | None = None  # keep a dropped box on the pair's box where both detect its class above this
     extent_iou: float | None = None  # keep a dropped box's box terms where both models' detections cover it this well
     extent_conf: float = 0.5  # ... each detection's confidence in any class at least this
-    extent_class: str = "any"  # ... for every such box (any) | only where both name one other class (other)
+    extent_class: str = "other"  # ... only where both also name one other class (other) | for every such box (any)
     missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
     mine_conf: float | None = 0.5  # add boxes both models detect above this and no label covers (paper: None, off)
     mine_pool: int | None = None  # mined boxes both EMA models find in this many epoch-start passes in a row join
