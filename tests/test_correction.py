@@ -607,6 +607,18 @@ def test_confirmed_extents_by_hand():
     assert confirmed_extents(t, dropped, own, c_own, peer, c_peer, min_conf=0.5, min_iou=0.85).sum() == 0
 
 
+def _detecting_on_first_positives(fam, side: str, label, shrunk, conf: float, seen: dict) -> None:
+    """Patch ``fam`` (one side of a criterion): each object's first positive is its detection (box ``shrunk``,
+    confidence ``conf``), the others weak and elsewhere; ``masked_loss`` records ``(a, keep, keep_cls)`` in ``seen``."""
+    fam.peer_boxes = lambda d, a, b: (
+        torch.where(_first_positives(a)[:, None], shrunk[a.fg_rows], label[a.fg_rows] + 0.3),
+        torch.full((len(a.fg_rows),), 0.05))
+    fam.peer_confidence = lambda d, a: torch.where(_first_positives(a), conf, 0.05)
+    orig_loss = fam.masked_loss
+    fam.masked_loss = lambda d, a, keep, ignore=None, keep_cls=None, o=orig_loss, s=side: (
+        seen.setdefault(s, (a, keep, keep_cls)) and o(d, a, keep, ignore, keep_cls))
+
+
 @pytest.mark.parametrize("family", ["anchor-free", "anchor"])
 def test_criterion_keeps_the_box_terms_of_dropped_boxes_both_models_detect(family):
     f, g, batch, Fam, label, shrunk = _pair_on_a_batch(family)
@@ -615,15 +627,7 @@ def test_criterion_keeps_the_box_terms_of_dropped_boxes_both_models_detect(famil
         crit = _dropping_criterion(Fam, f, g, extent_iou=extent_iou, extent_class="any")
         seen = {}
         for side in ("f", "g"):
-            fam = getattr(crit, f"loss_{side}")
-            # each object's first positive is its detection; the others weak and elsewhere
-            fam.peer_boxes = lambda d, a, b: (
-                torch.where(_first_positives(a)[:, None], shrunk[a.fg_rows], label[a.fg_rows] + 0.3),
-                torch.full((len(a.fg_rows),), 0.05))
-            fam.peer_confidence = lambda d, a: torch.where(_first_positives(a), conf, 0.05)
-            orig_loss = fam.masked_loss
-            fam.masked_loss = lambda d, a, keep, ignore=None, keep_cls=None, o=orig_loss, s=side: (
-                seen.setdefault(s, (a, keep, keep_cls)) and o(d, a, keep, ignore, keep_cls))
+            _detecting_on_first_positives(getattr(crit, f"loss_{side}"), side, label, shrunk, conf, seen)
         loss, _ = crit(f(batch["img"]), g(batch["img"]), batch)
         return crit, seen, loss
 
@@ -667,19 +671,13 @@ def test_extent_class_other_keeps_only_the_boxes_both_models_name_as_another_cla
         seen = {}
         for side in ("f", "g"):
             fam = getattr(crit, f"loss_{side}")
-            fam.peer_boxes = lambda d, a, b: (
-                torch.where(_first_positives(a)[:, None], shrunk[a.fg_rows], label[a.fg_rows] + 0.3),
-                torch.full((len(a.fg_rows),), 0.05))
-            fam.peer_confidence = lambda d, a: torch.where(_first_positives(a), 0.9, 0.05)
+            _detecting_on_first_positives(fam, side, label, shrunk, 0.9, seen)
             shift = 2 if (side == "g" and g_disagrees) else 1  # g names (label + 2) % nc: the two disagree
 
             def probs(d, a, shift=shift):
                 named = torch.where(other, (labels + shift) % nc, labels)[a.fg_rows]
                 return torch.nn.functional.one_hot(named, nc).float() * 0.9 + 0.01
             fam.peer_class_probs = probs
-            orig_loss = fam.masked_loss
-            fam.masked_loss = lambda d, a, keep, ignore=None, keep_cls=None, o=orig_loss, s=side: (
-                seen.setdefault(s, (a, keep, keep_cls)) and o(d, a, keep, ignore, keep_cls))
         crit(f(batch["img"]), g(batch["img"]), batch)
         return crit, seen
 
