@@ -144,6 +144,26 @@ def test_extent_class_flag_and_its_choices(tmp_path):
         CoTeachConfig(extent_class="same")
 
 
+def test_extent_memory_flag_and_what_it_needs(tmp_path):
+    from yolov5_coteach.cli import get_args_parser, resolve_overrides
+    from yolov5_coteach.config import split_overrides
+
+    d = tmp_path / "d.yaml"
+    d.write_text("names: {0: a}\n")
+    parse = get_args_parser().parse_args
+    assert CoTeachConfig().extent_memory is None  # off: this mini-batch's naming alone (session 32)
+    ov = resolve_overrides(parse(["--data", str(d), "--extent-iou", "0.01", "--extent-memory", "0.9"]))
+    assert CoTeachConfig(**split_overrides(ov)[1]).extent_memory == 0.9
+    ov = resolve_overrides(parse(["--data", str(d), "--extent-iou", "0.01", "--extent-memory", "off"]))
+    assert CoTeachConfig(**split_overrides(ov)[1]).extent_memory is None
+    for bad in ({"extent_iou": 0.01, "extent_memory": 0.0}, {"extent_iou": 0.01, "extent_memory": 1.5}):
+        with pytest.raises(ValueError, match="extent_memory"):
+            CoTeachConfig(**bad)
+    for bad in ({"extent_memory": 0.9}, {"extent_iou": 0.01, "extent_class": "any", "extent_memory": 0.9}):
+        with pytest.raises(ValueError, match="extent_iou and extent_class: other"):
+            CoTeachConfig(**bad)
+
+
 def test_class_correction_flags_reach_the_config(tmp_path):
     from yolov5_coteach.cli import get_args_parser, resolve_overrides
 

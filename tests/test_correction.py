@@ -701,6 +701,61 @@ def test_extent_class_other_keeps_only_the_boxes_both_models_name_as_another_cla
     assert keep_cls is None and crit.extents_kept == 0 and torch.equal(keep[a.fg], seen_any["f"][2][a.fg])
 
 
+@pytest.mark.parametrize("family", ["anchor-free", "anchor"])
+def test_extent_memory_keeps_a_box_only_once_most_readings_named_another_class(family):
+    """``extent_memory``: the pair naming another class in one mini-batch is not enough; a box keeps its box terms
+    only once that naming held in at least half of its readings so far (the same batch, read again)."""
+    f, g, batch, Fam, label, shrunk = _pair_on_a_batch(family)
+    labels = batch["cls"].view(-1).long()
+    n, nc = len(labels), 3
+    other = torch.arange(n) % 2 == 0  # in the readings that name another class: the even objects, as label + 1
+    batch = {**batch, "box_id": torch.arange(n) + 10}
+    crit = _dropping_criterion(Fam, f, g, extent_iou=0.7, extent_class="other", extent_memory=1.0)
+    naming = {"other": False}
+    seen = {}
+    for side in ("f", "g"):
+        fam = getattr(crit, f"loss_{side}")
+        _detecting_on_first_positives(fam, side, label, shrunk, 0.9, seen)
+
+        def probs(d, a):
+            named = torch.where(other & naming["other"], (labels + 1) % nc, labels)[a.fg_rows]
+            return torch.nn.functional.one_hot(named, nc).float() * 0.9 + 0.01
+        fam.peer_class_probs = probs
+
+    from yolov5_coteach.correction import dropped_objects
+
+    def step(name_other: bool):
+        naming["other"] = name_other
+        seen.clear()
+        crit.extents_kept = 0
+        crit(f(batch["img"]), g(batch["img"]), batch)
+        return crit.extents_kept
+
+    assert step(False) == 0 and step(False) == 0  # two readings as labelled
+    assert step(True) == 0  # then one naming another class: 1 of 3 readings, so the drops stand
+    assert set(crit.extent_memory) == {"f", "g"}
+    assert step(True) > 0  # 2 of 4: from now on the "other" boxes keep their box terms ...
+    for side in ("f", "g"):
+        a, box, cls = seen[side]
+        dropped = dropped_objects(cls[a.fg], a.fg_rows, a.n_targets)
+        assert (dropped & other).any()
+        assert torch.equal(box[a.fg], cls[a.fg] | (dropped & other)[a.fg_rows])  # ... exactly those
+        mem = crit.extent_memory[side]
+        read = torch.zeros(n, dtype=torch.bool)
+        read[a.fg_rows] = True
+        assert mem.count[10:10 + n].tolist() == [4 if r else 0 for r in read.tolist()]  # one reading per batch
+        assert torch.allclose(mem.mean[10:10 + n][read & other], torch.tensor(0.5))
+        assert not mem.mean[10:10 + n][~other].any()
+    crit_now = _dropping_criterion(Fam, f, g, extent_iou=0.7, extent_class="other")  # without it: the first such
+    for side in ("f", "g"):  # mini-batch is enough
+        fam = getattr(crit_now, f"loss_{side}")
+        _detecting_on_first_positives(fam, side, label, shrunk, 0.9, {})
+        fam.peer_class_probs = getattr(crit, f"loss_{side}").peer_class_probs
+    naming["other"] = True
+    crit_now(f(batch["img"]), g(batch["img"]), batch)
+    assert crit_now.extents_kept > 0 and crit_now.extent_memory is None
+
+
 def test_best_positive_boxes_without_positives():
     from yolov5_coteach.correction import best_positive_boxes
 

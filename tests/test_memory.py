@@ -207,3 +207,42 @@ def test_training_saves_the_memory_in_last_only_and_resume_restores_it(tiny_demo
     read = lab.memory_f.notna()
     assert read.mean() > 0.25 and (lab.score_f[read] - lab.memory_f[read]).abs().max() < 1e-4
     assert not lab.dropped_f[~read].any() and lab.dropped_f[read].any()
+
+
+@pytest.mark.slow
+def test_extent_memory_is_saved_in_last_only_and_resume_restores_it(tiny_demo, tmp_path):
+    """``extent_memory`` (without ``select_memory``): the batches carry box ids, the pair's readings of each box are
+    in ``last.pt`` (not ``best.pt``) and a resumed run goes on from them."""
+    from yolov5_coteach.cli import get_args_parser, resolve_overrides
+    from yolov5_coteach.trainer import CoTeachTrainer
+
+    args = get_args_parser().parse_args([
+        "--data", str(tiny_demo), "--project", str(tmp_path), "--imgsz", "64", "--batch-size", "8", "--device", "cpu",
+        "--workers", "0", "--no-plots", "--exist-ok", "--noise-rate", "0.3", "--ramp-epochs", "1", "--epochs", "3",
+        "--name", "x", "--extent-iou", "0.01", "--extent-conf", "0.001", "--extent-memory", "0.9"])
+    t = CoTeachTrainer(overrides=resolve_overrides(args))
+    t.add_callback("on_model_save", lambda tr: (_ for _ in ()).throw(KeyboardInterrupt))
+    with pytest.raises(KeyboardInterrupt):
+        t.train()
+    assert t.model.criterion.memory is None  # the selection itself ranks this batch's scores
+    w = t.save_dir / "weights"
+    saved = torch.load(w / "last.pt", weights_only=False)["extent_memory"]
+    n_boxes = sum(len(lb["cls"]) for lb in t.train_loader.dataset.labels)
+    for side in ("f", "g"):
+        count = saved[side]["count"]
+        assert len(count) <= n_boxes and (count > 0).sum() >= 0.25 * n_boxes
+        assert ((saved[side]["mean"] >= 0) & (saved[side]["mean"] <= 1)).all()  # a share of readings
+    assert "extent_memory" not in torch.load(w / "best.pt", weights_only=False)
+    t2 = CoTeachTrainer(overrides={"resume": str(w / "last.pt")})
+    got = {}
+
+    def grab(tr):
+        if "count" not in got:
+            got["count"] = tr.model.criterion.extent_memory["g"].count.clone()
+            tr.stop = True
+
+    t2.add_callback("on_train_batch_end", grab)
+    t2.train()
+    before = saved["g"]["count"]
+    after = got["count"][:len(before)]
+    assert (after >= before).all() and (after - before).max() == 1 and (after > before).any()

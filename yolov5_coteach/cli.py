@@ -110,6 +110,10 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--extent-class", choices=("any", "other"), default=None,
                    help="--extent-iou: keep the box terms only where both models also name the same class other "
                         "than the label (other, default: wrong-class boxes) or of every confirmed extent (any)")
+    p.add_argument("--extent-memory", type=_conf_or_off, default=None,
+                   help="--extent-class other: keep the box terms only where the pair also named another class in "
+                        "most readings of the box over the run (a running mean with this decay β, 1 = plain mean); "
+                        "off by default: this mini-batch's naming alone")
     p.add_argument("--missed-conf", type=_conf_or_off, default=None,
                    help="beyond the paper: background where both models see an object above this confidence is not "
                         "taught as background (missed objects); off by default ('off' turns a hyp's value off)")
@@ -199,7 +203,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "class_correct": args.class_correct, "class_conf": args.class_conf, "rate_cap": args.rate_cap,
         "relabel_conf": args.relabel_conf, "rebox_conf": args.rebox_conf,
         "extent_iou": args.extent_iou, "extent_conf": args.extent_conf,
-        "extent_class": args.extent_class,
+        "extent_class": args.extent_class, "extent_memory": args.extent_memory,
         "select_balance": args.select_balance, "size_strata": args.size_strata, "mine_conf": args.mine_conf,
         "mine_pool": args.mine_pool,
         "drop_rule": args.drop_rule, "box_gains": args.box_gains, "correct_gate": args.correct_gate,
@@ -208,7 +212,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
     ov.update({k: None for k in ("missed_conf", "mine_conf", "mine_pool", "select_memory", "relabel_conf",
-                                 "rebox_conf", "extent_iou")
+                                 "rebox_conf", "extent_iou", "extent_memory")
                if flags[k] == OFF})  # 'off' beats a hyp's value
     if args.exist_ok:
         ov["exist_ok"] = True

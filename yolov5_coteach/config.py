@@ -111,6 +111,11 @@ class CoTeachConfig:
             ``extent_conf``: a wrong-class box, whose extent is right; a clean box dropped for being hard, which the
             pair names as labelled, stays dropped whole) or ``any`` (every one, sessions 30-31). Measured in
             benchmarks/README.md, "Keeping the box terms only where the pair names another class".
+        extent_memory: with ``extent_class: other``, the pair's naming of another class must also hold over the run,
+            not in one mosaic alone: every train box keeps a running mean (decay β, as ``select_memory``;
+            ``memory.py``) of whether both models named one other class for it, each time it had a positive, and a
+            dropped box keeps its box terms only where that mean is at least one half. ``None``: this batch's naming
+            alone (session 32).
         mutual: beyond the paper (issue 12): mutual learning; each model's predictions are also pulled toward its
             peer's detached ones at every anchor (class scores, objectness, the anchor-free head's edge distributions
             at its positives; ``mutual.py``), with this weight × the forget-rate ramp. 0 (the paper) turns it off.
@@ -219,6 +224,7 @@ class CoTeachConfig:
     extent_iou: float | None = None  # keep a dropped box's box terms where both models' detections cover it this well
     extent_conf: float = 0.5  # ... each detection's confidence in any class at least this
     extent_class: str = "other"  # ... only where both also name one other class (other) | for every such box (any)
+    extent_memory: float | None = None  # ... and (other) only where they did so in most readings of the box, decay β
     missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
     mine_conf: float | None = 0.5  # add boxes both models detect above this and no label covers (paper: None, off)
     mine_pool: int | None = None  # mined boxes both EMA models find in this many epoch-start passes in a row join
@@ -331,6 +337,15 @@ class CoTeachConfig:
             self.mine_pool = int(self.mine_pool)
         if not 0.0 < float(self.extent_conf) < 1.0:
             raise ValueError(f"coteach key 'extent_conf' must be in (0, 1), got {self.extent_conf}")
+        if self.extent_memory is not None:
+            if not 0.0 < float(self.extent_memory) <= 1.0:
+                raise ValueError(f"coteach key 'extent_memory' must be in (0, 1] (the decay β) or None, "
+                                 f"got {self.extent_memory}")
+            if self.extent_iou is None or self.extent_class != "other":
+                raise ValueError("coteach key 'extent_memory' remembers the pair's naming of another class: it needs "
+                                 f"extent_iou and extent_class: other, got extent_iou: {self.extent_iou}, "
+                                 f"extent_class: {self.extent_class}")
+            self.extent_memory = float(self.extent_memory)
         for key in ("relabel_conf", "rebox_conf", "extent_iou"):
             if getattr(self, key) is not None and self.coteach_mode == "per-object" and self.drop_terms != "all":
                 raise ValueError(f"coteach key '{key}' needs drop_terms: all (a box is dropped or kept whole), got "

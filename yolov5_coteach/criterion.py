@@ -25,7 +25,7 @@ from .correction import (
     relabel_dropped,
 )
 from .distributed import gather_candidates
-from .memory import SelectionMemory
+from .memory import SelectionMemory, remembered_majority
 from .mining import mine_batch
 from .selection import (
     aggregate_terms,
@@ -141,6 +141,9 @@ class CoTeachCriterion:
         self.memory = ({side: SelectionMemory(cfg.select_memory) for side in ("f", "g")}
                        if cfg.select_memory is not None and loss_g is not None and cfg.coteach_mode == "per-object"
                        else None)
+        # extent_memory: each side's running share of readings in which the pair named another class for a box
+        self.extent_memory = ({side: SelectionMemory(cfg.extent_memory) for side in ("f", "g")}
+                              if cfg.extent_memory is not None and loss_g is not None else None)
         self.size_edges = None  # size_strata: the train labels' size edges, set by the trainer (selection.size_edges)
         names = tuple(loss_f.loss_names)
         self.loss_names = names + (tuple(f"g_{n}" for n in names) + ("keep_f", "keep_g") if loss_g else ())
@@ -411,7 +414,8 @@ class CoTeachCriterion:
     def keep_extents(self, batch: dict, keep, *sides, cache: dict | None = None):
         """``extent_iou``: each side's dropped objects whose extent both models confirm keep their box terms, their
         class terms stay ignored (``correction.confirmed_extents``); with ``extent_class: other`` only those both
-        models also name as one other class (``correction.agreed_other_class``). Returns each side's (box keep,
+        models also name as one other class (``correction.agreed_other_class``), and with ``extent_memory`` did so in
+        most readings of the box (``memory.remembered_majority``). Returns each side's (box keep,
         class keep), the class keep None where nothing was confirmed (then one mask governs every term, as without
         the option).
 
@@ -420,12 +424,18 @@ class CoTeachCriterion:
         """
         label = xywh2xyxy(batch["bboxes"].float())
         classes = _box_classes(batch["cls"], label.device)
+        ids = batch.get("box_id")
         out = []
-        for k, side in zip(keep, sides):
+        for k, side, name in zip(keep, sides, ("f", "g")):
             fam, d, a, peer_fam, d_peer = side
             if k is None or a.n_targets == 0:
                 out.append((k, None))
                 continue
+            named = None
+            if self.extent_memory is not None and ids is not None:  # every box read, dropped or not
+                own_p, peer_p = self._class_maxes(side, cache)
+                named = agreed_other_class(classes.to(own_p.device), own_p, peer_p, float(self.cfg.extent_conf))[1]
+                named = remembered_majority(self.extent_memory[name], ids, named, a.fg_rows)
             rows = a.fg_rows
             own, own_c = best_positive_boxes(fam.peer_boxes(d, a, batch)[0], fam.peer_confidence(d, a), rows,
                                              a.n_targets)
@@ -435,8 +445,11 @@ class CoTeachCriterion:
             ok = confirmed_extents(label.to(own.device), dropped, own, own_c, peer, peer_c,
                                    float(self.cfg.extent_conf), float(self.cfg.extent_iou))
             if self.cfg.extent_class == "other" and ok.any():  # only where the pair doubts the class, not the box
-                own_p, peer_p = self._class_maxes(side, cache)
-                ok = ok & agreed_other_class(classes.to(own_p.device), own_p, peer_p, float(self.cfg.extent_conf))[1]
+                if named is None:
+                    own_p, peer_p = self._class_maxes(side, cache)
+                    named = agreed_other_class(classes.to(own_p.device), own_p, peer_p,
+                                               float(self.cfg.extent_conf))[1]
+                ok = ok & named
             if not ok.any():
                 out.append((k, None))
                 continue

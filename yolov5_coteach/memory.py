@@ -116,6 +116,45 @@ class SelectionMemory:
         self.mean, self.count = state["mean"].float().clone(), state["count"].long().clone()
 
 
+def remembered_majority(memory: SelectionMemory, ids: torch.Tensor, named: torch.Tensor,
+                        rows: torch.Tensor) -> torch.Tensor:
+    """``extent_memory``: fold this mini-batch's readings of a yes/no verdict per object into ``memory`` and return,
+    per object, the verdict where it also held in at least half of the box's readings so far (this one included).
+
+    Only objects with a positive (``rows``, each positive's object) are read: one without is not seen by the
+    models, so its verdict (False) is not a reading. Objects without an id (−1: mined boxes) keep this batch's verdict.
+
+    Args:
+        memory (SelectionMemory): Running means of the verdict per box id.
+        ids (torch.Tensor): (n,) the objects' box ids.
+        named (torch.Tensor): (n,) bool, this batch's verdict per object.
+        rows (torch.Tensor): (n_pos,) the object of each positive.
+
+    Returns:
+        (torch.Tensor): (n,) bool.
+
+    Examples:
+        >>> mem = SelectionMemory(1.0)
+        >>> yes, no, rows = torch.tensor([True, True]), torch.tensor([False, False]), torch.tensor([0, 1])
+        >>> remembered_majority(mem, torch.tensor([0, 1]), no, rows).tolist()
+        [False, False]
+        >>> remembered_majority(mem, torch.tensor([0, 1]), yes, torch.tensor([0])).tolist()  # 1 of 2; object 1 unseen
+        [True, False]
+        >>> remembered_majority(mem, torch.tensor([0, -1]), yes, rows).tolist(), mem.count.tolist()
+        ([True, True], [3, 1])
+    """
+    named = named.bool()
+    seen = torch.zeros(len(named), dtype=torch.bool, device=named.device)
+    seen[rows.long().to(named.device)] = True
+    read = seen.nonzero().view(-1)
+    if len(read) == 0:
+        return named & seen
+    share = memory.update(ids.view(-1).long().to(named.device)[read], named[read].float())
+    out = torch.zeros_like(named)
+    out[read] = named[read] & (share.to(named.device) >= 0.5)
+    return out
+
+
 def remembered_scores(mean: np.ndarray, count: np.ndarray, starts: dict, im_file: str, n: int) -> np.ndarray:
     """The running means for the ``n`` label rows of one train image, in label order (what the probe and the review
     queue rank when ``select_memory`` is on), from a memory's ``mean`` / ``count`` as arrays (``trainer_memory``); NaN

@@ -41,6 +41,7 @@ class CoTeachPair(nn.Module):
         self.rate = 0.0  # forget rate r_e, set by the trainer at each epoch start
         self.judges = None  # (f, g) frozen snapshots (agree-frozen gate, select_judges); a tuple, so not submodules
         self.memory_state = None  # select_memory: the readings of a resumed run, loaded when the criterion is built
+        self.extent_memory_state = None  # extent_memory: likewise
         self.size_edges = None  # size_strata: the train labels' size edges (the trainer sets them)
         for k in ("stride", "names", "nc", "yaml", "args"):
             if hasattr(model_f, k):
@@ -73,6 +74,10 @@ class CoTeachPair(nn.Module):
             for side, state in self.memory_state.items():
                 criterion.memory[side].load_state_dict(state)
             self.memory_state = None
+        if self.extent_memory_state is not None and criterion.extent_memory is not None:
+            for side, state in self.extent_memory_state.items():
+                criterion.extent_memory[side].load_state_dict(state)
+            self.extent_memory_state = None
         return criterion
 
     def loss(self, batch: dict, preds=None):

@@ -339,16 +339,19 @@ class CoTeachTrainer(DetectionTrainer):
             else:
                 ds = IgnoreRegionDataset.from_dataset(ds)
                 if self.uses_memory:
+                    key = "select_memory" if self.coteach.select_memory is not None else "extent_memory"
                     if not isinstance(ds, IgnoreRegionDataset):
-                        raise ValueError(f"select_memory needs a detection dataset, got {type(ds).__name__}")
-                    LOGGER.info(f"co-teaching: selection memory over {ds.enable_box_ids()} train boxes "
-                                f"(decay {self.coteach.select_memory})")
+                        raise ValueError(f"{key} needs a detection dataset, got {type(ds).__name__}")
+                    LOGGER.info(f"co-teaching: {key.replace('_', ' ')} over {ds.enable_box_ids()} train boxes "
+                                f"(decay {getattr(self.coteach, key)})")
         return ds
 
     @property
     def uses_memory(self) -> bool:
-        """Whether training batches carry box ids for the selection memory (``select_memory``, pairs, per-object)."""
-        return self.has_peer and self.coteach.coteach_mode == "per-object" and self.coteach.select_memory is not None
+        """Whether training batches carry box ids for a per-box memory (``select_memory`` or ``extent_memory``;
+        pairs, per-object)."""
+        return self.has_peer and self.coteach.coteach_mode == "per-object" and (
+            self.coteach.select_memory is not None or self.coteach.extent_memory is not None)
 
     def preprocess_batch(self, batch: dict) -> dict:
         """Upstream's preprocessing, then the ignore regions leave the targets (``batch["ignore_bboxes"]``) and, in
@@ -570,9 +573,12 @@ class CoTeachTrainer(DetectionTrainer):
         live = unwrap_model(self.model)
         judges = live.judges  # judges and selection memory: only last.pt (the resume file) carries them
         memory = live.criterion.memory if live.criterion is not None else None
+        extents = live.criterion.extent_memory if live.criterion is not None else None
         pool = self._pool if self.coteach.mine_pool is not None else None  # the streaks so far
         resume_only = {**({} if judges is None else {"judges": tuple(self._snapshot(j) for j in judges)}),
                        **({} if memory is None else {"select_memory": {k: m.state_dict() for k, m in memory.items()}}),
+                       **({} if extents is None else {"extent_memory": {k: m.state_dict()
+                                                                        for k, m in extents.items()}}),
                        **({} if not pool else {"mined_pool": dict(pool)})}
         last = _serialize({**ckpt_f, **resume_only})
         atomic_write_bytes(self.last, last)
@@ -617,6 +623,8 @@ class CoTeachTrainer(DetectionTrainer):
             unwrap_model(self.model).freeze_judges(*ckpt["judges"])
         if self.has_peer and ckpt.get("select_memory") is not None and self.uses_memory:  # the readings so far
             unwrap_model(self.model).memory_state = ckpt["select_memory"]  # loaded with the criterion
+        if self.has_peer and ckpt.get("extent_memory") is not None and self.coteach.extent_memory is not None:
+            unwrap_model(self.model).extent_memory_state = ckpt["extent_memory"]  # likewise
         if self.has_peer and ckpt.get("mined_pool") is not None and self.coteach.mine_pool is not None:
             self._pool = dict(ckpt["mined_pool"])  # each image's candidates and streaks: the next pass goes on from them
 
