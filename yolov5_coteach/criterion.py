@@ -411,6 +411,11 @@ class CoTeachCriterion:
             out.append(k)
         return out
 
+    def _named_other(self, side, classes: torch.Tensor, cache: dict | None) -> torch.Tensor:
+        """(n,) bool, the objects both models name as one class other than ``classes`` at ``extent_conf``."""
+        own_p, peer_p = self._class_maxes(side, cache)
+        return agreed_other_class(classes.to(own_p.device), own_p, peer_p, float(self.cfg.extent_conf))[1]
+
     def keep_extents(self, batch: dict, keep, *sides, cache: dict | None = None):
         """``extent_iou``: each side's dropped objects whose extent both models confirm keep their box terms, their
         class terms stay ignored (``correction.confirmed_extents``); with ``extent_class: other`` only those both
@@ -431,11 +436,10 @@ class CoTeachCriterion:
             if k is None or a.n_targets == 0:
                 out.append((k, None))
                 continue
-            named = None
+            named = None  # where both models name one other class for the object (extent_class: other)
             if self.extent_memory is not None and ids is not None:  # every box read, dropped or not
-                own_p, peer_p = self._class_maxes(side, cache)
-                named = agreed_other_class(classes.to(own_p.device), own_p, peer_p, float(self.cfg.extent_conf))[1]
-                named = remembered_majority(self.extent_memory[name], ids, named, a.fg_rows)
+                named = remembered_majority(self.extent_memory[name], ids, self._named_other(side, classes, cache),
+                                            a.fg_rows)
             rows = a.fg_rows
             own, own_c = best_positive_boxes(fam.peer_boxes(d, a, batch)[0], fam.peer_confidence(d, a), rows,
                                              a.n_targets)
@@ -445,11 +449,7 @@ class CoTeachCriterion:
             ok = confirmed_extents(label.to(own.device), dropped, own, own_c, peer, peer_c,
                                    float(self.cfg.extent_conf), float(self.cfg.extent_iou))
             if self.cfg.extent_class == "other" and ok.any():  # only where the pair doubts the class, not the box
-                if named is None:
-                    own_p, peer_p = self._class_maxes(side, cache)
-                    named = agreed_other_class(classes.to(own_p.device), own_p, peer_p,
-                                               float(self.cfg.extent_conf))[1]
-                ok = ok & named
+                ok = ok & (self._named_other(side, classes, cache) if named is None else named)
             if not ok.any():
                 out.append((k, None))
                 continue
