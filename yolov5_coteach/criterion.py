@@ -143,7 +143,8 @@ class CoTeachCriterion:
                        else None)
         # extent_memory: each side's running share of readings in which the pair named another class for a box
         self.extent_memory = ({side: SelectionMemory(cfg.extent_memory) for side in ("f", "g")}
-                              if cfg.extent_memory is not None and loss_g is not None else None)
+                              if cfg.extent_memory is not None and loss_g is not None
+                              and cfg.coteach_mode == "per-object" else None)
         self.size_edges = None  # size_strata: the train labels' size edges, set by the trainer (selection.size_edges)
         names = tuple(loss_f.loss_names)
         self.loss_names = names + (tuple(f"g_{n}" for n in names) + ("keep_f", "keep_g") if loss_g else ())
