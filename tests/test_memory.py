@@ -186,18 +186,9 @@ def test_training_saves_the_memory_in_last_only_and_resume_restores_it(tiny_demo
     for side in ("f", "g"):  # 64-px mosaic crops of 16 images in 2 batches: about half the boxes read in epoch 1
         assert len(saved[side]["count"]) <= n_boxes and (saved[side]["count"] > 0).sum() >= 0.25 * n_boxes
     assert "select_memory" not in torch.load(w / "best.pt", weights_only=False)
-    t2 = CoTeachTrainer(overrides={"resume": str(w / "last.pt")})
-    got = {}
-
-    def grab(tr):  # the loss of the first resumed batch has run: the counts are the saved ones plus this batch
-        if "count" not in got:
-            got["count"] = tr.model.criterion.memory["f"].count.clone()
-            tr.stop = True
-
-    t2.add_callback("on_train_batch_end", grab)
-    t2.train()
+    t2, after = _resume_for_one_batch(w / "last.pt", "memory", "f")
     before = saved["f"]["count"]
-    after = got["count"][:len(before)]
+    after = after[:len(before)]
     assert (after >= before).all() and (after - before).max() == 1 and (after > before).any()
     import pandas as pd  # the review queue ranks what the selection ranked: the running means
 
@@ -233,16 +224,25 @@ def test_extent_memory_is_saved_in_last_only_and_resume_restores_it(tiny_demo, t
         assert len(count) <= n_boxes and (count > 0).sum() >= 0.25 * n_boxes
         assert ((saved[side]["mean"] >= 0) & (saved[side]["mean"] <= 1)).all()  # a share of readings
     assert "extent_memory" not in torch.load(w / "best.pt", weights_only=False)
-    t2 = CoTeachTrainer(overrides={"resume": str(w / "last.pt")})
+    _, after = _resume_for_one_batch(w / "last.pt", "extent_memory", "g")
+    before = saved["g"]["count"]
+    after = after[:len(before)]
+    assert (after >= before).all() and (after - before).max() == 1 and (after > before).any()
+
+
+def _resume_for_one_batch(last, attr: str, side: str):
+    """Resume the run of ``last`` for one batch; the trainer and side's read counts of the criterion's memory ``attr``
+    (``memory`` or ``extent_memory``) once that batch's loss has run: the saved counts plus this batch's readings."""
+    from yolov5_coteach.trainer import CoTeachTrainer
+
+    t2 = CoTeachTrainer(overrides={"resume": str(last)})
     got = {}
 
     def grab(tr):
         if "count" not in got:
-            got["count"] = tr.model.criterion.extent_memory["g"].count.clone()
+            got["count"] = getattr(tr.model.criterion, attr)[side].count.clone()
             tr.stop = True
 
     t2.add_callback("on_train_batch_end", grab)
     t2.train()
-    before = saved["g"]["count"]
-    after = got["count"][:len(before)]
-    assert (after >= before).all() and (after - before).max() == 1 and (after > before).any()
+    return t2, got["count"]
