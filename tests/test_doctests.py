@@ -5,7 +5,7 @@ import importlib
 
 import pytest
 
-PURE = ["selection", "schedule", "mining", "correction", "review", "mutual"]
+PURE = ["selection", "schedule", "mining", "correction", "review", "mutual", "refine"]
 
 
 @pytest.mark.parametrize("name", PURE)

@@ -1,0 +1,106 @@
+"""Label refinement: each rule by hand on a review table, then a refined dataset written from a real run's review."""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from yolov5_coteach.refine import RefineConfig, refine_review, refine_run
+
+
+def _label(image, box, cls, cx, **kw):
+    row = {"kind": "label", "image": image, "box": box, "cls": cls, "cx": cx, "cy": 0.5, "w": 0.2, "h": 0.2,
+           "dropped_f": False, "dropped_g": False, "det_cls_f": np.nan, "det_conf_f": np.nan, "det_iou_f": np.nan,
+           "det_cls_g": np.nan, "det_conf_g": np.nan, "det_iou_g": np.nan, "fix_cx": cx, "fix_cy": 0.5,
+           "fix_w": 0.2, "fix_h": 0.2, "fix_weight": 0.0, "suspect": 0.5}
+    row.update(kw)
+    return row
+
+
+def _seen(cls, conf_f, conf_g, iou=0.8):
+    return {"det_cls_f": cls, "det_conf_f": conf_f, "det_iou_f": iou, "det_cls_g": cls, "det_conf_g": conf_g,
+            "det_iou_g": iou}
+
+
+def _review():
+    rows = [
+        _label("images/train/a.jpg", 1, 0, 0.3),  # untouched: no detection at all
+        _label("images/train/a.jpg", 0, 1, 0.7, **_seen(2, 0.9, 0.6)),  # both say sign at >= 0.5: relabelled
+        _label("images/train/b.jpg", 0, 1, 0.5, **_seen(2, 0.9, 0.4)),  # g at 0.4 only: kept as person
+        _label("images/train/b.jpg", 1, 0, 0.2, **_seen(2, 0.9, 0.9, iou=0.3)),  # poor overlap: not the same object
+        _label("images/train/c.jpg", 0, 2, 0.5, fix_cx=0.55, fix_w=0.1, fix_weight=0.7),  # the pair's fix
+        _label("images/train/c.jpg", 1, 0, 0.1, dropped_f=True, dropped_g=True,
+               **_seen(0, 0.05, 0.02)),  # dropped by both, seen by neither
+        _label("images/train/c.jpg", 2, 0, 0.9, dropped_f=True, dropped_g=False, **_seen(0, 0.05, 0.02)),  # one drops
+        {"kind": "unlabelled", "image": "images/train/d.jpg", "box": -1, "cls": 1, "cx": 0.5, "cy": 0.5, "w": 0.1,
+         "h": 0.3, "suspect": 0.8},
+        {"kind": "unlabelled", "image": "images/train/d.jpg", "box": -1, "cls": 0, "cx": 0.2, "cy": 0.5, "w": 0.1,
+         "h": 0.1, "suspect": 0.55},
+    ]
+    df = pd.DataFrame(rows).sample(frac=1.0, random_state=0)  # the review is sorted by suspect, not by box
+    return pd.read_csv(pd.io.common.StringIO(df.to_csv(index=False)))  # as review.csv reads back
+
+
+def test_each_rule_by_hand():
+    labels, counts = refine_review(_review(), RefineConfig(class_conf=0.5, rebox=True, add_conf=0.6, remove_conf=0.1))
+    assert labels["images/train/a.jpg"] == [[2, 0.7, 0.5, 0.2, 0.2], [0, 0.3, 0.5, 0.2, 0.2]]  # box order of the file
+    assert [b[0] for b in labels["images/train/b.jpg"]] == [1, 0]
+    assert labels["images/train/c.jpg"] == [[2, 0.55, 0.5, 0.1, 0.2], [0, 0.9, 0.5, 0.2, 0.2]]
+    assert labels["images/train/d.jpg"] == [[1, 0.5, 0.5, 0.1, 0.3]]  # 0.55 is under the add gate
+    assert counts == {"labels_in": 7, "labels_out": 7, "reclassed": 1, "reboxed": 1, "added": 1, "removed": 1}
+
+
+def test_rules_off_give_the_labels_back():
+    df = _review()
+    labels, counts = refine_review(df, RefineConfig(class_conf=None, rebox=False, add_conf=None, remove_conf=None))
+    lab = df[df.kind == "label"]
+    assert counts["labels_out"] == len(lab) and sum(counts[k] for k in ("reclassed", "reboxed", "added", "removed")) == 0
+    for _, r in lab.iterrows():
+        assert labels[r["image"]][int(r["box"])] == [int(r["cls"]), r["cx"], r["cy"], r["w"], r["h"]]
+    assert "images/train/d.jpg" not in labels
+
+
+def test_bad_input():
+    with pytest.raises(ValueError, match="not a review queue"):
+        refine_review(pd.DataFrame({"image": ["x.jpg"]}))
+    with pytest.raises(ValueError, match="class_conf"):
+        RefineConfig(class_conf=1.5)
+
+
+@pytest.mark.slow
+def test_refined_dataset_from_a_run(coteach_run, tiny_demo, tmp_path):
+    import yaml
+    from ultralytics.data.utils import check_det_dataset
+
+    from yolov5_coteach.compat import build_yolo_dataset
+
+    t = coteach_run
+    root = tiny_demo.parent / "demo"
+    out = tmp_path / "refined"
+    y, counts = refine_run(t.save_dir / "review.csv", out)  # the dataset from the run's args.yaml
+    meta = json.loads((out / "refine.json").read_text())
+    assert meta["counts"]["images"] == 16 and meta["settings"]["class_conf"] == 0.5
+    n_in = sum(len(f.read_text().split("\n")) - 1 for f in (root / "labels" / "train").glob("*.txt"))
+    assert counts["labels_in"] == n_in
+    written = sorted((out / "labels" / "train").glob("*.txt"))
+    assert len(written) == 16 and sum(len(f.read_text().splitlines()) for f in written) == counts["labels_out"]
+    for f in written:  # YOLO txt inside the image
+        for ln in f.read_text().splitlines():
+            c, *xywh = ln.split()
+            assert 0 <= int(c) < 3 and all(0.0 <= float(v) <= 1.0 for v in xywh)
+    val = sorted((out / "labels" / "val").glob("*.txt"))  # val keeps its own labels
+    assert [f.read_text() for f in val] == [(root / "labels" / "val" / f.name).read_text() for f in val] and val
+    data = check_det_dataset(str(y))
+    assert yaml.safe_load(y.read_text())["names"] == {0: "car", 1: "person", 2: "sign"}
+    ds = build_yolo_dataset(t.args, data["train"], 4, data, mode="val")  # Ultralytics reads it as a dataset
+    assert len(ds) == 16 and sum(len(lb["cls"]) for lb in ds.labels) == counts["labels_out"]
+    # nothing to change: the same labels, box for box
+    y2, c2 = refine_run(t.save_dir / "review.csv", tmp_path / "same",
+                        RefineConfig(class_conf=None, rebox=False, add_conf=None))
+    for f in (root / "labels" / "train").glob("*.txt"):
+        a = np.loadtxt(f, ndmin=2)
+        b = np.loadtxt(tmp_path / "same" / "labels" / "train" / f.name, ndmin=2)
+        assert a.shape == b.shape and np.allclose(a, b, atol=2e-5)
+    with pytest.raises(FileNotFoundError, match="review.csv"):
+        refine_run(tmp_path / "nope" / "review.csv", tmp_path / "x")

@@ -1,0 +1,279 @@
+"""Label refinement (issue 12): a new train label set written from a pair's review queue, to train a second round on.
+
+Co-teaching decides, box by box, what each model learns from *in this run*; it never changes the labels. At the end
+of a run the pair has an opinion on every train box (``review.csv``, :mod:`yolov5_coteach.review`), and the same
+opinion can be written back as labels: the classic "refine the pseudo labels, train again" round of self-training,
+with the two models' *agreement* standing in for one teacher's confidence. Each rule is one field of
+:class:`RefineConfig`, and ``None`` / ``False`` turns it off:
+
+- **class** (``class_conf``): where both models' best-overlapping detection (IoU ≥ ``match_iou`` with the box) names
+  the same other class at ≥ ``class_conf`` each, the box takes that class;
+- **box** (``rebox``): the box becomes the review's suggested fix (``fix_*``: the ``agree`` gate of box correction at
+  full strength, moved toward the mean of both models' detections of its class; the box itself where they do not
+  agree away from it);
+- **add** (``add_conf``): a confident unlabelled detection of the review (both models, the same class, IoU ≥ 0.5
+  between them, no label at IoU ≥ 0.3) whose mean confidence is ≥ ``add_conf`` becomes a label;
+- **remove** (``remove_conf``): a box that *both* models' selections drop and that neither model detects at
+  ≥ ``remove_conf`` (any class, IoU ≥ ``match_iou``) is removed.
+
+Nothing here reads clean labels or the noise sidecar: only the review, which is the pair's own output.
+
+    python -m yolov5_coteach.refine runs/coteach/exp/review.csv --out refined/   # then train on refined/data.yaml
+
+The output is laid out as ``label_owlv2.py`` writes a dataset: ``images/train`` links to the source images,
+``labels/train`` the refined labels, ``images/{val,test}`` linked with their own labels copied (evaluation stays on
+the original ground truth), ``data.yaml`` and ``refine.json`` (settings and counts). Files are written atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .noise import write_text_atomic
+
+RULES = ("reclassed", "reboxed", "added", "removed")
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Which refinement rules run, and their gates (see the module docstring)."""
+
+    class_conf: float | None = 0.5
+    rebox: bool = True
+    add_conf: float | None = 0.6
+    remove_conf: float | None = None
+    match_iou: float = 0.5
+
+    def __post_init__(self):
+        """Gates are confidences / IoUs in (0, 1]."""
+        for k in ("class_conf", "add_conf", "remove_conf", "match_iou"):
+            v = getattr(self, k)
+            if v is not None and not 0.0 < float(v) <= 1.0:
+                raise ValueError(f"refine: {k} must be in (0, 1] or None, got {v}")
+
+
+def _num(v) -> float:
+    """A review cell as a float; empty cells (no detection) are 0."""
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return 0.0
+    return 0.0 if np.isnan(f) else f
+
+
+def _flag(v) -> bool:
+    """``dropped_*`` cells as written by csv (``True`` / ``False``) or read back by pandas."""
+    return str(v).strip().lower() in ("true", "1", "1.0")
+
+
+def refine_box(row: dict, cfg: RefineConfig) -> tuple[list | None, tuple[str, ...]]:
+    """The refined label of one review ``label`` row: ``[cls, cx, cy, w, h]`` or None (removed), and the rules applied.
+
+    Examples:
+        >>> r = {"cls": 1, "cx": .5, "cy": .5, "w": .2, "h": .2, "dropped_f": False, "dropped_g": False,
+        ...      "det_cls_f": 0, "det_conf_f": .9, "det_iou_f": .8, "det_cls_g": 0, "det_conf_g": .7, "det_iou_g": .8,
+        ...      "fix_cx": .5, "fix_cy": .5, "fix_w": .1, "fix_h": .1, "fix_weight": 1.0}
+        >>> refine_box(r, RefineConfig())  # both models name class 0 at >= 0.5: relabelled, and moved to the fix
+        ([0, 0.5, 0.5, 0.1, 0.1], ('reclassed', 'reboxed'))
+        >>> refine_box({**r, "det_conf_g": .4}, RefineConfig(rebox=False))  # g is not sure: the label stays
+        ([1, 0.5, 0.5, 0.2, 0.2], ())
+        >>> refine_box({**r, "dropped_f": True, "dropped_g": True, "det_conf_f": .05, "det_conf_g": .02},
+        ...            RefineConfig(remove_conf=0.1))
+        (None, ('removed',))
+    """
+    c = int(row["cls"])
+    box = [float(row[k]) for k in ("cx", "cy", "w", "h")]
+    seen = {r: _num(row.get(f"det_conf_{r}")) if _num(row.get(f"det_iou_{r}")) >= cfg.match_iou else 0.0
+            for r in ("f", "g")}
+    if (cfg.remove_conf is not None and _flag(row.get("dropped_f")) and _flag(row.get("dropped_g"))
+            and max(seen.values()) < cfg.remove_conf):
+        return None, ("removed",)
+    done = []
+    if cfg.class_conf is not None:
+        cf, cg = row.get("det_cls_f"), row.get("det_cls_g")
+        if (_num(row.get("det_iou_f")) > 0 and _num(row.get("det_iou_g")) > 0 and int(_num(cf)) == int(_num(cg))
+                and int(_num(cf)) != c and min(seen.values()) >= cfg.class_conf):
+            c = int(_num(cf))
+            done.append("reclassed")
+    if cfg.rebox and _num(row.get("fix_weight")) > 0:
+        fix = [_num(row.get(k)) for k in ("fix_cx", "fix_cy", "fix_w", "fix_h")]
+        if fix[2] > 0 and fix[3] > 0:
+            box = fix
+            done.append("reboxed")
+    return [c, *box], tuple(done)
+
+
+def clip_xywh(box: list) -> list | None:
+    """A normalised ``cx cy w h`` clipped to the image; None if nothing of it is left inside.
+
+    Examples:
+        >>> clip_xywh([0.95, 0.5, 0.2, 0.2])  # x from 0.85 to 1.05: clipped at 1.0
+        [0.925, 0.5, 0.15, 0.2]
+        >>> clip_xywh([1.2, 0.5, 0.2, 0.2]) is None
+        True
+    """
+    cx, cy, w, h = box
+    x1, y1 = max(cx - w / 2, 0.0), max(cy - h / 2, 0.0)
+    x2, y2 = min(cx + w / 2, 1.0), min(cy + h / 2, 1.0)
+    if x2 - x1 <= 0 or y2 - y1 <= 0:
+        return None
+    return [round((x1 + x2) / 2, 6), round((y1 + y2) / 2, 6), round(x2 - x1, 6), round(y2 - y1, 6)]
+
+
+def refine_review(review, cfg: RefineConfig = RefineConfig()) -> tuple[dict[str, list], dict[str, int]]:
+    """Refined labels per image (the review's ``image`` paths) and how many boxes each rule changed.
+
+    Args:
+        review (pandas.DataFrame): ``review.csv`` as read by pandas.
+        cfg (RefineConfig): The rules.
+
+    Returns:
+        labels (dict): ``{image: [[cls, cx, cy, w, h], ...]}`` in the label file's box order, added boxes last; only
+            images the review lists (an image with no label and no confident detection is not in the review).
+        counts (dict): ``labels_in``, ``labels_out`` and one count per rule (``RULES``).
+    """
+    missing = {"kind", "image", "box", "cls", "cx", "cy", "w", "h"} - set(review.columns)
+    if missing:
+        raise ValueError(f"refine: not a review queue (columns {sorted(missing)} missing)")
+    counts = {"labels_in": 0, "labels_out": 0, **dict.fromkeys(RULES, 0)}
+    out: dict[str, list] = {}
+    lab = review[review["kind"] == "label"].sort_values(["image", "box"], kind="stable")
+    for row in lab.to_dict("records"):
+        counts["labels_in"] += 1
+        new, done = refine_box(row, cfg)
+        for k in done:
+            counts[k] += 1
+        box = clip_xywh(new[1:]) if new is not None else None
+        if box is not None:
+            out.setdefault(row["image"], []).append([new[0], *box])
+        else:
+            out.setdefault(row["image"], [])
+    if cfg.add_conf is not None:
+        un = review[review["kind"] == "unlabelled"]
+        for row in un.to_dict("records"):
+            if _num(row.get("suspect")) >= cfg.add_conf:
+                box = clip_xywh([float(row[k]) for k in ("cx", "cy", "w", "h")])
+                if box is not None:
+                    out.setdefault(row["image"], []).append([int(row["cls"]), *box])
+                    counts["added"] += 1
+    counts["labels_out"] = sum(len(v) for v in out.values())
+    return out, counts
+
+
+def yolo_lines(boxes: list) -> str:
+    """YOLO txt of ``[[cls, cx, cy, w, h], ...]``."""
+    return "".join(f"{int(b[0])} {b[1]:.6f} {b[2]:.6f} {b[3]:.6f} {b[4]:.6f}\n" for b in boxes)
+
+
+def write_refined(labels: dict[str, list], data: dict, out: str | Path, counts: dict, cfg: RefineConfig,
+                  source: str = "") -> Path:
+    """Write the refined dataset (module docstring) and return its ``data.yaml``.
+
+    Args:
+        labels (dict): From :func:`refine_review`; keys relative to ``data["path"]`` (or absolute).
+        data (dict): The source dataset as ``check_det_dataset`` resolves it (``path``, ``train``, ``names``, ...).
+        out (str | Path): Output root.
+        counts (dict): Written to ``refine.json`` with the settings.
+        cfg (RefineConfig): Written to ``refine.json``.
+        source (str): The review it came from, for ``refine.json``.
+    """
+    import yaml
+
+    from .label_dataset import _link, label_path_of, list_images, rel_name
+
+    out = Path(out)
+    root = Path(data.get("path") or ".")
+    by_file = {str((root / k).resolve()) if not Path(k).is_absolute() else str(Path(k).resolve()): v
+               for k, v in labels.items()}
+    files, split_root = list_images(data["train"])
+    unknown = 0
+    for f in files:
+        rel = rel_name(f, split_root)
+        boxes = by_file.get(str(f))
+        if boxes is None:  # not in the review: it had no label and no confident detection
+            unknown += 1
+            boxes = []
+        write_text_atomic(out / "labels" / "train" / rel.with_suffix(".txt"), yolo_lines(boxes))
+        _link(f, out / "images" / "train" / rel)
+    splits = {}
+    for s in ("val", "test"):
+        if data.get(s):
+            splits[s] = True
+            vf, vroot = list_images(data[s])
+            for f in vf:
+                rel = rel_name(f, vroot)
+                _link(f, out / "images" / s / rel)
+                gt = label_path_of(f)
+                if gt.exists():
+                    write_text_atomic(out / "labels" / s / rel.with_suffix(".txt"), gt.read_text())
+    names = {int(k): v for k, v in data["names"].items()}
+    y = {"path": str(out.resolve()), "train": "images/train", "val": "images/val" if "val" in splits else "images/train",
+         **({"test": "images/test"} if "test" in splits else {}), "names": names,
+         **({"prompts": data["prompts"]} if data.get("prompts") else {})}
+    write_text_atomic(out / "data.yaml", yaml.safe_dump(y, sort_keys=False))
+    meta = {"source": source, "settings": asdict(cfg), "counts": {**counts, "images": len(files),
+                                                                   "images_not_in_review": unknown}}
+    write_text_atomic(out / "refine.json", json.dumps(meta, indent=1))
+    return out / "data.yaml"
+
+
+def refine_run(review_csv: str | Path, out: str | Path, cfg: RefineConfig = RefineConfig(),
+               data: str | dict | None = None) -> tuple[Path, dict]:
+    """Refine a run's labels from its ``review.csv``; the dataset comes from the run's ``args.yaml`` unless given."""
+    import pandas as pd
+    import yaml
+
+    review_csv = Path(review_csv)
+    if not review_csv.is_file():
+        raise FileNotFoundError(f"refine: {review_csv} not found (a pair's run writes review.csv at its end)")
+    if data is None:
+        run_args = review_csv.parent / "args.yaml"
+        if not run_args.is_file():
+            raise FileNotFoundError(f"refine: --data is needed, {run_args} not found")
+        data = yaml.safe_load(run_args.read_text())["data"]
+    if not isinstance(data, dict):
+        from ultralytics.data.utils import check_det_dataset
+
+        from .resources import resolve_config
+
+        data = check_det_dataset(str(resolve_config(str(data), "data")))
+    labels, counts = refine_review(pd.read_csv(review_csv), cfg)
+    return write_refined(labels, data, out, counts, cfg, source=str(review_csv)), counts
+
+
+def _gate(v: str) -> float | None:
+    return None if str(v).lower() in ("off", "none") else float(v)
+
+
+def get_args_parser() -> argparse.ArgumentParser:
+    """Arguments of ``python -m yolov5_coteach.refine``."""
+    d = RefineConfig()
+    p = argparse.ArgumentParser(description="Write a refined train label set from a pair's review.csv.")
+    p.add_argument("csv", help="review.csv of a co-teaching run")
+    p.add_argument("--out", required=True, help="output dataset root")
+    p.add_argument("--data", default=None, help="the run's dataset yaml (default: from the run's args.yaml)")
+    p.add_argument("--class-conf", type=_gate, default=d.class_conf, help="relabel gate, or 'off'")
+    p.add_argument("--rebox", type=int, choices=(0, 1), default=int(d.rebox), help="move boxes to the pair's fix")
+    p.add_argument("--add-conf", type=_gate, default=d.add_conf, help="add confident unlabelled detections, or 'off'")
+    p.add_argument("--remove-conf", type=_gate, default=d.remove_conf,
+                   help="remove boxes both drop and neither detects at this confidence (default off)")
+    return p
+
+
+def main(args: argparse.Namespace) -> Path:
+    """Write the dataset, print its yaml and the counts."""
+    cfg = RefineConfig(class_conf=args.class_conf, rebox=bool(args.rebox), add_conf=args.add_conf,
+                       remove_conf=args.remove_conf)
+    y, counts = refine_run(args.csv, args.out, cfg, data=args.data)
+    print(json.dumps(counts))
+    print(y)
+    return y
+
+
+if __name__ == "__main__":
+    main(get_args_parser().parse_args())
