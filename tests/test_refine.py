@@ -104,3 +104,23 @@ def test_refined_dataset_from_a_run(coteach_run, tiny_demo, tmp_path):
         assert a.shape == b.shape and np.allclose(a, b, atol=2e-5)
     with pytest.raises(FileNotFoundError, match="review.csv"):
         refine_run(tmp_path / "nope" / "review.csv", tmp_path / "x")
+
+
+@pytest.mark.slow
+def test_refine_rounds_train_a_second_pair(tiny_demo, tmp_path):
+    import yaml
+
+    from yolov5_coteach.cli import get_args_parser, main
+
+    args = ["--data", str(tiny_demo), "--project", str(tmp_path), "--cfg", "yolov5n.yaml", "--imgsz", "64",
+            "--batch-size", "8", "--device", "cpu", "--workers", "0", "--no-plots", "--noise-rate", "0.3",
+            "--ramp-epochs", "1", "--epochs", "1", "--name", "r", "--refine-rounds", "1"]
+    t = main(get_args_parser().parse_args(args))
+    assert t.save_dir == tmp_path / "r-refined1" and t.best.is_file() and t.best_g.is_file()
+    refined = tmp_path / "r" / "refined"
+    assert yaml.safe_load((t.save_dir / "args.yaml").read_text())["data"] == str(refined / "data.yaml")
+    meta = json.loads((refined / "refine.json").read_text())
+    assert meta["source"] == str(tmp_path / "r" / "review.csv") and meta["counts"]["images"] == 16
+    assert (t.save_dir / "review.csv").is_file()  # the second pair has its own queue: a third round could follow
+    with pytest.raises(ValueError, match="co-teaching pair"):
+        main(get_args_parser().parse_args([*args[:-2], "--refine-rounds", "1", "--mode", "none"]))

@@ -142,6 +142,10 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--drop-obj", choices=("ignore", "background", "positive"), default=None,
                    help="anchor head: a dropped positive's objectness is ignored (default), background, or positive")
     p.add_argument("--noautoanchor", action="store_true", help="anchor head: keep the config's anchors (YOLOv5's flag)")
+    p.add_argument("--refine-rounds", type=int, default=0, metavar="N",
+                   help="beyond the paper: after the pair's run, write its review queue back as refined labels "
+                        "(yolov5_coteach.refine: relabel, rebox, add) and train a new pair on them, N times; each "
+                        "round is a run of its own (NAME-refined1, ...) and costs as much as the first")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="any other Ultralytics train key")
     return p
 
@@ -237,6 +241,23 @@ def summary(trainer) -> dict:
     return out
 
 
+def refine_round(trainer, overrides: dict, r: int):
+    """Round ``r`` of ``--refine-rounds``: the finished run's review queue written back as labels (under its save
+    dir, ``refined/``), and a new pair trained on them with the same settings as ``NAME-refined{r}``."""
+    from .refine import refine_run
+    from .trainer import CoTeachTrainer
+
+    review = Path(trainer.save_dir) / "review.csv"
+    if not review.is_file():
+        raise FileNotFoundError(f"--refine-rounds: {review} was not written (review: false, or the review failed)")
+    y, counts = refine_run(review, Path(trainer.save_dir) / "refined", data=trainer.data)
+    print(f"refined labels ({', '.join(f'{k} {v}' for k, v in counts.items())}): {y}")
+    base = overrides.get("name") or "exp"
+    nxt = CoTeachTrainer(overrides={**overrides, "data": str(y), "name": f"{base}-refined{r}"})
+    nxt.train()
+    return nxt
+
+
 def main(args: argparse.Namespace):
     """Train and print both models' final mAP. Returns the trainer."""
     if not args.data and not args.resume:
@@ -245,8 +266,17 @@ def main(args: argparse.Namespace):
         offline_env()
     from .trainer import CoTeachTrainer
 
-    trainer = CoTeachTrainer(overrides=resolve_overrides(args))
+    rounds = int(getattr(args, "refine_rounds", 0) or 0)
+    if rounds < 0:
+        raise ValueError(f"--refine-rounds must be >= 0, got {rounds}")
+    if rounds and (args.resume or args.mode in ("none", "soft")):
+        raise ValueError("--refine-rounds needs a co-teaching pair (the review queue of a per-object or per-image "
+                         "run) and a fresh run: resume a round's own last.pt without it")
+    ov = resolve_overrides(args)
+    trainer = CoTeachTrainer(overrides=ov)
     trainer.train()
+    for r in range(1, rounds + 1):
+        trainer = refine_round(trainer, ov, r)
     s = summary(trainer)
     for role in ("f", "g"):
         if role in s:
