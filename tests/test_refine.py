@@ -124,3 +124,19 @@ def test_refine_rounds_train_a_second_pair(tiny_demo, tmp_path):
     assert (t.save_dir / "review.csv").is_file()  # the second pair has its own queue: a third round could follow
     with pytest.raises(ValueError, match="co-teaching pair"):
         main(get_args_parser().parse_args([*args[:-2], "--refine-rounds", "1", "--mode", "none"]))
+
+
+def test_label_quality_benchmark_by_hand():
+    import doctest
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "refine_labels", Path(__file__).resolve().parents[1] / "benchmarks" / "refine_labels.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    res = doctest.testmod(mod)
+    assert res.attempted > 0 and res.failed == 0
+    c = {"a": np.array([[1, 0.5, 0.5, 0.1, 0.4]])}
+    q = mod.label_quality({"a": np.array([[1, 0.5, 0.5, 0.1, 0.32]]), "b": np.array([[0, 0.5, 0.5, 0.2, 0.2]])}, c)
+    assert (q["tp50"], q["tp75"], q["background"], q["missed"], q["mean_iou"]) == (1, 1, 1, 0, 0.8)  # 0.8 of the height

@@ -10,7 +10,7 @@ with the two models' *agreement* standing in for one teacher's confidence. Each 
   the same other class at ≥ ``class_conf`` each, the box takes that class;
 - **box** (``rebox``): the box becomes the review's suggested fix (``fix_*``: the ``agree`` gate of box correction at
   full strength, moved toward the mean of both models' detections of its class; the box itself where they do not
-  agree away from it);
+  agree away from it); with ``rebox_conf``, only where both of those detections are at least that confident;
 - **add** (``add_conf``): a confident unlabelled detection of the review (both models, the same class, IoU ≥ 0.5
   between them, no label at IoU ≥ 0.3) whose mean confidence is ≥ ``add_conf`` becomes a label;
 - **remove** (``remove_conf``): a box that *both* models' selections drop and that neither model detects at
@@ -45,13 +45,14 @@ class RefineConfig:
 
     class_conf: float | None = 0.5
     rebox: bool = True
+    rebox_conf: float | None = None
     add_conf: float | None = 0.6
     remove_conf: float | None = None
     match_iou: float = 0.5
 
     def __post_init__(self):
         """Gates are confidences / IoUs in (0, 1]."""
-        for k in ("class_conf", "add_conf", "remove_conf", "match_iou"):
+        for k in ("class_conf", "rebox_conf", "add_conf", "remove_conf", "match_iou"):
             v = getattr(self, k)
             if v is not None and not 0.0 < float(v) <= 1.0:
                 raise ValueError(f"refine: {k} must be in (0, 1] or None, got {v}")
@@ -82,6 +83,8 @@ def refine_box(row: dict, cfg: RefineConfig) -> tuple[list | None, tuple[str, ..
         ([0, 0.5, 0.5, 0.1, 0.1], ('reclassed', 'reboxed'))
         >>> refine_box({**r, "det_conf_g": .4}, RefineConfig(rebox=False))  # g is not sure: the label stays
         ([1, 0.5, 0.5, 0.2, 0.2], ())
+        >>> refine_box({**r, "cls": 0}, RefineConfig(rebox_conf=0.8))  # g at 0.7 only: the box stays
+        ([0, 0.5, 0.5, 0.2, 0.2], ())
         >>> refine_box({**r, "dropped_f": True, "dropped_g": True, "det_conf_f": .05, "det_conf_g": .02},
         ...            RefineConfig(remove_conf=0.1))
         (None, ('removed',))
@@ -100,7 +103,10 @@ def refine_box(row: dict, cfg: RefineConfig) -> tuple[list | None, tuple[str, ..
                 and int(_num(cf)) != c and min(seen.values()) >= cfg.class_conf):
             c = int(_num(cf))
             done.append("reclassed")
-    if cfg.rebox and _num(row.get("fix_weight")) > 0:
+    sure = cfg.rebox_conf is None or all(
+        int(_num(row.get(f"det_cls_{r}"))) == int(row["cls"]) and _num(row.get(f"det_conf_{r}")) >= cfg.rebox_conf
+        for r in ("f", "g"))
+    if cfg.rebox and sure and _num(row.get("fix_weight")) > 0:
         fix = [_num(row.get(k)) for k in ("fix_cx", "fix_cy", "fix_w", "fix_h")]
         if fix[2] > 0 and fix[3] > 0:
             box = fix
@@ -259,6 +265,8 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", default=None, help="the run's dataset yaml (default: from the run's args.yaml)")
     p.add_argument("--class-conf", type=_gate, default=d.class_conf, help="relabel gate, or 'off'")
     p.add_argument("--rebox", type=int, choices=(0, 1), default=int(d.rebox), help="move boxes to the pair's fix")
+    p.add_argument("--rebox-conf", type=_gate, default=d.rebox_conf,
+                   help="move a box only where both models detect its class at this confidence (default: any)")
     p.add_argument("--add-conf", type=_gate, default=d.add_conf, help="add confident unlabelled detections, or 'off'")
     p.add_argument("--remove-conf", type=_gate, default=d.remove_conf,
                    help="remove boxes both drop and neither detects at this confidence (default off)")
@@ -267,7 +275,8 @@ def get_args_parser() -> argparse.ArgumentParser:
 
 def main(args: argparse.Namespace) -> Path:
     """Write the dataset, print its yaml and the counts."""
-    cfg = RefineConfig(class_conf=args.class_conf, rebox=bool(args.rebox), add_conf=args.add_conf,
+    cfg = RefineConfig(class_conf=args.class_conf, rebox=bool(args.rebox), rebox_conf=args.rebox_conf,
+                       add_conf=args.add_conf,
                        remove_conf=args.remove_conf)
     y, counts = refine_run(args.csv, args.out, cfg, data=args.data)
     print(json.dumps(counts))
