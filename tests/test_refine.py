@@ -1,6 +1,7 @@
 """Label refinement: each rule by hand on a review table, then a refined dataset written from a real run's review."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -129,7 +130,6 @@ def test_refine_rounds_train_a_second_pair(tiny_demo, tmp_path):
 def test_label_quality_benchmark_by_hand():
     import doctest
     import importlib.util
-    from pathlib import Path
 
     spec = importlib.util.spec_from_file_location(
         "refine_labels", Path(__file__).resolve().parents[1] / "benchmarks" / "refine_labels.py")
@@ -140,3 +140,35 @@ def test_label_quality_benchmark_by_hand():
     c = {"a": np.array([[1, 0.5, 0.5, 0.1, 0.4]])}
     q = mod.label_quality({"a": np.array([[1, 0.5, 0.5, 0.1, 0.32]]), "b": np.array([[0, 0.5, 0.5, 0.2, 0.2]])}, c)
     assert (q["tp50"], q["tp75"], q["background"], q["missed"], q["mean_iou"]) == (1, 1, 1, 0, 0.8)  # 0.8 of the height
+
+
+def test_linked_nested_images_keep_their_folders(tiny_demo, tmp_path):
+    """A dataset as label_owlv2.py writes it: train images are links, here in sub-folders; the review names them by
+    the link (relative to the dataset root), and the refined set keeps each image's folder and label."""
+    import os
+
+    from yolov5_coteach.refine import write_refined
+
+    src = tiny_demo.parent / "demo"
+    root = tmp_path / "ds"
+    rows = []
+    for i, im in enumerate(sorted((src / "images" / "train").glob("*.jpg"))[:4]):
+        rel = Path("images/train") / f"part{i % 2}" / im.name
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+        os.symlink(im.resolve(), root / rel)
+        for j, ln in enumerate((src / "labels" / "train" / f"{im.stem}.txt").read_text().splitlines()):
+            c, cx, cy, w, h = (float(v) for v in ln.split())
+            rows.append({"kind": "label", "image": str(rel), "box": j, "cls": int(c), "cx": cx, "cy": cy, "w": w,
+                         "h": h})
+    labels, counts = refine_review(pd.DataFrame(rows), RefineConfig(class_conf=None, rebox=False, add_conf=None))
+    data = {"path": str(root), "train": str(root / "images" / "train"), "names": {0: "car", 1: "person", 2: "sign"}}
+    write_refined(labels, data, tmp_path / "out", counts, RefineConfig())
+    got = sorted(p.relative_to(tmp_path / "out" / "labels" / "train") for p in
+                 (tmp_path / "out" / "labels" / "train").rglob("*.txt"))
+    assert [p.parent.name for p in got] == ["part0", "part0", "part1", "part1"]
+    for p in got:
+        a = np.loadtxt(tmp_path / "out" / "labels" / "train" / p, ndmin=2)
+        b = np.loadtxt(src / "labels" / "train" / p.name, ndmin=2)
+        assert a.shape == b.shape and np.allclose(a, b, atol=2e-5)
+    meta = json.loads((tmp_path / "out" / "refine.json").read_text())
+    assert meta["counts"]["images_not_in_review"] == 0 and meta["counts"]["images"] == 4

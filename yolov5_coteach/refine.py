@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -176,6 +177,21 @@ def yolo_lines(boxes: list) -> str:
     return "".join(f"{int(b[0])} {b[1]:.6f} {b[2]:.6f} {b[3]:.6f} {b[4]:.6f}\n" for b in boxes)
 
 
+def split_images(entry) -> list[tuple[Path, Path]]:
+    """``(image, its path inside the output split)`` for an Ultralytics split entry, as the dataset lists them:
+    a folder's images with their sub-folders, unresolved (the review names a linked image by its link, as
+    Ultralytics does); a list file or list through ``label_dataset.list_images``."""
+    from .label_dataset import list_images, rel_name
+    from .labeller import IMG_EXTS
+
+    items = entry if isinstance(entry, (list, tuple)) else [entry]
+    if len(items) == 1 and Path(items[0]).is_dir():
+        d = Path(items[0])
+        return sorted((f, f.relative_to(d)) for f in d.rglob("*") if f.suffix.lower() in IMG_EXTS and f.is_file())
+    files, root = list_images(entry)
+    return [(f, rel_name(f, root)) for f in files]
+
+
 def write_refined(labels: dict[str, list], data: dict, out: str | Path, counts: dict, cfg: RefineConfig,
                   source: str = "") -> Path:
     """Write the refined dataset (module docstring) and return its ``data.yaml``.
@@ -190,17 +206,15 @@ def write_refined(labels: dict[str, list], data: dict, out: str | Path, counts: 
     """
     import yaml
 
-    from .label_dataset import _link, label_path_of, list_images, rel_name
+    from .label_dataset import _link, label_path_of
 
     out = Path(out)
     root = Path(data.get("path") or ".")
-    by_file = {str((root / k).resolve()) if not Path(k).is_absolute() else str(Path(k).resolve()): v
-               for k, v in labels.items()}
-    files, split_root = list_images(data["train"])
+    by_file = {os.path.abspath(root / k): v for k, v in labels.items()}  # Path(root) / an absolute k is k
+    files = split_images(data["train"])
     unknown = 0
-    for f in files:
-        rel = rel_name(f, split_root)
-        boxes = by_file.get(str(f))
+    for f, rel in files:
+        boxes = by_file.get(os.path.abspath(f))
         if boxes is None:  # not in the review: it had no label and no confident detection
             unknown += 1
             boxes = []
@@ -210,9 +224,7 @@ def write_refined(labels: dict[str, list], data: dict, out: str | Path, counts: 
     for s in ("val", "test"):
         if data.get(s):
             splits[s] = True
-            vf, vroot = list_images(data[s])
-            for f in vf:
-                rel = rel_name(f, vroot)
+            for f, rel in split_images(data[s]):
                 _link(f, out / "images" / s / rel)
                 gt = label_path_of(f)
                 if gt.exists():
