@@ -123,8 +123,10 @@ def test_refine_rounds_train_a_second_pair(tiny_demo, tmp_path):
     meta = json.loads((refined / "refine.json").read_text())
     assert meta["source"] == str(tmp_path / "r" / "review.csv") and meta["counts"]["images"] == 16
     assert (t.save_dir / "review.csv").is_file()  # the second pair has its own queue: a third round could follow
-    with pytest.raises(ValueError, match="co-teaching pair"):
-        main(get_args_parser().parse_args([*args[:-2], "--refine-rounds", "1", "--mode", "none"]))
+    for bad in (["--mode", "none"], ["--hyp", "hyp.base.yaml"], ["--set", "review=false"]):  # refused before training
+        with pytest.raises(ValueError, match="co-teaching pair"):
+            main(get_args_parser().parse_args([*args, *bad]))
+    assert not (tmp_path / "r2").exists()
 
 
 def test_label_quality_benchmark_by_hand():

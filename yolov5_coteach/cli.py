@@ -241,9 +241,10 @@ def summary(trainer) -> dict:
     return out
 
 
-def refine_round(trainer, overrides: dict, r: int):
+def refine_round(trainer, overrides: dict, r: int, base: str):
     """Round ``r`` of ``--refine-rounds``: the finished run's review queue written back as labels (under its save
-    dir, ``refined/``), and a new pair trained on them with the same settings as ``NAME-refined{r}``."""
+    dir, ``refined/``), and a new pair trained on them with the same settings as ``{base}-refined{r}`` (``base``:
+    the first round's folder name)."""
     from .refine import refine_run
     from .trainer import CoTeachTrainer
 
@@ -252,7 +253,6 @@ def refine_round(trainer, overrides: dict, r: int):
         raise FileNotFoundError(f"--refine-rounds: {review} was not written (review: false, or the review failed)")
     y, counts = refine_run(review, Path(trainer.save_dir) / "refined", data=trainer.data)
     print(f"refined labels ({', '.join(f'{k} {v}' for k, v in counts.items())}): {y}")
-    base = overrides.get("name") or "exp"
     nxt = CoTeachTrainer(overrides={**overrides, "data": str(y), "name": f"{base}-refined{r}"})
     nxt.train()
     return nxt
@@ -267,16 +267,19 @@ def main(args: argparse.Namespace):
     from .trainer import CoTeachTrainer
 
     rounds = int(getattr(args, "refine_rounds", 0) or 0)
+    ov = resolve_overrides(args)
     if rounds < 0:
         raise ValueError(f"--refine-rounds must be >= 0, got {rounds}")
-    if rounds and (args.resume or args.mode in ("none", "soft")):
-        raise ValueError("--refine-rounds needs a co-teaching pair (the review queue of a per-object or per-image "
-                         "run) and a fresh run: resume a round's own last.pt without it")
-    ov = resolve_overrides(args)
+    # checked before the first round trains, not after it: a plain run has no review queue to refine from
+    if rounds and (args.resume or ov.get("coteach_mode", "per-object") in ("none", "soft")
+                   or ov.get("review") is False):
+        raise ValueError("--refine-rounds needs a co-teaching pair with its review queue (a per-object or per-image "
+                         "run, review on) and a fresh run: resume a round's own last.pt without it")
     trainer = CoTeachTrainer(overrides=ov)
     trainer.train()
+    first = Path(trainer.save_dir).name
     for r in range(1, rounds + 1):
-        trainer = refine_round(trainer, ov, r)
+        trainer = refine_round(trainer, ov, r, first)
     s = summary(trainer)
     for role in ("f", "g"):
         if role in s:
