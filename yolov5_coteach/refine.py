@@ -288,8 +288,7 @@ def get_args_parser() -> argparse.ArgumentParser:
 def main(args: argparse.Namespace) -> Path:
     """Write the dataset, print its yaml and the counts."""
     cfg = RefineConfig(class_conf=args.class_conf, rebox=bool(args.rebox), rebox_conf=args.rebox_conf,
-                       add_conf=args.add_conf,
-                       remove_conf=args.remove_conf)
+                       add_conf=args.add_conf, remove_conf=args.remove_conf)
     y, counts = refine_run(args.csv, args.out, cfg, data=args.data)
     print(json.dumps(counts))
     print(y)
