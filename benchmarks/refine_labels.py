@@ -19,21 +19,8 @@ import numpy as np
 import pandas as pd
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from yolov5_coteach.noise_report import iou_matrix  # noqa: E402
 from yolov5_coteach.refine import RefineConfig, refine_review  # noqa: E402
-
-
-def _xyxy(a: np.ndarray) -> np.ndarray:
-    a = np.asarray(a, float).reshape(-1, 4)
-    return np.c_[a[:, 0] - a[:, 2] / 2, a[:, 1] - a[:, 3] / 2, a[:, 0] + a[:, 2] / 2, a[:, 1] + a[:, 3] / 2]
-
-
-def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """IoU of every normalised ``cx cy w h`` box of ``a`` with every one of ``b``."""
-    a, b = _xyxy(a), _xyxy(b)
-    lt, rb = np.maximum(a[:, None, :2], b[None, :, :2]), np.minimum(a[:, None, 2:], b[None, :, 2:])
-    inter = np.clip(rb - lt, 0, None).prod(-1)
-    area = lambda x: (x[:, 2] - x[:, 0]) * (x[:, 3] - x[:, 1])  # noqa: E731
-    return inter / (area(a)[:, None] + area(b)[None] - inter + 1e-12)
 
 
 def label_quality(labels: dict[str, np.ndarray], clean: dict[str, np.ndarray]) -> dict:
@@ -55,7 +42,7 @@ def label_quality(labels: dict[str, np.ndarray], clean: dict[str, np.ndarray]) -
         if len(a) == 0:
             k["missed"] += len(c)
             continue
-        iou = iou_matrix(a[:, 1:], c[:, 1:])
+        iou = iou_matrix(a, c)
         same = iou * (a[:, :1] == c[None, :, 0])
         used = set()
         for i in np.argsort(-same.max(1), kind="stable"):

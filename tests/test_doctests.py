@@ -5,7 +5,7 @@ import importlib
 
 import pytest
 
-PURE = ["selection", "schedule", "mining", "correction", "review", "mutual", "refine"]
+PURE = ["selection", "schedule", "mining", "correction", "review", "mutual", "refine", "noise_report"]
 
 
 @pytest.mark.parametrize("name", PURE)

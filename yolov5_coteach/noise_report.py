@@ -25,14 +25,20 @@ from .noise import read_label_file
 KINDS = ("tight", "loose", "shifted", "wrong_class", "hallucinated")
 
 
-def iou_matrix(a: list, b: list) -> np.ndarray:
-    """IoU between two lists of normalised YOLO boxes, (len(a), len(b)) (torchvision's ``box_iou``)."""
+def iou_matrix(a, b) -> np.ndarray:
+    """IoU between two sets of normalised YOLO rows ``cls cx cy w h`` (lists or arrays), (len(a), len(b)).
+
+    Examples:
+        >>> iou_matrix([(0, .5, .5, .2, .2)], [(1, .5, .5, .2, .2), (0, .6, .5, .2, .2)]).round(4).tolist()
+        [[1.0, 0.3333]]
+    """
     import torch
     from torchvision.ops import box_convert, box_iou
 
-    if not a or not b:
+    a, b = (np.asarray(v, np.float64).reshape(-1, 5) for v in (a, b))
+    if not len(a) or not len(b):
         return np.zeros((len(a), len(b)))
-    ta, tb = (box_convert(torch.tensor([x[1:] for x in v], dtype=torch.float64), "cxcywh", "xyxy") for v in (a, b))
+    ta, tb = (box_convert(torch.from_numpy(v[:, 1:]), "cxcywh", "xyxy") for v in (a, b))
     return box_iou(ta, tb).numpy()
 
 
