@@ -368,3 +368,65 @@ def test_size_edges_and_strata_by_hand():
     assert strata_groups(torch.tensor([0, 0, 0, 1, 1, 1]), wh, edges).tolist() == [0, 0, 0, 4, 5, 5]
     assert size_edges(wh, 1).numel() == 0 and torch.equal(strata_groups(torch.tensor([2]), wh[:1], torch.zeros(0)),
                                                           torch.tensor([2]))
+
+
+def test_class_rates_give_back_a_share_of_each_class_drops():
+    # 8 boxes, rate 0.5 -> the median ranking drops 4: two per class (each class's largest scores). With class 1's
+    # scale 0.5 it keeps round(0.5 * 2) = 1 of its drops (the worse, box 7) and gets box 6 back; class 0 (scale 1)
+    # loses both.
+    from yolov5_coteach.criterion import select_over_batch
+
+    cls_loss = torch.tensor([1.0, 1.0, 5.0, 6.0, 1.0, 1.0, 5.0, 6.0])
+    classes = torch.tensor([0, 0, 0, 0, 1, 1, 1, 1])
+    valid = torch.ones(8, dtype=torch.bool)
+    cfg = CoTeachConfig()
+    terms = {"box": torch.zeros(8), "cls": cls_loss}
+    plain = select_over_batch(terms, valid, 0.5, cfg, classes)
+    scaled = select_over_batch(terms, valid, 0.5, cfg, classes, drop_scales=(classes, torch.tensor([1.0, 0.5])))
+    assert (~plain).nonzero().view(-1).tolist() == [2, 3, 6, 7]
+    assert (~scaled).nonzero().view(-1).tolist() == [2, 3, 7]
+    none = select_over_batch(terms, valid, 0.5, cfg, classes, drop_scales=(classes, torch.tensor([0.0, 0.0])))
+    assert bool(none.all())
+
+
+class ProbsFamily(FakeFamily):
+    """FakeFamily with three classes and fixed class probabilities at its positives (the class_rates readings)."""
+
+    nc = 3
+
+    def __init__(self, opinion, probs):
+        super().__init__(opinion)
+        self.probs = probs  # (M, 3) at the 4 positives (one per object)
+
+    def peer_class_probs(self, d, a):
+        return self.probs.clone()
+
+
+def test_class_rates_read_the_pairs_confidence_and_scale_the_next_epochs_drops():
+    # objects 0, 1 are class 0, read at 0.8 by both models; objects 2, 3 class 1, read at 0.2: each class's readings
+    # fill one histogram bin of width 0.01, whose middle is its median (0.805, 0.205), so class 1's scale becomes
+    # 0.205 / 0.805 = 0.255 once an epoch has 20 readings of each class. g finds objects 1 and 3 costly; at rate
+    # 0.5 f drops both before the scales, then only object 1 (class 1 keeps round(0.255 * 1) = 0 of its one drop).
+    probs = torch.tensor([[0.8, 0.1, 0.1], [0.8, 0.1, 0.1], [0.1, 0.2, 0.1], [0.1, 0.2, 0.1]])
+    f = ProbsFamily(torch.zeros(4), probs)
+    g = ProbsFamily(torch.tensor([0.1, 5.0, 0.1, 5.0]), probs)
+    batch = {"cls": torch.tensor([[0.0], [0.0], [1.0], [1.0]])}
+    crit = CoTeachCriterion(f, g, _cfg(class_rates="confidence", select_balance="none"))
+    crit.rate = 0.5
+    for _ in range(10):  # 10 batches x 2 sides x 2 boxes per class = 40 readings each
+        crit(None, None, batch)
+    before = f.seen[0].tolist()
+    assert before == [[True, False, False, False], [True, False, False, False]]
+    assert crit.class_hist.sum(1).tolist() == [40.0, 40.0, 0.0]
+    scales = crit.update_class_scales()
+    assert [round(v, 3) for v in scales.tolist()] == [1.0, 0.255, 1.0]  # class 2: no readings, unscaled
+    assert float(crit.class_hist.sum()) == 0.0  # cleared for the next epoch
+    crit(None, None, batch)
+    assert f.seen[0].tolist() == [[True, False, False, False], [True, False, True, False]]
+
+
+def test_class_rates_need_per_object_mode():
+    with pytest.raises(ValueError, match="class_rates"):
+        CoTeachConfig(class_rates="confidence", coteach_mode="per-image")
+    with pytest.raises(ValueError, match="class_rates"):
+        CoTeachConfig(class_rates="mean")

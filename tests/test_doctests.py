@@ -5,7 +5,7 @@ import importlib
 
 import pytest
 
-PURE = ["selection", "schedule", "mining", "correction", "review", "mutual", "refine", "noise_report"]
+PURE = ["selection", "schedule", "mining", "correction", "review", "mutual", "refine", "noise_report", "class_rates"]
 
 
 @pytest.mark.parametrize("name", PURE)

@@ -124,6 +124,11 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="beyond the paper: objects both EMA models find (at --mine-conf, no label covering them) on "
                         "the unaugmented train images in this many epoch-start passes in a row join the image's labels "
                         "until a pass misses them; off by default ('off' turns a hyp's value off)")
+    p.add_argument("--class-rates", choices=("none", "confidence"), default=None,
+                   help="beyond the paper: 'confidence' scales each class's drops by how confidently the pair detects "
+                        "the class (its median confidence in the class's labelled boxes over the most confident "
+                        "class's), so a class the pair barely detects is not thinned at random; 'none' (the paper), "
+                        "the default")
     p.add_argument("--mutual", type=float, default=None,
                    help="beyond the paper: mutual learning, each model's predictions pulled toward its peer's (class "
                         "scores, objectness, box-edge distributions) with this weight, ramped like the forget rate; "
@@ -212,7 +217,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "mine_pool": args.mine_pool,
         "drop_rule": args.drop_rule, "box_gains": args.box_gains, "correct_gate": args.correct_gate,
         "select_judges": args.select_judges, "judge_epoch": args.judge_epoch, "select_memory": args.select_memory,
-        "mutual": args.mutual, "mutual_where": args.mutual_where,
+        "mutual": args.mutual, "mutual_where": args.mutual_where, "class_rates": args.class_rates,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
     ov.update({k: None for k in ("missed_conf", "mine_conf", "mine_pool", "select_memory", "relabel_conf",

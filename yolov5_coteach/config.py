@@ -35,6 +35,7 @@ SELECT_JUDGES = ("none", "max")
 BOX_GAINS = ("noisy", "ultralytics")
 MUTUAL_WHERE = ("all", "background")
 EXTENT_CLASSES = ("any", "other")
+CLASS_RATES = ("none", "confidence")
 BOX_TERMS = ("box", "dfl")  # where the object is: dropped together under drop_terms=split
 CLASS_TERMS = ("cls", "obj")  # what (and whether) it is
 
@@ -136,6 +137,11 @@ class CoTeachConfig:
             with boxes of its class and size (``selection.strata_groups``). Small boxes have larger losses whatever
             their labels, so a median per class alone spends the forget rate on each class's smallest boxes. 1 (the
             default): classes only.
+        class_rates: beyond the paper (issue 12): ``none`` (the paper) spends the forget rate wherever the ranking
+            puts it; ``confidence`` lets each class keep only a share of the drops the ranking gives it, the pair's
+            median confidence in the class's labelled boxes over the previous epoch divided by the largest class's
+            (``class_rates.py``, ``selection.scale_drops``): a class the pair barely detects, whose small-loss ranking
+            is noise, loses few of its boxes. Per-object mode only.
         drop_rule: who decides that an object is dropped (per-object mode, ``select=object``): ``peer`` (the paper:
             each model loses what its peer ranks among the worst) or ``both`` (beyond the paper, issue 15: an object is
             dropped, for both models, only when each model ranks it among the worst; where one model has no positive
@@ -188,6 +194,7 @@ class CoTeachConfig:
     drop_terms: str = "all"  # all (paper) | split (box and class terms selected apart)
     select_balance: str = "median"  # median (beyond the paper, issue 15) | none (paper: one raw ranking) | class
     size_strata: int = 1  # select_balance median / class: groups are (class, size stratum) with this many strata
+    class_rates: str = "none"  # none (paper) | confidence (each class's drops scaled by the pair's confidence in it)
     drop_rule: str = "peer"  # peer (paper: the peer's ranking drops) | both (dropped only if both models rank it worst)
     box_gains: str = "ultralytics"  # anchor-free head, unless box/dfl are given: ultralytics (7.5, 1.5) | noisy (3, 3)
     noise_rate: float = 0.2  # r̂ (paper 0.2)
@@ -275,6 +282,10 @@ class CoTeachConfig:
         _in("rate_cap", RATE_CAPS)
         _in("select_balance", BALANCES)
         _in("drop_rule", DROP_RULES)
+        _in("class_rates", CLASS_RATES)
+        if self.class_rates != "none" and self.coteach_mode != "per-object":
+            raise ValueError(f"coteach key 'class_rates: {self.class_rates}' needs coteach_mode per-object (it scales "
+                             f"the drops of each labelled class), got {self.coteach_mode}")
         _in("box_gains", BOX_GAINS)
         if self.drop_rule == "both" and self.coteach_mode == "per-object" and self.select != "object":
             raise ValueError("coteach key 'drop_rule: both' needs select: object (the two models must rank the same "

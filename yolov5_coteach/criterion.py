@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import torch
 
+from .class_rates import BINS, add_readings, detectability_scales
 from .compat import xywh2xyxy
 from .config import BOX_TERMS, CLASS_TERMS, CoTeachConfig
 from .correction import (
@@ -24,7 +25,7 @@ from .correction import (
     rebox_dropped,
     relabel_dropped,
 )
-from .distributed import gather_candidates
+from .distributed import gather_candidates, world_size
 from .memory import SelectionMemory, remembered_majority
 from .mining import mine_batch
 from .selection import (
@@ -34,6 +35,7 @@ from .selection import (
     combine_terms,
     keep_unless_both_drop,
     normalized_rank,
+    scale_drops,
     strata_groups,
     select_small_loss_per_group,
 )
@@ -46,7 +48,8 @@ def object_scores(terms: dict[str, torch.Tensor], a, cfg: CoTeachConfig) -> tupl
 
 def select_over_batch(per_term: dict[str, torch.Tensor], valid: torch.Tensor, rate: float, cfg: CoTeachConfig,
                       groups: torch.Tensor | None = None, judge_term: dict[str, torch.Tensor] | None = None,
-                      ids: torch.Tensor | None = None, memory: SelectionMemory | None = None):
+                      ids: torch.Tensor | None = None, memory: SelectionMemory | None = None,
+                      drop_scales: tuple[torch.Tensor, torch.Tensor] | None = None):
     """Keep mask of this process's candidates, ranked among the whole mini-batch's (all DDP ranks' candidates).
 
     Args:
@@ -67,6 +70,8 @@ def select_over_batch(per_term: dict[str, torch.Tensor], valid: torch.Tensor, ra
             (``select_memory``): the peer's score that would be ranked (class-centred under ``median``) is folded
             into the box's running mean, and the mean is ranked instead (``memory.py``).
         memory (SelectionMemory, optional): The peer's memory of its scores per box.
+        drop_scales (tuple, optional): ``(classes, scales)``, the candidates' (n,) labelled classes and the (C,) share
+            of its drops each class keeps (``class_rates``; ``selection.scale_drops`` on the whole batch's ranking).
 
     Returns:
         (torch.Tensor): (n,) bool, the candidates to train on.
@@ -76,6 +81,7 @@ def select_over_batch(per_term: dict[str, torch.Tensor], valid: torch.Tensor, ra
     remembered = memory is not None and ids is not None
     cols = ([per_term[t] for t in names] + [judge_term[t] for t in jnames]
             + ([ids.to(valid.device)] if remembered else [])
+            + ([drop_scales[0].to(valid.device)] if drop_scales is not None else [])
             + ([groups.to(valid.device)] if groups is not None else []))
     values, valid_all, mine = gather_candidates(torch.stack([c.float() for c in cols], 1), valid)
     score = combine_terms({t: values[:, i] for i, t in enumerate(names)}, cfg.weights, valid_all, cfg.select_combine)
@@ -100,7 +106,11 @@ def select_over_batch(per_term: dict[str, torch.Tensor], valid: torch.Tensor, ra
         score, g = recall(center_per_group(score, valid_all, g)), None
     else:
         score = recall(score)
-    return select_small_loss_per_group(score, rate, valid=valid_all, groups=g)[mine]
+    keep = select_small_loss_per_group(score, rate, valid=valid_all, groups=g)
+    if drop_scales is not None:
+        labels = values[:, len(names) + len(jnames) + int(remembered)].round().long()
+        keep = scale_drops(keep, score, valid_all, labels, drop_scales[1].to(keep.device))
+    return keep[mine]
 
 
 def _check_terms(terms, cfg):
@@ -146,6 +156,11 @@ class CoTeachCriterion:
                               if cfg.extent_memory is not None and loss_g is not None
                               and cfg.coteach_mode == "per-object" else None)
         self.size_edges = None  # size_strata: the train labels' size edges, set by the trainer (selection.size_edges)
+        # class_rates: this epoch's readings of the pair's confidence per labelled class, and the scales in use
+        self.class_hist = (torch.zeros(int(loss_f.nc), BINS)
+                           if cfg.class_rates != "none" and loss_g is not None and cfg.coteach_mode == "per-object"
+                           else None)
+        self.class_scales = None  # (C,) set by update_class_scales at each epoch start; None: every class 1
         names = tuple(loss_f.loss_names)
         self.loss_names = names + (tuple(f"g_{n}" for n in names) + ("keep_f", "keep_g") if loss_g else ())
 
@@ -160,7 +175,7 @@ class CoTeachCriterion:
 
     def keep_masks(self, peer_terms: dict[str, torch.Tensor], a, classes: torch.Tensor | None = None,
                    judge_terms: dict[str, torch.Tensor] | None = None, ids: torch.Tensor | None = None,
-                   memory: SelectionMemory | None = None):
+                   memory: SelectionMemory | None = None, labels: torch.Tensor | None = None):
         """Turn the peer's per-positive selection terms into keep / ignore masks over this model's anchors.
 
         Args:
@@ -171,6 +186,8 @@ class CoTeachCriterion:
                 class's scores are centred on its median (without them: one class, the paper's ranking).
             judge_terms: The frozen judge's terms at the same positives (``select_judges``), or None.
             ids, memory: The batch's (n_targets,) box ids and the peer's ``SelectionMemory`` (``select_memory``).
+            labels (torch.Tensor, optional): (n_targets,) the labelled classes, for ``class_rates`` (once its scales
+                are set); ``classes`` may be class × size stratum.
 
         Returns:
             keep (torch.Tensor): (B, A) bool, positives to train on (with ``drop_terms=split``: their box terms).
@@ -185,12 +202,12 @@ class CoTeachCriterion:
             keep_img = select_over_batch(per_term, has, self.rate, cfg) | ~has  # images without positives kept
             keep[fg] = keep_img[a.fg_images]
             return keep, a.expand_images(~keep_img), None  # a dropped image is removed from the loss entirely
-        keeps, has, spread = self.candidate_keeps(peer_terms, a, classes, judge_terms, ids, memory)
+        keeps, has, spread = self.candidate_keeps(peer_terms, a, classes, judge_terms, ids, memory, labels)
         return _spread_keeps(keeps, spread, fg)
 
     def candidate_keeps(self, peer_terms: dict[str, torch.Tensor], a, classes: torch.Tensor | None = None,
                         judge_terms: dict[str, torch.Tensor] | None = None, ids: torch.Tensor | None = None,
-                        memory: SelectionMemory | None = None):
+                        memory: SelectionMemory | None = None, labels: torch.Tensor | None = None):
         """The peer's verdict per candidate in per-object mode, before it is spread over this model's anchors.
 
         Returns:
@@ -215,35 +232,41 @@ class CoTeachCriterion:
                 judged, _ = aggregate_terms(judge_terms, cfg.weights, a.fg_rows, a.n_targets, cfg.object_reduce)
             spread = a.fg_rows
             groups = classes if balanced else None
+            cand_labels = labels
         else:
             per_term, has = aggregate_terms(peer_terms, cfg.weights)
             if judge_terms is not None:
                 judged, _ = aggregate_terms(judge_terms, cfg.weights)
             spread = slice(None)
             groups = classes[a.fg_rows] if balanced else None
+            cand_labels = None if labels is None else labels.to(fg.device)[a.fg_rows]
+        scaled = None
+        if self.class_scales is not None and cand_labels is not None:  # class_rates: each class keeps its share
+            scaled = (cand_labels.long().to(fg.device), self.class_scales)
         if cfg.drop_terms == "all":
             if cfg.select != "object":
                 ids = memory = None  # a memory is per train box (the config refuses it with anchor selection)
-            keep = select_over_batch(per_term, has, self.rate, cfg, groups, judged, ids, memory)
+            keep = select_over_batch(per_term, has, self.rate, cfg, groups, judged, ids, memory, scaled)
             return {"all": keep}, has, spread
         keeps = {}
         for name, group in (("box", BOX_TERMS), ("cls", CLASS_TERMS)):
             sub = {t: v for t, v in per_term.items() if t in group}
             jsub = None if judged is None else {t: v for t, v in judged.items() if t in group}
             # a group with no selection term (e.g. select_loss=cls for the box group) is never dropped
-            keeps[name] = select_over_batch(sub, has, self.rate, cfg, groups, jsub) if sub else torch.ones_like(has)
+            keeps[name] = (select_over_batch(sub, has, self.rate, cfg, groups, jsub, drop_scales=scaled) if sub
+                           else torch.ones_like(has))
         return keeps, has, spread
 
     def joint_keep_masks(self, peer_on_f, a_f, peer_on_g, a_g, classes: torch.Tensor | None = None,
-                         judge_on_f=None, judge_on_g=None, ids=None):
+                         judge_on_f=None, judge_on_g=None, ids=None, labels=None):
         """``drop_rule=both``: each object is dropped for both models only when each model's ranking drops it.
 
         g's ranking of the objects (on f's positives) and f's (on g's positives) are joined per object
         (``selection.keep_unless_both_drop``), then spread over each model's own positives.
         """
         mem_f, mem_g = self.memories(ids)
-        by_g, has_g, spread_f = self.candidate_keeps(peer_on_f, a_f, classes, judge_on_f, ids, mem_f)
-        by_f, has_f, spread_g = self.candidate_keeps(peer_on_g, a_g, classes, judge_on_g, ids, mem_g)
+        by_g, has_g, spread_f = self.candidate_keeps(peer_on_f, a_f, classes, judge_on_f, ids, mem_f, labels)
+        by_f, has_f, spread_g = self.candidate_keeps(peer_on_g, a_g, classes, judge_on_g, ids, mem_g, labels)
         joint = {k: keep_unless_both_drop(by_g[k], has_g, by_f[k], has_f) for k in by_g}
         return _spread_keeps(joint, spread_f, a_f.fg), _spread_keeps(joint, spread_g, a_g.fg)
 
@@ -460,6 +483,36 @@ class CoTeachCriterion:
             out.append((box, k))
         return out
 
+    def read_class_confidence(self, batch: dict, labels: torch.Tensor, *sides, cache: dict | None = None) -> None:
+        """``class_rates``: add, for every labelled box (not a mined one) with a positive in a side's assignment, the
+        mean of both models' probability of its labelled class at that side's best positive on it to ``class_hist``."""
+        mined = batch.get("mined")
+        for side in sides:
+            a = side[2]
+            if a.n_targets == 0:
+                continue
+            own, peer = self._class_maxes(side, cache)
+            has = torch.bincount(a.fg_rows.long(), minlength=a.n_targets)[:a.n_targets] > 0
+            if mined is not None:
+                has &= ~mined.view(-1).bool().to(has.device)
+            lab = labels.to(own.device)
+            if self.class_hist.device != own.device:  # kept where the predictions are (no copy per batch)
+                self.class_hist = self.class_hist.to(own.device)
+            conf = (own.gather(1, lab[:, None]) + peer.gather(1, lab[:, None]))[:, 0] / 2
+            add_readings(self.class_hist, lab[has], conf[has])
+
+    def update_class_scales(self) -> torch.Tensor | None:
+        """``class_rates``: the scales for the coming epoch from the readings since the last call (summed over DDP
+        ranks, so every rank drops alike), which are then cleared; None when off."""
+        if self.class_hist is None:
+            return None
+        hist = self.class_hist.clone()
+        if world_size() > 1:
+            torch.distributed.all_reduce(hist)
+        self.class_scales = detectability_scales(hist)
+        self.class_hist = torch.zeros_like(self.class_hist)
+        return self.class_scales
+
     def __call__(self, preds_f, preds_g, batch: dict, judge_preds=None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Loss of both models on one mini-batch.
 
@@ -493,6 +546,11 @@ class CoTeachCriterion:
             a_g = lg_fam.with_background_ignored(a_g, seen)
         cls_f = cls_g = None
         class_maxes = {}  # each side's object class maxima, shared by relabel and correct_classes (_class_maxes)
+        labels = None
+        if self.class_hist is not None:  # class_rates: read the pair's confidence in every labelled box, every batch
+            labels = _box_classes(batch["cls"], a_f.fg.device)
+            self.read_class_confidence(batch, labels, (lf_fam, d_f, a_f, lg_fam, d_g),
+                                       (lg_fam, d_g, a_g, lf_fam, d_f), cache=class_maxes)
         judges = None if judge_preds is None else (lf_fam.decode(judge_preds[0]), lg_fam.decode(judge_preds[1]))
         collect = self.cfg.rate_cap != "none"  # the scores are needed even at rate 0, to set the next epoch's cap
         if self.rate > 0 or collect:
@@ -511,12 +569,12 @@ class CoTeachCriterion:
             read_only = self.rate == 0 and self.memory is not None
             if (self.rate > 0 or read_only) and self.cfg.drop_rule == "both" and self.cfg.coteach_mode == "per-object":
                 (keep_f, ignore_f, cls_f), (keep_g, ignore_g, cls_g) = self.joint_keep_masks(
-                    peer_on_f, a_f, peer_on_g, a_g, groups, judge_on_f, judge_on_g, batch.get("box_id"))
+                    peer_on_f, a_f, peer_on_g, a_g, groups, judge_on_f, judge_on_g, batch.get("box_id"), labels)
             elif self.rate > 0 or read_only:
                 ids = batch.get("box_id")
                 mem_f, mem_g = self.memories(ids)
-                keep_f, ignore_f, cls_f = self.keep_masks(peer_on_f, a_f, groups, judge_on_f, ids, mem_f)
-                keep_g, ignore_g, cls_g = self.keep_masks(peer_on_g, a_g, groups, judge_on_g, ids, mem_g)
+                keep_f, ignore_f, cls_f = self.keep_masks(peer_on_f, a_f, groups, judge_on_f, ids, mem_f, labels)
+                keep_g, ignore_g, cls_g = self.keep_masks(peer_on_g, a_g, groups, judge_on_g, ids, mem_g, labels)
             if read_only:  # nothing is dropped at rate 0
                 keep_f = ignore_f = cls_f = keep_g = ignore_g = cls_g = None
             elif self.cfg.relabel_conf is not None and self.cfg.coteach_mode == "per-object":

@@ -88,14 +88,14 @@ def append_targets(batch: dict, mined: list[torch.Tensor]) -> dict:
 
     Rows stay grouped by image in image order (what Ultralytics' collate gives and the assigners rely on); an image's
     labels come first, then its mined boxes. Only ``batch_idx``, ``cls``, ``bboxes`` (normalised xywh) and, where the
-    batch has them, ``box_id`` (−1 for a mined box, ``memory.py``) change.
+    batch has them, ``box_id`` (−1 for a mined box, ``memory.py``) change; ``mined`` (bool per row) marks the added ones.
 
     Examples:
         >>> b = {"batch_idx": torch.tensor([0.0, 1.0]), "cls": torch.tensor([[2.0], [0.0]]),
         ...      "bboxes": torch.tensor([[0.5, 0.5, 0.2, 0.2], [0.5, 0.5, 0.4, 0.4]])}
         >>> out = append_targets(b, [torch.tensor([[1.0, 0.0, 0.0, 0.2, 0.2]]), torch.zeros(0, 5)])
-        >>> out["batch_idx"].tolist(), out["cls"].view(-1).tolist()
-        ([0.0, 0.0, 1.0], [2.0, 1.0, 0.0])
+        >>> out["batch_idx"].tolist(), out["cls"].view(-1).tolist(), out["mined"].tolist()
+        ([0.0, 0.0, 1.0], [2.0, 1.0, 0.0], [False, True, False])
     """
     rows = [(i, m) for i, m in enumerate(mined) if len(m)]
     if not rows:
@@ -114,6 +114,9 @@ def append_targets(batch: dict, mined: list[torch.Tensor]) -> dict:
     if batch.get("box_id") is not None:  # selection memory: a mined box has no id
         ids = batch["box_id"].view(-1).to(dev)
         out["box_id"] = torch.cat([ids, torch.full((len(new_idx),), -1, dtype=ids.dtype, device=dev)])[order]
+    was = batch.get("mined")
+    was = torch.zeros(len(bidx), dtype=torch.bool, device=dev) if was is None else was.view(-1).bool().to(dev)
+    out["mined"] = torch.cat([was, torch.ones(len(new_idx), dtype=torch.bool, device=dev)])[order]
     return out
 
 

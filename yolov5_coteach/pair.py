@@ -42,6 +42,7 @@ class CoTeachPair(nn.Module):
         self.judges = None  # (f, g) frozen snapshots (agree-frozen gate, select_judges); a tuple, so not submodules
         self.memory_state = None  # select_memory: the readings of a resumed run, loaded when the criterion is built
         self.extent_memory_state = None  # extent_memory: likewise
+        self.class_readings_state = None  # class_rates: the interrupted epoch's confidence readings, likewise
         self.size_edges = None  # size_strata: the train labels' size edges (the trainer sets them)
         for k in ("stride", "names", "nc", "yaml", "args"):
             if hasattr(model_f, k):
@@ -78,6 +79,10 @@ class CoTeachPair(nn.Module):
             for side, state in self.extent_memory_state.items():
                 criterion.extent_memory[side].load_state_dict(state)
             self.extent_memory_state = None
+        if self.class_readings_state is not None and criterion.class_hist is not None:
+            if tuple(self.class_readings_state.shape) == tuple(criterion.class_hist.shape):
+                criterion.class_hist = self.class_readings_state.clone().float()
+            self.class_readings_state = None
         return criterion
 
     def loss(self, batch: dict, preds=None):

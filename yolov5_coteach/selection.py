@@ -170,6 +170,34 @@ def strata_groups(classes: torch.Tensor, wh: torch.Tensor, edges: torch.Tensor) 
     return classes * (len(edges) + 1) + torch.bucketize(side, edges.to(side.device))
 
 
+def scale_drops(keep: torch.Tensor, score: torch.Tensor, valid: torch.Tensor, classes: torch.Tensor,
+                scales: torch.Tensor) -> torch.Tensor:
+    """Give back all but a share of each class's drops: of the valid candidates of class c that ``keep`` drops, only
+    the ``round(scales[c] · D_c)`` with the largest scores stay dropped (``class_rates``, ``class_rates.py``).
+
+    The ranking that chose the drops (over the whole batch, class-centred or not) still decides *which* boxes of a
+    class go first; the scale only decides how many of them. Classes outside ``scales`` keep all their drops.
+
+    Examples:
+        >>> keep = torch.tensor([True, False, False, True, False, False])
+        >>> score = torch.tensor([0.1, 0.9, 0.8, 0.1, 0.7, 0.95])
+        >>> classes = torch.tensor([0, 0, 0, 1, 1, 1])
+        >>> scale_drops(keep, score, torch.ones(6, dtype=torch.bool), classes, torch.tensor([1.0, 0.5])).tolist()
+        [True, False, False, True, True, False]
+    """
+    out = keep.clone()
+    drop = valid.bool() & ~keep.bool()
+    classes = classes.long().reshape(-1)
+    for c in torch.unique(classes[drop]).tolist():
+        if not 0 <= c < len(scales) or float(scales[c]) >= 1.0:
+            continue
+        idx = (drop & (classes == c)).nonzero().squeeze(1)
+        n_drop = int(float(scales[c]) * len(idx) + 0.5)
+        order = torch.sort(score[idx].detach().float().nan_to_num(nan=float("inf")), descending=True, stable=True)
+        out[idx[order.indices[n_drop:]]] = True
+    return out
+
+
 def keep_unless_both_drop(keep_a: torch.Tensor, valid_a: torch.Tensor, keep_b: torch.Tensor,
                           valid_b: torch.Tensor) -> torch.Tensor:
     """Joint verdict of two judges on the same candidates: a candidate is dropped only when *both* drop it.

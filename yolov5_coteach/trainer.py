@@ -455,6 +455,9 @@ class CoTeachTrainer(DetectionTrainer):
                 out[f"{prefix}/rate_cap"] = round(float(getattr(self, "rate_cap", 0.0)), 5)
                 if self.coteach.select_memory is not None:  # how far apart the memory's two modes are (Ashman's D)
                     out[f"{prefix}/separation"] = round(float(getattr(self, "memory_separation", 0.0)), 4)
+            if self.coteach.class_rates != "none":  # each class's share of its drops this epoch (class_rates)
+                for i, v in enumerate(getattr(self, "class_scales", None) or [1.0] * int(self.data.get("nc", 0))):
+                    out[f"{prefix}/share{i}"] = round(float(v), 4)
             if self.coteach.mine_conf is not None:  # boxes mined so far this epoch
                 out[f"{prefix}/mined"] = int(getattr(unwrap_model(self.model).criterion, "mined", 0))
             if self.coteach.mine_pool is not None:  # pooled mined boxes in the train labels this epoch
@@ -575,11 +578,13 @@ class CoTeachTrainer(DetectionTrainer):
         memory = live.criterion.memory if live.criterion is not None else None
         extents = live.criterion.extent_memory if live.criterion is not None else None
         pool = self._pool if self.coteach.mine_pool is not None else None  # the streaks so far
+        hist = live.criterion.class_hist if live.criterion is not None else None  # class_rates: this epoch's readings
         resume_only = {**({} if judges is None else {"judges": tuple(self._snapshot(j) for j in judges)}),
                        **({} if memory is None else {"select_memory": {k: m.state_dict() for k, m in memory.items()}}),
                        **({} if extents is None else {"extent_memory": {k: m.state_dict()
                                                                         for k, m in extents.items()}}),
-                       **({} if not pool else {"mined_pool": dict(pool)})}
+                       **({} if not pool else {"mined_pool": dict(pool)}),
+                       **({} if hist is None else {"class_readings": hist.cpu().clone()})}
         last = _serialize({**ckpt_f, **resume_only})
         atomic_write_bytes(self.last, last)
         data = None if resume_only else last  # the resume-only-free bytes, serialised only if a file below needs them
@@ -625,6 +630,8 @@ class CoTeachTrainer(DetectionTrainer):
             unwrap_model(self.model).memory_state = ckpt["select_memory"]  # loaded with the criterion
         if self.has_peer and ckpt.get("extent_memory") is not None and self.coteach.extent_memory is not None:
             unwrap_model(self.model).extent_memory_state = ckpt["extent_memory"]  # likewise
+        if self.has_peer and ckpt.get("class_readings") is not None and self.coteach.class_rates != "none":
+            unwrap_model(self.model).class_readings_state = ckpt["class_readings"]  # loaded with the criterion
         if self.has_peer and ckpt.get("mined_pool") is not None and self.coteach.mine_pool is not None:
             self._pool = dict(ckpt["mined_pool"])  # each image's candidates and streaks: the next pass goes on from them
 
@@ -756,6 +763,16 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
                        f"{trainer.rate_cap:.3f}" if cfg.rate_cap == "mixture" and trainer.has_peer else ""))
     if cfg.mine_pool is not None and trainer.has_peer and rate > 0 and trainer.epoch > 0:  # resumed: as unbroken
         refresh_mined_pool(trainer)
+    if trainer.has_peer and cfg.class_rates != "none":  # each class's share of its drops, from last epoch's readings
+        if pair.criterion is None:  # a resumed run's first epoch starts before its first loss builds it
+            pair.criterion = pair.init_criterion()
+        scales = pair.criterion.update_class_scales()
+        trainer.class_scales = scales.tolist()
+        if rate > 0 and RANK in {-1, 0}:
+            names = dict(enumerate(trainer.data.get("names", ()))) if isinstance(trainer.data.get("names"), list) \
+                else trainer.data.get("names", {})
+            shares = ", ".join(f"{names.get(i, i)} {v:.2f}" for i, v in enumerate(trainer.class_scales))
+            LOGGER.info(f"co-teaching: class_rates: each class keeps this share of its drops: {shares}")
     if pair.criterion is not None:
         crit = pair.criterion  # counted per epoch
         crit.mined = crit.relabelled = crit.reboxed = crit.extents_kept = crit.class_corrected = 0
