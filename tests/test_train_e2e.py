@@ -551,3 +551,42 @@ def test_size_strata_edges_come_from_the_train_labels(tiny_demo, tmp_path):
     rows = list(csv.DictReader(open(t.save_dir / "results.csv")))  # the noise probe ranked on the same groups
     assert any(c.strip().startswith("noise/") for c in rows[0])
     assert (t.save_dir / "review.csv").is_file()  # ... and so did the review
+
+
+@pytest.mark.parametrize("cfg", ["yolov5n.yaml", "yolov5n-anchor.yaml"])
+def test_class_rates_read_every_epoch_and_survive_resume(tiny_demo, tmp_path, cfg):
+    """``--class-rates confidence``: either head's pair reads its confidence per labelled class through an epoch;
+    only ``last.pt`` carries the readings, and a resumed run's next epoch takes its scales from them."""
+    from yolov5_coteach.class_rates import BINS, detectability_scales
+
+    args = get_args_parser().parse_args(["--data", str(tiny_demo), "--project", str(tmp_path), *COMMON, "--cfg", cfg,
+                                         "--epochs", "2", "--name", "cr", "--class-rates", "confidence"])
+    t = CoTeachTrainer(overrides=resolve_overrides(args))
+    seen = {}
+
+    def plant(tr):  # the epoch's own readings, then ones a trained pair would give (class 1 read at a quarter)
+        crit = tr.model.criterion
+        seen["read"] = float(crit.class_hist.sum())
+        crit.class_hist.zero_()
+        crit.class_hist[0, 80], crit.class_hist[1, 20] = 30, 30
+
+    def interrupt(tr):
+        raise KeyboardInterrupt
+
+    t.add_callback("on_train_epoch_end", plant)
+    t.add_callback("on_model_save", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        t.train()
+    n_labels = sum(len(lb["cls"]) for lb in t.train_loader.dataset.labels)
+    assert 0 < seen["read"] <= 2 * n_labels  # at most one reading per labelled box and side in an epoch
+    w = t.save_dir / "weights"
+    readings = torch.load(w / "last.pt", weights_only=False)["class_readings"]
+    assert readings.shape == (t.data["nc"], BINS) and readings[0, 80] == 30 and readings[1, 20] == 30
+    for f in ("best.pt", "last_g.pt"):
+        assert "class_readings" not in torch.load(w / f, weights_only=False), f
+    t2 = CoTeachTrainer(overrides={"resume": str(w / "last.pt")})
+    t2.train()
+    assert t2.class_scales == detectability_scales(readings).tolist()
+    assert [round(v, 3) for v in t2.class_scales[:2]] == [1.0, 0.255]  # 0.205 / 0.805, the bins' middles
+    rows = list(csv.DictReader(open(t2.save_dir / "results.csv")))
+    assert [float(rows[-1][f"train/share{i}"]) for i in range(t.data["nc"])] == [round(v, 4) for v in t2.class_scales]
