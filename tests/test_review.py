@@ -4,6 +4,7 @@ import copy
 
 import numpy as np
 import pytest
+import torch
 
 from yolov5_coteach.review import build_review, contact_sheet, rank01
 
@@ -79,3 +80,27 @@ def test_drop_verdicts_follow_the_selection_balance():
     assert not drop_verdicts(s, c, 0.0).any()
     s[3] = np.nan  # no positive: never dropped, and out of the medians and the quantile
     assert drop_verdicts(s, c, 0.25, "median").nonzero()[0].tolist() == [2, 7]
+
+
+def test_review_verdicts_follow_the_class_rates(coteach_run, tmp_path, monkeypatch):
+    """With ``class_rates`` the review's drops are scaled per class as in training: a class at share 0 has no drop
+    left, the others keep theirs."""
+    import pandas as pd
+
+    crit = coteach_run.model.criterion
+    base = pd.read_csv(build_review(coteach_run, tmp_path / "a.csv"))
+    base = base[base.kind == "label"]
+    by_cls = base.groupby("cls")["dropped_f"].sum()
+    gone = int(by_cls.idxmax())  # the class with the most drops
+    assert by_cls[gone] > 0
+    scales = torch.ones(len(coteach_run.data["names"]))
+    scales[gone] = 0.0
+    monkeypatch.setattr(crit, "class_scales", scales, raising=False)  # restored for the other tests
+    df = pd.read_csv(build_review(coteach_run, tmp_path / "b.csv"))
+    df = df[df.kind == "label"]
+    assert not df[df.cls == gone][["dropped_f", "dropped_g"]].any().any()
+    key = ["image", "box"]
+    both = df.merge(base, on=key, suffixes=("", "_base"))
+    assert len(both) == len(base)
+    rest = both[both.cls != gone]
+    assert (rest["dropped_f"] == rest["dropped_f_base"]).all() and (rest["dropped_g"] == rest["dropped_g_base"]).all()

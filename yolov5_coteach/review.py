@@ -5,8 +5,9 @@ without augmentation. For each labelled box the queue holds each model's selecti
 (``l_sel`` of the peer at the model's own positives, as in training), whether that score falls in the final forget
 rate's top share over the whole train set (``dropped_f`` / ``dropped_g``: the global reading of the per-batch
 selection, per labelled class under ``select_balance=class``, on scores divided by their class's median under
-``select_balance=median``; under ``drop_rule=both`` a box counts as dropped by both only where both readings drop
-it; with ``select_judges=max`` and judges taken, ``judge_f`` / ``judge_g`` hold the score of the peer's frozen judge
+``select_balance=median``; with ``class_rates`` each class keeps its last epoch's share of those drops, its worst
+boxes (``selection.scale_drops``); under ``drop_rule=both`` a box counts as dropped by both only where both readings
+drop it; with ``select_judges=max`` and judges taken, ``judge_f`` / ``judge_g`` hold the score of the peer's frozen judge
 and ``score_*`` the larger of the two ranks of the class-centred scores (in [0, 1]), as that selection ranks them; a
 box with no positive anchor has no score, is never trained on and is not counted as dropped, but ranks as most
 suspect; with ``select_memory`` ``memory_f`` / ``memory_g`` hold the running mean of the peer's training scores of the
@@ -40,7 +41,7 @@ import torch
 from .compat import letterbox_to_original, xywh2xyxy, xyxy2xywh
 from .correction import agreement_weights, blend, rebox_dropped
 from .memory import remembered_scores, trainer_memory
-from .selection import center_per_group, normalized_rank, strata_groups
+from .selection import center_per_group, normalized_rank, scale_drops, strata_groups
 
 COLUMNS = ("kind", "image", "box", "cls", "cx", "cy", "w", "h", "score_f", "score_g", "judge_f", "judge_g",
            "memory_f", "memory_g",
@@ -276,6 +277,13 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
         balance = b
     dropped = {role: drop_verdicts(np.array([r[f"score_{role}"] for r in labels], float), cls, rate, balance)
                for role in ("f", "g")}
+    scales = getattr(crit, "class_scales", None)
+    if scales is not None and labels:  # class_rates: each class keeps its share of its drops, as in training
+        true_cls = torch.tensor([int(r["cls"]) for r in labels])
+        for role in ("f", "g"):
+            s = torch.tensor([r[f"score_{role}"] for r in labels], dtype=torch.float64)
+            keep = scale_drops(torch.from_numpy(~dropped[role]), s, ~s.isnan(), true_cls, scales.cpu())
+            dropped[role] = ~keep.numpy()
     if crit.cfg.drop_rule == "both" and crit.cfg.coteach_mode == "per-object":  # dropped only where both rankings drop
         dropped["f"] = dropped["g"] = dropped["f"] & dropped["g"]
     for role in ("f", "g"):
