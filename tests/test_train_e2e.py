@@ -485,6 +485,18 @@ def test_mined_pool_pass_adds_what_both_find_in_a_row_and_forgets_it(coteach_run
     assert refresh_mined_pool(t) == 0 and ds.mined_pool == {}
 
 
+def train_until_first_save(t, plant):
+    """Train ``t`` with ``plant`` called at the end of its first epoch, and stop it at its first save, as an
+    interruption would (its ``last.pt`` written)."""
+    def interrupt(tr):
+        raise KeyboardInterrupt
+
+    t.add_callback("on_train_epoch_end", plant)
+    t.add_callback("on_model_save", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        t.train()
+
+
 def test_mined_pool_streaks_survive_resume(tiny_demo, tmp_path):
     """``last.pt`` (only it) carries each image's pool candidates and streaks, and a resumed run starts from them."""
     args = get_args_parser().parse_args(["--data", str(tiny_demo), "--project", str(tmp_path), *COMMON,
@@ -495,13 +507,7 @@ def test_mined_pool_streaks_survive_resume(tiny_demo, tmp_path):
     def plant(tr):
         tr._pool = {tr.train_loader.dataset.im_files[0]: cand.clone()}
 
-    def interrupt(tr):
-        raise KeyboardInterrupt
-
-    t.add_callback("on_train_epoch_end", plant)
-    t.add_callback("on_model_save", interrupt)
-    with pytest.raises(KeyboardInterrupt):
-        t.train()
+    train_until_first_save(t, plant)
     w = t.save_dir / "weights"
     ck = torch.load(w / "last.pt", weights_only=False)
     assert list(ck["mined_pool"]) == [t.train_loader.dataset.im_files[0]]
@@ -572,13 +578,7 @@ def test_class_rates_read_every_epoch_and_survive_resume(tiny_demo, tmp_path, cf
         crit.class_hist.zero_()
         crit.class_hist[0, 80], crit.class_hist[1, 20] = 30, 30
 
-    def interrupt(tr):
-        raise KeyboardInterrupt
-
-    t.add_callback("on_train_epoch_end", plant)
-    t.add_callback("on_model_save", interrupt)
-    with pytest.raises(KeyboardInterrupt):
-        t.train()
+    train_until_first_save(t, plant)
     n_labels = sum(len(lb["cls"]) for lb in t.train_loader.dataset.labels)
     assert 0 < seen["read"] <= 2 * n_labels  # at most one reading per labelled box and side in an epoch
     w = t.save_dir / "weights"
