@@ -769,8 +769,7 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
         scales = pair.criterion.update_class_scales()
         trainer.class_scales = scales.tolist()
         if rate > 0 and RANK in {-1, 0}:
-            names = dict(enumerate(trainer.data.get("names", ()))) if isinstance(trainer.data.get("names"), list) \
-                else trainer.data.get("names", {})
+            names = trainer.data.get("names", {})  # a dict once Ultralytics has checked the dataset
             shares = ", ".join(f"{names.get(i, i)} {v:.2f}" for i, v in enumerate(trainer.class_scales))
             LOGGER.info(f"co-teaching: class_rates: each class keeps this share of its drops: {shares}")
     if pair.criterion is not None:
