@@ -174,3 +174,46 @@ def test_linked_nested_images_keep_their_folders(tiny_demo, tmp_path):
         assert a.shape == b.shape and np.allclose(a, b, atol=2e-5)
     meta = json.loads((tmp_path / "out" / "refine.json").read_text())
     assert meta["counts"]["images_not_in_review"] == 0 and meta["counts"]["images"] == 4
+
+
+def test_refining_again_into_the_same_out_replaces_the_set(tiny_demo, tmp_path):
+    """A second refine into the same ``--out`` from a smaller train set leaves no label or link of the first behind
+    (Ultralytics would train on a stale label file), and an ``--out`` that is not a refined set is refused."""
+    import shutil
+
+    from yolov5_coteach.refine import write_refined
+
+    src = tiny_demo.parent / "demo"
+    out = tmp_path / "out"
+    cfg = RefineConfig(class_conf=None, rebox=False, add_conf=None)
+
+    def refine(images):
+        root = tmp_path / "ds"
+        shutil.rmtree(root, ignore_errors=True)
+        (root / "images" / "train").mkdir(parents=True)
+        rows = []
+        for im in images:
+            shutil.copy(im, root / "images" / "train" / im.name)
+            for j, ln in enumerate((src / "labels" / "train" / f"{im.stem}.txt").read_text().splitlines()):
+                c, cx, cy, w, h = (float(v) for v in ln.split())
+                rows.append({"kind": "label", "image": f"images/train/{im.name}", "box": j, "cls": int(c), "cx": cx,
+                             "cy": cy, "w": w, "h": h})
+        labels, counts = refine_review(pd.DataFrame(rows), cfg)
+        data = {"path": str(root), "train": str(root / "images" / "train"), "names": {0: "car", 1: "person"}}
+        write_refined(labels, data, out, counts, cfg)
+        return json.loads((out / "refine.json").read_text())
+
+    ims = sorted((src / "images" / "train").glob("*.jpg"))[:4]
+    assert refine(ims)["counts"]["stale_files_removed"] == 0
+    (out / "labels" / "train.cache").write_text("stale")  # as Ultralytics leaves it after a first training
+    meta = refine(ims[1:])
+    assert meta["complete"] and meta["counts"]["stale_files_removed"] == 2  # the first image's label and its link
+    assert sorted(p.name for p in (out / "labels" / "train").iterdir()) == sorted(f"{i.stem}.txt" for i in ims[1:])
+    assert sorted(p.name for p in (out / "images" / "train").iterdir()) == sorted(i.name for i in ims[1:])
+    assert not (out / "labels" / "train.cache").exists()
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("a user's folder")
+    with pytest.raises(FileExistsError, match="refine.json"):
+        write_refined({}, {"path": str(tmp_path), "train": str(tmp_path / "ds" / "images" / "train"),
+                           "names": {0: "car"}}, tmp_path / "mine", {}, cfg)
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "a user's folder"

@@ -23,6 +23,8 @@ Nothing here reads clean labels or the noise sidecar: only the review, which is 
 The output is laid out as ``label_owlv2.py`` writes a dataset: ``images/train`` links to the source images,
 ``labels/train`` the refined labels, ``images/{val,test}`` linked with their own labels copied (evaluation stays on
 the original ground truth), ``data.yaml`` and ``refine.json`` (settings and counts). Files are written atomically.
+Refining again into the same ``--out`` replaces the set: files the earlier refine wrote and this one does not are
+removed. An ``--out`` that is not empty and holds no ``refine.json`` is refused.
 """
 
 from __future__ import annotations
@@ -192,6 +194,27 @@ def split_images(entry) -> list[tuple[Path, Path]]:
     return [(f, rel_name(f, root)) for f in files]
 
 
+def prune_stale(out: Path, written: set[Path]) -> int:
+    """Remove what an earlier refine into ``out`` left in its ``images/`` and ``labels/`` split folders and this one
+    did not write (an image no longer in the source set would otherwise keep its old label and be trained on), and
+    Ultralytics' label caches there; return how many files went. Only called on a refined set (``refine.json``)."""
+    n = 0
+    for kind in ("images", "labels"):
+        for s in ("train", "val", "test"):
+            d = out / kind / s
+            if not d.is_dir():
+                continue
+            for f in sorted(d.rglob("*"), reverse=True):
+                if (f.is_file() or f.is_symlink()) and f not in written:
+                    f.unlink()
+                    n += 1
+                elif f.is_dir() and not f.is_symlink() and not any(f.iterdir()):
+                    f.rmdir()
+        for c in (out / kind).glob("*.cache") if (out / kind).is_dir() else ():
+            c.unlink()
+    return n
+
+
 def write_refined(labels: dict[str, list], data: dict, out: str | Path, counts: dict, cfg: RefineConfig,
                   source: str = "") -> Path:
     """Write the refined dataset (module docstring) and return its ``data.yaml``.
@@ -209,7 +232,13 @@ def write_refined(labels: dict[str, list], data: dict, out: str | Path, counts: 
     from .label_dataset import _link, label_path_of
 
     out = Path(out)
+    if out.is_dir() and any(out.iterdir()) and not (out / "refine.json").is_file():
+        raise FileExistsError(f"refine: {out} is not empty and holds no refine.json (not a refined set written "
+                              f"here before); choose an empty or new --out")
+    # a marker first, so that a refine interrupted midway can be run again into the same --out
+    write_text_atomic(out / "refine.json", json.dumps({"source": source, "complete": False}))
     root = Path(data.get("path") or ".")
+    written: set[Path] = set()
     by_file = {os.path.abspath(root / k): v for k, v in labels.items()}  # Path(root) / an absolute k is k
     files = split_images(data["train"])
     unknown = 0
@@ -218,6 +247,7 @@ def write_refined(labels: dict[str, list], data: dict, out: str | Path, counts: 
         if boxes is None:  # not in the review: it had no label and no confident detection
             unknown += 1
             boxes = []
+        written |= {out / "labels" / "train" / rel.with_suffix(".txt"), out / "images" / "train" / rel}
         write_text_atomic(out / "labels" / "train" / rel.with_suffix(".txt"), yolo_lines(boxes))
         _link(f, out / "images" / "train" / rel)
     splits = {}
@@ -226,16 +256,19 @@ def write_refined(labels: dict[str, list], data: dict, out: str | Path, counts: 
             splits[s] = True
             for f, rel in split_images(data[s]):
                 _link(f, out / "images" / s / rel)
+                written.add(out / "images" / s / rel)
                 gt = label_path_of(f)
                 if gt.exists():
                     write_text_atomic(out / "labels" / s / rel.with_suffix(".txt"), gt.read_text())
+                    written.add(out / "labels" / s / rel.with_suffix(".txt"))
+    stale = prune_stale(out, written)
     names = {int(k): v for k, v in data["names"].items()}
     y = {"path": str(out.resolve()), "train": "images/train", "val": "images/val" if "val" in splits else "images/train",
          **({"test": "images/test"} if "test" in splits else {}), "names": names,
          **({"prompts": data["prompts"]} if data.get("prompts") else {})}
     write_text_atomic(out / "data.yaml", yaml.safe_dump(y, sort_keys=False))
-    meta = {"source": source, "settings": asdict(cfg), "counts": {**counts, "images": len(files),
-                                                                   "images_not_in_review": unknown}}
+    meta = {"source": source, "complete": True, "settings": asdict(cfg),
+            "counts": {**counts, "images": len(files), "images_not_in_review": unknown, "stale_files_removed": stale}}
     write_text_atomic(out / "refine.json", json.dumps(meta, indent=1))
     return out / "data.yaml"
 
