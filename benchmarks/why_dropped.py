@@ -15,7 +15,11 @@ many, and each tag's mean IoU with its clean box before and after), which droppe
 (``--extent-iou``, offline: a box either model drops whose two best-overlapping detections, of any class, are each at
 ≥ ``--extent-conf`` and cover it at IoU ≥ ``--extent-iou``: per tag how many, and how many of those both detections
 also name as one other class, ``--extent-class other``), plus the share of confident
-unlabelled detections that are real missed objects.
+unlabelled detections that are real missed objects. ``separability``: per labelled class and noise tag, the AUC with
+which a reading of the final pair ranks that tag's boxes as more suspect than the class's clean boxes (0.5: no
+signal, 1: every noisy box above every clean one): the selection score (the mean of ``score_f`` / ``score_g``, what
+the ranking sorts), the pair's confidence in the labelled class (low = suspect) and the IoU of the box with the
+pair's best-overlapping detections (low = suspect; none = 0).
 
     python benchmarks/why_dropped.py RUN_DIR DATASET_ROOT
 """
@@ -70,7 +74,7 @@ def analyse(run: Path, root: Path, relabel_conf: float = 0.5, extent_iou: float 
         agreed = _agreed_class(r, relabel_conf)
         extent = _confirmed_extent(r, extent_iou, extent_conf)
         named_other = _named_other(r)
-        rows.append({"tag": tags[j] if j < len(tags) else "?", "cls": int(r["cls"]),
+        rows.append({**_readings(r), "tag": tags[j] if j < len(tags) else "?", "cls": int(r["cls"]),
                      "true_cls": int(kept_clean[j][0]) if twin else -1, "agreed_cls": agreed,
                      "dropped_f": bool(r["dropped_f"]), "dropped_g": bool(r["dropped_g"]),
                      "iou_clean": iou, "iou_fixed": fixed, "iou_rebox": rebox, "reboxable": reboxable,
@@ -116,6 +120,7 @@ def analyse(run: Path, root: Path, relabel_conf: float = 0.5, extent_iou: float 
                                           "other": int((kept_box & t.named_other)[g.index].sum()),
                                           "of_dropped": int((g.dropped_f | g.dropped_g).sum())}
                                     for tag, g in t.groupby("tag")}}
+    out["separability"] = separability(t)
     un = df[df.kind == "unlabelled"]
     if len(un):  # is a confident unlabelled detection one of the missed objects?
         hit = 0
@@ -124,6 +129,74 @@ def analyse(run: Path, root: Path, relabel_conf: float = 0.5, extent_iou: float 
             box = (r["cx"], r["cy"], r["w"], r["h"])
             hit += any(iou_xywh(box, mm[1:]) >= 0.5 and int(mm[0]) == int(r["cls"]) for mm in m)
         out["unlabelled"] = {"n": len(un), "are_missed_objects": round(hit / len(un), 3)}
+    return out
+
+
+def auc(suspicion, noisy) -> float:
+    """How often a noisy box reads more suspect than a clean one (ties count half): the ROC AUC; NaN without both.
+
+    Examples:
+        >>> auc([0.9, 0.2, 0.5, 0.1], [True, False, True, False])  # every noisy box above every clean one
+        1.0
+        >>> auc([0.9, 0.5, 0.5, 0.1], [True, True, False, False])  # the 0.5 tie counts half: 3.5 of 4 pairs
+        0.875
+    """
+    x = pd.Series(np.asarray(suspicion, dtype=float))
+    y = np.asarray(noisy, dtype=bool)
+    ok = x.notna().to_numpy()
+    x, y = x[ok], y[ok]
+    n1, n0 = int(y.sum()), int((~y).sum())
+    if n1 == 0 or n0 == 0:
+        return float("nan")
+    r = x.rank().to_numpy()
+    return float((r[y].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
+
+
+READINGS = {"score": "the selection score", "low_conf": "1 - the pair's confidence in the labelled class",
+            "low_iou": "1 - the IoU with the pair's best-overlapping detections"}
+
+
+def _readings(r) -> dict:
+    """The suspicion readings of one review row (NaN where the queue lacks the columns)."""
+    nan = float("nan")
+    out = {"score": (float(r["score_f"]) + float(r["score_g"])) / 2 if "score_f" in r and "score_g" in r else nan}
+    if "det_iou_f" in r and "det_cls_f" in r:
+        conf = [float(r[f"det_conf_{k}"]) if int(_num(r[f"det_cls_{k}"], -1)) == int(r["cls"]) else 0.0
+                for k in ("f", "g")]
+        out["low_conf"] = 1.0 - float(np.nan_to_num(conf).mean())
+        out["low_iou"] = 1.0 - float(np.nan_to_num([_num(r["det_iou_f"], 0.0), _num(r["det_iou_g"], 0.0)]).mean())
+    else:
+        out.update(low_conf=nan, low_iou=nan)
+    return out
+
+
+def _num(v, default: float) -> float:
+    """A review cell as a float, ``default`` where it is empty (no detection)."""
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return default
+    return default if np.isnan(f) else f
+
+
+def separability(t: pd.DataFrame) -> dict:
+    """``{cls: {tag: {reading: AUC}}}``: each noise tag's boxes against the same class's clean boxes (module docstring);
+    ``n`` is the tag's count. A class without clean or without noisy boxes, or a reading the queue lacks, is left
+    out."""
+    out = {}
+    for c, g in t.groupby("cls"):
+        clean = g[g.tag == "clean"]
+        if not len(clean) or (g.tag == "clean").all():
+            continue
+        out[int(c)] = {}
+        for tag, gt in g[g.tag != "clean"].groupby("tag"):
+            both = pd.concat([clean, gt])
+            row = {"n": len(gt)}
+            for k in READINGS:
+                a = auc(both[k], both.tag != "clean")
+                if not np.isnan(a):
+                    row[k] = round(a, 3)
+            out[int(c)][tag] = row
     return out
 
 

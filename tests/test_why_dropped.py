@@ -1,6 +1,7 @@
 """benchmarks/why_dropped.py: the review queue joined with the injector's record, by hand on one image."""
 
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -92,3 +93,35 @@ def test_extent_reading_counts_dropped_boxes_both_detections_cover(tmp_path):
     assert analyse(run, root, extent_conf=0.65)["extent"]["by_tag"]["wrong"]["n"] == 0  # g's 0.6 is too low
     loose = analyse(run, root, extent_iou=0.5)["extent"]["by_tag"]["loose"]
     assert loose == {"n": 1, "other": 0, "of_dropped": 1}  # 0.5 / 0.55 cover it at 0.5; both name it as labelled
+
+
+def test_separability_ranks_each_tag_against_its_class_clean_boxes(tmp_path):
+    # cars: two clean, one loose, one hallucinated; one clean person (its class has no noisy box: no entry)
+    head = ("kind,image,box,cls,cx,cy,w,h,dropped_f,dropped_g,score_f,score_g,"
+            "det_cls_f,det_conf_f,det_iou_f,det_cls_g,det_conf_g,det_iou_g\n")
+    run, root = make_demo(
+        tmp_path, "0 0.2 0.2 0.2 0.2\n0 0.5 0.5 0.2 0.2\n0 0.8 0.5 0.2 0.1\n1 0.8 0.8 0.1 0.1\n0 0.3 0.8 0.1 0.1\n",
+        "0 0.2 0.2 0.2 0.2\n0 0.5 0.5 0.2 0.2\n0 0.8 0.5 0.1 0.1\n1 0.8 0.8 0.1 0.1\n",
+        ["clean", "clean", "loose", "clean", "halluc"],
+        head + "label,a.jpg,0,0,0.2,0.2,0.2,0.2,False,False,0.2,0.4,0,0.9,0.9,0,0.7,0.8\n"  # score 0.3, conf 0.8, iou .85
+        "label,a.jpg,1,0,0.5,0.5,0.2,0.2,False,False,0.5,0.7,0,0.5,0.7,1,0.9,0.7\n"  # score 0.6, conf 0.25, iou 0.7
+        "label,a.jpg,2,0,0.8,0.5,0.2,0.1,False,False,0.4,0.6,0,0.8,0.5,0,0.6,0.5\n"  # loose: 0.5, conf 0.7, iou 0.5
+        "label,a.jpg,3,1,0.8,0.8,0.1,0.1,False,False,0.1,0.1,1,0.9,0.9,1,0.9,0.9\n"
+        "label,a.jpg,4,0,0.3,0.8,0.1,0.1,True,True,0.9,0.9,,,,2,0.4,0.1\n")  # halluc: 0.9, conf 0, iou 0.05
+    sep = analyse(run, root)["separability"]
+    assert set(sep) == {0}  # the person class has only a clean box
+    # the loose car's score 0.5 sits between the clean 0.3 and 0.6, its confidence 0.7 below 0.8 and above 0.25,
+    # its IoU 0.5 under both clean boxes' 0.85 and 0.7; the hallucinated car is the most suspect on every reading
+    assert sep[0]["loose"] == {"n": 1, "score": 0.5, "low_conf": 0.5, "low_iou": 1.0}
+    assert sep[0]["halluc"] == {"n": 1, "score": 1.0, "low_conf": 1.0, "low_iou": 1.0}
+
+
+def test_auc_by_hand():
+    import doctest
+
+    import why_dropped
+
+    res = doctest.testmod(why_dropped)
+    assert res.attempted >= 2 and res.failed == 0
+    assert why_dropped.auc([0.1, 0.9], [True, False]) == 0.0  # the noisy box reads the least suspect
+    assert math.isnan(why_dropped.auc([0.1, 0.9], [False, False]))  # no noisy box: no reading
