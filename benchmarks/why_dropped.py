@@ -19,7 +19,10 @@ unlabelled detections that are real missed objects. ``separability``: per labell
 which a reading of the final pair ranks that tag's boxes as more suspect than the class's clean boxes (0.5: no
 signal, 1: every noisy box above every clean one): the selection score (the mean of ``score_f`` / ``score_g``, what
 the ranking sorts), the pair's confidence in the labelled class (low = suspect) and the IoU of the box with the
-pair's best-overlapping detections (low = suspect; none = 0).
+pair's best-overlapping detections (low = suspect; none = 0). ``queue``: how well the review queue's order finds the
+noisy boxes, for the peer-score ranks alone and for the package's ``suspect`` (``review.label_suspicion``, which adds
+the pair's doubt about a box's extent), both recomputed from the queue's columns, side by side: the AUC over all
+boxes, the share of noisy boxes among the first 100, 300 and N (N the number of noisy boxes), and the AUC per tag.
 
     python benchmarks/why_dropped.py RUN_DIR DATASET_ROOT
 """
@@ -53,7 +56,7 @@ def analyse(run: Path, root: Path, relabel_conf: float = 0.5, extent_iou: float 
     df = pd.read_csv(run / "review.csv")
     log = json.loads((root / "noise.json").read_text())["images"]
     rows = []
-    for _, r in df[df.kind == "label"].iterrows():
+    for i, r in df[df.kind == "label"].iterrows():
         stem = Path(r["image"]).stem
         rec = log.get(stem)
         if rec is None:
@@ -74,7 +77,7 @@ def analyse(run: Path, root: Path, relabel_conf: float = 0.5, extent_iou: float 
         agreed = _agreed_class(r, relabel_conf)
         extent = _confirmed_extent(r, extent_iou, extent_conf)
         named_other = _named_other(r)
-        rows.append({**_readings(r), "tag": tags[j] if j < len(tags) else "?", "cls": int(r["cls"]),
+        rows.append({**_readings(r), "row": i, "tag": tags[j] if j < len(tags) else "?", "cls": int(r["cls"]),
                      "true_cls": int(kept_clean[j][0]) if twin else -1, "agreed_cls": agreed,
                      "dropped_f": bool(r["dropped_f"]), "dropped_g": bool(r["dropped_g"]),
                      "iou_clean": iou, "iou_fixed": fixed, "iou_rebox": rebox, "reboxable": reboxable,
@@ -121,6 +124,8 @@ def analyse(run: Path, root: Path, relabel_conf: float = 0.5, extent_iou: float 
                                           "of_dropped": int((g.dropped_f | g.dropped_g).sum())}
                                     for tag, g in t.groupby("tag")}}
     out["separability"] = separability(t)
+    if {"score_f", "score_g", "det_iou_f", "det_iou_g"} <= set(df.columns):
+        out["queue"] = queue_order(df.loc[t.row], t.tag.to_numpy())  # the labels of images the record knows
     un = df[df.kind == "unlabelled"]
     if len(un):  # is a confident unlabelled detection one of the missed objects?
         hit = 0
@@ -177,6 +182,27 @@ def _num(v, default: float) -> float:
     except (TypeError, ValueError):
         return default
     return default if np.isnan(f) else f
+
+
+def queue_order(lab: pd.DataFrame, tags: np.ndarray) -> dict:
+    """``{order: {auc, first_100, first_300, first_n, by_tag}}`` for the queue's labels (``lab``, one tag per row)
+    sorted by the peer-score ranks alone (``score_ranks``) and by ``suspect``."""
+    from yolov5_coteach.review import label_suspicion, rank01
+
+    c = {k: lab[k].to_numpy(float) for k in ("score_f", "score_g", "cls", "det_cls_f", "det_conf_f", "det_iou_f",
+                                             "det_cls_g", "det_conf_g", "det_iou_g")}
+    orders = {"score_ranks": (rank01(c["score_f"]) + rank01(c["score_g"])) / 2, "suspect": label_suspicion(*c.values())}
+    noisy = tags != "clean"
+    out = {}
+    for name, v in orders.items():
+        first = noisy[np.argsort(-v, kind="stable")]
+        row = {"auc": round(auc(v, noisy), 3)}
+        for k, n in (("first_100", 100), ("first_300", 300), ("first_n", int(noisy.sum()))):
+            row[k] = round(float(first[:n].mean()), 3) if n else float("nan")
+        row["by_tag"] = {t: round(auc(v[(tags == t) | ~noisy], noisy[(tags == t) | ~noisy]), 3)
+                         for t in sorted(set(tags[noisy]))}
+        out[name] = row
+    return out
 
 
 def separability(t: pd.DataFrame) -> dict:

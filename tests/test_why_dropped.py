@@ -114,6 +114,13 @@ def test_separability_ranks_each_tag_against_its_class_clean_boxes(tmp_path):
     # its IoU 0.5 under both clean boxes' 0.85 and 0.7; the hallucinated car is the most suspect on every reading
     assert sep[0]["loose"] == {"n": 1, "score": 0.5, "low_conf": 0.5, "low_iou": 1.0}
     assert sep[0]["halluc"] == {"n": 1, "score": 1.0, "low_conf": 1.0, "low_iou": 1.0}
+    # the queue's order: the peer-score ranks put the loose car (0.5) under a clean one (0.75); the suspect raises it
+    # to the top, as both models see a car there (0.8 / 0.6) at IoU 0.5, the largest extent doubt (0.6 * 0.5)
+    q = analyse(run, root)["queue"]
+    assert q["score_ranks"] == {"auc": 0.833, "first_100": 0.4, "first_300": 0.4, "first_n": 0.5,
+                                "by_tag": {"halluc": 1.0, "loose": 0.667}}
+    assert q["suspect"] == {"auc": 1.0, "first_100": 0.4, "first_300": 0.4, "first_n": 1.0,
+                            "by_tag": {"halluc": 1.0, "loose": 1.0}}
 
 
 def test_auc_by_hand():

@@ -22,8 +22,10 @@ It also lists every *confident unlabelled detection*: both models detect the sam
 ``review_conf``, IoU ≥ 0.5 between them) and no label overlaps it (IoU < 0.3): a likely missed object.
 
 ``review.csv`` (pandas-readable, image paths relative to the dataset root, boxes normalised ``cx cy w h`` of the
-original image) is sorted by ``suspect`` (the mean of both peer-score ranks for labels; the pair's mean confidence for
-unlabelled detections, which come first when confident). Render the worst as a contact sheet::
+original image) is sorted by ``suspect``: for labels the mean of both peer-score ranks, raised to the rank of the
+pair's doubt about the box's extent where both models see its class there with boxes that do not cover it
+(``label_suspicion``: a loose box); for unlabelled detections the pair's mean confidence (they come first when
+confident). Render the worst as a contact sheet::
 
     python -m yolov5_coteach.review runs/coteach/exp/review.csv --top 48 --out review.jpg
 """
@@ -61,6 +63,40 @@ def rank01(x: np.ndarray) -> np.ndarray:
     r = np.empty(len(x))
     r[np.argsort(x, kind="stable")] = np.arange(len(x))
     return r / max(len(x) - 1, 1)
+
+
+# A label both models detect as its class (each at >= EXTENT_CONF) with boxes that cover it at a mean IoU under
+# EXTENT_IOU: the pair sees the object and doubts its extent (a loose box), which its selection score hardly shows.
+EXTENT_CONF, EXTENT_IOU = 0.3, 0.7
+
+
+def label_suspicion(score_f, score_g, cls, det_cls_f, det_conf_f, det_iou_f, det_cls_g, det_conf_g, det_iou_g):
+    """The review's ``suspect`` of each label: the mean of its two peer-score ranks (``rank01``), raised to the rank
+    of its *extent doubt* where the pair sees the object but not its extent.
+
+    The extent doubt is ``min(conf_f, conf_g) · (1 − mean IoU)``: each model's confidence in the labelled class at its
+    best-overlapping detection (0 where that detection is of another class, or there is none), times how far the two
+    detections are from covering the label. It counts only where both confidences are at least ``EXTENT_CONF`` and the
+    mean IoU is under ``EXTENT_IOU``; elsewhere the score ranks decide alone. On the demo's mix the final pair's
+    selection score ranks loose boxes above clean ones with an AUC of 0.60–0.68, its detections' IoU with 0.98–0.99
+    (cars and signs; ``benchmarks/why_dropped.py``, ``separability``). NaN (no detection) reads as 0.
+
+    Examples:
+        >>> n = np.nan
+        >>> s = label_suspicion(np.array([0.1, 0.2, 0.3, 0.9]), np.array([0.1, 0.2, 0.3, 0.9]), np.array([0, 0, 0, 0]),
+        ...                     np.array([0, 0, 0, n]), np.array([0.9, 0.9, 0.8, n]), np.array([0.9, 0.5, 0.85, n]),
+        ...                     np.array([0, 0, 1, n]), np.array([0.9, 0.8, 0.9, n]), np.array([0.9, 0.5, 0.85, n]))
+        >>> s.round(3).tolist()  # the second box: both see a car at 0.8+ with IoU 0.5, the largest doubt (0.4)
+        [0.0, 1.0, 0.667, 1.0]
+    """
+    base = (rank01(np.asarray(score_f, float)) + rank01(np.asarray(score_g, float))) / 2
+    cls = np.asarray(cls)
+    own = [np.where(np.asarray(k) == cls, np.nan_to_num(np.asarray(c, float)), 0.0)
+           for k, c in ((det_cls_f, det_conf_f), (det_cls_g, det_conf_g))]
+    seen = np.minimum(*own)
+    iou = (np.nan_to_num(np.asarray(det_iou_f, float)) + np.nan_to_num(np.asarray(det_iou_g, float))) / 2
+    doubt = rank01(seen * (1.0 - iou))
+    return np.where((seen >= EXTENT_CONF) & (iou < EXTENT_IOU), np.maximum(base, doubt), base)
 
 
 def judged_scores(live: np.ndarray, judge: np.ndarray, cls: np.ndarray, balance: str = "none"):
@@ -290,7 +326,10 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
         for r, v in zip(labels, dropped[role]):
             r[f"dropped_{role}"] = bool(v)
     if labels:
-        rk = (rank01(np.array([r["score_f"] for r in labels])) + rank01(np.array([r["score_g"] for r in labels]))) / 2
+        col = {k: np.array([r.get(k, np.nan) for r in labels], float) for k in
+               ("score_f", "score_g", "cls", "det_cls_f", "det_conf_f", "det_iou_f", "det_cls_g", "det_conf_g",
+                "det_iou_g")}
+        rk = label_suspicion(*col.values())
         for r, v in zip(labels, rk):
             r["suspect"] = float(v)
     recs.sort(key=lambda r: -r.get("suspect", 0.0))
