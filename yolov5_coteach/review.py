@@ -78,7 +78,7 @@ def label_suspicion(score_f, score_g, cls, det_cls_f, det_conf_f, det_iou_f, det
     best-overlapping detection (0 where that detection is of another class, or there is none), times how far the two
     detections are from covering the label. It counts only where both confidences are at least ``EXTENT_CONF`` and the
     mean IoU is under ``EXTENT_IOU``; elsewhere the score ranks decide alone. On the demo's mix the final pair's
-    selection score ranks loose boxes above clean ones with an AUC of 0.60–0.68, its detections' IoU with 0.98–0.99
+    selection score ranks loose boxes above clean ones with an AUC of 0.59–0.68, its detections' IoU with 0.98–1.00
     (cars and signs; ``benchmarks/why_dropped.py``, ``separability``). NaN (no detection) reads as 0.
 
     Examples:
