@@ -18,7 +18,7 @@ also name as one other class, ``--extent-class other``), plus the share of confi
 unlabelled detections that are real missed objects. ``separability``: per labelled class and noise tag, the AUC with
 which a reading of the final pair ranks that tag's boxes as more suspect than the class's clean boxes (0.5: no
 signal, 1: every noisy box above every clean one): the selection score (the mean of ``score_f`` / ``score_g``, what
-the ranking sorts), the pair's confidence in the labelled class (low = suspect) and the IoU of the box with the
+the ranking sorts), the pair's mean confidence in the labelled class (low = suspect) and the IoU of the box with the
 pair's best-overlapping detections (low = suspect; none = 0). ``queue``: how well the review queue's order finds the
 noisy boxes, for the peer-score ranks alone and for the package's ``suspect`` (``review.label_suspicion``, which adds
 the pair's doubt about a box's extent), both recomputed from the queue's columns, side by side: the AUC over all
@@ -77,7 +77,7 @@ def analyse(run: Path, root: Path, relabel_conf: float = 0.5, extent_iou: float 
         agreed = _agreed_class(r, relabel_conf)
         extent = _confirmed_extent(r, extent_iou, extent_conf)
         named_other = _named_other(r)
-        rows.append({**_readings(r), "row": i, "tag": tags[j] if j < len(tags) else "?", "cls": int(r["cls"]),
+        rows.append({"row": i, "tag": tags[j] if j < len(tags) else "?", "cls": int(r["cls"]),
                      "true_cls": int(kept_clean[j][0]) if twin else -1, "agreed_cls": agreed,
                      "dropped_f": bool(r["dropped_f"]), "dropped_g": bool(r["dropped_g"]),
                      "iou_clean": iou, "iou_fixed": fixed, "iou_rebox": rebox, "reboxable": reboxable,
@@ -123,8 +123,10 @@ def analyse(run: Path, root: Path, relabel_conf: float = 0.5, extent_iou: float 
                                           "other": int((kept_box & t.named_other)[g.index].sum()),
                                           "of_dropped": int((g.dropped_f | g.dropped_g).sum())}
                                     for tag, g in t.groupby("tag")}}
+    for k, v in readings(df.loc[t.row]).items():
+        t[k] = v
     out["separability"] = separability(t)
-    if {"score_f", "score_g", "det_iou_f", "det_iou_g"} <= set(df.columns):
+    if {"score_f", "score_g", *DET_COLUMNS} <= set(df.columns):
         out["queue"] = queue_order(df.loc[t.row], t.tag.to_numpy())  # the labels of images the record knows
     un = df[df.kind == "unlabelled"]
     if len(un):  # is a confident unlabelled detection one of the missed objects?
@@ -159,29 +161,20 @@ def auc(suspicion, noisy) -> float:
 
 READINGS = {"score": "the selection score", "low_conf": "1 - the pair's confidence in the labelled class",
             "low_iou": "1 - the IoU with the pair's best-overlapping detections"}
+DET_COLUMNS = ("cls", "det_cls_f", "det_conf_f", "det_iou_f", "det_cls_g", "det_conf_g", "det_iou_g")
 
 
-def _readings(r) -> dict:
-    """The suspicion readings of one review row (NaN where the queue lacks the columns)."""
-    nan = float("nan")
-    out = {"score": (float(r["score_f"]) + float(r["score_g"])) / 2 if "score_f" in r and "score_g" in r else nan}
-    if "det_iou_f" in r and "det_cls_f" in r:
-        conf = [float(r[f"det_conf_{k}"]) if int(_num(r[f"det_cls_{k}"], -1)) == int(r["cls"]) else 0.0
-                for k in ("f", "g")]
-        out["low_conf"] = 1.0 - float(np.nan_to_num(conf).mean())
-        out["low_iou"] = 1.0 - float(np.nan_to_num([_num(r["det_iou_f"], 0.0), _num(r["det_iou_g"], 0.0)]).mean())
-    else:
-        out.update(low_conf=nan, low_iou=nan)
+def readings(lab: pd.DataFrame) -> dict:
+    """The suspicion readings of the queue's labels (``READINGS``; ``review.pair_view``), those its columns allow."""
+    from yolov5_coteach.review import pair_view
+
+    out = {}
+    if {"score_f", "score_g"} <= set(lab.columns):
+        out["score"] = (lab["score_f"].to_numpy(float) + lab["score_g"].to_numpy(float)) / 2
+    if set(DET_COLUMNS) <= set(lab.columns):
+        conf_f, conf_g, iou = pair_view(*(lab[k].to_numpy(float) for k in DET_COLUMNS))
+        out.update(low_conf=1.0 - (conf_f + conf_g) / 2, low_iou=1.0 - iou)
     return out
-
-
-def _num(v, default: float) -> float:
-    """A review cell as a float, ``default`` where it is empty (no detection)."""
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        return default
-    return default if np.isnan(f) else f
 
 
 def queue_order(lab: pd.DataFrame, tags: np.ndarray) -> dict:
@@ -189,8 +182,7 @@ def queue_order(lab: pd.DataFrame, tags: np.ndarray) -> dict:
     sorted by the peer-score ranks alone (``score_ranks``) and by ``suspect``."""
     from yolov5_coteach.review import label_suspicion, rank01
 
-    c = {k: lab[k].to_numpy(float) for k in ("score_f", "score_g", "cls", "det_cls_f", "det_conf_f", "det_iou_f",
-                                             "det_cls_g", "det_conf_g", "det_iou_g")}
+    c = {k: lab[k].to_numpy(float) for k in ("score_f", "score_g", *DET_COLUMNS)}
     orders = {"score_ranks": (rank01(c["score_f"]) + rank01(c["score_g"])) / 2, "suspect": label_suspicion(*c.values())}
     noisy = tags != "clean"
     out = {}
@@ -219,6 +211,8 @@ def separability(t: pd.DataFrame) -> dict:
             both = pd.concat([clean, gt])
             row = {"n": len(gt)}
             for k in READINGS:
+                if k not in both:
+                    continue
                 a = auc(both[k], both.tag != "clean")
                 if not np.isnan(a):
                     row[k] = round(a, 3)

@@ -70,6 +70,17 @@ def rank01(x: np.ndarray) -> np.ndarray:
 EXTENT_CONF, EXTENT_IOU = 0.3, 0.7
 
 
+def pair_view(cls, det_cls_f, det_conf_f, det_iou_f, det_cls_g, det_conf_g, det_iou_g):
+    """``(conf_f, conf_g, iou)`` of each label from the review's detection columns: each model's confidence in the
+    labelled class at its best-overlapping detection (0 where that detection is of another class, or there is none),
+    and the mean IoU of the two detections with the label (NaN, no detection, reads as 0)."""
+    cls = np.asarray(cls)
+    own = [np.where(np.asarray(k) == cls, np.nan_to_num(np.asarray(c, float)), 0.0)
+           for k, c in ((det_cls_f, det_conf_f), (det_cls_g, det_conf_g))]
+    iou = (np.nan_to_num(np.asarray(det_iou_f, float)) + np.nan_to_num(np.asarray(det_iou_g, float))) / 2
+    return own[0], own[1], iou
+
+
 def label_suspicion(score_f, score_g, cls, det_cls_f, det_conf_f, det_iou_f, det_cls_g, det_conf_g, det_iou_g):
     """The review's ``suspect`` of each label: the mean of its two peer-score ranks (``rank01``), raised to the rank
     of its *extent doubt* where the pair sees the object but not its extent.
@@ -90,11 +101,8 @@ def label_suspicion(score_f, score_g, cls, det_cls_f, det_conf_f, det_iou_f, det
         [0.0, 1.0, 0.667, 1.0]
     """
     base = (rank01(np.asarray(score_f, float)) + rank01(np.asarray(score_g, float))) / 2
-    cls = np.asarray(cls)
-    own = [np.where(np.asarray(k) == cls, np.nan_to_num(np.asarray(c, float)), 0.0)
-           for k, c in ((det_cls_f, det_conf_f), (det_cls_g, det_conf_g))]
-    seen = np.minimum(*own)
-    iou = (np.nan_to_num(np.asarray(det_iou_f, float)) + np.nan_to_num(np.asarray(det_iou_g, float))) / 2
+    conf_f, conf_g, iou = pair_view(cls, det_cls_f, det_conf_f, det_iou_f, det_cls_g, det_conf_g, det_iou_g)
+    seen = np.minimum(conf_f, conf_g)
     doubt = rank01(seen * (1.0 - iou))
     return np.where((seen >= EXTENT_CONF) & (iou < EXTENT_IOU), np.maximum(base, doubt), base)
 
