@@ -82,6 +82,8 @@ VARIANTS = {
     "defaults (class + box + add)": RefineConfig(),
     "defaults, box where both sure (0.5)": RefineConfig(rebox_conf=0.5),
     "defaults + remove (0.1)": RefineConfig(remove_conf=0.1),
+    "box only, to the detection": RefineConfig(class_conf=None, add_conf=None, rebox_to="detection"),
+    "defaults, box to the detection": RefineConfig(rebox_to="detection"),
 }
 
 

@@ -62,11 +62,40 @@ def test_rules_off_give_the_labels_back():
     assert "images/train/d.jpg" not in labels
 
 
+def test_box_to_the_detection_by_hand():
+    det = {"det_cx": 0.52, "det_cy": 0.5, "det_w": 0.12, "det_h": 0.2}
+    rows = [
+        _label("images/train/a.jpg", 0, 0, 0.5, **_seen(0, 0.3, 0.15, iou=0.55), **det),  # loose: both see it smaller
+        _label("images/train/a.jpg", 1, 0, 0.2, **_seen(0, 0.9, 0.9, iou=0.85), **det),  # the pair agrees: stays
+        _label("images/train/b.jpg", 0, 1, 0.5, **_seen(0, 0.9, 0.9, iou=0.55), **det),  # another class: not moved
+        _label("images/train/b.jpg", 1, 0, 0.8, **_seen(0, 0.9, 0.05, iou=0.55), **det),  # g at 0.05 only
+        _label("images/train/c.jpg", 0, 0, 0.5, **_seen(0, 0.9, 0.9, iou=0.2), **det),  # another object
+        _label("images/train/c.jpg", 1, 2, 0.1, **_seen(2, 0.4, 0.4, iou=0.6), **det,
+               fix_cx=0.3, fix_weight=1.0),  # the agree fix is not used by this rule
+    ]
+    df = pd.read_csv(pd.io.common.StringIO(pd.DataFrame(rows).to_csv(index=False)))
+    cfg = RefineConfig(class_conf=None, add_conf=None, rebox_to="detection")
+    labels, counts = refine_review(df, cfg)
+    assert labels["images/train/a.jpg"] == [[0, 0.52, 0.5, 0.12, 0.2], [0, 0.2, 0.5, 0.2, 0.2]]
+    assert labels["images/train/b.jpg"] == [[1, 0.5, 0.5, 0.2, 0.2], [0, 0.8, 0.5, 0.2, 0.2]]
+    assert labels["images/train/c.jpg"] == [[0, 0.5, 0.5, 0.2, 0.2], [2, 0.52, 0.5, 0.12, 0.2]]
+    assert counts["reboxed"] == 2
+    labels, counts = refine_review(df, RefineConfig(class_conf=None, add_conf=None, rebox_to="detection",
+                                                     rebox_conf=0.2, rebox_iou=(0.1, 0.6)))
+    assert labels["images/train/a.jpg"][0] == [0, 0.5, 0.5, 0.2, 0.2]  # g at 0.15 is under the raised gate
+    assert labels["images/train/c.jpg"] == [[0, 0.52, 0.5, 0.12, 0.2], [2, 0.1, 0.5, 0.2, 0.2]]  # 0.2 in, 0.6 out
+    assert counts["reboxed"] == 1
+
+
 def test_bad_input():
     with pytest.raises(ValueError, match="not a review queue"):
         refine_review(pd.DataFrame({"image": ["x.jpg"]}))
     with pytest.raises(ValueError, match="class_conf"):
         RefineConfig(class_conf=1.5)
+    with pytest.raises(ValueError, match="rebox_to"):
+        RefineConfig(rebox_to="peer")
+    with pytest.raises(ValueError, match="rebox_iou"):
+        RefineConfig(rebox_iou=(0.7, 0.3))
 
 
 @pytest.mark.slow

@@ -8,9 +8,15 @@ with the two models' *agreement* standing in for one teacher's confidence. Each 
 
 - **class** (``class_conf``): where both models' best-overlapping detection (IoU ≥ ``match_iou`` with the box) names
   the same other class at ≥ ``class_conf`` each, the box takes that class;
-- **box** (``rebox``): the box becomes the review's suggested fix (``fix_*``: the ``agree`` gate of box correction at
-  full strength, moved toward the mean of both models' detections of its class; the box itself where they do not
-  agree away from it); with ``rebox_conf``, only where both of those detections are at least that confident;
+- **box** (``rebox``), one of two rules (``rebox_to``):
+  ``fix``: the box becomes the review's suggested fix (``fix_*``: the ``agree`` gate of box correction at full
+  strength, moved toward the mean of both models' detections of its class; the box itself where they do not agree
+  away from it); with ``rebox_conf``, only where both of those detections are at least that confident;
+  ``detection``: the box becomes the pair's detection (``det_*``, the more confident of the two models'
+  best-overlapping detections) where both models detect its class there at ≥ ``rebox_conf`` (0.1 when unset) and
+  the label overlaps both detections by at least ``rebox_iou[0]`` (the same object) but not by ``rebox_iou[1]``
+  (a box the pair sees differently). A label the pair's boxes already agree with stays exactly as it is, so good
+  labels are hardly touched, while the ``agree`` gate moves about 40 % of the clean labels a little;
 - **add** (``add_conf``): a confident unlabelled detection of the review (both models, the same class, IoU ≥ 0.5
   between them, no label at IoU ≥ 0.3) whose mean confidence is ≥ ``add_conf`` becomes a label;
 - **remove** (``remove_conf``): a box that *both* models' selections drop and that neither model detects at
@@ -40,6 +46,7 @@ import numpy as np
 from .noise import write_text_atomic
 
 RULES = ("reclassed", "reboxed", "added", "removed")
+REBOX_TO = ("fix", "detection")
 
 
 @dataclass(frozen=True)
@@ -49,6 +56,8 @@ class RefineConfig:
     class_conf: float | None = 0.5
     rebox: bool = True
     rebox_conf: float | None = None
+    rebox_to: str = "fix"
+    rebox_iou: tuple[float, float] = (0.3, 0.7)
     add_conf: float | None = 0.6
     remove_conf: float | None = None
     match_iou: float = 0.5
@@ -59,6 +68,11 @@ class RefineConfig:
             v = getattr(self, k)
             if v is not None and not 0.0 < float(v) <= 1.0:
                 raise ValueError(f"refine: {k} must be in (0, 1] or None, got {v}")
+        if self.rebox_to not in REBOX_TO:
+            raise ValueError(f"refine: rebox_to must be one of {REBOX_TO}, got {self.rebox_to!r}")
+        lo, hi = (float(v) for v in self.rebox_iou)
+        if not 0.0 <= lo < hi <= 1.0:
+            raise ValueError(f"refine: rebox_iou must be (low, high) with 0 <= low < high <= 1, got {self.rebox_iou}")
 
 
 def _num(v) -> float:
@@ -106,15 +120,57 @@ def refine_box(row: dict, cfg: RefineConfig) -> tuple[list | None, tuple[str, ..
                 and int(_num(cf)) != c and min(seen.values()) >= cfg.class_conf):
             c = int(_num(cf))
             done.append("reclassed")
-    sure = cfg.rebox_conf is None or all(
-        int(_num(row.get(f"det_cls_{r}"))) == int(row["cls"]) and _num(row.get(f"det_conf_{r}")) >= cfg.rebox_conf
-        for r in ("f", "g"))
-    if cfg.rebox and sure and _num(row.get("fix_weight")) > 0:
-        fix = [_num(row.get(k)) for k in ("fix_cx", "fix_cy", "fix_w", "fix_h")]
-        if fix[2] > 0 and fix[3] > 0:
+    if cfg.rebox:
+        fix = detection_rebox(row, cfg) if cfg.rebox_to == "detection" else agree_rebox(row, cfg)
+        if fix is not None and fix[2] > 0 and fix[3] > 0:
             box = fix
             done.append("reboxed")
     return [c, *box], tuple(done)
+
+
+def agree_rebox(row: dict, cfg: RefineConfig) -> list | None:
+    """``rebox_to="fix"``: the review's suggested fix, or None where the ``agree`` gate moves nothing."""
+    sure = cfg.rebox_conf is None or all(
+        int(_num(row.get(f"det_cls_{r}"))) == int(row["cls"]) and _num(row.get(f"det_conf_{r}")) >= cfg.rebox_conf
+        for r in ("f", "g"))
+    if not sure or _num(row.get("fix_weight")) <= 0:
+        return None
+    return [_num(row.get(k)) for k in ("fix_cx", "fix_cy", "fix_w", "fix_h")]
+
+
+def detection_rebox(row: dict, cfg: RefineConfig) -> list | None:
+    """``rebox_to="detection"``: the pair's detection where both models see the labelled object with another extent.
+
+    Examples:
+        >>> r = {"cls": 0, "det_cls_f": 0, "det_conf_f": .3, "det_iou_f": .55, "det_cls_g": 0, "det_conf_g": .2,
+        ...      "det_iou_g": .6, "det_cx": .5, "det_cy": .5, "det_w": .1, "det_h": .2}
+        >>> detection_rebox(r, RefineConfig(rebox_to="detection"))
+        [0.5, 0.5, 0.1, 0.2]
+        >>> detection_rebox({**r, "det_iou_f": .8, "det_iou_g": .9}, RefineConfig(rebox_to="detection")) is None
+        True
+        >>> detection_rebox({**r, "det_cls_g": 1}, RefineConfig(rebox_to="detection")) is None  # g names another class
+        True
+        >>> detection_rebox({**r, "det_conf_g": .05}, RefineConfig(rebox_to="detection")) is None  # g is not sure
+        True
+    """
+    c, lo, hi = int(row["cls"]), float(cfg.rebox_iou[0]), float(cfg.rebox_iou[1])
+    conf = 0.1 if cfg.rebox_conf is None else cfg.rebox_conf
+    for r in ("f", "g"):
+        if _missing(row.get(f"det_cls_{r}")) or int(_num(row.get(f"det_cls_{r}"))) != c:
+            return None
+        if _num(row.get(f"det_conf_{r}")) < conf or not lo <= _num(row.get(f"det_iou_{r}")) < hi:
+            return None
+    return [_num(row.get(k)) for k in ("det_cx", "det_cy", "det_w", "det_h")]
+
+
+def _missing(v) -> bool:
+    """An empty review cell (no detection), as csv or pandas gives it."""
+    if v is None or (isinstance(v, str) and not v.strip()):
+        return True
+    try:
+        return bool(np.isnan(float(v)))
+    except (TypeError, ValueError):
+        return True
 
 
 def clip_xywh(box: list) -> list | None:
@@ -311,7 +367,13 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--class-conf", type=_gate, default=d.class_conf, help="relabel gate, or 'off'")
     p.add_argument("--rebox", type=int, choices=(0, 1), default=int(d.rebox), help="move boxes to the pair's fix")
     p.add_argument("--rebox-conf", type=_gate, default=d.rebox_conf,
-                   help="move a box only where both models detect its class at this confidence (default: any)")
+                   help="move a box only where both models detect its class at this confidence (default: any for "
+                        "'fix', 0.1 for 'detection')")
+    p.add_argument("--rebox-to", choices=REBOX_TO, default=d.rebox_to,
+                   help="fix: the review's agree-gate fix; detection: the pair's detection where the label overlaps "
+                        "both models' detections by at least --rebox-iou LOW but not HIGH")
+    p.add_argument("--rebox-iou", type=float, nargs=2, metavar=("LOW", "HIGH"), default=list(d.rebox_iou),
+                   help="the 'detection' rule's IoU band (default 0.3 0.7)")
     p.add_argument("--add-conf", type=_gate, default=d.add_conf, help="add confident unlabelled detections, or 'off'")
     p.add_argument("--remove-conf", type=_gate, default=d.remove_conf,
                    help="remove boxes both drop and neither detects at this confidence (default off)")
@@ -321,7 +383,8 @@ def get_args_parser() -> argparse.ArgumentParser:
 def main(args: argparse.Namespace) -> Path:
     """Write the dataset, print its yaml and the counts."""
     cfg = RefineConfig(class_conf=args.class_conf, rebox=bool(args.rebox), rebox_conf=args.rebox_conf,
-                       add_conf=args.add_conf, remove_conf=args.remove_conf)
+                       rebox_to=args.rebox_to, rebox_iou=tuple(args.rebox_iou), add_conf=args.add_conf,
+                       remove_conf=args.remove_conf)
     y, counts = refine_run(args.csv, args.out, cfg, data=args.data)
     print(json.dumps(counts))
     print(y)
