@@ -75,15 +75,16 @@ def read_labels(d: Path) -> dict[str, np.ndarray]:
 VARIANTS = {
     "noisy labels": RefineConfig(class_conf=None, rebox=False, add_conf=None),
     "class only": RefineConfig(rebox=False, add_conf=None),
-    "box only": RefineConfig(class_conf=None, add_conf=None),
-    "box only, both sure (0.5)": RefineConfig(class_conf=None, add_conf=None, rebox_conf=0.5),
+    "box only (to the detection)": RefineConfig(class_conf=None, add_conf=None),
+    "box only, agree fix": RefineConfig(class_conf=None, add_conf=None, rebox_to="fix"),
+    "box only, agree fix where both sure (0.5)": RefineConfig(class_conf=None, add_conf=None, rebox_to="fix",
+                                                             rebox_conf=0.5),
     "add only": RefineConfig(class_conf=None, rebox=False),
     "remove only (0.1)": RefineConfig(class_conf=None, rebox=False, add_conf=None, remove_conf=0.1),
-    "defaults (class + box + add)": RefineConfig(),
-    "defaults, box where both sure (0.5)": RefineConfig(rebox_conf=0.5),
+    "defaults (class + box to the detection + add)": RefineConfig(),
     "defaults + remove (0.1)": RefineConfig(remove_conf=0.1),
-    "box only, to the detection": RefineConfig(class_conf=None, add_conf=None, rebox_to="detection"),
-    "defaults, box to the detection": RefineConfig(rebox_to="detection"),
+    "class + agree fix + add (session 35's defaults)": RefineConfig(rebox_to="fix"),
+    "class + agree fix where both sure (0.5) + add": RefineConfig(rebox_to="fix", rebox_conf=0.5),
 }
 
 

@@ -44,7 +44,8 @@ def _review():
 
 
 def test_each_rule_by_hand():
-    labels, counts = refine_review(_review(), RefineConfig(class_conf=0.5, rebox=True, add_conf=0.6, remove_conf=0.1))
+    labels, counts = refine_review(_review(), RefineConfig(class_conf=0.5, rebox=True, add_conf=0.6, remove_conf=0.1,
+                                                                rebox_to="fix"))
     assert labels["images/train/a.jpg"] == [[2, 0.7, 0.5, 0.2, 0.2], [0, 0.3, 0.5, 0.2, 0.2]]  # box order of the file
     assert [b[0] for b in labels["images/train/b.jpg"]] == [1, 0]
     assert labels["images/train/c.jpg"] == [[2, 0.55, 0.5, 0.1, 0.2], [0, 0.9, 0.5, 0.2, 0.2]]
@@ -74,8 +75,7 @@ def test_box_to_the_detection_by_hand():
                fix_cx=0.3, fix_weight=1.0),  # the agree fix is not used by this rule
     ]
     df = pd.read_csv(pd.io.common.StringIO(pd.DataFrame(rows).to_csv(index=False)))
-    cfg = RefineConfig(class_conf=None, add_conf=None, rebox_to="detection")
-    labels, counts = refine_review(df, cfg)
+    labels, counts = refine_review(df, RefineConfig(class_conf=None, add_conf=None))  # the default rule
     assert labels["images/train/a.jpg"] == [[0, 0.52, 0.5, 0.12, 0.2], [0, 0.2, 0.5, 0.2, 0.2]]
     assert labels["images/train/b.jpg"] == [[1, 0.5, 0.5, 0.2, 0.2], [0, 0.8, 0.5, 0.2, 0.2]]
     assert labels["images/train/c.jpg"] == [[0, 0.5, 0.5, 0.2, 0.2], [2, 0.52, 0.5, 0.12, 0.2]]

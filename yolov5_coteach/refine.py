@@ -8,7 +8,8 @@ with the two models' *agreement* standing in for one teacher's confidence. Each 
 
 - **class** (``class_conf``): where both models' best-overlapping detection (IoU ≥ ``match_iou`` with the box) names
   the same other class at ≥ ``class_conf`` each, the box takes that class;
-- **box** (``rebox``), one of two rules (``rebox_to``):
+- **box** (``rebox``), one of two rules (``rebox_to``, ``detection`` by default since session 38: on every profile
+  measured it leaves cleaner labels, and on the mix a second round on them beat the ``fix`` rule's on 3 of 3 seeds):
   ``fix``: the box becomes the review's suggested fix (``fix_*``: the ``agree`` gate of box correction at full
   strength, moved toward the mean of both models' detections of its class; the box itself where they do not agree
   away from it); with ``rebox_conf``, only where both of those detections are at least that confident;
@@ -56,7 +57,7 @@ class RefineConfig:
     class_conf: float | None = 0.5
     rebox: bool = True
     rebox_conf: float | None = None
-    rebox_to: str = "fix"
+    rebox_to: str = "detection"
     rebox_iou: tuple[float, float] = (0.3, 0.7)
     add_conf: float | None = 0.6
     remove_conf: float | None = None
@@ -96,11 +97,11 @@ def refine_box(row: dict, cfg: RefineConfig) -> tuple[list | None, tuple[str, ..
         >>> r = {"cls": 1, "cx": .5, "cy": .5, "w": .2, "h": .2, "dropped_f": False, "dropped_g": False,
         ...      "det_cls_f": 0, "det_conf_f": .9, "det_iou_f": .8, "det_cls_g": 0, "det_conf_g": .7, "det_iou_g": .8,
         ...      "fix_cx": .5, "fix_cy": .5, "fix_w": .1, "fix_h": .1, "fix_weight": 1.0}
-        >>> refine_box(r, RefineConfig())  # both models name class 0 at >= 0.5: relabelled, and moved to the fix
+        >>> refine_box(r, RefineConfig(rebox_to="fix"))  # both name class 0 at >= 0.5: relabelled, moved to the fix
         ([0, 0.5, 0.5, 0.1, 0.1], ('reclassed', 'reboxed'))
         >>> refine_box({**r, "det_conf_g": .4}, RefineConfig(rebox=False))  # g is not sure: the label stays
         ([1, 0.5, 0.5, 0.2, 0.2], ())
-        >>> refine_box({**r, "cls": 0}, RefineConfig(rebox_conf=0.8))  # g at 0.7 only: the box stays
+        >>> refine_box({**r, "cls": 0}, RefineConfig(rebox_to="fix", rebox_conf=0.8))  # g at 0.7 only: the box stays
         ([0, 0.5, 0.5, 0.2, 0.2], ())
         >>> refine_box({**r, "dropped_f": True, "dropped_g": True, "det_conf_f": .05, "det_conf_g": .02},
         ...            RefineConfig(remove_conf=0.1))
