@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+import torch
 
 from yolov5_coteach.refine import RefineConfig, refine_review, refine_run
 
@@ -156,6 +157,38 @@ def test_refine_rounds_train_a_second_pair(tiny_demo, tmp_path):
         with pytest.raises(ValueError, match="co-teaching pair"):
             main(get_args_parser().parse_args([*args, *bad]))
     assert not (tmp_path / "r2").exists()
+
+
+@pytest.mark.slow
+def test_refine_warm_starts_each_model_from_its_own_last_weights(tiny_demo, tmp_path, monkeypatch):
+    import yaml
+
+    from yolov5_coteach.cli import get_args_parser, main
+    from yolov5_coteach.compat import unwrap_model
+    from yolov5_coteach.trainer import CoTeachTrainer, load_weights
+
+    starts = []
+    init = CoTeachTrainer.__init__
+
+    def spy(self, *a, **k):  # each round's two models as training begins
+        init(self, *a, **k)
+        self.add_callback("on_train_start", lambda tr: starts.append(
+            {r: getattr(unwrap_model(tr.model), f"model_{r}").model[0].conv.weight.detach().clone() for r in "fg"}))
+
+    monkeypatch.setattr(CoTeachTrainer, "__init__", spy)
+    args = ["--data", str(tiny_demo), "--project", str(tmp_path), "--cfg", "yolov5n.yaml", "--imgsz", "64",
+            "--batch-size", "8", "--device", "cpu", "--workers", "0", "--no-plots", "--ramp-epochs", "1",
+            "--epochs", "1", "--name", "w", "--refine-rounds", "1", "--refine-warm", "1"]
+    t = main(get_args_parser().parse_args(args))
+    first = tmp_path / "w" / "weights"
+    assert yaml.safe_load((t.save_dir / "args.yaml").read_text())["pretrained"] == str(first / "last.pt")
+    assert yaml.safe_load((t.save_dir / "coteach.yaml").read_text())["weights_g"] == str(first / "last_g.pt")
+    assert len(starts) == 2
+    for r, pt in (("f", "last.pt"), ("g", "last_g.pt")):
+        w = load_weights(first / pt).model[0].conv.weight.float()
+        assert torch.equal(starts[1][r].float(), w)  # round 2 starts where round 1's model ended
+        assert not torch.equal(starts[0][r].float(), w)  # which is not where round 1 started
+    assert not torch.equal(starts[1]["f"], starts[1]["g"])  # each from its own
 
 
 def test_label_quality_benchmark_by_hand():

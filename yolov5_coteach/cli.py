@@ -151,6 +151,9 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="beyond the paper: after the pair's run, write its review queue back as refined labels "
                         "(yolov5_coteach.refine: relabel, rebox, add) and train a new pair on them, N times; each "
                         "round is a run of its own (NAME-refined1, ...) and costs as much as the first")
+    p.add_argument("--refine-warm", type=int, choices=(0, 1), default=0,
+                   help="with --refine-rounds: each new pair starts from the previous round's last.pt / last_g.pt "
+                        "(f from f, g from g) instead of from scratch; the round's --epochs are then extra training")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="any other Ultralytics train key")
     return p
 
@@ -246,10 +249,11 @@ def summary(trainer) -> dict:
     return out
 
 
-def refine_round(trainer, overrides: dict, r: int, base: str):
+def refine_round(trainer, overrides: dict, r: int, base: str, warm: bool = False):
     """Round ``r`` of ``--refine-rounds``: the finished run's review queue written back as labels (under its save
     dir, ``refined/``), and a new pair trained on them with the same settings as ``{base}-refined{r}`` (``base``:
-    the first round's folder name)."""
+    the first round's folder name). ``warm``: the new pair starts from the finished pair's ``last.pt`` (f) and
+    ``last_g.pt`` (g), each model from itself, so the two stay as different as they have become."""
     from .refine import refine_run
     from .trainer import CoTeachTrainer
 
@@ -258,7 +262,18 @@ def refine_round(trainer, overrides: dict, r: int, base: str):
         raise FileNotFoundError(f"--refine-rounds: {review} was not written (review: false, or the review failed)")
     y, counts = refine_run(review, Path(trainer.save_dir) / "refined", data=trainer.data)
     print(f"refined labels ({', '.join(f'{k} {v}' for k, v in counts.items())}): {y}")
-    nxt = CoTeachTrainer(overrides={**overrides, "data": str(y), "name": f"{base}-refined{r}"})
+    ov = {**overrides, "data": str(y), "name": f"{base}-refined{r}"}
+    if warm:
+        for p in (trainer.last, trainer.last_g):
+            if not Path(p).is_file():
+                raise FileNotFoundError(f"--refine-warm: {p} was not written by the finished round")
+        if str(ov.get("model", "")).endswith(".pt"):
+            ov["model"] = str(trainer.last)
+            ov["pretrained"] = True
+        else:  # built from the cfg, the weights loaded into it (as --cfg with --weights)
+            ov["pretrained"] = str(trainer.last)
+        ov["weights_g"] = str(trainer.last_g)
+    nxt = CoTeachTrainer(overrides=ov)
     nxt.train()
     return nxt
 
@@ -284,7 +299,7 @@ def main(args: argparse.Namespace):
     trainer.train()
     first = Path(trainer.save_dir).name
     for r in range(1, rounds + 1):
-        trainer = refine_round(trainer, ov, r, first)
+        trainer = refine_round(trainer, ov, r, first, warm=bool(getattr(args, "refine_warm", 0)))
     s = summary(trainer)
     for role in ("f", "g"):
         if role in s:
