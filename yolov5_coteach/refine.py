@@ -366,7 +366,7 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output dataset root")
     p.add_argument("--data", default=None, help="the run's dataset yaml (default: from the run's args.yaml)")
     p.add_argument("--class-conf", type=_gate, default=d.class_conf, help="relabel gate, or 'off'")
-    p.add_argument("--rebox", type=int, choices=(0, 1), default=int(d.rebox), help="move boxes to the pair's fix")
+    p.add_argument("--rebox", type=int, choices=(0, 1), default=int(d.rebox), help="move boxes (the rule: --rebox-to)")
     p.add_argument("--rebox-conf", type=_gate, default=d.rebox_conf,
                    help="move a box only where both models detect its class at this confidence (default: any for "
                         "'fix', 0.1 for 'detection')")
