@@ -156,22 +156,11 @@ def detection_rebox(row: dict, cfg: RefineConfig) -> list | None:
     """
     c, lo, hi = int(row["cls"]), float(cfg.rebox_iou[0]), float(cfg.rebox_iou[1])
     conf = 0.1 if cfg.rebox_conf is None else cfg.rebox_conf
-    for r in ("f", "g"):
-        if _missing(row.get(f"det_cls_{r}")) or int(_num(row.get(f"det_cls_{r}"))) != c:
-            return None
-        if _num(row.get(f"det_conf_{r}")) < conf or not lo <= _num(row.get(f"det_iou_{r}")) < hi:
+    for r in ("f", "g"):  # an empty cell (no detection) reads as confidence 0: under any gate
+        if (int(_num(row.get(f"det_cls_{r}"))) != c or _num(row.get(f"det_conf_{r}")) < conf
+                or not lo <= _num(row.get(f"det_iou_{r}")) < hi):
             return None
     return [_num(row.get(k)) for k in ("det_cx", "det_cy", "det_w", "det_h")]
-
-
-def _missing(v) -> bool:
-    """An empty review cell (no detection), as csv or pandas gives it."""
-    if v is None or (isinstance(v, str) and not v.strip()):
-        return True
-    try:
-        return bool(np.isnan(float(v)))
-    except (TypeError, ValueError):
-        return True
 
 
 def clip_xywh(box: list) -> list | None:
