@@ -154,6 +154,12 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--refine-warm", type=int, choices=(0, 1), default=0,
                    help="with --refine-rounds: each new pair starts from the previous round's last.pt / last_g.pt "
                         "(f from f, g from g) instead of from scratch; the round's --epochs are then extra training")
+    p.add_argument("--refine-every", type=int, default=None, metavar="K",
+                   help="beyond the paper: within one run, both EMA models review the given train labels every K "
+                        "epochs and their refinement (relabel, rebox, add) is what the run trains on until the next "
+                        "(in memory; refine/review_e<E>.csv per refinement); default off")
+    p.add_argument("--refine-start", type=int, default=None, metavar="E",
+                   help="with --refine-every: the first refinement after E epochs (default: T_k, --ramp-epochs)")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="any other Ultralytics train key")
     return p
 
@@ -221,6 +227,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "drop_rule": args.drop_rule, "box_gains": args.box_gains, "correct_gate": args.correct_gate,
         "select_judges": args.select_judges, "judge_epoch": args.judge_epoch, "select_memory": args.select_memory,
         "mutual": args.mutual, "mutual_where": args.mutual_where, "class_rates": args.class_rates,
+        "refine_every": args.refine_every, "refine_start": args.refine_start,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
     ov.update({k: None for k in ("missed_conf", "mine_conf", "mine_pool", "select_memory", "relabel_conf",

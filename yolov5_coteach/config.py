@@ -166,6 +166,15 @@ class CoTeachConfig:
             keeps what the pair agrees on. Costs one augmentation-free pass of both models over the train split per
             epoch. ``last.pt`` carries the candidates and their streaks (``--resume`` goes on from them);
             single-process only (no DDP).
+        refine_every, refine_start: beyond the paper (issue 12), off (``None``) by default: the in-run form of
+            ``--refine-rounds``. At the start of epoch ``refine_start + 1`` (None: T_k, when the forget rate reaches
+            r̂) and every ``refine_every`` epochs after it, both EMA models review the train split's *given* labels
+            (``review.build_review``, written to ``refine/review_e<E>.csv``, E the epochs done), and the review's
+            refinement (``refine.RefineConfig`` defaults: relabel, move to the pair's detection, add) replaces the
+            labels the run trains on (in memory; no label file changes) until the next refinement. Each refinement
+            starts from the given labels again, never from its own output, so an error is not carried forward. A
+            refined box keeps its box's selection memory. ``last.pt`` carries the refined labels (``--resume`` trains
+            on them); single-process only (no DDP).
         noise_rate: r̂, the estimated share of noisy positives (paper: 0.2).
         rate_cap: beyond the paper (issue 15): ``mixture`` caps each epoch's forget rate by the share of the high-loss
             mode of a 2-Gaussian mixture on the previous epoch's selection scores, and at 0 when the scores have no
@@ -240,6 +249,9 @@ class CoTeachConfig:
     mutual_where: str = "all"  # mutual learning's class terms: all anchors | background (off this model's positives)
     review: bool = True  # pairs: write review.csv (every train box's verdict, confident unlabelled detections) at the end
     review_conf: float = 0.5  # review queue: confidence both models need for an unlabelled detection to be listed
+    refine_every: int | None = None  # in-run refinement: the pair's refined labels replace the given ones every this
+    #                                  many epochs (off: None)
+    refine_start: int | None = None  # ... first after this many epochs; None: T_k (ramp_epochs)
     soft_min_score: float = 0.1  # soft mode: auto labels whose best class score is below this are not targets
     noise_log: str = "auto"  # noise.json of injected noise: 'auto' (found next to the train images), 'none', or a path
 
@@ -346,6 +358,17 @@ class CoTeachConfig:
             if self.mine_conf is None:
                 raise ValueError("coteach key 'mine_pool' needs mine_conf (the confidence both models need), got None")
             self.mine_pool = int(self.mine_pool)
+        for key in ("refine_every", "refine_start"):
+            v = getattr(self, key)
+            if v is not None:
+                if isinstance(v, bool) or int(v) != v or int(v) < 1:
+                    raise ValueError(f"coteach key '{key}' must be an integer >= 1 (epochs) or None, got {v}")
+                setattr(self, key, int(v))
+        if self.refine_start is not None and self.refine_every is None:
+            raise ValueError("coteach key 'refine_start' needs refine_every (how often to refine), got None")
+        if self.refine_every is not None and self.coteach_mode not in ("per-object", "per-image"):
+            raise ValueError(f"coteach key 'refine_every' needs a co-teaching pair (per-object or per-image): its "
+                             f"refinement is the pair's review, got coteach_mode {self.coteach_mode}")
         if not 0.0 < float(self.extent_conf) < 1.0:
             raise ValueError(f"coteach key 'extent_conf' must be in (0, 1), got {self.extent_conf}")
         if self.extent_memory is not None:

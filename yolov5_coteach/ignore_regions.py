@@ -183,18 +183,30 @@ class IgnoreRegionDataset(YOLODataset):
         return n
 
     def update_labels_info(self, label: dict) -> dict:
-        """Append the box ids (``enable_box_ids``), the image's pooled mined boxes (``mined_pool``: im_file → (q, 5)
-        class + normalised cx cy w h, set by the trainer under ``mine_pool``; box id −1) and its regions as class ``-1``
-        rows before upstream builds its ``Instances``."""
+        """Replace the image's labels by its refined ones (``refined``: im_file → ((n, 5) class + normalised cx cy w h,
+        (n,) source row of each in the label file or −1 for an added box), set by the trainer's in-run refinement,
+        ``refine_every``), then append the box ids (``enable_box_ids``; a refined box keeps its source's id, an added
+        one gets −1), the image's pooled mined boxes (``mined_pool``: im_file → (q, 5) class + normalised cx cy w h,
+        set by the trainer under ``mine_pool``; box id −1) and its regions as class ``-1`` rows before upstream builds
+        its ``Instances``."""
+        plain = not len(label.get("segments", [])) and label.get("keypoints") is None
+        src = None
+        ref = getattr(self, "refined", {}).get(label.get("im_file"))
+        if ref is not None and plain:  # rows must pair with segments: images with polygons keep their labels
+            rows, src = ref
+            label["cls"] = rows[:, :1].astype(np.float32)
+            label["bboxes"] = rows[:, 1:5].astype(np.float32)
         starts = getattr(self, "box_id_start", None)
         if starts is not None:
             c0 = label["cls"]
             cls = c0.reshape(-1, c0.shape[-1]) if c0.ndim == 2 else c0.reshape(-1, 1)
             start = starts.get(label.get("im_file"))  # None: an image the ids were not counted for (none expected)
-            ids = np.full(len(cls), -1, np.float32) if start is None else start + np.arange(len(cls), dtype=np.float32)
+            rows_of = np.arange(len(cls)) if src is None else np.asarray(src)
+            ids = (np.full(len(cls), -1, np.float32) if start is None
+                   else np.where(rows_of >= 0, start + rows_of, -1).astype(np.float32))
             label["cls"] = np.concatenate([cls, ids[:, None]], 1).astype(np.float32)
         pool = getattr(self, "mined_pool", {}).get(label.get("im_file"))  # (q, 5) class + cx cy w h (``mine_pool``)
-        if pool is not None and len(pool) and not len(label.get("segments", [])) and label.get("keypoints") is None:
+        if pool is not None and len(pool) and plain:
             c0 = label["cls"]
             cls = c0.reshape(-1, c0.shape[-1]) if c0.ndim == 2 else c0.reshape(-1, 1)
             rows = np.full((len(pool), cls.shape[1]), -1, np.float32)  # a mined box has no box id (−1)
@@ -202,7 +214,7 @@ class IgnoreRegionDataset(YOLODataset):
             label["cls"] = np.concatenate([cls, rows]).astype(np.float32)
             label["bboxes"] = np.concatenate([label["bboxes"].reshape(-1, 4), pool[:, 1:5]]).astype(np.float32)
         r = self.regions.get(label.get("im_file"))
-        if r is not None and len(r) and not len(label.get("segments", [])) and label.get("keypoints") is None:
+        if r is not None and len(r) and plain:
             c0 = label["cls"]
             cls = c0.reshape(-1, c0.shape[-1]) if c0.ndim == 2 else c0.reshape(-1, 1)
             width = cls.shape[1]  # 1, or 1 + C with soft scores (soft.py): every column of a region row is -1

@@ -192,11 +192,34 @@ def refine_review(review, cfg: RefineConfig = RefineConfig()) -> tuple[dict[str,
             images the review lists (an image with no label and no confident detection is not in the review).
         counts (dict): ``labels_in``, ``labels_out`` and one count per rule (``RULES``).
     """
+    labels, _, counts = refine_with_sources(review, cfg)
+    return labels, counts
+
+
+def refine_with_sources(review, cfg: RefineConfig = RefineConfig()) -> tuple[dict[str, list], dict[str, list],
+                                                                             dict[str, int]]:
+    """``refine_review`` plus, per image, the source of each refined box: the label's row in the image's label file
+    (the review's ``box``), or −1 for an added box. A removed (or clipped-away) label leaves no row, so the sources
+    are what ties a refined box to its original (the in-run refinement keeps each box's selection memory by it).
+
+    Examples:
+        >>> import pandas as pd
+        >>> rv = pd.DataFrame([
+        ...     {"kind": "label", "image": "a.jpg", "box": 0, "cls": 0, "cx": .5, "cy": .5, "w": .2, "h": .2},
+        ...     {"kind": "label", "image": "a.jpg", "box": 1, "cls": 1, "cx": 1.3, "cy": .5, "w": .2, "h": .2},
+        ...     {"kind": "label", "image": "a.jpg", "box": 2, "cls": 2, "cx": .2, "cy": .2, "w": .1, "h": .1},
+        ...     {"kind": "unlabelled", "image": "a.jpg", "box": -1, "cls": 1, "cx": .8, "cy": .8, "w": .1, "h": .1,
+        ...      "suspect": .7}])
+        >>> labels, src, counts = refine_with_sources(rv)  # box 1 lies outside the image: clipped away
+        >>> src, [b[0] for b in labels["a.jpg"]], counts["added"]
+        ({'a.jpg': [0, 2, -1]}, [0, 2, 1], 1)
+    """
     missing = {"kind", "image", "box", "cls", "cx", "cy", "w", "h"} - set(review.columns)
     if missing:
         raise ValueError(f"refine: not a review queue (columns {sorted(missing)} missing)")
     counts = {"labels_in": 0, "labels_out": 0, **dict.fromkeys(RULES, 0)}
     out: dict[str, list] = {}
+    src: dict[str, list] = {}
     lab = review[review["kind"] == "label"].sort_values(["image", "box"], kind="stable")
     for row in lab.to_dict("records"):
         counts["labels_in"] += 1
@@ -204,10 +227,11 @@ def refine_review(review, cfg: RefineConfig = RefineConfig()) -> tuple[dict[str,
         for k in done:
             counts[k] += 1
         box = clip_xywh(new[1:]) if new is not None else None
+        out.setdefault(row["image"], [])
+        src.setdefault(row["image"], [])
         if box is not None:
-            out.setdefault(row["image"], []).append([new[0], *box])
-        else:
-            out.setdefault(row["image"], [])
+            out[row["image"]].append([new[0], *box])
+            src[row["image"]].append(int(row["box"]))
     if cfg.add_conf is not None:
         un = review[review["kind"] == "unlabelled"]
         for row in un.to_dict("records"):
@@ -215,9 +239,23 @@ def refine_review(review, cfg: RefineConfig = RefineConfig()) -> tuple[dict[str,
                 box = clip_xywh([float(row[k]) for k in ("cx", "cy", "w", "h")])
                 if box is not None:
                     out.setdefault(row["image"], []).append([int(row["cls"]), *box])
+                    src.setdefault(row["image"], []).append(-1)
                     counts["added"] += 1
     counts["labels_out"] = sum(len(v) for v in out.values())
-    return out, counts
+    return out, src, counts
+
+
+def refine_due(epochs_done: int, start: int, every: int | None) -> bool:
+    """Whether the in-run refinement (``refine_every``) runs before the next epoch: once ``start`` epochs are done,
+    then every ``every`` epochs.
+
+    Examples:
+        >>> [e for e in range(12) if refine_due(e, 5, 3)]
+        [5, 8, 11]
+        >>> refine_due(5, 5, None)  # off
+        False
+    """
+    return every is not None and epochs_done >= start and (epochs_done - start) % every == 0
 
 
 def yolo_lines(boxes: list) -> str:

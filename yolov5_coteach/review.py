@@ -202,6 +202,11 @@ def rebox_suggestion(label: torch.Tensor, match: dict, conf: dict, min_conf: flo
     return box if bool(ok[0]) else None
 
 
+def image_key(im_file: str, root: Path) -> str:
+    """An image as the review names it: relative to the dataset root (its ``path``), or as given without one."""
+    return os.path.relpath(im_file, root) if root.is_dir() else im_file
+
+
 def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
     """Score every train box with both EMA models and write ``review.csv`` (see the module docstring)."""
     import torchvision
@@ -246,7 +251,7 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
         wh = torch.tensor([hw[1], hw[0], hw[1], hw[0]], dtype=torch.float32)
         for b in range(img.shape[0]):
             im_file = batch["im_file"][b]
-            rel = os.path.relpath(im_file, root) if root.is_dir() else im_file
+            rel = image_key(im_file, root)
             ori, rp = batch["ori_shape"][b], batch["ratio_pad"][b]
             rows = (bidx == b).nonzero().view(-1)
             lab = xywh2xyxy(batch["bboxes"][rows].float().cpu()) * wh  # letterboxed pixels

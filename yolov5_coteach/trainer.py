@@ -39,7 +39,8 @@ from .ignore_regions import IgnoreRegionDataset, points_in_regions, split_ignore
 from .memory import split_box_ids, trainer_memory
 from .soft import SoftLabelDataset, split_soft_scores
 from .resources import find_config
-from .review import build_review
+from .refine import RefineConfig, refine_due, refine_with_sources
+from .review import build_review, image_key
 from .instrument import NoiseProbe, find_noise_log, selection_quality
 from .pair import CoTeachPair, models_identical
 from .distributed import world_size
@@ -199,6 +200,7 @@ class CoTeachTrainer(DetectionTrainer):
         self.validator_g = None
         # mine_pool: each image's candidates and streaks, the unaugmented loader, the boxes pooled this epoch
         self._pool, self._pool_loader, self.pooled = None, None, 0
+        self._refined = None  # refine_every: the labels the run trains on now (im_file → (rows, sources)), or None
         self.last_g, self.best_g = self.wdir / "last_g.pt", self.wdir / "best_g.pt"
         if RANK in {-1, 0}:
             from ultralytics.utils import YAML
@@ -394,11 +396,19 @@ class CoTeachTrainer(DetectionTrainer):
         """Upstream set-up; then g's metric columns exist from the first row of ``results.csv``."""
         if self.coteach.mine_pool is not None and self.has_peer and world_size() > 1:  # before any epoch runs
             raise ValueError("coteach key 'mine_pool' is not supported with several GPUs (DDP) yet; use mine_pool: null")
+        if self.coteach.refine_every is not None and world_size() > 1:
+            raise ValueError("coteach key 'refine_every' is not supported with several GPUs (DDP) yet; use "
+                             "refine_every: null")
         super()._setup_train()
         if self.coteach.mine_pool is not None and self.has_peer and not isinstance(self.train_loader.dataset,
                                                                                     IgnoreRegionDataset):
             raise ValueError("coteach key 'mine_pool' needs a detection dataset, got "
                              f"{type(self.train_loader.dataset).__name__}")
+        if self.coteach.refine_every is not None and not isinstance(self.train_loader.dataset, IgnoreRegionDataset):
+            raise ValueError("coteach key 'refine_every' needs a detection dataset, got "
+                             f"{type(self.train_loader.dataset).__name__}")
+        if self._refined is not None:  # resumed: train on the refined labels last.pt carries until the next refinement
+            give_refined(self, self._refined)
         if self.coteach.size_strata > 1 and self.has_peer:  # the same edges for every batch, rank and the review
             self._set_size_edges()
         self.autoanchor_result = None
@@ -584,6 +594,7 @@ class CoTeachTrainer(DetectionTrainer):
                        **({} if extents is None else {"extent_memory": {k: m.state_dict()
                                                                         for k, m in extents.items()}}),
                        **({} if not pool else {"mined_pool": dict(pool)}),
+                       **({} if self._refined is None else {"refined_labels": dict(self._refined)}),
                        **({} if hist is None else {"class_readings": hist.cpu().clone()})}
         last = _serialize({**ckpt_f, **resume_only})
         atomic_write_bytes(self.last, last)
@@ -634,6 +645,8 @@ class CoTeachTrainer(DetectionTrainer):
             unwrap_model(self.model).class_readings_state = ckpt["class_readings"]  # loaded with the criterion
         if self.has_peer and ckpt.get("mined_pool") is not None and self.coteach.mine_pool is not None:
             self._pool = dict(ckpt["mined_pool"])  # each image's candidates and streaks: the next pass goes on from them
+        if self.has_peer and ckpt.get("refined_labels") is not None and self.coteach.refine_every is not None:
+            self._refined = dict(ckpt["refined_labels"])  # given to the train set once the set-up is done
 
     def resume_training(self, ckpt):
         """Resume epoch and state of both models (upstream 8.4.190 minus its end-to-end head branch)."""
@@ -772,6 +785,9 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
             names = trainer.data.get("names", {})  # a dict once Ultralytics has checked the dataset
             shares = ", ".join(f"{names.get(i, i)} {v:.2f}" for i, v in enumerate(trainer.class_scales))
             LOGGER.info(f"co-teaching: class_rates: each class keeps this share of its drops: {shares}")
+    if (trainer.has_peer and RANK in {-1, 0}
+            and refine_due(trainer.epoch, cfg.refine_start or cfg.ramp_epochs, cfg.refine_every)):
+        refine_in_run(trainer)
     if pair.criterion is not None:
         crit = pair.criterion  # counted per epoch
         crit.mined = crit.relabelled = crit.reboxed = crit.extents_kept = crit.class_corrected = 0
@@ -848,4 +864,52 @@ def refresh_mined_pool(trainer: CoTeachTrainer) -> int:
     return n
 
 
-__all__ = ["CoTeachTrainer", "CoTeachValidator", "atomic_write_bytes", "refresh_mined_pool"]
+def give_refined(trainer: CoTeachTrainer, refined: dict) -> None:
+    """Make ``refined`` (im_file → ((n, 5) class + cx cy w h, (n,) source rows), tensors as ``last.pt`` keeps them)
+    the labels the train set serves from its next sample on."""
+    trainer._refined = refined
+    trainer.train_loader.dataset.refined = {k: (r.numpy(), s.numpy()) for k, (r, s) in refined.items()}
+    trainer.train_loader.reset()  # the workers hold a copy of the dataset: start them again on the new labels
+
+
+@torch.no_grad()
+def refine_in_run(trainer: CoTeachTrainer) -> dict:
+    """``refine_every``: both EMA models review the train split's given labels (``review.build_review``, written to
+    ``refine/review_e<E>.csv``, E the epochs done) and its refinement (``refine.refine_with_sources``, the
+    ``RefineConfig`` defaults) becomes the labels of every coming epoch until the next refinement (in memory:
+    ``IgnoreRegionDataset.refined``; no label file changes). Returns the refinement's counts."""
+    import pandas as pd
+
+    pair = unwrap_model(trainer.model)
+    if pair.criterion is None:  # a resumed run's first epoch starts before its first loss builds it
+        pair.criterion = pair.init_criterion()
+    train_ds = trainer.train_loader.dataset
+    if not isinstance(train_ds, IgnoreRegionDataset):
+        raise ValueError(f"coteach key 'refine_every' needs a detection dataset, got {type(train_ds).__name__}")
+    out = trainer.save_dir / "refine" / f"review_e{trainer.epoch}.csv"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    ema = trainer.ema.ema if trainer.ema is not None else pair
+    models = (ema.model_f, ema.model_g)
+    modes = [m.training for m in models]
+    for m in models:
+        m.eval()
+    try:
+        build_review(trainer, out=out, conf=float(trainer.coteach.review_conf))
+    finally:
+        for m, t in zip(models, modes):
+            m.train(t)
+    labels, sources, counts = refine_with_sources(pd.read_csv(out), RefineConfig())
+    root = Path(trainer.data.get("path") or ".")
+    refined = {}
+    for lb in train_ds.labels:
+        key = image_key(lb["im_file"], root)
+        if key in labels:
+            rows = torch.tensor(labels[key], dtype=torch.float32).view(-1, 5)
+            refined[lb["im_file"]] = (rows, torch.tensor(sources[key], dtype=torch.long))
+    give_refined(trainer, refined)
+    LOGGER.info(f"co-teaching: labels refined after epoch {trainer.epoch} from {out.name} "
+                f"({', '.join(f'{k} {v}' for k, v in counts.items())}); training on them from now on")
+    return counts
+
+
+__all__ = ["CoTeachTrainer", "CoTeachValidator", "atomic_write_bytes", "refine_in_run", "refresh_mined_pool"]
