@@ -279,3 +279,198 @@ def test_refining_again_into_the_same_out_replaces_the_set(tiny_demo, tmp_path):
         write_refined({}, {"path": str(tmp_path), "train": str(tmp_path / "ds" / "images" / "train"),
                            "names": {0: "car"}}, tmp_path / "mine", {}, cfg)
     assert (tmp_path / "mine" / "notes.txt").read_text() == "a user's folder"
+
+
+def test_sources_tie_each_refined_box_to_its_label_row():
+    from yolov5_coteach.refine import refine_with_sources
+
+    labels, src, counts = refine_with_sources(_review(), RefineConfig(remove_conf=0.1, add_conf=0.6, rebox_to="fix"))
+    assert labels == refine_review(_review(), RefineConfig(remove_conf=0.1, add_conf=0.6, rebox_to="fix"))[0]
+    assert src == {"images/train/a.jpg": [0, 1], "images/train/b.jpg": [0, 1], "images/train/c.jpg": [0, 2],
+                   "images/train/d.jpg": [-1]}  # c's box 1 removed (dropped by both, seen by neither), d's one added
+    assert [len(v) for v in labels.values()] == [len(v) for v in src.values()] and counts["removed"] == 1
+
+
+def test_refined_labels_replace_an_images_labels_with_their_box_ids(tiny_demo):
+    import yaml
+    from ultralytics.cfg import get_cfg
+    from ultralytics.data import build_yolo_dataset
+
+    from yolov5_coteach.ignore_regions import IgnoreRegionDataset
+
+    data = yaml.safe_load(Path(tiny_demo).read_text())
+    data["nc"] = len(data["names"])
+    cfg = get_cfg(overrides={"imgsz": 64, "mosaic": 0.0, "fliplr": 0.0, "hsv_h": 0.0, "hsv_s": 0.0, "hsv_v": 0.0,
+                             "translate": 0.0, "scale": 0.0, "erasing": 0.0, "mixup": 0.0, "copy_paste": 0.0})
+    ds = IgnoreRegionDataset.from_dataset(
+        build_yolo_dataset(cfg, str(Path(data["path"]) / data["train"]), 4, data, mode="train"))
+    ds.enable_box_ids()
+    i = next(k for k, lb in enumerate(ds.labels) if len(lb["cls"]) >= 2)
+    f, before = ds.labels[i]["im_file"], {k: ds.labels[i][k].copy() for k in ("cls", "bboxes")}
+    start = ds.box_id_start[f]
+    rows = np.array([[2.0, 0.5, 0.5, 0.2, 0.3], [0.0, 0.2, 0.3, 0.1, 0.1]], np.float32)  # its row 1 moved, one added
+    ds.refined = {f: (rows, np.array([1, -1]))}
+    lb = ds.get_image_and_label(i)
+    assert lb["cls"].tolist() == [[2.0, start + 1.0], [0.0, -1.0]]  # row 0 is gone; row 1 keeps its id, new has −1
+    assert np.allclose(lb["instances"].bboxes, rows[:, 1:])
+    assert all(np.array_equal(ds.labels[i][k], before[k]) for k in before)  # the given labels are not touched
+    j = next(k for k in range(len(ds)) if k != i)
+    assert len(ds.get_image_and_label(j)["cls"]) == len(ds.labels[j]["cls"])  # other images keep theirs
+
+
+def test_refine_every_bad_keys():
+    from yolov5_coteach.config import CoTeachConfig
+
+    for bad in ({"refine_every": 0}, {"refine_every": 1.5}, {"refine_every": True}, {"refine_every": 2,
+                                                                                       "refine_start": 0}):
+        with pytest.raises(ValueError, match="refine_"):
+            CoTeachConfig(**bad)
+    with pytest.raises(ValueError, match="needs refine_every"):
+        CoTeachConfig(refine_start=3)
+    with pytest.raises(ValueError, match="co-teaching pair"):
+        CoTeachConfig(refine_every=2, coteach_mode="none")
+    assert CoTeachConfig(refine_every=2.0, refine_start=4).refine_every == 2
+
+
+NEUTRAL = ["mosaic=0.0", "fliplr=0.0", "hsv_h=0.0", "hsv_s=0.0", "hsv_v=0.0", "translate=0.0", "scale=0.0",
+           "erasing=0.0", "mixup=0.0"]
+
+
+def _changing(real):
+    """A refinement that changes every image (a 2-epoch pair detects nothing, so the real rules change nothing): the
+    real one, then each image's first box takes the next class and a box is added."""
+    def refine(review, cfg):
+        labels, src, counts = real(review, cfg)
+        for k in labels:
+            if labels[k]:
+                labels[k][0] = [(labels[k][0][0] + 1) % 3, *labels[k][0][1:]]
+            labels[k].append([1, 0.5, 0.5, 0.25, 0.25])
+            src[k].append(-1)
+            counts["added"] += 1
+        return labels, src, counts
+    return refine
+
+
+@pytest.mark.slow
+def test_refine_every_trains_on_the_pairs_refinement_of_the_given_labels(tiny_demo, tmp_path, monkeypatch):
+    """Refinements after epochs 1 and 2 of 3; each reviews the *given* labels, and epoch 3's batches hold exactly the
+    last refinement's boxes, each with its source label's box id. (On CPU Ultralytics loads in-process, workers 0:
+    the workers' restart is tested apart, below.)"""
+    from yolov5_coteach import trainer as trainer_mod
+    from yolov5_coteach.cli import get_args_parser, main
+    from yolov5_coteach.refine import refine_with_sources
+
+    changing = _changing(trainer_mod.refine_with_sources)
+    monkeypatch.setattr(trainer_mod, "refine_with_sources", changing)
+    seen = []
+    pre = trainer_mod.CoTeachTrainer.preprocess_batch
+
+    def spy(self, batch):
+        out = pre(self, batch)
+        if "box_id" in out:  # train batches (the memory's ids)
+            seen.append((self.epoch, list(out["im_file"]), out["batch_idx"].clone(), out["cls"].clone(),
+                         out["box_id"].clone()))
+        return out
+
+    monkeypatch.setattr(trainer_mod.CoTeachTrainer, "preprocess_batch", spy)
+    args = ["--data", str(tiny_demo), "--project", str(tmp_path), "--cfg", "yolov5n.yaml", "--imgsz", "64",
+            "--batch-size", "8", "--device", "cpu", "--workers", "0", "--no-plots", "--noise-rate", "0.3",
+            "--ramp-epochs", "1", "--epochs", "3", "--name", "ie", "--refine-every", "1", "--select-memory", "1",
+            "--set", "review_conf=0.05", "close_mosaic=0", *NEUTRAL]
+    t = main(get_args_parser().parse_args(args))
+    reviews = sorted(p.name for p in (t.save_dir / "refine").glob("*.csv"))
+    assert reviews == ["review_e1.csv", "review_e2.csv"]
+    root = tiny_demo.parent / "demo"
+    n_given = sum(len(f.read_text().splitlines()) for f in (root / "labels" / "train").glob("*.txt"))
+    last = pd.read_csv(t.save_dir / "refine" / "review_e2.csv")
+    assert (last["kind"] == "label").sum() == n_given  # from the given labels, not from the first refinement
+    labels, src, counts = changing(last, RefineConfig())
+    assert counts["added"] == 16  # the refinement changed labels
+    ds = t.train_loader.dataset
+    by_key = {str(Path(f).relative_to(root)): f for f in ds.im_files}
+    assert {by_key[k] for k in labels} == set(ds.refined)
+    for k, rows in labels.items():
+        got, ids = ds.refined[by_key[k]]
+        assert np.allclose(got, np.array(rows, np.float32).reshape(-1, 5)) and ids.tolist() == src[k]
+    ep3 = [s for s in seen if s[0] == 2]
+    assert sum(len(s[1]) for s in ep3) == len(ds)  # every image once in epoch 3
+    for _, files, bidx, cls, box_id in ep3:
+        for b, f in enumerate(files):
+            rows, ids = ds.refined.get(f, (None, None))
+            if rows is None:
+                continue
+            m = bidx == b
+            want = sorted(zip(rows[:, 0].tolist(), [ds.box_id_start[f] + s if s >= 0 else -1 for s in ids.tolist()]))
+            assert sorted(zip(cls[m].view(-1).tolist(), box_id[m].view(-1).tolist())) == want, f
+    ck = torch.load(t.save_dir / "weights" / "last.pt", weights_only=False)
+    assert set(ck["refined_labels"]) == set(ds.refined)
+    assert "refined_labels" not in torch.load(t.best, weights_only=False)
+
+
+@pytest.mark.slow
+def test_refined_labels_survive_resume(tiny_demo, tmp_path, monkeypatch):
+    """Refined after epoch 1, interrupted after epoch 2's save: the resumed run trains epoch 3 on last.pt's refined
+    labels (no refinement is due then)."""
+    from yolov5_coteach import trainer as trainer_mod
+    from yolov5_coteach.cli import get_args_parser, resolve_overrides
+    from yolov5_coteach.trainer import CoTeachTrainer
+
+    monkeypatch.setattr(trainer_mod, "refine_with_sources", _changing(trainer_mod.refine_with_sources))
+    args = get_args_parser().parse_args(
+        ["--data", str(tiny_demo), "--project", str(tmp_path), "--cfg", "yolov5n.yaml", "--imgsz", "64",
+         "--batch-size", "8", "--device", "cpu", "--workers", "0", "--no-plots", "--noise-rate", "0.3",
+         "--ramp-epochs", "1", "--epochs", "3", "--name", "rr", "--refine-every", "5", "--set", "review_conf=0.05"])
+    t = CoTeachTrainer(overrides=resolve_overrides(args))
+    saves = []
+
+    def interrupt(tr):
+        saves.append(tr.epoch)
+        if tr.epoch == 1:
+            raise KeyboardInterrupt
+
+    t.add_callback("on_model_save", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        t.train()
+    ck = torch.load(t.last, weights_only=False)
+    assert ck["epoch"] == 1 and ck["refined_labels"] and list((t.save_dir / "refine").glob("*.csv"))
+    t2 = CoTeachTrainer(overrides={"resume": str(t.last)})
+    got = {}
+    t2.add_callback("on_train_start", lambda tr: got.update(ds=dict(tr.train_loader.dataset.refined)))
+    t2.add_callback("on_train_epoch_start", lambda tr: setattr(tr, "stop", True))
+    t2.train()
+    assert set(got["ds"]) == set(ck["refined_labels"])
+    for f, (rows, src) in ck["refined_labels"].items():
+        assert np.array_equal(got["ds"][f][0], rows.numpy()) and np.array_equal(got["ds"][f][1], src.numpy())
+    assert [p.name for p in (t.save_dir / "refine").glob("*.csv")] == ["review_e1.csv"]  # none redone on resume
+
+
+def test_give_refined_restarts_the_loaders_workers(tiny_demo):
+    """Loader workers hold a copy of the dataset: labels set in the main process reach them only through
+    ``give_refined``'s restart (a GPU run's case; on CPU Ultralytics trains with workers 0)."""
+    from types import SimpleNamespace
+
+    import yaml
+    from ultralytics.cfg import get_cfg
+    from ultralytics.data import build_dataloader, build_yolo_dataset
+
+    from yolov5_coteach.ignore_regions import IgnoreRegionDataset
+    from yolov5_coteach.trainer import give_refined
+
+    data = yaml.safe_load(Path(tiny_demo).read_text())
+    data["nc"] = len(data["names"])
+    cfg = get_cfg(overrides={"imgsz": 64, "mosaic": 0.0, "fliplr": 0.0, "hsv_h": 0.0, "hsv_s": 0.0, "hsv_v": 0.0,
+                             "translate": 0.0, "scale": 0.0, "erasing": 0.0, "mixup": 0.0, "copy_paste": 0.0})
+    ds = IgnoreRegionDataset.from_dataset(
+        build_yolo_dataset(cfg, str(Path(data["path"]) / data["train"]), 8, data, mode="train"))
+    loader = build_dataloader(ds, 8, 2, shuffle=False, rank=-1)
+    try:
+        assert loader.num_workers == 2
+        n = sum(len(lb["cls"]) for lb in ds.labels)
+        assert sum(len(b["cls"]) for b in loader) == n  # the workers start (and keep) their copy
+        one = {f: (np.array([[1.0, 0.5, 0.5, 0.2, 0.2]], np.float32), np.array([-1])) for f in ds.im_files}
+        ds.refined = {k: v for k, v in one.items()}
+        assert sum(len(b["cls"]) for b in loader) == n  # set in the main process only: the workers never see it
+        give_refined(SimpleNamespace(train_loader=loader), {f: tuple(map(torch.from_numpy, v)) for f, v in one.items()})
+        assert sum(len(b["cls"]) for b in loader) == len(ds)  # one box per image now
+    finally:
+        loader.close()

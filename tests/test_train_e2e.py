@@ -333,7 +333,7 @@ def test_noisy_label_gains_opt_in(tiny_demo, tmp_path):
 def test_training_never_opens_the_noise_record_or_the_clean_labels(tiny_demo, tmp_path):
     """Issue 12's honesty check: with every option that judges labels on (mining, box correction by agreement, class
     correction, missed-object ignoring, the selection memory, the per-class forget rates, the review queue, label
-    refinement), a run opens neither the injector's noise.json nor anything
+    refinement, after the run and within it), a run opens neither the injector's noise.json nor anything
     under clean/ (they sit beside the train images, for the probe only; the probe is off here: noise_log none)."""
     import os
     import sys
@@ -357,6 +357,7 @@ def test_training_never_opens_the_noise_record_or_the_clean_labels(tiny_demo, tm
         t = run(tmp_path, tiny_demo, "--epochs", "2", "--name", "honest", "--box-correct", "1.0", "--correct-gate",
                 "agree", "--class-correct", "0.5", "--missed-conf", "0.5", "--mine-conf", "0.3",
                 "--select-memory", "1", "--rate-cap", "none", "--refine-rounds", "1", "--class-rates", "confidence",
+                "--refine-every", "1",
                 "--set", "noise_log=none")  # no cap: rate > 0
     finally:
         active[0] = False
@@ -365,6 +366,7 @@ def test_training_never_opens_the_noise_record_or_the_clean_labels(tiny_demo, tm
     assert (t.save_dir / "review.csv").is_file() and float(t.model.rate) > 0  # the options were live
     assert t.model.criterion.class_scales is not None
     assert t.save_dir.name == "honest-refined1" and (tmp_path / "honest" / "refined" / "refine.json").is_file()
+    assert (tmp_path / "honest" / "refine" / "review_e1.csv").is_file()  # the in-run refinement ran too
 
 
 @pytest.mark.parametrize("cfg", ["yolov5n.yaml", "yolov5n-anchor.yaml"])
