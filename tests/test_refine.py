@@ -404,6 +404,8 @@ def test_refine_every_trains_on_the_pairs_refinement_of_the_given_labels(tiny_de
             assert sorted(zip(cls[m].view(-1).tolist(), box_id[m].view(-1).tolist())) == want, f
     ck = torch.load(t.save_dir / "weights" / "last.pt", weights_only=False)
     assert set(ck["refined_labels"]) == set(ds.refined)
+    y, c = refine_run(t.save_dir / "refine" / "review_e2.csv", tmp_path / "as-dataset")  # the run's data found
+    assert c == refine_review(last)[1] and y.is_file()
     assert "refined_labels" not in torch.load(t.best, weights_only=False)
 
 

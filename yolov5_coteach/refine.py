@@ -359,18 +359,19 @@ def write_refined(labels: dict[str, list], data: dict, out: str | Path, counts: 
 
 def refine_run(review_csv: str | Path, out: str | Path, cfg: RefineConfig = RefineConfig(),
                data: str | dict | None = None) -> tuple[Path, dict]:
-    """Refine a run's labels from its ``review.csv``; the dataset comes from the run's ``args.yaml`` unless given."""
+    """Refine a run's labels from its ``review.csv`` (or an in-run ``refine/review_e<E>.csv``); the dataset comes from
+    the run's ``args.yaml`` unless given."""
     import pandas as pd
     import yaml
 
     review_csv = Path(review_csv)
     if not review_csv.is_file():
         raise FileNotFoundError(f"refine: {review_csv} not found (a pair's run writes review.csv at its end)")
-    if data is None:
-        run_args = review_csv.parent / "args.yaml"
-        if not run_args.is_file():
-            raise FileNotFoundError(f"refine: --data is needed, {run_args} not found")
-        data = yaml.safe_load(run_args.read_text())["data"]
+    if data is None:  # the run's folder: the review's own, or its parent for an in-run review (refine/review_e<E>.csv)
+        found = [a for a in (review_csv.parent / "args.yaml", review_csv.parent.parent / "args.yaml") if a.is_file()]
+        if not found:
+            raise FileNotFoundError(f"refine: --data is needed, {review_csv.parent / 'args.yaml'} not found")
+        data = yaml.safe_load(found[0].read_text())["data"]
     if not isinstance(data, dict):
         from ultralytics.data.utils import check_det_dataset
 
