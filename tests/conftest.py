@@ -49,3 +49,22 @@ def coteach_run(tiny_demo, tmp_path_factory):
             "--imgsz", "64", "--batch-size", "8", "--device", "cpu", "--workers", "0", "--no-plots", "--exist-ok",
             "--noise-rate", "0.3", "--ramp-epochs", "1", "--epochs", "2", "--name", "co"]
     return main(get_args_parser().parse_args(args))
+
+
+def augment_free_train_set(data_yaml, batch: int = 4):
+    """The tiny demo's train split as the trainer builds it (an ``IgnoreRegionDataset``), with every augmentation off,
+    so a sample's boxes are its labels."""
+    from pathlib import Path
+
+    import yaml
+    from ultralytics.cfg import get_cfg
+    from ultralytics.data import build_yolo_dataset
+
+    from yolov5_coteach.ignore_regions import IgnoreRegionDataset
+
+    data = yaml.safe_load(Path(data_yaml).read_text())
+    data["nc"] = len(data["names"])
+    cfg = get_cfg(overrides={"imgsz": 64, "mosaic": 0.0, "fliplr": 0.0, "hsv_h": 0.0, "hsv_s": 0.0, "hsv_v": 0.0,
+                             "translate": 0.0, "scale": 0.0, "erasing": 0.0, "mixup": 0.0, "copy_paste": 0.0})
+    return IgnoreRegionDataset.from_dataset(
+        build_yolo_dataset(cfg, str(Path(data["path"]) / data["train"]), batch, data, mode="train"))

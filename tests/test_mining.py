@@ -163,20 +163,9 @@ def test_pool_streaks_by_class_and_overlap_and_forgets_what_a_pass_misses():
 
 def test_pooled_boxes_join_an_images_labels_with_no_box_id(tiny_demo):
     import numpy as np
-    import yaml
-    from pathlib import Path
+    from conftest import augment_free_train_set
 
-    from ultralytics.cfg import get_cfg
-    from ultralytics.data import build_yolo_dataset
-
-    from yolov5_coteach.ignore_regions import IgnoreRegionDataset
-
-    data = yaml.safe_load(Path(tiny_demo).read_text())
-    data["nc"] = len(data["names"])
-    cfg = get_cfg(overrides={"imgsz": 64, "mosaic": 0.0, "fliplr": 0.0, "hsv_h": 0.0, "hsv_s": 0.0, "hsv_v": 0.0,
-                             "translate": 0.0, "scale": 0.0, "erasing": 0.0, "mixup": 0.0, "copy_paste": 0.0})
-    ds = IgnoreRegionDataset.from_dataset(
-        build_yolo_dataset(cfg, str(Path(data["path"]) / data["train"]), 4, data, mode="train"))
+    ds = augment_free_train_set(tiny_demo, 4)
     n_ids = ds.enable_box_ids()
     f = ds.labels[0]["im_file"]
     n0 = len(ds.labels[0]["cls"])

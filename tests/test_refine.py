@@ -292,18 +292,9 @@ def test_sources_tie_each_refined_box_to_its_label_row():
 
 
 def test_refined_labels_replace_an_images_labels_with_their_box_ids(tiny_demo):
-    import yaml
-    from ultralytics.cfg import get_cfg
-    from ultralytics.data import build_yolo_dataset
+    from conftest import augment_free_train_set
 
-    from yolov5_coteach.ignore_regions import IgnoreRegionDataset
-
-    data = yaml.safe_load(Path(tiny_demo).read_text())
-    data["nc"] = len(data["names"])
-    cfg = get_cfg(overrides={"imgsz": 64, "mosaic": 0.0, "fliplr": 0.0, "hsv_h": 0.0, "hsv_s": 0.0, "hsv_v": 0.0,
-                             "translate": 0.0, "scale": 0.0, "erasing": 0.0, "mixup": 0.0, "copy_paste": 0.0})
-    ds = IgnoreRegionDataset.from_dataset(
-        build_yolo_dataset(cfg, str(Path(data["path"]) / data["train"]), 4, data, mode="train"))
+    ds = augment_free_train_set(tiny_demo, 4)
     ds.enable_box_ids()
     i = next(k for k, lb in enumerate(ds.labels) if len(lb["cls"]) >= 2)
     f, before = ds.labels[i]["im_file"], {k: ds.labels[i][k].copy() for k in ("cls", "bboxes")}
@@ -451,19 +442,12 @@ def test_give_refined_restarts_the_loaders_workers(tiny_demo):
     ``give_refined``'s restart (a GPU run's case; on CPU Ultralytics trains with workers 0)."""
     from types import SimpleNamespace
 
-    import yaml
-    from ultralytics.cfg import get_cfg
-    from ultralytics.data import build_dataloader, build_yolo_dataset
+    from conftest import augment_free_train_set
+    from ultralytics.data import build_dataloader
 
-    from yolov5_coteach.ignore_regions import IgnoreRegionDataset
     from yolov5_coteach.trainer import give_refined
 
-    data = yaml.safe_load(Path(tiny_demo).read_text())
-    data["nc"] = len(data["names"])
-    cfg = get_cfg(overrides={"imgsz": 64, "mosaic": 0.0, "fliplr": 0.0, "hsv_h": 0.0, "hsv_s": 0.0, "hsv_v": 0.0,
-                             "translate": 0.0, "scale": 0.0, "erasing": 0.0, "mixup": 0.0, "copy_paste": 0.0})
-    ds = IgnoreRegionDataset.from_dataset(
-        build_yolo_dataset(cfg, str(Path(data["path"]) / data["train"]), 8, data, mode="train"))
+    ds = augment_free_train_set(tiny_demo, 8)
     loader = build_dataloader(ds, 8, 2, shuffle=False, rank=-1)
     try:
         assert loader.num_workers == 2
