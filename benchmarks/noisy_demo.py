@@ -112,7 +112,8 @@ def run_one(name: str, seed: int, args) -> dict:
         raise RuntimeError(f"{name} seed {seed}: not run yet ({out.name})")
     code = (
         "import json,sys; from yolov5_coteach.cli import get_args_parser, main, summary;"
-        "t = main(get_args_parser().parse_args(sys.argv[1:])); print('@@' + json.dumps(summary(t)))"
+        "t = main(get_args_parser().parse_args(sys.argv[1:]));"
+        "print('@@' + json.dumps({**summary(t), 'rounds': getattr(t, 'rounds', [])}))"
     )
     cmd = [sys.executable, "-c", code, *flags]
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
@@ -121,9 +122,10 @@ def run_one(name: str, seed: int, args) -> dict:
     if res.returncode or not line:
         raise RuntimeError(f"{name} seed {seed} failed, see {out.parent / (out.name + '.log')}")
     s = json.loads(line[-1][2:])
-    m = {"f": {k: s["f"][k] for k in ("metrics/mAP50(B)", "metrics/mAP50-95(B)")}}
-    if "g" in s:
-        m["g"] = {k: s["g"][k] for k in ("metrics/mAP50(B)", "metrics/mAP50-95(B)")}
+    m = final_metrics(s)
+    if len(s.get("rounds", [])) > 1:  # --refine-rounds: the result is the last round's, trained in a folder of its own
+        m["run"] = Path(s["save_dir"]).name
+        m["rounds"] = [{"run": Path(r["save_dir"]).name, **final_metrics(r)} for r in s["rounds"]]
     (out / "env.json").write_text(json.dumps(environment()))  # before metrics.json, the mark of a finished run
     done.write_text(json.dumps(m))
     return with_last_epochs(m, out)
@@ -215,13 +217,23 @@ def stale_keys(out: Path, flags: list[str], epochs: int) -> list[str]:
 LAST = 5  # epochs averaged by the second estimate (issue 15's independent benchmark reads the mean of the last 5)
 
 
+def final_metrics(s: dict) -> dict:
+    """The two mAPs of each model in a run's :func:`yolov5_coteach.cli.summary`."""
+    return {role: {k: s[role][k] for k in ("metrics/mAP50(B)", "metrics/mAP50-95(B)")} for role in ("f", "g")
+            if role in s}
+
+
 def with_last_epochs(m: dict, out: Path) -> dict:
     """Add each model's mean validation mAP50-95 over the last ``LAST`` epochs (``results.csv``) as ``last5``.
 
     The final validation of ``best.pt`` picks the best epoch on the very split it reports, and at 25 epochs the
     per-epoch values still move by ±0.01–0.04: a mean over the last epochs is the steadier of the two estimates.
+    A run of several refinement rounds (``m["run"]``, ``m["rounds"]``) reads each round's own ``results.csv``, so
+    its ``last5`` is the last round's, as its ``best.pt`` numbers are.
     """
-    csv = out / "results.csv"
+    for r in m.get("rounds", []):
+        with_last_epochs(r, out.parent / r["run"])
+    csv = out.parent / m.get("run", out.name) / "results.csv"
     if not csv.exists():
         return m
     import pandas as pd

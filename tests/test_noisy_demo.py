@@ -133,3 +133,46 @@ def test_environment_is_recorded_and_a_run_from_another_is_reported(tmp_path, mo
     (out / "env.json").unlink()  # a run from before the record: its environment is unknown
     noisy_demo.run_one("defaults", 0, args)
     assert "env.json missing" in capsys.readouterr().out
+
+
+def test_a_refined_runs_last_epochs_are_its_last_rounds(tmp_path):
+    """--refine-rounds: metrics.json sits in the first round's folder, but its numbers (best.pt and last5) are the
+    last round's, read from that round's own results.csv; each round keeps its own."""
+    import pandas as pd
+
+    for name, f in (("r", [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]), ("r-refined1", [0.6, 0.7, 0.7, 0.8, 0.9, 1.0])):
+        (tmp_path / name).mkdir()
+        pd.DataFrame({"metrics/mAP50-95(B)": f, "metrics_g/mAP50-95(B)": [x / 2 for x in f]}).to_csv(
+            tmp_path / name / "results.csv", index=False)
+    m = {"f": {}, "g": {}, "run": "r-refined1", "rounds": [{"run": "r", "f": {}}, {"run": "r-refined1", "f": {}}]}
+    m = noisy_demo.with_last_epochs(m, tmp_path / "r")
+    assert m["f"]["last5"] == pytest.approx(0.82) and m["g"]["last5"] == pytest.approx(0.41)  # (0.7+0.7+0.8+0.9+1)/5
+    assert m["rounds"][0]["f"]["last5"] == pytest.approx(0.4) and m["rounds"][1]["f"]["last5"] == pytest.approx(0.82)
+    one = noisy_demo.with_last_epochs({"f": {}}, tmp_path / "r")  # one round: its own folder
+    assert one["f"]["last5"] == pytest.approx(0.4)
+
+
+def test_final_metrics_keeps_each_models_two_maps():
+    s = {"f": {"metrics/mAP50(B)": 0.5, "metrics/mAP50-95(B)": 0.3, "fitness": 1}, "save_dir": "x"}
+    assert noisy_demo.final_metrics(s) == {"f": {"metrics/mAP50(B)": 0.5, "metrics/mAP50-95(B)": 0.3}}
+
+
+def test_a_refined_run_records_its_last_round_and_every_round(tmp_path, monkeypatch):
+    monkeypatch.setattr(noisy_demo, "ROOT", tmp_path)
+    args = argparse.Namespace(cfg="yolov5n.yaml", profile="default", epochs=25, imgsz=128, batch=32, workers=2,
+                              threads=1, tag="rr1", extra=["--refine-rounds", "1"], force=False, cached_only=False)
+    out = tmp_path / "benchmarks" / "out" / "noisy_demo" / "defaults_e25_i128_rr1_s0"
+    rounds = [{"f": {"metrics/mAP50(B)": 0.6, "metrics/mAP50-95(B)": 0.3}, "save_dir": str(out)},
+              {"f": {"metrics/mAP50(B)": 0.7, "metrics/mAP50-95(B)": 0.4}, "save_dir": f"{out}-refined1"}]
+    said = "@@" + noisy_demo.json.dumps({**rounds[-1], "rounds": rounds})
+
+    def fake_run(cmd, **kw):
+        assert cmd[-2:] == ["--refine-rounds", "1"]
+        out.mkdir(parents=True, exist_ok=True)
+        return subprocess.CompletedProcess(cmd, 0, said, "")
+
+    monkeypatch.setattr(noisy_demo.subprocess, "run", fake_run)
+    noisy_demo.run_one("defaults", 0, args)
+    m = noisy_demo.json.loads((out / "metrics.json").read_text())
+    assert m["f"]["metrics/mAP50-95(B)"] == 0.4 and m["run"] == out.name + "-refined1"  # the last round's result
+    assert [(r["run"], r["f"]["metrics/mAP50-95(B)"]) for r in m["rounds"]] == [(out.name, 0.3), (m["run"], 0.4)]

@@ -153,6 +153,8 @@ def test_refine_rounds_train_a_second_pair(tiny_demo, tmp_path):
     meta = json.loads((refined / "refine.json").read_text())
     assert meta["source"] == str(tmp_path / "r" / "review.csv") and meta["counts"]["images"] == 16
     assert (t.save_dir / "review.csv").is_file()  # the second pair has its own queue: a third round could follow
+    assert [r["save_dir"] for r in t.rounds] == [str(tmp_path / "r"), str(t.save_dir)]  # each round's own summary
+    assert t.rounds[-1]["f"] == t.metrics and "g" in t.rounds[0]
     for bad in (["--mode", "none"], ["--hyp", "hyp.base.yaml"], ["--set", "review=false"]):  # refused before training
         with pytest.raises(ValueError, match="co-teaching pair"):
             main(get_args_parser().parse_args([*args, *bad]))

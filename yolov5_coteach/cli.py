@@ -286,7 +286,8 @@ def refine_round(trainer, overrides: dict, r: int, base: str, warm: bool = False
 
 
 def main(args: argparse.Namespace):
-    """Train and print both models' final mAP. Returns the trainer."""
+    """Train and print both models' final mAP. Returns the trainer (the last round's with ``--refine-rounds``; its
+    ``rounds`` holds every round's :func:`summary`)."""
     if not args.data and not args.resume:
         raise SystemExit("train_coteach.py: --data is required (or --resume a run)")
     if args.offline:
@@ -305,9 +306,12 @@ def main(args: argparse.Namespace):
     trainer = CoTeachTrainer(overrides=ov)
     trainer.train()
     first = Path(trainer.save_dir).name
+    history = [summary(trainer)]
     for r in range(1, rounds + 1):
         trainer = refine_round(trainer, ov, r, first, warm=bool(getattr(args, "refine_warm", 0)))
-    s = summary(trainer)
+        history.append(summary(trainer))
+    trainer.rounds = history  # every round's summary, first to last (one entry without --refine-rounds)
+    s = history[-1]
     for role in ("f", "g"):
         if role in s:
             m = s[role]
