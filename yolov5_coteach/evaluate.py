@@ -120,4 +120,6 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    from .console import run
+
+    run(main)

@@ -394,4 +394,6 @@ if __name__ == "__main__":
         from .offline import offline_env
 
         offline_env()
-    main(a)
+    from .console import run
+
+    run(main, a)

@@ -434,4 +434,6 @@ def cli(argv=None):
 
 
 if __name__ == "__main__":
-    cli()
+    from .console import run
+
+    run(cli)

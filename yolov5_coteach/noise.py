@@ -214,4 +214,6 @@ def main(args: argparse.Namespace) -> dict:
 
 
 if __name__ == "__main__":
-    main(get_args_parser().parse_args())
+    from .console import run
+
+    run(main, get_args_parser().parse_args())
