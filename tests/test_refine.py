@@ -86,6 +86,15 @@ def test_box_to_the_detection_by_hand():
     assert labels["images/train/a.jpg"][0] == [0, 0.5, 0.5, 0.2, 0.2]  # g at 0.15 is under the raised gate
     assert labels["images/train/c.jpg"] == [[0, 0.52, 0.5, 0.12, 0.2], [2, 0.1, 0.5, 0.2, 0.2]]  # 0.2 in, 0.6 out
     assert counts["reboxed"] == 1
+    labels, counts = refine_review(df, RefineConfig(class_conf=None, add_conf=None, rebox_full=0.5))  # part-way
+    # a: x edges 0.4 / 0.6 -> the detection's 0.46 / 0.58, g at 0.15: 30 % of the way, 0.418 / 0.594
+    assert labels["images/train/a.jpg"][0] == [0, 0.506, 0.5, 0.176, 0.2]
+    # c: x edges 0.0 / 0.2 -> 0.46 / 0.58, both at 0.4: 80 % of the way, 0.368 / 0.504
+    assert labels["images/train/c.jpg"][1] == [2, 0.436, 0.5, 0.136, 0.2] and counts["reboxed"] == 2
+    from yolov5_coteach.refine import get_args_parser
+
+    assert get_args_parser().parse_args(["r.csv", "--out", "o", "--rebox-full", "0.5"]).rebox_full == 0.5
+    assert get_args_parser().parse_args(["r.csv", "--out", "o"]).rebox_full is None  # the whole way by default
 
 
 def test_bad_input():
@@ -97,6 +106,8 @@ def test_bad_input():
         RefineConfig(rebox_to="peer")
     with pytest.raises(ValueError, match="rebox_iou"):
         RefineConfig(rebox_iou=(0.7, 0.3))
+    with pytest.raises(ValueError, match="rebox_full"):
+        RefineConfig(rebox_full=0.0)
 
 
 @pytest.mark.slow

@@ -17,7 +17,9 @@ with the two models' *agreement* standing in for one teacher's confidence. Each 
   best-overlapping detections) where both models detect its class there at ≥ ``rebox_conf`` (0.1 when unset) and
   the label overlaps both detections by at least ``rebox_iou[0]`` (the same object) but not by ``rebox_iou[1]``
   (a box the pair sees differently). A label the pair's boxes already agree with stays exactly as it is, so good
-  labels are hardly touched, while the ``agree`` gate moves about 40 % of the clean labels a little;
+  labels are hardly touched, while the ``agree`` gate moves about 40 % of the clean labels a little. With
+  ``rebox_full``, the box moves only part of the way, edge by edge: a fraction ``min(1, c / rebox_full)`` of it,
+  ``c`` the less confident model's confidence, so a detection both models are barely sure of moves a box a little;
 - **add** (``add_conf``): a confident unlabelled detection of the review (both models, the same class, IoU ≥ 0.5
   between them, no label at IoU ≥ 0.3) whose mean confidence is ≥ ``add_conf`` becomes a label;
 - **remove** (``remove_conf``): a box that *both* models' selections drop and that neither model detects at
@@ -59,13 +61,14 @@ class RefineConfig:
     rebox_conf: float | None = None
     rebox_to: str = "detection"
     rebox_iou: tuple[float, float] = (0.3, 0.7)
+    rebox_full: float | None = None
     add_conf: float | None = 0.6
     remove_conf: float | None = None
     match_iou: float = 0.5
 
     def __post_init__(self):
         """Gates are confidences / IoUs in (0, 1]."""
-        for k in ("class_conf", "rebox_conf", "add_conf", "remove_conf", "match_iou"):
+        for k in ("class_conf", "rebox_conf", "rebox_full", "add_conf", "remove_conf", "match_iou"):
             v = getattr(self, k)
             if v is not None and not 0.0 < float(v) <= 1.0:
                 raise ValueError(f"refine: {k} must be in (0, 1] or None, got {v}")
@@ -153,6 +156,9 @@ def detection_rebox(row: dict, cfg: RefineConfig) -> list | None:
         True
         >>> detection_rebox({**r, "det_conf_g": .05}, RefineConfig(rebox_to="detection")) is None  # g is not sure
         True
+        >>> r = {**r, "cx": .5, "cy": .5, "w": .2, "h": .2}  # the label: edges .4 .4 .6 .6; the detection's .45 .4 .55 .6
+        >>> detection_rebox(r, RefineConfig(rebox_full=0.5))  # g at 0.2: 0.2 / 0.5 = 40 % of the way, edge by edge
+        [0.5, 0.5, 0.16, 0.2]
     """
     c, lo, hi = int(row["cls"]), float(cfg.rebox_iou[0]), float(cfg.rebox_iou[1])
     conf = 0.1 if cfg.rebox_conf is None else cfg.rebox_conf
@@ -160,7 +166,19 @@ def detection_rebox(row: dict, cfg: RefineConfig) -> list | None:
         if (int(_num(row.get(f"det_cls_{r}"))) != c or _num(row.get(f"det_conf_{r}")) < conf
                 or not lo <= _num(row.get(f"det_iou_{r}")) < hi):
             return None
-    return [_num(row.get(k)) for k in ("det_cx", "det_cy", "det_w", "det_h")]
+    det = [_num(row.get(k)) for k in ("det_cx", "det_cy", "det_w", "det_h")]
+    if cfg.rebox_full is None:
+        return det
+    t = min(1.0, min(_num(row.get("det_conf_f")), _num(row.get("det_conf_g"))) / cfg.rebox_full)
+    a, b = (_edges(v) for v in ([_num(row.get(k)) for k in ("cx", "cy", "w", "h")], det))
+    x1, y1, x2, y2 = (p + t * (q - p) for p, q in zip(a, b))
+    return [round((x1 + x2) / 2, 6), round((y1 + y2) / 2, 6), round(x2 - x1, 6), round(y2 - y1, 6)]
+
+
+def _edges(b: list) -> tuple:
+    """A normalised ``cx cy w h`` as its edges ``x1 y1 x2 y2``."""
+    cx, cy, w, h = b
+    return cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2
 
 
 def clip_xywh(box: list) -> list | None:
@@ -403,6 +421,9 @@ def get_args_parser() -> argparse.ArgumentParser:
                         "both models' detections by at least --rebox-iou LOW but not HIGH")
     p.add_argument("--rebox-iou", type=float, nargs=2, metavar=("LOW", "HIGH"), default=list(d.rebox_iou),
                    help="the 'detection' rule's IoU band (default 0.3 0.7)")
+    p.add_argument("--rebox-full", type=_gate, default=d.rebox_full,
+                   help="'detection' rule: move a box min(1, c / this) of the way to the detection (c: the less "
+                        "confident model's confidence), or 'off' for the whole way (the default)")
     p.add_argument("--add-conf", type=_gate, default=d.add_conf, help="add confident unlabelled detections, or 'off'")
     p.add_argument("--remove-conf", type=_gate, default=d.remove_conf,
                    help="remove boxes both drop and neither detects at this confidence (default off)")
@@ -412,7 +433,8 @@ def get_args_parser() -> argparse.ArgumentParser:
 def main(args: argparse.Namespace) -> Path:
     """Write the dataset, print its yaml and the counts."""
     cfg = RefineConfig(class_conf=args.class_conf, rebox=bool(args.rebox), rebox_conf=args.rebox_conf,
-                       rebox_to=args.rebox_to, rebox_iou=tuple(args.rebox_iou), add_conf=args.add_conf,
+                       rebox_to=args.rebox_to, rebox_iou=tuple(args.rebox_iou), rebox_full=args.rebox_full,
+                       add_conf=args.add_conf,
                        remove_conf=args.remove_conf)
     y, counts = refine_run(args.csv, args.out, cfg, data=args.data)
     print(json.dumps(counts))
