@@ -19,7 +19,13 @@ with the two models' *agreement* standing in for one teacher's confidence. Each 
   (a box the pair sees differently). A label the pair's boxes already agree with stays exactly as it is, so good
   labels are hardly touched, while the ``agree`` gate moves about 40 % of the clean labels a little. With
   ``rebox_full``, the box moves only part of the way, edge by edge: a fraction ``min(1, c / rebox_full)`` of it,
-  ``c`` the less confident model's confidence, so a detection both models are barely sure of moves a box a little;
+  ``c`` the less confident model's confidence, so a detection both models are barely sure of moves a box a little.
+  With ``rebox_debias`` (the default since session 40) the detection's width and height are first divided by the
+  pair's size offset for the class: the geometric mean of ``det_w / w`` (and of ``det_h / h``) over every label of
+  the class that both models detect as that class at the rule's gates (at least ``DEBIAS_MIN`` labels; else no
+  offset). Random label noise (a loose edge moved either way) averages out over a class, a detector's bias does not:
+  the pair trained on loose boxes may draw every sign 12 % too large, and a box moved onto that would teach the bias
+  to the next epochs. The offset keeps the labels' mean size per class and the pair's object-by-object extent;
 - **add** (``add_conf``): a confident unlabelled detection of the review (both models, the same class, IoU ≥ 0.5
   between them, no label at IoU ≥ 0.3) whose mean confidence is ≥ ``add_conf`` becomes a label;
 - **remove** (``remove_conf``): a box that *both* models' selections drop and that neither model detects at
@@ -49,6 +55,7 @@ import numpy as np
 from .noise import write_text_atomic
 
 RULES = ("reclassed", "reboxed", "added", "removed")
+DEBIAS_MIN = 10  # labels of a class the pair must detect before its size offset is used (rebox_debias)
 REBOX_TO = ("fix", "detection")
 
 
@@ -62,6 +69,7 @@ class RefineConfig:
     rebox_to: str = "detection"
     rebox_iou: tuple[float, float] = (0.3, 0.7)
     rebox_full: float | None = None
+    rebox_debias: bool = True
     add_conf: float | None = 0.6
     remove_conf: float | None = None
     match_iou: float = 0.5
@@ -93,7 +101,7 @@ def _flag(v) -> bool:
     return str(v).strip().lower() in ("true", "1", "1.0")
 
 
-def refine_box(row: dict, cfg: RefineConfig) -> tuple[list | None, tuple[str, ...]]:
+def refine_box(row: dict, cfg: RefineConfig, offsets: dict | None = None) -> tuple[list | None, tuple[str, ...]]:
     """The refined label of one review ``label`` row: ``[cls, cx, cy, w, h]`` or None (removed), and the rules applied.
 
     Examples:
@@ -125,7 +133,7 @@ def refine_box(row: dict, cfg: RefineConfig) -> tuple[list | None, tuple[str, ..
             c = int(_num(cf))
             done.append("reclassed")
     if cfg.rebox:
-        fix = detection_rebox(row, cfg) if cfg.rebox_to == "detection" else agree_rebox(row, cfg)
+        fix = detection_rebox(row, cfg, offsets) if cfg.rebox_to == "detection" else agree_rebox(row, cfg)
         if fix is not None and fix[2] > 0 and fix[3] > 0:
             box = fix
             done.append("reboxed")
@@ -142,7 +150,7 @@ def agree_rebox(row: dict, cfg: RefineConfig) -> list | None:
     return [_num(row.get(k)) for k in ("fix_cx", "fix_cy", "fix_w", "fix_h")]
 
 
-def detection_rebox(row: dict, cfg: RefineConfig) -> list | None:
+def detection_rebox(row: dict, cfg: RefineConfig, offsets: dict | None = None) -> list | None:
     """``rebox_to="detection"``: the pair's detection where both models see the labelled object with another extent.
 
     Examples:
@@ -159,20 +167,53 @@ def detection_rebox(row: dict, cfg: RefineConfig) -> list | None:
         >>> r = {**r, "cx": .5, "cy": .5, "w": .2, "h": .2}  # the label: edges .4 .4 .6 .6; the detection's .45 .4 .55 .6
         >>> detection_rebox(r, RefineConfig(rebox_full=0.5))  # g at 0.2: 0.2 / 0.5 = 40 % of the way, edge by edge
         [0.5, 0.5, 0.16, 0.2]
+        >>> detection_rebox(r, RefineConfig(), {0: (1.25, 0.8)})  # the pair draws class 0 25 % wide, 20 % short
+        [0.5, 0.5, 0.08, 0.25]
     """
     c, lo, hi = int(row["cls"]), float(cfg.rebox_iou[0]), float(cfg.rebox_iou[1])
-    conf = 0.1 if cfg.rebox_conf is None else cfg.rebox_conf
-    for r in ("f", "g"):  # an empty cell (no detection) reads as confidence 0: under any gate
-        if (int(_num(row.get(f"det_cls_{r}"))) != c or _num(row.get(f"det_conf_{r}")) < conf
-                or not lo <= _num(row.get(f"det_iou_{r}")) < hi):
-            return None
+    if not _detects_its_class(row, cfg, hi):
+        return None
     det = [_num(row.get(k)) for k in ("det_cx", "det_cy", "det_w", "det_h")]
+    if cfg.rebox_debias and offsets and c in offsets:
+        det[2], det[3] = det[2] / offsets[c][0], det[3] / offsets[c][1]
     if cfg.rebox_full is None:
         return det
     t = min(1.0, min(_num(row.get("det_conf_f")), _num(row.get("det_conf_g"))) / cfg.rebox_full)
     a, b = (_edges(v) for v in ([_num(row.get(k)) for k in ("cx", "cy", "w", "h")], det))
     x1, y1, x2, y2 = (p + t * (q - p) for p, q in zip(a, b))
     return [round((x1 + x2) / 2, 6), round((y1 + y2) / 2, 6), round(x2 - x1, 6), round(y2 - y1, 6)]
+
+
+def _detects_its_class(row: dict, cfg: RefineConfig, below: float = 1.01) -> bool:
+    """Both models detect the label's class on it at the detection rule's gates (confidence ≥ ``rebox_conf``, 0.1
+    when unset; IoU with the label ≥ ``rebox_iou[0]`` and under ``below``). An empty cell reads as confidence 0."""
+    c, lo = int(row["cls"]), float(cfg.rebox_iou[0])
+    conf = 0.1 if cfg.rebox_conf is None else cfg.rebox_conf
+    return all(int(_num(row.get(f"det_cls_{r}"))) == c and _num(row.get(f"det_conf_{r}")) >= conf
+               and lo <= _num(row.get(f"det_iou_{r}")) < below for r in ("f", "g"))
+
+
+def size_offsets(rows: list[dict], cfg: RefineConfig = RefineConfig()) -> dict[int, tuple[float, float]]:
+    """The pair's size offset per class (``rebox_debias``): the geometric means of ``det_w / w`` and ``det_h / h``
+    over the label rows whose class both models detect on them (the rule's gates, any IoU from ``rebox_iou[0]``
+    up: the labels the pair agrees with count too); a class with fewer than ``DEBIAS_MIN`` such labels has none.
+
+    Examples:
+        >>> row = {"cls": 0, "w": .1, "h": .2, "det_w": .2, "det_h": .2, "det_cls_f": 0, "det_conf_f": .5,
+        ...        "det_iou_f": .5, "det_cls_g": 0, "det_conf_g": .5, "det_iou_g": .5}
+        >>> rows = [row] * 5 + [{**row, "det_w": .05}] * 5  # widths twice and half the label's: no offset in w
+        >>> {c: tuple(round(v, 3) for v in o) for c, o in size_offsets(rows).items()}
+        {0: (1.0, 1.0)}
+        >>> size_offsets(rows[:9])  # nine labels: too few
+        {}
+    """
+    logs: dict[int, list] = {}
+    for row in rows:
+        w, h, dw, dh = (_num(row.get(k)) for k in ("w", "h", "det_w", "det_h"))
+        if min(w, h, dw, dh) > 0 and _detects_its_class(row, cfg):
+            logs.setdefault(int(row["cls"]), []).append((np.log(dw / w), np.log(dh / h)))
+    return {c: tuple(float(np.exp(v)) for v in np.mean(x, axis=0)) for c, x in sorted(logs.items())
+            if len(x) >= DEBIAS_MIN}
 
 
 def _edges(b: list) -> tuple:
@@ -238,10 +279,11 @@ def refine_with_sources(review, cfg: RefineConfig = RefineConfig()) -> tuple[dic
     counts = {"labels_in": 0, "labels_out": 0, **dict.fromkeys(RULES, 0)}
     out: dict[str, list] = {}
     src: dict[str, list] = {}
-    lab = review[review["kind"] == "label"].sort_values(["image", "box"], kind="stable")
-    for row in lab.to_dict("records"):
+    lab = review[review["kind"] == "label"].sort_values(["image", "box"], kind="stable").to_dict("records")
+    offsets = size_offsets(lab, cfg) if cfg.rebox and cfg.rebox_to == "detection" and cfg.rebox_debias else None
+    for row in lab:
         counts["labels_in"] += 1
-        new, done = refine_box(row, cfg)
+        new, done = refine_box(row, cfg, offsets)
         for k in done:
             counts[k] += 1
         box = clip_xywh(new[1:]) if new is not None else None
