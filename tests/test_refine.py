@@ -95,6 +95,32 @@ def test_box_to_the_detection_by_hand():
 
     assert get_args_parser().parse_args(["r.csv", "--out", "o", "--rebox-full", "0.5"]).rebox_full == 0.5
     assert get_args_parser().parse_args(["r.csv", "--out", "o"]).rebox_full is None  # the whole way by default
+    assert get_args_parser().parse_args(["r.csv", "--out", "o"]).rebox_debias == 1
+
+
+def test_the_pairs_size_offset_is_taken_out_of_a_moved_box():
+    """rebox_debias: ten class-0 labels the pair agrees with (IoU 0.8, not moved) all drawn 1.2 x wider and 0.9 x
+    as tall by the pair, and one loose label it moves; class 1 has too few labels for an offset."""
+    agreed = [_label("images/train/a.jpg", i, 0, 0.5, **_seen(0, 0.9, 0.9, iou=0.8), det_cx=0.5, det_cy=0.5,
+                     det_w=0.24, det_h=0.18) for i in range(10)]
+    loose = _label("images/train/b.jpg", 0, 0, 0.5, **_seen(0, 0.9, 0.9, iou=0.5), det_cx=0.5, det_cy=0.5,
+                   det_w=0.12, det_h=0.27)  # the pair sees it narrower and taller than its label
+    other = _label("images/train/c.jpg", 0, 1, 0.5, **_seen(1, 0.9, 0.9, iou=0.5), det_cx=0.5, det_cy=0.5,
+                   det_w=0.12, det_h=0.27)
+    df = pd.DataFrame([*agreed, loose, other])
+    # offsets: the geometric means over the 11 class-0 labels: w (1.2^10 * 0.6)^(1/11), h (0.9^10 * 1.35)^(1/11)
+    ow, oh = (1.2 ** 10 * 0.6) ** (1 / 11), (0.9 ** 10 * 1.35) ** (1 / 11)
+    from yolov5_coteach.refine import size_offsets
+
+    offsets = size_offsets(df.to_dict("records"))
+    assert list(offsets) == [0] and offsets[0] == pytest.approx((ow, oh))
+    cfg = RefineConfig(class_conf=None, add_conf=None)
+    labels, counts = refine_review(df, cfg)
+    assert counts["reboxed"] == 2 and labels["images/train/a.jpg"] == [[0, 0.5, 0.5, 0.2, 0.2]] * 10
+    assert labels["images/train/b.jpg"][0][3:] == pytest.approx([0.12 / ow, 0.27 / oh], abs=1e-6)
+    assert labels["images/train/c.jpg"][0][3:] == [0.12, 0.27]  # class 1: no offset, the raw detection
+    raw, _ = refine_review(df, RefineConfig(class_conf=None, add_conf=None, rebox_debias=False))
+    assert raw["images/train/b.jpg"][0][3:] == [0.12, 0.27]
 
 
 def test_bad_input():

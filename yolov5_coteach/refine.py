@@ -466,6 +466,9 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--rebox-full", type=_gate, default=d.rebox_full,
                    help="'detection' rule: move a box min(1, c / this) of the way to the detection (c: the less "
                         "confident model's confidence), or 'off' for the whole way (the default)")
+    p.add_argument("--rebox-debias", type=int, choices=(0, 1), default=int(d.rebox_debias),
+                   help="'detection' rule: take the pair's per-class size offset against the labels out of a moved "
+                        "box (1, the default since session 40) or keep the raw detection (0)")
     p.add_argument("--add-conf", type=_gate, default=d.add_conf, help="add confident unlabelled detections, or 'off'")
     p.add_argument("--remove-conf", type=_gate, default=d.remove_conf,
                    help="remove boxes both drop and neither detects at this confidence (default off)")
@@ -476,7 +479,7 @@ def main(args: argparse.Namespace) -> Path:
     """Write the dataset, print its yaml and the counts."""
     cfg = RefineConfig(class_conf=args.class_conf, rebox=bool(args.rebox), rebox_conf=args.rebox_conf,
                        rebox_to=args.rebox_to, rebox_iou=tuple(args.rebox_iou), rebox_full=args.rebox_full,
-                       add_conf=args.add_conf,
+                       rebox_debias=bool(args.rebox_debias), add_conf=args.add_conf,
                        remove_conf=args.remove_conf)
     y, counts = refine_run(args.csv, args.out, cfg, data=args.data)
     print(json.dumps(counts))
