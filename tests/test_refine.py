@@ -121,6 +121,22 @@ def test_the_pairs_size_offset_is_taken_out_of_a_moved_box():
     assert labels["images/train/c.jpg"][0][3:] == [0.12, 0.27]  # class 1: no offset, the raw detection
     raw, _ = refine_review(df, RefineConfig(class_conf=None, add_conf=None, rebox_debias=False))
     assert raw["images/train/b.jpg"][0][3:] == [0.12, 0.27]
+    from yolov5_coteach.refine import refine_with_sources, review_size_offsets
+
+    assert review_size_offsets(df, cfg) == offsets  # what the in-run log and refine.json report
+    assert review_size_offsets(df, RefineConfig(rebox_debias=False)) == {}
+    assert review_size_offsets(df, RefineConfig(rebox_to="fix")) == {}  # the fix rule takes none out
+    given, _, _ = refine_with_sources(df, cfg, {0: (2.0, 0.5)})  # offsets passed in are the ones taken out
+    assert given["images/train/b.jpg"][0][3:] == [0.06, 0.54]
+
+
+def test_the_in_run_log_names_each_offset():
+    from yolov5_coteach.trainer import _offsets_line
+
+    names = {"0": "car", "1": "person", "2": "sign"}  # as a data yaml may key them
+    assert _offsets_line({0: (1.0512, 1.06), 2: (0.8, 1.25)}, {"names": names}) == \
+        "size offsets w x h: car 1.051x1.06, sign 0.8x1.25"
+    assert _offsets_line({}, {"names": names}) == "size offsets w x h: none"
 
 
 def test_bad_input():
@@ -265,7 +281,7 @@ def test_linked_nested_images_keep_their_folders(tiny_demo, tmp_path):
                          "h": h})
     labels, counts = refine_review(pd.DataFrame(rows), RefineConfig(class_conf=None, rebox=False, add_conf=None))
     data = {"path": str(root), "train": str(root / "images" / "train"), "names": {0: "car", 1: "person", 2: "sign"}}
-    write_refined(labels, data, tmp_path / "out", counts, RefineConfig())
+    write_refined(labels, data, tmp_path / "out", counts, RefineConfig(), offsets={0: (1.05261, 0.9)})
     got = sorted(p.relative_to(tmp_path / "out" / "labels" / "train") for p in
                  (tmp_path / "out" / "labels" / "train").rglob("*.txt"))
     assert [p.parent.name for p in got] == ["part0", "part0", "part1", "part1"]
@@ -275,6 +291,7 @@ def test_linked_nested_images_keep_their_folders(tiny_demo, tmp_path):
         assert a.shape == b.shape and np.allclose(a, b, atol=2e-5)
     meta = json.loads((tmp_path / "out" / "refine.json").read_text())
     assert meta["counts"]["images_not_in_review"] == 0 and meta["counts"]["images"] == 4
+    assert meta["size_offsets"] == {"car": {"w": 1.053, "h": 0.9}}  # by class name, rounded
 
 
 def test_refining_again_into_the_same_out_replaces_the_set(tiny_demo, tmp_path):
@@ -369,8 +386,8 @@ NEUTRAL = ["mosaic=0.0", "fliplr=0.0", "hsv_h=0.0", "hsv_s=0.0", "hsv_v=0.0", "t
 def _changing(real):
     """A refinement that changes every image (a 2-epoch pair detects nothing, so the real rules change nothing): the
     real one, then each image's first box takes the next class and a box is added."""
-    def refine(review, cfg):
-        labels, src, counts = real(review, cfg)
+    def refine(review, cfg, offsets=None):
+        labels, src, counts = real(review, cfg, offsets)
         for k in labels:
             if labels[k]:
                 labels[k][0] = [(labels[k][0][0] + 1) % 3, *labels[k][0][1:]]

@@ -37,7 +37,7 @@ Nothing here reads clean labels or the noise sidecar: only the review, which is 
 
 The output is laid out as ``label_owlv2.py`` writes a dataset: ``images/train`` links to the source images,
 ``labels/train`` the refined labels, ``images/{val,test}`` linked with their own labels copied (evaluation stays on
-the original ground truth), ``data.yaml`` and ``refine.json`` (settings and counts). Files are written atomically.
+the original ground truth), ``data.yaml`` and ``refine.json`` (settings, counts and the size offsets taken out per class). Files are written atomically.
 Refining again into the same ``--out`` replaces the set: files the earlier refine wrote and this one does not are
 removed. An ``--out`` that is not empty and holds no ``refine.json`` is refused.
 """
@@ -216,6 +216,31 @@ def size_offsets(rows: list[dict], cfg: RefineConfig = RefineConfig()) -> dict[i
             if len(x) >= DEBIAS_MIN}
 
 
+def _label_rows(review) -> list[dict]:
+    """The review's ``label`` rows as records, in label-file order."""
+    return review[review["kind"] == "label"].sort_values(["image", "box"], kind="stable").to_dict("records")
+
+
+def _offsets_of(rows: list[dict], cfg: RefineConfig) -> dict[int, tuple[float, float]]:
+    return size_offsets(rows, cfg) if cfg.rebox and cfg.rebox_to == "detection" and cfg.rebox_debias else {}
+
+
+def review_size_offsets(review, cfg: RefineConfig = RefineConfig()) -> dict[int, tuple[float, float]]:
+    """The size offsets (``size_offsets``) that ``cfg``'s box rule takes out of the boxes it moves, over a review
+    queue's labels: ``{}`` where the rule uses none (``rebox_debias`` off, the ``fix`` rule, ``rebox`` off)."""
+    return _offsets_of(_label_rows(review), cfg)
+
+
+def offsets_by_name(offsets: dict, names: dict) -> dict[str, dict[str, float]]:
+    """Size offsets keyed by class name, rounded for ``refine.json`` and the log: ``{name: {"w": .., "h": ..}}``.
+
+    Examples:
+        >>> offsets_by_name({0: (1.05261, 0.9), 2: (1.2, 1.19)}, {0: "car", 1: "person", 2: "sign"})
+        {'car': {'w': 1.053, 'h': 0.9}, 'sign': {'w': 1.2, 'h': 1.19}}
+    """
+    return {str(names.get(c, c)): {"w": round(w, 3), "h": round(h, 3)} for c, (w, h) in offsets.items()}
+
+
 def _edges(b: list) -> tuple:
     """A normalised ``cx cy w h`` as its edges ``x1 y1 x2 y2``."""
     cx, cy, w, h = b
@@ -255,11 +280,13 @@ def refine_review(review, cfg: RefineConfig = RefineConfig()) -> tuple[dict[str,
     return labels, counts
 
 
-def refine_with_sources(review, cfg: RefineConfig = RefineConfig()) -> tuple[dict[str, list], dict[str, list],
-                                                                             dict[str, int]]:
+def refine_with_sources(review, cfg: RefineConfig = RefineConfig(), offsets: dict | None = None
+                        ) -> tuple[dict[str, list], dict[str, list], dict[str, int]]:
     """``refine_review`` plus, per image, the source of each refined box: the label's row in the image's label file
     (the review's ``box``), or −1 for an added box. A removed (or clipped-away) label leaves no row, so the sources
     are what ties a refined box to its original (the in-run refinement keeps each box's selection memory by it).
+    ``offsets`` are the pair's size offsets to take out of a moved box, ``review_size_offsets`` when None (a caller
+    that reports them computes them once and passes them in).
 
     Examples:
         >>> import pandas as pd
@@ -279,8 +306,9 @@ def refine_with_sources(review, cfg: RefineConfig = RefineConfig()) -> tuple[dic
     counts = {"labels_in": 0, "labels_out": 0, **dict.fromkeys(RULES, 0)}
     out: dict[str, list] = {}
     src: dict[str, list] = {}
-    lab = review[review["kind"] == "label"].sort_values(["image", "box"], kind="stable").to_dict("records")
-    offsets = size_offsets(lab, cfg) if cfg.rebox and cfg.rebox_to == "detection" and cfg.rebox_debias else None
+    lab = _label_rows(review)
+    if offsets is None:
+        offsets = _offsets_of(lab, cfg)
     for row in lab:
         counts["labels_in"] += 1
         new, done = refine_box(row, cfg, offsets)
@@ -360,7 +388,7 @@ def prune_stale(out: Path, written: set[Path]) -> int:
 
 
 def write_refined(labels: dict[str, list], data: dict, out: str | Path, counts: dict, cfg: RefineConfig,
-                  source: str = "") -> Path:
+                  source: str = "", offsets: dict | None = None) -> Path:
     """Write the refined dataset (module docstring) and return its ``data.yaml``.
 
     Args:
@@ -370,6 +398,8 @@ def write_refined(labels: dict[str, list], data: dict, out: str | Path, counts: 
         counts (dict): Written to ``refine.json`` with the settings.
         cfg (RefineConfig): Written to ``refine.json``.
         source (str): The review it came from, for ``refine.json``.
+        offsets (dict): The size offsets the box rule took out (``review_size_offsets``), written to ``refine.json``
+            by class name as ``size_offsets`` (the pair's detection over the label, per class: its size bias).
     """
     import yaml
 
@@ -412,6 +442,7 @@ def write_refined(labels: dict[str, list], data: dict, out: str | Path, counts: 
          **({"prompts": data["prompts"]} if data.get("prompts") else {})}
     write_text_atomic(out / "data.yaml", yaml.safe_dump(y, sort_keys=False))
     meta = {"source": source, "complete": True, "settings": asdict(cfg),
+            "size_offsets": offsets_by_name(offsets or {}, names),
             "counts": {**counts, "images": len(files), "images_not_in_review": unknown, "stale_files_removed": stale}}
     write_text_atomic(out / "refine.json", json.dumps(meta, indent=1))
     return out / "data.yaml"
@@ -438,8 +469,10 @@ def refine_run(review_csv: str | Path, out: str | Path, cfg: RefineConfig = Refi
         from .resources import resolve_config
 
         data = check_det_dataset(str(resolve_config(str(data), "data")))
-    labels, counts = refine_review(pd.read_csv(review_csv), cfg)
-    return write_refined(labels, data, out, counts, cfg, source=str(review_csv)), counts
+    review = pd.read_csv(review_csv)
+    offsets = review_size_offsets(review, cfg)
+    labels, _, counts = refine_with_sources(review, cfg, offsets)
+    return write_refined(labels, data, out, counts, cfg, source=str(review_csv), offsets=offsets), counts
 
 
 def _gate(v: str) -> float | None:
@@ -483,6 +516,8 @@ def main(args: argparse.Namespace) -> Path:
                        remove_conf=args.remove_conf)
     y, counts = refine_run(args.csv, args.out, cfg, data=args.data)
     print(json.dumps(counts))
+    offsets = json.loads((Path(args.out) / "refine.json").read_text())["size_offsets"]
+    print("size offsets taken out (the pair's detection / label, per class):", json.dumps(offsets) if offsets else "none")
     print(y)
     return y
 

@@ -39,7 +39,7 @@ from .ignore_regions import IgnoreRegionDataset, points_in_regions, split_ignore
 from .memory import split_box_ids, trainer_memory
 from .soft import SoftLabelDataset, split_soft_scores
 from .resources import find_config
-from .refine import RefineConfig, refine_due, refine_with_sources
+from .refine import RefineConfig, offsets_by_name, refine_due, refine_with_sources, review_size_offsets
 from .review import build_review, image_key
 from .instrument import NoiseProbe, find_noise_log, selection_quality
 from .pair import CoTeachPair, models_identical
@@ -898,7 +898,9 @@ def refine_in_run(trainer: CoTeachTrainer) -> dict:
     finally:
         for m, t in zip(models, modes):
             m.train(t)
-    labels, sources, counts = refine_with_sources(pd.read_csv(out), RefineConfig())
+    review, cfg = pd.read_csv(out), RefineConfig()
+    offsets = review_size_offsets(review, cfg)
+    labels, sources, counts = refine_with_sources(review, cfg, offsets)
     root = Path(trainer.data.get("path") or ".")
     refined = {}
     for lb in train_ds.labels:
@@ -908,8 +910,15 @@ def refine_in_run(trainer: CoTeachTrainer) -> dict:
             refined[lb["im_file"]] = (rows, torch.tensor(sources[key], dtype=torch.long))
     give_refined(trainer, refined)
     LOGGER.info(f"co-teaching: labels refined after epoch {trainer.epoch} from {out.name} "
-                f"({', '.join(f'{k} {v}' for k, v in counts.items())}); training on them from now on")
+                f"({', '.join(f'{k} {v}' for k, v in counts.items())}; {_offsets_line(offsets, trainer.data)}); "
+                f"training on them from now on")
     return counts
+
+
+def _offsets_line(offsets: dict, data: dict) -> str:
+    """The in-run refinement's size offsets for its log line: ``size offsets w x h: car 1.05x1.06, ...``."""
+    named = offsets_by_name(offsets, {int(k): v for k, v in (data.get("names") or {}).items()})
+    return "size offsets w x h: " + (", ".join(f"{n} {o['w']}x{o['h']}" for n, o in named.items()) or "none")
 
 
 __all__ = ["CoTeachTrainer", "CoTeachValidator", "atomic_write_bytes", "refine_in_run", "refresh_mined_pool"]
