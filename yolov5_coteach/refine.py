@@ -256,9 +256,8 @@ def clip_xywh(box: list) -> list | None:
         >>> clip_xywh([1.2, 0.5, 0.2, 0.2]) is None
         True
     """
-    cx, cy, w, h = box
-    x1, y1 = max(cx - w / 2, 0.0), max(cy - h / 2, 0.0)
-    x2, y2 = min(cx + w / 2, 1.0), min(cy + h / 2, 1.0)
+    x1, y1, x2, y2 = _edges(box)
+    x1, y1, x2, y2 = max(x1, 0.0), max(y1, 0.0), min(x2, 1.0), min(y2, 1.0)
     if x2 - x1 <= 0 or y2 - y1 <= 0:
         return None
     return [round((x1 + x2) / 2, 6), round((y1 + y2) / 2, 6), round(x2 - x1, 6), round(y2 - y1, 6)]
