@@ -38,8 +38,9 @@ Nothing here reads clean labels or the noise sidecar: only the review, which is 
 The output is laid out as ``label_owlv2.py`` writes a dataset: ``images/train`` links to the source images,
 ``labels/train`` the refined labels, ``images/{val,test}`` linked with their own labels copied (evaluation stays on
 the original ground truth), ``data.yaml`` and ``refine.json`` (settings, counts and the size offsets taken out per
-class). Files are written atomically. Refining again into the same ``--out`` replaces the set: files the earlier refine wrote and this one does not are
-removed. An ``--out`` that is not empty and holds no ``refine.json`` is refused.
+class). Files are written atomically. Refining again into the same ``--out`` replaces the set: files the earlier
+refine wrote and this one does not are removed. An ``--out`` that is not empty and holds no ``refine.json`` is
+refused.
 """
 
 from __future__ import annotations
