@@ -92,7 +92,7 @@ def evaluate(weights: str, data: str, imgsz: int = 640, batch: int = 16, device:
 
     from .resources import find_config
 
-    if (ours := find_config(data, "data")) is not None and Path(data).name == data:
+    if not Path(data).is_file() and (ours := find_config(data, "data")) is not None and Path(data).name == data:
         data = str(ours)
     model = YOLO(weights)
     args = dict(data=data, imgsz=imgsz, batch=batch, device=device, plots=False, verbose=False, **kw)

@@ -6,8 +6,9 @@ reads the top-level folders directly.
 
 Resolution of a ``--data`` / ``--hyp`` argument (``resolve_config``):
 
-1. a bare name that is one of ours (``demo.yaml``, ``kitti.yaml``, ``hyp.coteach.yaml``…) → our file;
-2. an existing path → that path;
+1. an existing path → that path: a file in the current folder wins over ours of the same name, as in Ultralytics'
+   own ``check_file`` (a user's ``kitti.yaml`` is the one they mean);
+2. a bare name that is one of ours (``demo.yaml``, ``kitti.yaml``, ``hyp.coteach.yaml``…) → our file;
 3. a bare name Ultralytics ships (``coco8.yaml``…) → passed through to Ultralytics unchanged;
 4. anything else → ``FileNotFoundError`` listing what exists.
 """
@@ -63,15 +64,15 @@ def resolve_config(arg: str | Path, kind: str) -> str:
         FileNotFoundError: Naming the argument and listing our configs of that kind.
 
     Examples:
-        >>> resolve_config("demo.yaml", "data")  # from any folder
+        >>> resolve_config("demo.yaml", "data")  # from any folder that holds no demo.yaml of its own
         '/.../yolov5_coteach/configs/data/demo.yaml'
     """
     s = str(arg)
     bare = Path(s).name == s
-    if bare and (ours := find_config(s, kind)) is not None:
-        return str(ours)
     if Path(s).expanduser().is_file():
         return str(Path(s).expanduser().resolve())
+    if bare and (ours := find_config(s, kind)) is not None:
+        return str(ours)
     if bare and _ultralytics_has(s, kind):
         return s
     flag = "--data" if kind == "data" else "--hyp"
