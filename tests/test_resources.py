@@ -30,7 +30,7 @@ def test_paths_and_ultralytics_names_pass_through(tmp_path, monkeypatch):
     assert resolve_config("coco8.yaml", "data") == "coco8.yaml"  # Ultralytics' own, left to Ultralytics
     own = tmp_path / "kitti.yaml"  # a user's kitti.yaml in the current folder is the one they mean, not ours
     own.write_text("names: {0: mine}\n")
-    assert resolve_config("kitti.yaml", "data") == str(own) and resolve_config("kitti", "data") != str(own)
+    assert resolve_config("kitti.yaml", "data") == str(own) and resolve_config("kitti", "data") == str(find_config("kitti.yaml", "data"))
     with pytest.raises(FileNotFoundError, match=r"--data 'kitty.yaml'.*kitti\.yaml"):
         resolve_config("kitty.yaml", "data")
     with pytest.raises(FileNotFoundError, match="--hyp 'nope.yaml'.*hyp.coteach.yaml"):
