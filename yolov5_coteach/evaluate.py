@@ -13,7 +13,6 @@ neither a true nor a false positive: it is removed before Ultralytics' metrics s
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import torch
 
@@ -90,10 +89,9 @@ def evaluate(weights: str, data: str, imgsz: int = 640, batch: int = 16, device:
     """Ultralytics' mAP and the ignore-region mAP of one checkpoint on ``data``'s val split, side by side."""
     from ultralytics import YOLO
 
-    from .resources import find_config
+    from .resources import resolve_config
 
-    if not Path(data).is_file() and (ours := find_config(data, "data")) is not None and Path(data).name == data:
-        data = str(ours)
+    data = resolve_config(data, "data")  # the same resolution as --data: a path, one of ours, or Ultralytics'
     model = YOLO(weights)
     args = dict(data=data, imgsz=imgsz, batch=batch, device=device, plots=False, verbose=False, **kw)
     plain = model.val(**args)
