@@ -91,11 +91,22 @@ def test_box_to_the_detection_by_hand():
     assert labels["images/train/a.jpg"][0] == [0, 0.506, 0.5, 0.176, 0.2]
     # c: x edges 0.0 / 0.2 -> 0.46 / 0.58, both at 0.4: 80 % of the way, 0.368 / 0.504
     assert labels["images/train/c.jpg"][1] == [2, 0.436, 0.5, 0.136, 0.2] and counts["reboxed"] == 2
+    labels, counts = refine_review(df, RefineConfig(class_conf=None, add_conf=None, rebox_blend=0.5))  # half-way
+    # a: x edges 0.4 / 0.6 -> 0.46 / 0.58 half-way: 0.43 / 0.59; c: 0.0 / 0.2 -> 0.23 / 0.39; b and the agreed box stay
+    assert labels["images/train/a.jpg"] == [[0, pytest.approx(0.51), 0.5, pytest.approx(0.16), 0.2],
+                                            [0, 0.2, 0.5, 0.2, 0.2]]
+    assert labels["images/train/c.jpg"][1] == [2, pytest.approx(0.31), 0.5, pytest.approx(0.16), 0.2]
+    assert labels["images/train/b.jpg"] == [[1, 0.5, 0.5, 0.2, 0.2], [0, 0.8, 0.5, 0.2, 0.2]] and counts["reboxed"] == 2
+    labels, _ = refine_review(df, RefineConfig(class_conf=None, add_conf=None, rebox_blend=0.5, rebox_full=0.5))
+    # the two fractions multiply: a, g at 0.15: 0.3 * 0.5 = 15 % of the way, x edges 0.409 / 0.597
+    assert labels["images/train/a.jpg"][0] == [0, pytest.approx(0.503), 0.5, pytest.approx(0.188), 0.2]
     from yolov5_coteach.refine import get_args_parser
 
     assert get_args_parser().parse_args(["r.csv", "--out", "o", "--rebox-full", "0.5"]).rebox_full == 0.5
     assert get_args_parser().parse_args(["r.csv", "--out", "o"]).rebox_full is None  # the whole way by default
     assert get_args_parser().parse_args(["r.csv", "--out", "o"]).rebox_debias == 1
+    assert get_args_parser().parse_args(["r.csv", "--out", "o", "--rebox-blend", "0.8"]).rebox_blend == 0.8
+    assert get_args_parser().parse_args(["r.csv", "--out", "o"]).rebox_blend == 1.0  # all the way by default
 
 
 def test_the_pairs_size_offset_is_taken_out_of_a_moved_box():
@@ -150,6 +161,8 @@ def test_bad_input():
         RefineConfig(rebox_iou=(0.7, 0.3))
     with pytest.raises(ValueError, match="rebox_full"):
         RefineConfig(rebox_full=0.0)
+    with pytest.raises(ValueError, match="rebox_blend"):
+        RefineConfig(rebox_blend=1.5)
 
 
 @pytest.mark.slow

@@ -20,6 +20,8 @@ with the two models' *agreement* standing in for one teacher's confidence. Each 
   labels are hardly touched, while the ``agree`` gate moves about 40 % of the clean labels a little. With
   ``rebox_full``, the box moves only part of the way, edge by edge: a fraction ``min(1, c / rebox_full)`` of it,
   ``c`` the less confident model's confidence, so a detection both models are barely sure of moves a box a little.
+  With ``rebox_blend`` < 1 every moved box goes that fraction of the way (times the ``rebox_full`` fraction): the
+  label and the detection are two noisy readings of one object, and a blend of both errs less than either.
   With ``rebox_debias`` (the default since session 40) the detection's width and height are first divided by the
   pair's size offset for the class: the geometric mean of ``det_w / w`` (and of ``det_h / h``) over every label of
   the class that both models detect as that class at the rule's gates (at least ``DEBIAS_MIN`` labels; else no
@@ -71,13 +73,14 @@ class RefineConfig:
     rebox_iou: tuple[float, float] = (0.3, 0.7)
     rebox_full: float | None = None
     rebox_debias: bool = True
+    rebox_blend: float = 1.0
     add_conf: float | None = 0.6
     remove_conf: float | None = None
     match_iou: float = 0.5
 
     def __post_init__(self):
         """Gates are confidences / IoUs in (0, 1]."""
-        for k in ("class_conf", "rebox_conf", "rebox_full", "add_conf", "remove_conf", "match_iou"):
+        for k in ("class_conf", "rebox_conf", "rebox_full", "rebox_blend", "add_conf", "remove_conf", "match_iou"):
             v = getattr(self, k)
             if v is not None and not 0.0 < float(v) <= 1.0:
                 raise ValueError(f"refine: {k} must be in (0, 1] or None, got {v}")
@@ -170,6 +173,8 @@ def detection_rebox(row: dict, cfg: RefineConfig, offsets: dict | None = None) -
         [0.5, 0.5, 0.16, 0.2]
         >>> detection_rebox(r, RefineConfig(), {0: (1.25, 0.8)})  # the pair draws class 0 25 % wide, 20 % short
         [0.5, 0.5, 0.08, 0.25]
+        >>> detection_rebox(r, RefineConfig(rebox_blend=0.8))  # 80 % of the way: the label's x edges .4 / .6 -> .44 / .56
+        [0.5, 0.5, 0.12, 0.2]
     """
     c, lo, hi = int(row["cls"]), float(cfg.rebox_iou[0]), float(cfg.rebox_iou[1])
     if not _detects_its_class(row, cfg, hi):
@@ -177,9 +182,11 @@ def detection_rebox(row: dict, cfg: RefineConfig, offsets: dict | None = None) -
     det = [_num(row.get(k)) for k in ("det_cx", "det_cy", "det_w", "det_h")]
     if cfg.rebox_debias and offsets and c in offsets:
         det[2], det[3] = det[2] / offsets[c][0], det[3] / offsets[c][1]
-    if cfg.rebox_full is None:
+    t = float(cfg.rebox_blend)
+    if cfg.rebox_full is not None:
+        t *= min(1.0, min(_num(row.get("det_conf_f")), _num(row.get("det_conf_g"))) / cfg.rebox_full)
+    if t >= 1.0:
         return det
-    t = min(1.0, min(_num(row.get("det_conf_f")), _num(row.get("det_conf_g"))) / cfg.rebox_full)
     a, b = (_edges(v) for v in ([_num(row.get(k)) for k in ("cx", "cy", "w", "h")], det))
     x1, y1, x2, y2 = (p + t * (q - p) for p, q in zip(a, b))
     return [round((x1 + x2) / 2, 6), round((y1 + y2) / 2, 6), round(x2 - x1, 6), round(y2 - y1, 6)]
@@ -499,6 +506,9 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--rebox-full", type=_gate, default=d.rebox_full,
                    help="'detection' rule: move a box min(1, c / this) of the way to the detection (c: the less "
                         "confident model's confidence), or 'off' for the whole way (the default)")
+    p.add_argument("--rebox-blend", type=float, default=d.rebox_blend,
+                   help="'detection' rule: move a box this fraction of the way to the detection, edge by edge (1, the "
+                        "default: all the way)")
     p.add_argument("--rebox-debias", type=int, choices=(0, 1), default=int(d.rebox_debias),
                    help="'detection' rule: take the pair's per-class size offset against the labels out of a moved "
                         "box (1, the default since session 40) or keep the raw detection (0)")
@@ -512,7 +522,7 @@ def main(args: argparse.Namespace) -> Path:
     """Write the dataset, print its yaml and the counts."""
     cfg = RefineConfig(class_conf=args.class_conf, rebox=bool(args.rebox), rebox_conf=args.rebox_conf,
                        rebox_to=args.rebox_to, rebox_iou=tuple(args.rebox_iou), rebox_full=args.rebox_full,
-                       rebox_debias=bool(args.rebox_debias), add_conf=args.add_conf,
+                       rebox_blend=args.rebox_blend, rebox_debias=bool(args.rebox_debias), add_conf=args.add_conf,
                        remove_conf=args.remove_conf)
     y, counts = refine_run(args.csv, args.out, cfg, data=args.data)
     print(json.dumps(counts))
