@@ -76,17 +76,24 @@ def test_box_to_the_detection_by_hand():
                fix_cx=0.3, fix_weight=1.0),  # the agree fix is not used by this rule
     ]
     df = pd.read_csv(pd.io.common.StringIO(pd.DataFrame(rows).to_csv(index=False)))
-    labels, counts = refine_review(df, RefineConfig(class_conf=None, add_conf=None))  # the default rule
+    labels, counts = refine_review(df, RefineConfig(class_conf=None, add_conf=None, rebox_blend=1.0))  # all the way
     assert labels["images/train/a.jpg"] == [[0, 0.52, 0.5, 0.12, 0.2], [0, 0.2, 0.5, 0.2, 0.2]]
     assert labels["images/train/b.jpg"] == [[1, 0.5, 0.5, 0.2, 0.2], [0, 0.8, 0.5, 0.2, 0.2]]
     assert labels["images/train/c.jpg"] == [[0, 0.5, 0.5, 0.2, 0.2], [2, 0.52, 0.5, 0.12, 0.2]]
     assert counts["reboxed"] == 2
+    default, counts = refine_review(df, RefineConfig(class_conf=None, add_conf=None))  # the default: 80 % of the way
+    # a: x edges 0.4 / 0.6 -> the detection's 0.46 / 0.58: 0.448 / 0.584; c: 0.0 / 0.2 -> 0.368 / 0.504
+    assert default["images/train/a.jpg"] == [[0, pytest.approx(0.516), 0.5, pytest.approx(0.136), 0.2],
+                                             [0, 0.2, 0.5, 0.2, 0.2]]
+    assert default["images/train/c.jpg"][1] == [2, pytest.approx(0.436), 0.5, pytest.approx(0.136), 0.2]
+    assert default["images/train/b.jpg"] == labels["images/train/b.jpg"] and counts["reboxed"] == 2
     labels, counts = refine_review(df, RefineConfig(class_conf=None, add_conf=None, rebox_to="detection",
-                                                     rebox_conf=0.2, rebox_iou=(0.1, 0.6)))
+                                                     rebox_conf=0.2, rebox_iou=(0.1, 0.6), rebox_blend=1.0))
     assert labels["images/train/a.jpg"][0] == [0, 0.5, 0.5, 0.2, 0.2]  # g at 0.15 is under the raised gate
     assert labels["images/train/c.jpg"] == [[0, 0.52, 0.5, 0.12, 0.2], [2, 0.1, 0.5, 0.2, 0.2]]  # 0.2 in, 0.6 out
     assert counts["reboxed"] == 1
-    labels, counts = refine_review(df, RefineConfig(class_conf=None, add_conf=None, rebox_full=0.5))  # part-way
+    labels, counts = refine_review(df, RefineConfig(class_conf=None, add_conf=None, rebox_full=0.5,
+                                                     rebox_blend=1.0))  # part-way, by the confidence alone
     # a: x edges 0.4 / 0.6 -> the detection's 0.46 / 0.58, g at 0.15: 30 % of the way, 0.418 / 0.594
     assert labels["images/train/a.jpg"][0] == [0, 0.506, 0.5, 0.176, 0.2]
     # c: x edges 0.0 / 0.2 -> 0.46 / 0.58, both at 0.4: 80 % of the way, 0.368 / 0.504
@@ -106,7 +113,7 @@ def test_box_to_the_detection_by_hand():
     assert get_args_parser().parse_args(["r.csv", "--out", "o"]).rebox_full is None  # the whole way by default
     assert get_args_parser().parse_args(["r.csv", "--out", "o"]).rebox_debias == 1
     assert get_args_parser().parse_args(["r.csv", "--out", "o", "--rebox-blend", "0.8"]).rebox_blend == 0.8
-    assert get_args_parser().parse_args(["r.csv", "--out", "o"]).rebox_blend == 1.0  # all the way by default
+    assert get_args_parser().parse_args(["r.csv", "--out", "o"]).rebox_blend == 0.8  # the default since session 42
 
 
 def test_the_pairs_size_offset_is_taken_out_of_a_moved_box():
@@ -125,12 +132,12 @@ def test_the_pairs_size_offset_is_taken_out_of_a_moved_box():
 
     offsets = size_offsets(df.to_dict("records"))
     assert list(offsets) == [0] and offsets[0] == pytest.approx((ow, oh))
-    cfg = RefineConfig(class_conf=None, add_conf=None)
+    cfg = RefineConfig(class_conf=None, add_conf=None, rebox_blend=1.0)  # all the way: the offset alone
     labels, counts = refine_review(df, cfg)
     assert counts["reboxed"] == 2 and labels["images/train/a.jpg"] == [[0, 0.5, 0.5, 0.2, 0.2]] * 10
     assert labels["images/train/b.jpg"][0][3:] == pytest.approx([0.12 / ow, 0.27 / oh], abs=1e-6)
     assert labels["images/train/c.jpg"][0][3:] == [0.12, 0.27]  # class 1: no offset, the raw detection
-    raw, _ = refine_review(df, RefineConfig(class_conf=None, add_conf=None, rebox_debias=False))
+    raw, _ = refine_review(df, RefineConfig(class_conf=None, add_conf=None, rebox_debias=False, rebox_blend=1.0))
     assert raw["images/train/b.jpg"][0][3:] == [0.12, 0.27]
     from yolov5_coteach.refine import refine_with_sources, review_size_offsets
 

@@ -20,8 +20,11 @@ with the two models' *agreement* standing in for one teacher's confidence. Each 
   labels are hardly touched, while the ``agree`` gate moves about 40 % of the clean labels a little. With
   ``rebox_full``, the box moves only part of the way, edge by edge: a fraction ``min(1, c / rebox_full)`` of it,
   ``c`` the less confident model's confidence, so a detection both models are barely sure of moves a box a little.
-  With ``rebox_blend`` < 1 every moved box goes that fraction of the way (times the ``rebox_full`` fraction): the
-  label and the detection are two noisy readings of one object, and a blend of both errs less than either.
+  With ``rebox_blend`` (0.8 by default since session 42; 1 moves a box all the way) every moved box goes that
+  fraction of the way, edge by edge (times the ``rebox_full`` fraction): the label and the detection are two noisy
+  readings of one object, and a blend of both errs less than either. On all-loose and on clean labels the blend
+  leaves cleaner labels than the whole move at every review scored, and with it ``--refine-every 5`` closes 45 % of
+  the all-loose gap in 25 epochs (3 seeds) against 32 % (benchmarks/README.md, "Moving a box most of the way").
   With ``rebox_debias`` (the default since session 40) the detection's width and height are first divided by the
   pair's size offset for the class: the geometric mean of ``det_w / w`` (and of ``det_h / h``) over every label of
   the class that both models detect as that class at the rule's gates (at least ``DEBIAS_MIN`` labels; else no
@@ -73,7 +76,7 @@ class RefineConfig:
     rebox_iou: tuple[float, float] = (0.3, 0.7)
     rebox_full: float | None = None
     rebox_debias: bool = True
-    rebox_blend: float = 1.0
+    rebox_blend: float = 0.8
     add_conf: float | None = 0.6
     remove_conf: float | None = None
     match_iou: float = 0.5
@@ -158,23 +161,23 @@ def detection_rebox(row: dict, cfg: RefineConfig, offsets: dict | None = None) -
     """``rebox_to="detection"``: the pair's detection where both models see the labelled object with another extent.
 
     Examples:
-        >>> r = {"cls": 0, "det_cls_f": 0, "det_conf_f": .3, "det_iou_f": .55, "det_cls_g": 0, "det_conf_g": .2,
-        ...      "det_iou_g": .6, "det_cx": .5, "det_cy": .5, "det_w": .1, "det_h": .2}
-        >>> detection_rebox(r, RefineConfig(rebox_to="detection"))
+        >>> r = {"cls": 0, "cx": .5, "cy": .5, "w": .2, "h": .2,  # the label: edges .4 .4 .6 .6
+        ...      "det_cls_f": 0, "det_conf_f": .3, "det_iou_f": .55, "det_cls_g": 0, "det_conf_g": .2, "det_iou_g": .6,
+        ...      "det_cx": .5, "det_cy": .5, "det_w": .1, "det_h": .2}  # the detection's: .45 .4 .55 .6
+        >>> detection_rebox(r, RefineConfig(rebox_blend=1.0))  # all the way
         [0.5, 0.5, 0.1, 0.2]
-        >>> detection_rebox({**r, "det_iou_f": .8, "det_iou_g": .9}, RefineConfig(rebox_to="detection")) is None
-        True
-        >>> detection_rebox({**r, "det_cls_g": 1}, RefineConfig(rebox_to="detection")) is None  # g names another class
-        True
-        >>> detection_rebox({**r, "det_conf_g": .05}, RefineConfig(rebox_to="detection")) is None  # g is not sure
-        True
-        >>> r = {**r, "cx": .5, "cy": .5, "w": .2, "h": .2}  # the label: edges .4 .4 .6 .6; the detection's .45 .4 .55 .6
-        >>> detection_rebox(r, RefineConfig(rebox_full=0.5))  # g at 0.2: 0.2 / 0.5 = 40 % of the way, edge by edge
-        [0.5, 0.5, 0.16, 0.2]
-        >>> detection_rebox(r, RefineConfig(), {0: (1.25, 0.8)})  # the pair draws class 0 25 % wide, 20 % short
-        [0.5, 0.5, 0.08, 0.25]
-        >>> detection_rebox(r, RefineConfig(rebox_blend=0.8))  # 80 % of the way: the label's x edges .4 / .6 -> .44 / .56
+        >>> detection_rebox(r, RefineConfig())  # the default: 80 % of the way, edge by edge (x: .44 / .56)
         [0.5, 0.5, 0.12, 0.2]
+        >>> detection_rebox({**r, "det_iou_f": .8, "det_iou_g": .9}, RefineConfig()) is None
+        True
+        >>> detection_rebox({**r, "det_cls_g": 1}, RefineConfig()) is None  # g names another class
+        True
+        >>> detection_rebox({**r, "det_conf_g": .05}, RefineConfig()) is None  # g is not sure
+        True
+        >>> detection_rebox(r, RefineConfig(rebox_full=0.5, rebox_blend=1.0))  # g at 0.2: 0.2 / 0.5 = 40 % of the way
+        [0.5, 0.5, 0.16, 0.2]
+        >>> detection_rebox(r, RefineConfig(rebox_blend=1.0), {0: (1.25, 0.8)})  # its offset: 25 % wide, 20 % short
+        [0.5, 0.5, 0.08, 0.25]
     """
     c, lo, hi = int(row["cls"]), float(cfg.rebox_iou[0]), float(cfg.rebox_iou[1])
     if not _detects_its_class(row, cfg, hi):
@@ -507,8 +510,8 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="'detection' rule: move a box min(1, c / this) of the way to the detection (c: the less "
                         "confident model's confidence), or 'off' for the whole way (the default)")
     p.add_argument("--rebox-blend", type=float, default=d.rebox_blend,
-                   help="'detection' rule: move a box this fraction of the way to the detection, edge by edge (1, the "
-                        "default: all the way)")
+                   help="'detection' rule: move a box this fraction of the way to the detection, edge by edge (default "
+                        "0.8, since session 42; 1: all the way)")
     p.add_argument("--rebox-debias", type=int, choices=(0, 1), default=int(d.rebox_debias),
                    help="'detection' rule: take the pair's per-class size offset against the labels out of a moved "
                         "box (1, the default since session 40) or keep the raw detection (0)")
