@@ -507,8 +507,8 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--rebox-iou", type=float, nargs=2, metavar=("LOW", "HIGH"), default=list(d.rebox_iou),
                    help="the 'detection' rule's IoU band (default 0.3 0.7)")
     p.add_argument("--rebox-full", type=_gate, default=d.rebox_full,
-                   help="'detection' rule: move a box min(1, c / this) of the way to the detection (c: the less "
-                        "confident model's confidence), or 'off' for the whole way (the default)")
+                   help="'detection' rule: move a box min(1, c / this) of the way to the detection, times "
+                        "--rebox-blend (c: the less confident model's confidence), or 'off' (the default)")
     p.add_argument("--rebox-blend", type=float, default=d.rebox_blend,
                    help="'detection' rule: move a box this fraction of the way to the detection, edge by edge (default "
                         "0.8, since session 42; 1: all the way)")
