@@ -419,10 +419,12 @@ def _changing(real):
 
 
 @pytest.mark.slow
-def test_refine_every_trains_on_the_pairs_refinement_of_the_given_labels(tiny_demo, tmp_path, monkeypatch):
+@pytest.mark.parametrize("model_cfg", ["yolov5n.yaml", "yolov5n-anchor.yaml"])
+def test_refine_every_trains_on_the_pairs_refinement_of_the_given_labels(tiny_demo, tmp_path, monkeypatch, model_cfg):
     """Refinements after epochs 1 and 2 of 3; each reviews the *given* labels, and epoch 3's batches hold exactly the
-    last refinement's boxes, each with its source label's box id. (On CPU Ultralytics loads in-process, workers 0:
-    the workers' restart is tested apart, below.)"""
+    last refinement's boxes, each with its source label's box id; with both loss families (the anchor-free head and
+    the anchor head with objectness). (On CPU Ultralytics loads in-process, workers 0: the workers' restart is
+    tested apart, below.)"""
     from yolov5_coteach import trainer as trainer_mod
     from yolov5_coteach.cli import get_args_parser, main
     from yolov5_coteach.refine import refine_with_sources
@@ -440,7 +442,7 @@ def test_refine_every_trains_on_the_pairs_refinement_of_the_given_labels(tiny_de
         return out
 
     monkeypatch.setattr(trainer_mod.CoTeachTrainer, "preprocess_batch", spy)
-    args = ["--data", str(tiny_demo), "--project", str(tmp_path), "--cfg", "yolov5n.yaml", "--imgsz", "64",
+    args = ["--data", str(tiny_demo), "--project", str(tmp_path), "--cfg", model_cfg, "--imgsz", "64",
             "--batch-size", "8", "--device", "cpu", "--workers", "0", "--no-plots", "--noise-rate", "0.3",
             "--ramp-epochs", "1", "--epochs", "3", "--name", "ie", "--refine-every", "1", "--select-memory", "1",
             "--set", "review_conf=0.05", "close_mosaic=0", *NEUTRAL]
