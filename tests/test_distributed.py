@@ -66,3 +66,25 @@ def test_two_gloo_ranks_select_what_one_process_selects(i):
     alone = torch.cat([select_over_batch({"box": BOX[a], "cls": CLS[a]}, VALID[a], 0.3, cfg, _groups(cfg, a)),
                        select_over_batch({"box": BOX[b], "cls": CLS[b]}, VALID[b], 0.3, cfg, _groups(cfg, b))])
     assert alone.tolist() != ref.tolist()
+
+
+def _share_worker(rank, port, out):
+    from yolov5_coteach.distributed import from_rank0
+
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=2)
+    mine = {"img0.jpg": (torch.tensor([[1.0, 0.5, 0.5, 0.2, 0.1]]), torch.tensor([3]))} if rank == 0 else {"x": 0}
+    got = from_rank0(mine)
+    rows, src = got["img0.jpg"]
+    out[rank] = torch.cat([rows.view(-1), src.float(), torch.tensor([float(len(got))])])
+    dist.barrier()
+    dist.destroy_process_group()
+
+
+def test_from_rank0_gives_every_rank_what_rank0_holds():
+    # the in-run refinement: rank 0 reviews, every rank trains on its refined labels (rank 1's own value is ignored)
+    from yolov5_coteach.distributed import from_rank0
+
+    assert from_rank0([1, 2]) == [1, 2]  # no process group: the identity
+    out = torch.zeros(2, 7).share_memory_()
+    mp.spawn(_share_worker, args=(_free_port(), out), nprocs=2, join=True)
+    assert torch.equal(out, torch.tensor([[1.0, 0.5, 0.5, 0.2, 0.1, 3.0, 1.0]] * 2))

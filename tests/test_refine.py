@@ -538,3 +538,26 @@ def test_give_refined_restarts_the_loaders_workers(tiny_demo):
         assert sum(len(b["cls"]) for b in loader) == len(ds)  # one box per image now
     finally:
         loader.close()
+
+
+@pytest.mark.parametrize("rank", [0, 1])
+def test_refine_in_run_under_ddp_rank0_reviews_and_every_rank_trains_on_it(monkeypatch, rank):
+    """Under DDP only rank 0 builds the review and refines; every rank takes what rank 0 broadcasts."""
+    from types import SimpleNamespace
+
+    from yolov5_coteach import trainer as trainer_mod
+    from yolov5_coteach.ignore_regions import IgnoreRegionDataset
+
+    ref0 = {"a.jpg": (torch.tensor([[2.0, 0.5, 0.5, 0.2, 0.2]]), torch.tensor([0]))}
+    reviewed, shared = [], []
+    monkeypatch.setattr(trainer_mod, "RANK", rank)
+    monkeypatch.setattr(trainer_mod, "review_and_refine", lambda t: reviewed.append(t) or (ref0, {"reboxed": 1}))
+    monkeypatch.setattr(trainer_mod, "from_rank0", lambda obj: shared.append(obj) or ref0)  # rank 0's, on any rank
+    ds = IgnoreRegionDataset.__new__(IgnoreRegionDataset)  # only its ``refined`` is used here
+    resets = []
+    t = SimpleNamespace(train_loader=SimpleNamespace(dataset=ds, reset=lambda: resets.append(1)))
+    counts = trainer_mod.refine_in_run(t)
+    assert (len(reviewed), counts) == ((1, {"reboxed": 1}) if rank == 0 else (0, None))
+    assert shared == [ref0 if rank == 0 else None]  # rank 0 sends its refinement, the others send nothing
+    assert t._refined is ref0 and resets == [1]
+    assert np.array_equal(ds.refined["a.jpg"][0], np.array([[2.0, 0.5, 0.5, 0.2, 0.2]], np.float32))

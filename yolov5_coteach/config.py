@@ -174,7 +174,7 @@ class CoTeachConfig:
             labels the run trains on (in memory; no label file changes) until the next refinement. Each refinement
             starts from the given labels again, never from its own output, so an error is not carried forward. A
             refined box keeps its box's selection memory. ``last.pt`` carries the refined labels (``--resume`` trains
-            on them); single-process only (no DDP).
+            on them). Under DDP rank 0 reviews and every rank trains on its refinement.
         noise_rate: r̂, the estimated share of noisy positives (paper: 0.2).
         rate_cap: beyond the paper (issue 15): ``mixture`` caps each epoch's forget rate by the share of the high-loss
             mode of a 2-Gaussian mixture on the previous epoch's selection scores, and at 0 when the scores have no

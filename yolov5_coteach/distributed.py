@@ -17,6 +17,19 @@ def world_size() -> int:
     return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
 
 
+def from_rank0(obj):
+    """``obj`` as rank 0 holds it, on every rank (any picklable object; what other ranks pass is ignored).
+
+    Every rank must call it at the same point. Without an initialised process group it returns ``obj``: the in-run
+    refinement (``refine_every``) reviews on rank 0 alone and every rank trains on what that review decided.
+    """
+    if world_size() == 1:
+        return obj
+    box = [obj if dist.get_rank() == 0 else None]
+    dist.broadcast_object_list(box, src=0)
+    return box[0]
+
+
 def gather_candidates(values: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, slice]:
     """Concatenate every rank's candidates and return this rank's slice of the result.
 

@@ -43,7 +43,7 @@ from .refine import RefineConfig, offsets_by_name, refine_due, refine_with_sourc
 from .review import build_review, image_key
 from .instrument import NoiseProbe, find_noise_log, selection_quality
 from .pair import CoTeachPair, models_identical
-from .distributed import world_size
+from .distributed import from_rank0, world_size
 from .schedule import MEMORY_SEPARATION, forget_rate, mixture_cap, mixture_separation, separation_cap
 from .selection import size_edges
 
@@ -396,9 +396,6 @@ class CoTeachTrainer(DetectionTrainer):
         """Upstream set-up; then g's metric columns exist from the first row of ``results.csv``."""
         if self.coteach.mine_pool is not None and self.has_peer and world_size() > 1:  # before any epoch runs
             raise ValueError("coteach key 'mine_pool' is not supported with several GPUs (DDP) yet; use mine_pool: null")
-        if self.coteach.refine_every is not None and world_size() > 1:
-            raise ValueError("coteach key 'refine_every' is not supported with several GPUs (DDP) yet; use "
-                             "refine_every: null")
         super()._setup_train()
         if self.coteach.mine_pool is not None and self.has_peer and not isinstance(self.train_loader.dataset,
                                                                                     IgnoreRegionDataset):
@@ -785,9 +782,8 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
             names = trainer.data.get("names", {})  # a dict once Ultralytics has checked the dataset
             shares = ", ".join(f"{names.get(i, i)} {v:.2f}" for i, v in enumerate(trainer.class_scales))
             LOGGER.info(f"co-teaching: class_rates: each class keeps this share of its drops: {shares}")
-    if (trainer.has_peer and RANK in {-1, 0}
-            and refine_due(trainer.epoch, cfg.refine_start or cfg.ramp_epochs, cfg.refine_every)):
-        refine_in_run(trainer)
+    if trainer.has_peer and refine_due(trainer.epoch, cfg.refine_start or cfg.ramp_epochs, cfg.refine_every):
+        refine_in_run(trainer)  # every rank: rank 0 reviews, all train on its refinement
     if pair.criterion is not None:
         crit = pair.criterion  # counted per epoch
         crit.mined = crit.relabelled = crit.reboxed = crit.extents_kept = crit.class_corrected = 0
@@ -873,19 +869,30 @@ def give_refined(trainer: CoTeachTrainer, refined: dict) -> None:
 
 
 @torch.no_grad()
-def refine_in_run(trainer: CoTeachTrainer) -> dict:
+def refine_in_run(trainer: CoTeachTrainer) -> dict | None:
     """``refine_every``: both EMA models review the train split's given labels (``review.build_review``, written to
     ``refine/review_e<E>.csv``, E the epochs done) and its refinement (``refine.refine_with_sources``, the
     ``RefineConfig`` defaults) becomes the labels of every coming epoch until the next refinement (in memory:
-    ``IgnoreRegionDataset.refined``; no label file changes). Returns the refinement's counts."""
+    ``IgnoreRegionDataset.refined``; no label file changes). Under DDP every rank calls it: rank 0 reviews and
+    refines, and every rank trains on what rank 0 decided (``distributed.from_rank0``). Returns the refinement's
+    counts (None on the other ranks)."""
+    train_ds = trainer.train_loader.dataset
+    if not isinstance(train_ds, IgnoreRegionDataset):
+        raise ValueError(f"coteach key 'refine_every' needs a detection dataset, got {type(train_ds).__name__}")
+    refined, counts = review_and_refine(trainer) if RANK in {-1, 0} else (None, None)
+    give_refined(trainer, from_rank0(refined))
+    return counts
+
+
+def review_and_refine(trainer: CoTeachTrainer) -> tuple[dict, dict]:
+    """The review and refinement of :func:`refine_in_run` (rank 0): the refined labels (im_file → (rows, sources),
+    as :func:`give_refined` takes them) and the counts."""
     import pandas as pd
 
     pair = unwrap_model(trainer.model)
     if pair.criterion is None:  # a resumed run's first epoch starts before its first loss builds it
         pair.criterion = pair.init_criterion()
     train_ds = trainer.train_loader.dataset
-    if not isinstance(train_ds, IgnoreRegionDataset):
-        raise ValueError(f"coteach key 'refine_every' needs a detection dataset, got {type(train_ds).__name__}")
     out = trainer.save_dir / "refine" / f"review_e{trainer.epoch}.csv"
     out.parent.mkdir(parents=True, exist_ok=True)
     ema = trainer.ema.ema if trainer.ema is not None else pair
@@ -908,11 +915,10 @@ def refine_in_run(trainer: CoTeachTrainer) -> dict:
         if key in labels:
             rows = torch.tensor(labels[key], dtype=torch.float32).view(-1, 5)
             refined[lb["im_file"]] = (rows, torch.tensor(sources[key], dtype=torch.long))
-    give_refined(trainer, refined)
     LOGGER.info(f"co-teaching: labels refined after epoch {trainer.epoch} from {out.name} "
                 f"({', '.join(f'{k} {v}' for k, v in counts.items())}; {_offsets_line(offsets, trainer.data)}); "
                 f"training on them from now on")
-    return counts
+    return refined, counts
 
 
 def _offsets_line(offsets: dict, data: dict) -> str:
