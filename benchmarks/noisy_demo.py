@@ -27,10 +27,11 @@ RUNS = {
     "noisy": ["--mode", "none", *_PLAIN],
     # plain training with the package's defaults (the noisy-label loss gains, issue 12); takes --extra, like the pairs
     "plain": ["--mode", "none"],
-    # the paper's methods: its raw ranking, no mining and no class correction pinned (the package's defaults are the
-    # class-median ranking, mining and class correction, issues 12 and 15; --extra --select-balance median
-    # --mine-conf 0.5 --class-correct 1, appended after these, measures them)
-    "per-image": ["--mode", "per-image", "--mine-conf", "off", "--class-correct", "0", *_PLAIN],
+    # the paper's methods: its raw ranking, no mining, no class correction and no in-run refinement pinned (the
+    # package's defaults are the class-median ranking, mining, class correction and --refine-every 5, issues 12 and
+    # 15; --extra --select-balance median --mine-conf 0.5 --class-correct 1 --refine-every 5, appended after these,
+    # measures them)
+    "per-image": ["--mode", "per-image", "--mine-conf", "off", "--class-correct", "0", "--refine-every", "off", *_PLAIN],
     "per-object/anchor": ["--mode", "per-object", "--select", "anchor", *_PAPER],
     "per-object/object": ["--mode", "per-object", "--select", "object", *_PAPER],
     "per-object/split": ["--mode", "per-object", "--select", "object", "--drop-terms", "split", *_PAPER],

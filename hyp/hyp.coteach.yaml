@@ -44,6 +44,10 @@ mine_conf: 0.5 # null (paper) | a confidence in (0, 1)
 # without; README "Why these defaults"). 0 is the paper.
 class_correct: 1.0 # 0 (paper) | strength in (0, 1]
 class_conf: 0.5 # the probability both models need for the other class
+# Beyond the paper (issue 12): from T_k on and every 5 epochs after, both EMA models review the given labels and the
+# run trains on their refinement (a class both name, a box moved 0.8 of the way to the pair's detection, objects both
+# find); each refinement starts again from the given labels. null is the paper. README "Why these defaults".
+refine_every: 5 # null (paper) | epochs
 noise_rate: 0.2 # r_hat
 # ramp_epochs: T_k. Unset here so it defaults to half of --epochs (the paper's 150 of 300).
 sel_box: 0.05 # lambda_box in l_sel (select_combine: sum; max-rank needs no lambda)

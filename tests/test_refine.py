@@ -393,10 +393,24 @@ def test_refine_every_bad_keys():
         with pytest.raises(ValueError, match="refine_"):
             CoTeachConfig(**bad)
     with pytest.raises(ValueError, match="needs refine_every"):
-        CoTeachConfig(refine_start=3)
-    with pytest.raises(ValueError, match="co-teaching pair"):
-        CoTeachConfig(refine_every=2, coteach_mode="none")
+        CoTeachConfig(refine_every=None, refine_start=3)
     assert CoTeachConfig(refine_every=2.0, refine_start=4).refine_every == 2
+    assert CoTeachConfig().refine_every == 5 and CoTeachConfig(refine_start=3).refine_start == 3  # the default: 5
+
+
+def test_refine_every_flag_default_and_off(tiny_demo):
+    """``--refine-every`` gives the config's default (5) unless set; ``off`` beats a hyp's value (the paper's rows)."""
+    from yolov5_coteach.cli import get_args_parser, resolve_overrides
+    from yolov5_coteach.config import CoTeachConfig, split_overrides
+
+    def cfg(*flags):
+        args = get_args_parser().parse_args(["--data", str(tiny_demo), *flags])
+        return CoTeachConfig(**split_overrides(resolve_overrides(args))[1])
+
+    assert cfg().refine_every == 5 and cfg("--refine-every", "3").refine_every == 3
+    assert cfg("--refine-every", "off").refine_every is None and cfg("--refine-every", "none").refine_every is None
+    with pytest.raises(SystemExit):
+        get_args_parser().parse_args(["--data", str(tiny_demo), "--refine-every", "0.5"])
 
 
 NEUTRAL = ["mosaic=0.0", "fliplr=0.0", "hsv_h=0.0", "hsv_s=0.0", "hsv_v=0.0", "translate=0.0", "scale=0.0",

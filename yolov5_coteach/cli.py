@@ -154,10 +154,11 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--refine-warm", type=int, choices=(0, 1), default=0,
                    help="with --refine-rounds: each new pair starts from the previous round's last.pt / last_g.pt "
                         "(f from f, g from g) instead of from scratch; the round's --epochs are then extra training")
-    p.add_argument("--refine-every", type=int, default=None, metavar="K",
+    p.add_argument("--refine-every", type=_epochs_or_off, default=None, metavar="K",
                    help="beyond the paper: within one run, both EMA models review the given train labels every K "
-                        "epochs and their refinement (relabel, rebox, add) is what the run trains on until the next "
-                        "(in memory; refine/review_e<E>.csv per refinement); default off")
+                        "epochs from T_k on, and their refinement (relabel, rebox, add) is what the run trains on "
+                        "until the next (in memory; refine/review_e<E>.csv per refinement); default 5, 'off' trains on "
+                        "the labels as given (the paper)")
     p.add_argument("--refine-start", type=int, default=None, metavar="E",
                    help="with --refine-every: the first refinement after E epochs (default: T_k, --ramp-epochs)")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="any other Ultralytics train key")
@@ -231,7 +232,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
     ov.update({k: None for k in ("missed_conf", "mine_conf", "mine_pool", "select_memory", "relabel_conf",
-                                 "rebox_conf", "extent_iou", "extent_memory")
+                                 "rebox_conf", "extent_iou", "extent_memory", "refine_every")
                if flags[k] == OFF})  # 'off' beats a hyp's value
     if args.exist_ok:
         ov["exist_ok"] = True

@@ -166,8 +166,9 @@ class CoTeachConfig:
             keeps what the pair agrees on. Costs one augmentation-free pass of both models over the train split per
             epoch. ``last.pt`` carries the candidates and their streaks (``--resume`` goes on from them);
             single-process only (no DDP).
-        refine_every, refine_start: beyond the paper (issue 12), off (``None``) by default: the in-run form of
-            ``--refine-rounds``. At the start of epoch ``refine_start + 1`` (None: T_k, when the forget rate reaches
+        refine_every, refine_start: beyond the paper (issue 12), every 5 epochs by default since session 43
+            (``None`` turns it off: the paper, the labels as given for the whole run; pairs only, plain training and
+            ``soft`` never refine): the in-run form of ``--refine-rounds``. At the start of epoch ``refine_start + 1`` (None: T_k, when the forget rate reaches
             r̂) and every ``refine_every`` epochs after it, both EMA models review the train split's *given* labels
             (``review.build_review``, written to ``refine/review_e<E>.csv``, E the epochs done), and the review's
             refinement (``refine.RefineConfig`` defaults: relabel, move to the pair's detection, add) replaces the
@@ -249,8 +250,8 @@ class CoTeachConfig:
     mutual_where: str = "all"  # mutual learning's class terms: all anchors | background (off this model's positives)
     review: bool = True  # pairs: write review.csv (every train box's verdict, confident unlabelled detections) at the end
     review_conf: float = 0.5  # review queue: confidence both models need for an unlabelled detection to be listed
-    refine_every: int | None = None  # in-run refinement: the pair's refined labels replace the given ones every this
-    #                                  many epochs (off: None)
+    refine_every: int | None = 5  # in-run refinement: the pair's refined labels replace the given ones every this
+    #                               many epochs (off: None; pairs only)
     refine_start: int | None = None  # ... first after this many epochs; None: T_k (ramp_epochs)
     soft_min_score: float = 0.1  # soft mode: auto labels whose best class score is below this are not targets
     noise_log: str = "auto"  # noise.json of injected noise: 'auto' (found next to the train images), 'none', or a path
@@ -366,9 +367,6 @@ class CoTeachConfig:
                 setattr(self, key, int(v))
         if self.refine_start is not None and self.refine_every is None:
             raise ValueError("coteach key 'refine_start' needs refine_every (how often to refine), got None")
-        if self.refine_every is not None and self.coteach_mode not in ("per-object", "per-image"):
-            raise ValueError(f"coteach key 'refine_every' needs a co-teaching pair (per-object or per-image): its "
-                             f"refinement is the pair's review, got coteach_mode {self.coteach_mode}")
         if not 0.0 < float(self.extent_conf) < 1.0:
             raise ValueError(f"coteach key 'extent_conf' must be in (0, 1), got {self.extent_conf}")
         if self.extent_memory is not None:

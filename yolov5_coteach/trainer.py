@@ -401,7 +401,8 @@ class CoTeachTrainer(DetectionTrainer):
                                                                                     IgnoreRegionDataset):
             raise ValueError("coteach key 'mine_pool' needs a detection dataset, got "
                              f"{type(self.train_loader.dataset).__name__}")
-        if self.coteach.refine_every is not None and not isinstance(self.train_loader.dataset, IgnoreRegionDataset):
+        if (self.coteach.refine_every is not None and self.has_peer
+                and not isinstance(self.train_loader.dataset, IgnoreRegionDataset)):
             raise ValueError("coteach key 'refine_every' needs a detection dataset, got "
                              f"{type(self.train_loader.dataset).__name__}")
         if self._refined is not None:  # resumed: train on the refined labels last.pt carries until the next refinement
