@@ -31,7 +31,8 @@ RUNS = {
     # package's defaults are the class-median ranking, mining, class correction and --refine-every 5, issues 12 and
     # 15; --extra --select-balance median --mine-conf 0.5 --class-correct 1 --refine-every 5, appended after these,
     # measures them)
-    "per-image": ["--mode", "per-image", "--mine-conf", "off", "--class-correct", "0", "--refine-every", "off", *_PLAIN],
+    "per-image": ["--mode", "per-image", "--mine-conf", "off", "--class-correct", "0", "--refine-every", "off",
+                  *_PLAIN],
     "per-object/anchor": ["--mode", "per-object", "--select", "anchor", *_PAPER],
     "per-object/object": ["--mode", "per-object", "--select", "object", *_PAPER],
     "per-object/split": ["--mode", "per-object", "--select", "object", "--drop-terms", "split", *_PAPER],

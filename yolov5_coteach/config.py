@@ -168,8 +168,8 @@ class CoTeachConfig:
             single-process only (no DDP).
         refine_every, refine_start: beyond the paper (issue 12), every 5 epochs by default since session 43
             (``None`` turns it off: the paper, the labels as given for the whole run; pairs only, plain training and
-            ``soft`` never refine): the in-run form of ``--refine-rounds``. At the start of epoch ``refine_start + 1`` (None: T_k, when the forget rate reaches
-            r̂) and every ``refine_every`` epochs after it, both EMA models review the train split's *given* labels
+            ``soft`` never refine): the in-run form of ``--refine-rounds``. At the start of epoch ``refine_start + 1``
+            (None: T_k, when the forget rate reaches r̂) and every ``refine_every`` epochs after it, both EMA models review the train split's *given* labels
             (``review.build_review``, written to ``refine/review_e<E>.csv``, E the epochs done), and the review's
             refinement (``refine.RefineConfig`` defaults: relabel, move to the pair's detection, add) replaces the
             labels the run trains on (in memory; no label file changes) until the next refinement. Each refinement
