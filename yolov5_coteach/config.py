@@ -166,16 +166,16 @@ class CoTeachConfig:
             keeps what the pair agrees on. Costs one augmentation-free pass of both models over the train split per
             epoch. ``last.pt`` carries the candidates and their streaks (``--resume`` goes on from them);
             single-process only (no DDP).
-        refine_every, refine_start: beyond the paper (issue 12), every 5 epochs by default since session 43
-            (``None`` turns it off: the paper, the labels as given for the whole run; pairs only, plain training and
-            ``soft`` never refine): the in-run form of ``--refine-rounds``. At the start of epoch ``refine_start + 1``
-            (None: T_k, when the forget rate reaches r̂) and every ``refine_every`` epochs after it, both EMA models review the train split's *given* labels
-            (``review.build_review``, written to ``refine/review_e<E>.csv``, E the epochs done), and the review's
-            refinement (``refine.RefineConfig`` defaults: relabel, move to the pair's detection, add) replaces the
-            labels the run trains on (in memory; no label file changes) until the next refinement. Each refinement
-            starts from the given labels again, never from its own output, so an error is not carried forward. A
-            refined box keeps its box's selection memory. ``last.pt`` carries the refined labels (``--resume`` trains
-            on them). Under DDP rank 0 reviews and every rank trains on its refinement.
+        refine_every, refine_start: beyond the paper (issue 12), every 5 epochs by default since session 43 (``None``
+            turns it off: the paper, the labels as given for the whole run; pairs only, plain training and ``soft``
+            never refine): the in-run form of ``--refine-rounds``. At the start of epoch ``refine_start + 1`` (None:
+            T_k, when the forget rate reaches r̂) and every ``refine_every`` epochs after it, both EMA models review the
+            train split's *given* labels (``review.build_review``, written to ``refine/review_e<E>.csv``, E the epochs
+            done), and the review's refinement (``refine.RefineConfig`` defaults: relabel, move to the pair's detection,
+            add) replaces the labels the run trains on (in memory; no label file changes) until the next refinement.
+            Each refinement starts from the given labels again, never from its own output, so an error is not carried
+            forward. A refined box keeps its box's selection memory. ``last.pt`` carries the refined labels
+            (``--resume`` trains on them). Under DDP rank 0 reviews and every rank trains on its refinement.
         noise_rate: r̂, the estimated share of noisy positives (paper: 0.2).
         rate_cap: beyond the paper (issue 15): ``mixture`` caps each epoch's forget rate by the share of the high-loss
             mode of a 2-Gaussian mixture on the previous epoch's selection scores, and at 0 when the scores have no
