@@ -88,8 +88,8 @@ def table_rows(table: str, paper: str | None = None) -> list[Row]:
             Row("Data distillation", "tta", ["--mode", "none", *PAPER_TRAINING], paper=pm("Data distillation")),
             Row("Standard co-teaching", "pseudo", ["--mode", "per-image", *PAPER_METHOD], paper=pm("Standard co-teaching")),
             Row("Per-object co-teaching", "pseudo", ["--mode", "per-object", *PAPER_METHOD], paper=pm("Per-object co-teaching")),
-            # beyond the paper: the package's defaults (class-median ranking, mining of missed objects, the noisy-label
-            # loss gains; issues 12, 15), plain training beside them with the same gains
+            # beyond the paper: the package's defaults (class-median ranking, mining of missed objects, class correction,
+            # the in-run refinement; issues 12, 15), plain training beside them with the same training settings
             Row("Base (package defaults)", "pseudo", ["--mode", "none"]),
             Row("Per-object co-teaching (package defaults)", "pseudo", ["--mode", "per-object"]),
             Row("Base (ground truth)", "gt", ["--mode", "none", *PAPER_TRAINING], paper=pm("Base (ground truth)")),
