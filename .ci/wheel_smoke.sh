@@ -18,6 +18,7 @@ py="$venv/bin/python"
 "$venv/bin/pip" install -q "${install[@]}" "$work"/dist/*.whl
 mkdir "$work/empty" && cd "$work/empty"
 export YOLO_CONFIG_DIR="$work/cfg" YOLO_OFFLINE=1 YOLO_AUTOINSTALL=0 ULTRALYTICS_SKIP_REQUIREMENTS_CHECKS=1 HF_HUB_OFFLINE=1
+export MPLCONFIGDIR="$work/mpl" XDG_CACHE_HOME="$work/cache"  # nothing under the user's ~/.config or ~/.cache
 "$py" - <<'PY'
 import yolov5_coteach, pathlib
 assert "site-packages" in yolov5_coteach.__file__, yolov5_coteach.__file__  # the wheel, not the checkout

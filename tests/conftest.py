@@ -10,6 +10,11 @@ os.environ.setdefault("YOLO_AUTOINSTALL", "0")
 os.environ.setdefault("ULTRALYTICS_SKIP_REQUIREMENTS_CHECKS", "1")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("YOLO_VERBOSE", "False")
+# matplotlib's config and font cache, and onnxruntime's device id (~/.cache/Microsoft), go to a temp home too: the
+# tests write nothing under the user's ~/.config or ~/.cache
+_home = tempfile.mkdtemp(prefix="coteach_home_")
+os.environ.setdefault("MPLCONFIGDIR", os.path.join(_home, "matplotlib"))
+os.environ.setdefault("XDG_CACHE_HOME", os.path.join(_home, "cache"))
 
 import pytest  # noqa: E402
 import torch  # noqa: E402
