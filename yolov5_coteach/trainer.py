@@ -679,12 +679,7 @@ class CoTeachTrainer(DetectionTrainer):
         fitness_nan = self.fitness is not None and not np.isfinite(self.fitness)
         corrupted = RANK in {-1, 0} and (loss_nan or fitness_nan)
         reason = "Loss NaN/Inf" if loss_nan else "Fitness NaN/Inf"
-        if RANK != -1:
-            import torch.distributed as dist
-
-            flag = [corrupted if RANK == 0 else None]
-            dist.broadcast_object_list(flag, 0)
-            corrupted = flag[0]
+        corrupted = from_rank0(corrupted)  # every rank recovers, or none (the identity in one process)
         if not corrupted:
             return False
         if epoch == self.start_epoch:
