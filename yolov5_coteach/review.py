@@ -12,9 +12,10 @@ and ``score_*`` the larger of the two ranks of the class-centred scores (in [0, 
 box with no positive anchor has no score, is never trained on and is not counted as dropped, but ranks as most
 suspect; with ``select_memory`` ``memory_f`` / ``memory_g`` hold the running mean of the peer's training scores of the
 box — what that selection ranks — and ``score_*`` and the verdicts follow them), and each model's best-overlapping
-detection (class, confidence, IoU with the label, box): a suggested correction. ``fix_*`` is the label moved by the
-``agree`` gate of box correction (``correction.agreement_weights``, full strength, ``agree_margin`` of the run)
-toward the mean of both models' detections where both name the labelled class: ``fix_weight`` 0 where the models
+detection (class, confidence, IoU with the label, box): a suggested correction; where both name the labelled class,
+``det_iou_fg`` is the IoU of the two detections with each other (how well the pair agrees with itself there).
+``fix_*`` is the label moved by the ``agree`` gate of box correction (``correction.agreement_weights``, full strength,
+``agree_margin`` of the run) toward the mean of both models' detections where both name the labelled class: ``fix_weight`` 0 where the models
 fit the label, up to 1 where they agree with each other well away from it (a loose box). ``rebox_*`` is the box that
 ``--rebox-conf`` keeps a *dropped* label on (``correction.rebox_dropped`` on the two detections, at the run's
 ``rebox_conf``, 0.5 when it is off), given for every label the rule would accept, dropped or not; empty elsewhere.
@@ -48,7 +49,7 @@ from .selection import center_per_group, normalized_rank, scale_drops, strata_gr
 COLUMNS = ("kind", "image", "box", "cls", "cx", "cy", "w", "h", "score_f", "score_g", "judge_f", "judge_g",
            "memory_f", "memory_g",
            "dropped_f", "dropped_g", "det_cls_f", "det_conf_f", "det_iou_f", "det_cls_g", "det_conf_g", "det_iou_g",
-           "det_cx", "det_cy", "det_w", "det_h", "fix_cx", "fix_cy", "fix_w", "fix_h", "fix_weight",
+           "det_iou_fg", "det_cx", "det_cy", "det_w", "det_h", "fix_cx", "fix_cy", "fix_w", "fix_h", "fix_weight",
            "rebox_cx", "rebox_cy", "rebox_w", "rebox_h", "suspect")
 
 
@@ -277,6 +278,8 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
                             match[r] = d[r][k:k + 1, :4]
                         if best_box is None or float(d[r][k, 4]) > best_box[0]:
                             best_box = (float(d[r][k, 4]), d[r][k:k + 1, :4])
+                if len(match) == 2:  # how well the two models agree with each other on the labelled class
+                    rec["det_iou_fg"] = float(torchvision.ops.box_iou(match["f"], match["g"])[0, 0])
                 if best_box is not None:
                     bx = xyxy2xywh(letterbox_to_original(best_box[1], hw, ori, rp))[0].tolist()
                     rec.update(dict(zip(("det_cx", "det_cy", "det_w", "det_h"), bx)))
