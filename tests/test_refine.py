@@ -116,6 +116,39 @@ def test_box_to_the_detection_by_hand():
     assert get_args_parser().parse_args(["r.csv", "--out", "o"]).rebox_blend == 0.8  # the default since session 42
 
 
+def test_rebox_gates_by_hand():
+    """``rebox_gate``: ``box`` moves a label only where the two models' detections agree with each other (det_iou_fg)
+    better than either agrees with the label; ``class`` moves a class's labels only where its median such gap is
+    above 0 over at least ten labels; ``none`` (the default) moves whatever the detection rule takes."""
+    det = {"det_cx": 0.52, "det_cy": 0.5, "det_w": 0.12, "det_h": 0.2}
+    loose = [_label(f"images/train/l{i}.jpg", 0, 0, 0.5, **_seen(0, 0.6, 0.6, iou=0.55), **det, det_iou_fg=0.8)
+             for i in range(10)]  # class 0: the pair agrees with itself (0.8) far better than with the label (0.55)
+    noisy = [_label(f"images/train/n{i}.jpg", 0, 1, 0.5, **_seen(1, 0.6, 0.6, iou=0.6), **det, det_iou_fg=0.5)
+             for i in range(10)]  # class 1: each model errs its own way (0.5 with each other, 0.6 with the label)
+    odd = [_label("images/train/o.jpg", 0, 1, 0.5, **_seen(1, 0.6, 0.6, iou=0.6), **det, det_iou_fg=0.9),
+           _label("images/train/o.jpg", 1, 0, 0.5, **_seen(0, 0.6, 0.6, iou=0.6), **det)]  # no det_iou_fg: unknown
+    df = pd.read_csv(pd.io.common.StringIO(pd.DataFrame(loose + noisy + odd).to_csv(index=False)))
+    base = dict(class_conf=None, add_conf=None, rebox_blend=1.0, rebox_debias=False)
+    moved = lambda lab: sorted((k, i) for k, v in lab.items() for i, b in enumerate(v) if b[3] != 0.2)
+    lab, counts = refine_review(df, RefineConfig(**base))  # every label is in the rule's IoU band: all 22 move
+    assert counts["reboxed"] == 22
+    lab, counts = refine_review(df, RefineConfig(**base, rebox_gate="box"))
+    assert moved(lab) == sorted([(f"images/train/l{i}.jpg", 0) for i in range(10)] + [("images/train/o.jpg", 0)])
+    assert counts["reboxed"] == 11 and lab["images/train/l0.jpg"][0] == [0, 0.52, 0.5, 0.12, 0.2]
+    lab, counts = refine_review(df, RefineConfig(**base, rebox_gate="class"))  # class 0: median gap 0.25 over 10
+    # (the 11th class-0 label has no det_iou_fg: it does not count, but its class moves); class 1: median -0.1
+    assert moved(lab) == sorted([(f"images/train/l{i}.jpg", 0) for i in range(10)] + [("images/train/o.jpg", 1)])
+    lab, counts = refine_review(df.iloc[1:], RefineConfig(**base, rebox_gate="class"))  # class 0 with 9: too few
+    assert counts["reboxed"] == 0
+    with pytest.raises(ValueError, match="rebox_gate"):
+        RefineConfig(rebox_gate="peer")
+    from yolov5_coteach.config import REFINE_GATES
+    from yolov5_coteach.refine import REBOX_GATES, get_args_parser
+
+    assert REFINE_GATES == REBOX_GATES and RefineConfig().rebox_gate == "none"
+    assert get_args_parser().parse_args(["r.csv", "--out", "o", "--rebox-gate", "box"]).rebox_gate == "box"
+
+
 def test_the_pairs_size_offset_is_taken_out_of_a_moved_box():
     """rebox_debias: ten class-0 labels the pair agrees with (IoU 0.8, not moved) all drawn 1.2 x wider and 0.9 x
     as tall by the pair, and one loose label it moves; class 1 has too few labels for an offset."""
@@ -411,6 +444,10 @@ def test_refine_every_flag_default_and_off(tiny_demo):
     assert cfg("--refine-every", "off").refine_every is None and cfg("--refine-every", "none").refine_every is None
     with pytest.raises(SystemExit):
         get_args_parser().parse_args(["--data", str(tiny_demo), "--refine-every", "0.5"])
+    assert cfg().refine_gate == "none" and cfg("--refine-gate", "box").refine_gate == "box"
+    assert cfg("--set", "refine_gate=class").refine_gate == "class"
+    with pytest.raises(ValueError, match="refine_gate"):
+        cfg("--set", "refine_gate=peer")
 
 
 NEUTRAL = ["mosaic=0.0", "fliplr=0.0", "hsv_h=0.0", "hsv_s=0.0", "hsv_v=0.0", "translate=0.0", "scale=0.0",

@@ -161,6 +161,10 @@ def get_args_parser() -> argparse.ArgumentParser:
                         "the labels as given (the paper)")
     p.add_argument("--refine-start", type=int, default=None, metavar="E",
                    help="with --refine-every: the first refinement after E epochs (default: T_k, --ramp-epochs)")
+    p.add_argument("--refine-gate", choices=("none", "box", "class"), default=None,
+                   help="with --refine-every: which labels the refinement's box rule may move: none (any, the "
+                        "default), box (where the two models agree with each other better than with the label), "
+                        "class (classes whose labels the pair mostly sees that way)")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="any other Ultralytics train key")
     return p
 
@@ -228,7 +232,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "drop_rule": args.drop_rule, "box_gains": args.box_gains, "correct_gate": args.correct_gate,
         "select_judges": args.select_judges, "judge_epoch": args.judge_epoch, "select_memory": args.select_memory,
         "mutual": args.mutual, "mutual_where": args.mutual_where, "class_rates": args.class_rates,
-        "refine_every": args.refine_every, "refine_start": args.refine_start,
+        "refine_every": args.refine_every, "refine_start": args.refine_start, "refine_gate": args.refine_gate,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
     ov.update({k: None for k in ("missed_conf", "mine_conf", "mine_pool", "select_memory", "relabel_conf",

@@ -63,6 +63,7 @@ from .noise import write_text_atomic
 RULES = ("reclassed", "reboxed", "added", "removed")
 DEBIAS_MIN = 10  # labels of a class the pair must detect before its size offset is used (rebox_debias)
 REBOX_TO = ("fix", "detection")
+REBOX_GATES = ("none", "box", "class")
 
 
 @dataclass(frozen=True)
@@ -77,6 +78,7 @@ class RefineConfig:
     rebox_full: float | None = None
     rebox_debias: bool = True
     rebox_blend: float = 0.8
+    rebox_gate: str = "none"
     add_conf: float | None = 0.6
     remove_conf: float | None = None
     match_iou: float = 0.5
@@ -87,6 +89,8 @@ class RefineConfig:
             v = getattr(self, k)
             if v is not None and not 0.0 < float(v) <= 1.0:
                 raise ValueError(f"refine: {k} must be in (0, 1] or None, got {v}")
+        if self.rebox_gate not in REBOX_GATES:
+            raise ValueError(f"refine: rebox_gate must be one of {REBOX_GATES}, got {self.rebox_gate!r}")
         if self.rebox_to not in REBOX_TO:
             raise ValueError(f"refine: rebox_to must be one of {REBOX_TO}, got {self.rebox_to!r}")
         lo, hi = (float(v) for v in self.rebox_iou)
@@ -108,7 +112,8 @@ def _flag(v) -> bool:
     return str(v).strip().lower() in ("true", "1", "1.0")
 
 
-def refine_box(row: dict, cfg: RefineConfig, offsets: dict | None = None) -> tuple[list | None, tuple[str, ...]]:
+def refine_box(row: dict, cfg: RefineConfig, offsets: dict | None = None, movable: set | None = None
+               ) -> tuple[list | None, tuple[str, ...]]:
     """The refined label of one review ``label`` row: ``[cls, cx, cy, w, h]`` or None (removed), and the rules applied.
 
     Examples:
@@ -139,12 +144,63 @@ def refine_box(row: dict, cfg: RefineConfig, offsets: dict | None = None) -> tup
                 and int(_num(cf)) != c and min(seen.values()) >= cfg.class_conf):
             c = int(_num(cf))
             done.append("reclassed")
-    if cfg.rebox:
+    if cfg.rebox and may_move(row, cfg, movable):
         fix = detection_rebox(row, cfg, offsets) if cfg.rebox_to == "detection" else agree_rebox(row, cfg)
         if fix is not None and fix[2] > 0 and fix[3] > 0:
             box = fix
             done.append("reboxed")
     return [c, *box], tuple(done)
+
+
+def self_agreement(row: dict) -> float:
+    """How much better the pair agrees with itself on a label than with the label: ``det_iou_fg`` (the IoU of the two
+    models' detections of the labelled class with each other) minus the larger of their IoUs with the label; NaN where
+    the two do not both detect the labelled class there.
+
+    Examples:
+        >>> round(self_agreement({"det_iou_f": .6, "det_iou_g": .55, "det_iou_fg": .9}), 3)  # they agree: a loose box
+        0.3
+        >>> round(self_agreement({"det_iou_f": .6, "det_iou_g": .55, "det_iou_fg": .4}), 3)  # each errs its own way
+        -0.2
+        >>> self_agreement({"det_iou_f": .6, "det_iou_g": .55})
+        nan
+    """
+    fg = row.get("det_iou_fg")
+    fg = float("nan") if fg is None or fg == "" else float(fg)
+    return fg - max(_num(row.get("det_iou_f")), _num(row.get("det_iou_g")))
+
+
+def movable_classes(rows: list[dict], cfg: RefineConfig) -> set[int]:
+    """``rebox_gate="class"``: the classes whose labels the pair sees more alike than the labels: the median of
+    ``self_agreement`` over the labels both models detect as their class (the detection rule's gates, any IoU from
+    ``rebox_iou[0]`` up) is above 0, over at least ``DEBIAS_MIN`` such labels.
+
+    Examples:
+        >>> row = {"cls": 0, "det_cls_f": 0, "det_conf_f": .5, "det_iou_f": .6, "det_cls_g": 0, "det_conf_g": .5,
+        ...        "det_iou_g": .6, "det_iou_fg": .9}
+        >>> rows = [row] * 6 + [{**row, "cls": 1, "det_cls_f": 1, "det_cls_g": 1, "det_iou_fg": .5}] * 12
+        >>> sorted(movable_classes(rows + [{**row, "det_iou_fg": .5}] * 5, RefineConfig()))  # class 0: 6 of 11
+        [0]
+        >>> sorted(movable_classes(rows, RefineConfig()))  # class 0 has only 6 such labels
+        []
+    """
+    gaps: dict[int, list] = {}
+    for row in rows:
+        g = self_agreement(row)
+        if not np.isnan(g) and _detects_its_class(row, cfg):
+            gaps.setdefault(int(row["cls"]), []).append(g)
+    return {c for c, v in gaps.items() if len(v) >= DEBIAS_MIN and float(np.median(v)) > 0}
+
+
+def may_move(row: dict, cfg: RefineConfig, movable: set | None = None) -> bool:
+    """Whether ``rebox_gate`` lets the box rule move this label: always under ``none``; under ``box`` where the two
+    models agree with each other better than with the label (``self_agreement`` > 0); under ``class`` where its class
+    is in ``movable`` (``movable_classes``)."""
+    if cfg.rebox_gate == "box":
+        return self_agreement(row) > 0
+    if cfg.rebox_gate == "class":
+        return movable is not None and int(row["cls"]) in movable
+    return True
 
 
 def agree_rebox(row: dict, cfg: RefineConfig) -> list | None:
@@ -319,9 +375,10 @@ def refine_with_sources(review, cfg: RefineConfig = RefineConfig(), offsets: dic
     lab = _label_rows(review)
     if offsets is None:
         offsets = _offsets_of(lab, cfg)
+    movable = movable_classes(lab, cfg) if cfg.rebox and cfg.rebox_gate == "class" else None
     for row in lab:
         counts["labels_in"] += 1
-        new, done = refine_box(row, cfg, offsets)
+        new, done = refine_box(row, cfg, offsets, movable)
         for k in done:
             counts[k] += 1
         box = clip_xywh(new[1:]) if new is not None else None
@@ -515,6 +572,10 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--rebox-debias", type=int, choices=(0, 1), default=int(d.rebox_debias),
                    help="'detection' rule: take the pair's per-class size offset against the labels out of a moved "
                         "box (1, the default since session 40) or keep the raw detection (0)")
+    p.add_argument("--rebox-gate", choices=REBOX_GATES, default=d.rebox_gate,
+                   help="which labels the box rule may move: none (any it takes, the default), box (where the two "
+                        "models' detections agree with each other better than with the label), class (classes whose "
+                        "median such gap is above 0)")
     p.add_argument("--add-conf", type=_gate, default=d.add_conf, help="add confident unlabelled detections, or 'off'")
     p.add_argument("--remove-conf", type=_gate, default=d.remove_conf,
                    help="remove boxes both drop and neither detects at this confidence (default off)")
@@ -525,7 +586,8 @@ def main(args: argparse.Namespace) -> Path:
     """Write the dataset, print its yaml and the counts."""
     cfg = RefineConfig(class_conf=args.class_conf, rebox=bool(args.rebox), rebox_conf=args.rebox_conf,
                        rebox_to=args.rebox_to, rebox_iou=tuple(args.rebox_iou), rebox_full=args.rebox_full,
-                       rebox_blend=args.rebox_blend, rebox_debias=bool(args.rebox_debias), add_conf=args.add_conf,
+                       rebox_blend=args.rebox_blend, rebox_debias=bool(args.rebox_debias), rebox_gate=args.rebox_gate,
+                       add_conf=args.add_conf,
                        remove_conf=args.remove_conf)
     y, counts = refine_run(args.csv, args.out, cfg, data=args.data)
     print(json.dumps(counts))

@@ -901,7 +901,7 @@ def review_and_refine(trainer: CoTeachTrainer) -> tuple[dict, dict]:
     finally:
         for m, t in zip(models, modes):
             m.train(t)
-    review, cfg = pd.read_csv(out), RefineConfig()
+    review, cfg = pd.read_csv(out), RefineConfig(rebox_gate=trainer.coteach.refine_gate)
     offsets = review_size_offsets(review, cfg)
     labels, sources, counts = refine_with_sources(review, cfg, offsets)
     root = Path(trainer.data.get("path") or ".")
