@@ -188,6 +188,13 @@ def test_the_in_run_log_names_each_offset():
     assert _offsets_line({0: (1.0512, 1.06), 2: (0.8, 1.25)}, {"names": names}) == \
         "size offsets w x h: car 1.051x1.06, sign 0.8x1.25"
     assert _offsets_line({}, {"names": names}) == "size offsets w x h: none"
+    from yolov5_coteach.trainer import _gate_line
+
+    assert _gate_line(RefineConfig(), None, {"names": names}) == ""
+    assert _gate_line(RefineConfig(rebox_gate="class"), {2, 0}, {"names": names}) == \
+        "; boxes may move (gate class): car, sign"
+    assert _gate_line(RefineConfig(rebox_gate="class"), set(), {"names": names}).endswith("no class")
+    assert "agrees with itself" in _gate_line(RefineConfig(rebox_gate="box"), None, {"names": names})
 
 
 def test_bad_input():
@@ -218,6 +225,10 @@ def test_refined_dataset_from_a_run(coteach_run, tiny_demo, tmp_path):
     y, counts = refine_run(t.save_dir / "review.csv", out)  # the dataset from the run's args.yaml
     meta = json.loads((out / "refine.json").read_text())
     assert meta["counts"]["images"] == 16 and meta["settings"]["class_conf"] == 0.5
+    assert "movable_classes" not in meta  # only the class gate writes them
+    refine_run(t.save_dir / "review.csv", tmp_path / "gated", RefineConfig(rebox_gate="class"))
+    gated = json.loads((tmp_path / "gated" / "refine.json").read_text())
+    assert gated["settings"]["rebox_gate"] == "class" and gated["movable_classes"] == []  # a 2-epoch pair sees nothing
     n_in = sum(len(f.read_text().split("\n")) - 1 for f in (root / "labels" / "train").glob("*.txt"))
     assert counts["labels_in"] == n_in
     written = sorted((out / "labels" / "train").glob("*.txt"))

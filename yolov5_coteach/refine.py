@@ -298,6 +298,12 @@ def review_size_offsets(review, cfg: RefineConfig = RefineConfig()) -> dict[int,
     return _offsets_of(_label_rows(review), cfg)
 
 
+def review_movable_classes(review, cfg: RefineConfig = RefineConfig()) -> set[int] | None:
+    """The classes ``cfg``'s ``rebox_gate="class"`` lets the box rule move over a review queue's labels
+    (``movable_classes``); None where the gate is not ``class`` (or the box rule is off)."""
+    return movable_classes(_label_rows(review), cfg) if cfg.rebox and cfg.rebox_gate == "class" else None
+
+
 def offsets_by_name(offsets: dict, names: dict) -> dict[str, dict[str, float]]:
     """Size offsets keyed by class name, rounded for ``refine.json`` and the log: ``{name: {"w": .., "h": ..}}``.
 
@@ -346,13 +352,14 @@ def refine_review(review, cfg: RefineConfig = RefineConfig()) -> tuple[dict[str,
     return labels, counts
 
 
-def refine_with_sources(review, cfg: RefineConfig = RefineConfig(), offsets: dict | None = None
-                        ) -> tuple[dict[str, list], dict[str, list], dict[str, int]]:
+def refine_with_sources(review, cfg: RefineConfig = RefineConfig(), offsets: dict | None = None,
+                        movable: set | None = None) -> tuple[dict[str, list], dict[str, list], dict[str, int]]:
     """``refine_review`` plus, per image, the source of each refined box: the label's row in the image's label file
     (the review's ``box``), or −1 for an added box. A removed (or clipped-away) label leaves no row, so the sources
     are what ties a refined box to its original (the in-run refinement keeps each box's selection memory by it).
     ``offsets`` are the pair's size offsets to take out of a moved box, ``review_size_offsets`` when None (a caller
-    that reports them computes them once and passes them in).
+    that reports them computes them once and passes them in); ``movable`` likewise the classes the ``class`` gate
+    lets move (``review_movable_classes`` when None).
 
     Examples:
         >>> import pandas as pd
@@ -375,7 +382,8 @@ def refine_with_sources(review, cfg: RefineConfig = RefineConfig(), offsets: dic
     lab = _label_rows(review)
     if offsets is None:
         offsets = _offsets_of(lab, cfg)
-    movable = movable_classes(lab, cfg) if cfg.rebox and cfg.rebox_gate == "class" else None
+    if movable is None and cfg.rebox and cfg.rebox_gate == "class":
+        movable = movable_classes(lab, cfg)
     for row in lab:
         counts["labels_in"] += 1
         new, done = refine_box(row, cfg, offsets, movable)
@@ -455,7 +463,7 @@ def prune_stale(out: Path, written: set[Path]) -> int:
 
 
 def write_refined(labels: dict[str, list], data: dict, out: str | Path, counts: dict, cfg: RefineConfig,
-                  source: str = "", offsets: dict | None = None) -> Path:
+                  source: str = "", offsets: dict | None = None, movable: set | None = None) -> Path:
     """Write the refined dataset (module docstring) and return its ``data.yaml``.
 
     Args:
@@ -467,6 +475,8 @@ def write_refined(labels: dict[str, list], data: dict, out: str | Path, counts: 
         source (str): The review it came from, for ``refine.json``.
         offsets (dict): The size offsets the box rule took out (``review_size_offsets``), written to ``refine.json``
             by class name as ``size_offsets`` (the pair's detection over the label, per class: its size bias).
+        movable (set): The classes ``rebox_gate="class"`` let the box rule move (``review_movable_classes``), written
+            by name as ``movable_classes``; None (not written) under the other gates.
     """
     import yaml
 
@@ -510,6 +520,7 @@ def write_refined(labels: dict[str, list], data: dict, out: str | Path, counts: 
     write_text_atomic(out / "data.yaml", yaml.safe_dump(y, sort_keys=False))
     meta = {"source": source, "complete": True, "settings": asdict(cfg),
             "size_offsets": offsets_by_name(offsets or {}, names),
+            **({} if movable is None else {"movable_classes": [str(names.get(c, c)) for c in sorted(movable)]}),
             "counts": {**counts, "images": len(files), "images_not_in_review": unknown, "stale_files_removed": stale}}
     write_text_atomic(out / "refine.json", json.dumps(meta, indent=1))
     return out / "data.yaml"
@@ -537,9 +548,10 @@ def refine_run(review_csv: str | Path, out: str | Path, cfg: RefineConfig = Refi
 
         data = check_det_dataset(str(resolve_config(str(data), "data")))
     review = pd.read_csv(review_csv)
-    offsets = review_size_offsets(review, cfg)
-    labels, _, counts = refine_with_sources(review, cfg, offsets)
-    return write_refined(labels, data, out, counts, cfg, source=str(review_csv), offsets=offsets), counts
+    offsets, movable = review_size_offsets(review, cfg), review_movable_classes(review, cfg)
+    labels, _, counts = refine_with_sources(review, cfg, offsets, movable)
+    return write_refined(labels, data, out, counts, cfg, source=str(review_csv), offsets=offsets,
+                         movable=movable), counts
 
 
 def _gate(v: str) -> float | None:
@@ -591,7 +603,10 @@ def main(args: argparse.Namespace) -> Path:
                        remove_conf=args.remove_conf)
     y, counts = refine_run(args.csv, args.out, cfg, data=args.data)
     print(json.dumps(counts))
-    offsets = json.loads((Path(args.out) / "refine.json").read_text())["size_offsets"]
+    meta = json.loads((Path(args.out) / "refine.json").read_text())
+    offsets = meta["size_offsets"]
+    if "movable_classes" in meta:
+        print("classes whose boxes may move (--rebox-gate class):", ", ".join(meta["movable_classes"]) or "none")
     print("size offsets taken out (the pair's detection / label, per class):", json.dumps(offsets) if offsets else "none")
     print(y)
     return y
