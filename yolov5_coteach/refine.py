@@ -30,7 +30,12 @@ with the two models' *agreement* standing in for one teacher's confidence. Each 
   the class that both models detect as that class at the rule's gates (at least ``DEBIAS_MIN`` labels; else no
   offset). Random label noise (a loose edge moved either way) averages out over a class, a detector's bias does not:
   the pair trained on loose boxes may draw every sign 12 % too large, and a box moved onto that would teach the bias
-  to the next epochs. The offset keeps the labels' mean size per class and the pair's object-by-object extent;
+  to the next epochs. The offset keeps the labels' mean size per class and the pair's object-by-object extent.
+  ``rebox_gate`` decides which labels the box rule may move at all: ``none`` (any it takes), ``box`` (only where
+  the two models' detections agree with each other better than either agrees with the label: ``det_iou_fg`` above
+  both ``det_iou_*``) or ``class`` (only the classes where that holds for most labels: the median of the gap over
+  the labels both models detect as their class is above 0). Where labels are good, the pair's two detections differ
+  from each other at least as much as from the label, so a class whose median gap is at or below 0 is left alone;
 - **add** (``add_conf``): a confident unlabelled detection of the review (both models, the same class, IoU ≥ 0.5
   between them, no label at IoU ≥ 0.3) whose mean confidence is ≥ ``add_conf`` becomes a label;
 - **remove** (``remove_conf``): a box that *both* models' selections drop and that neither model detects at
