@@ -263,12 +263,13 @@ def test_refine_rounds_train_a_second_pair(tiny_demo, tmp_path):
     args = ["--data", str(tiny_demo), "--project", str(tmp_path), "--cfg", "yolov5n.yaml", "--imgsz", "64",
             "--batch-size", "8", "--device", "cpu", "--workers", "0", "--no-plots", "--noise-rate", "0.3",
             "--ramp-epochs", "1", "--epochs", "1", "--name", "r", "--refine-rounds", "1"]
-    t = main(get_args_parser().parse_args(args))
+    t = main(get_args_parser().parse_args([*args, "--refine-gate", "class"]))
     assert t.save_dir == tmp_path / "r-refined1" and t.best.is_file() and t.best_g.is_file()
     refined = tmp_path / "r" / "refined"
     assert yaml.safe_load((t.save_dir / "args.yaml").read_text())["data"] == str(refined / "data.yaml")
     meta = json.loads((refined / "refine.json").read_text())
     assert meta["source"] == str(tmp_path / "r" / "review.csv") and meta["counts"]["images"] == 16
+    assert meta["settings"]["rebox_gate"] == "class" and "movable_classes" in meta  # the run's gate
     assert (t.save_dir / "review.csv").is_file()  # the second pair has its own queue: a third round could follow
     assert [r["save_dir"] for r in t.rounds] == [str(tmp_path / "r"), str(t.save_dir)]  # each round's own summary
     assert t.rounds[-1]["f"] == t.metrics and "g" in t.rounds[0]

@@ -266,13 +266,14 @@ def refine_round(trainer, overrides: dict, r: int, base: str, warm: bool = False
     dir, ``refined/``), and a new pair trained on them with the same settings as ``{base}-refined{r}`` (``base``:
     the first round's folder name). ``warm``: the new pair starts from the finished pair's ``last.pt`` (f) and
     ``last_g.pt`` (g), each model from itself, so the two stay as different as they have become."""
-    from .refine import refine_run
+    from .refine import RefineConfig, refine_run
     from .trainer import CoTeachTrainer
 
     review = Path(trainer.save_dir) / "review.csv"
     if not review.is_file():
         raise FileNotFoundError(f"--refine-rounds: {review} was not written (review: false, or the review failed)")
-    y, counts = refine_run(review, Path(trainer.save_dir) / "refined", data=trainer.data)
+    cfg = RefineConfig(rebox_gate=trainer.coteach.refine_gate)  # the run's gate, as its in-run refinement uses
+    y, counts = refine_run(review, Path(trainer.save_dir) / "refined", cfg, data=trainer.data)
     print(f"refined labels ({', '.join(f'{k} {v}' for k, v in counts.items())}): {y}")
     ov = {**overrides, "data": str(y), "name": f"{base}-refined{r}"}
     if warm:
