@@ -191,9 +191,11 @@ def test_the_in_run_log_names_each_offset():
     from yolov5_coteach.trainer import _gate_line
 
     assert _gate_line(RefineConfig(), None, {"names": names}) == ""
-    assert _gate_line(RefineConfig(rebox_gate="class"), {2, 0}, {"names": names}) == \
-        "; boxes may move (gate class): car, sign"
-    assert _gate_line(RefineConfig(rebox_gate="class"), set(), {"names": names}).endswith("no class")
+    assert _gate_line(RefineConfig(rebox_gate="class"), {0: 1.0, 1: 0.0, 2: 1.0}, {"names": names}) == (
+        "; boxes may move (gate class): car, sign")
+    assert _gate_line(RefineConfig(rebox_gate="class"), {1: 0.0}, {"names": names}).endswith("no class")
+    assert _gate_line(RefineConfig(rebox_gate="spread"), {0: 0.7123, 2: 0.65}, {"names": names}) == (
+        "; boxes may move (gate spread) under IoU car 0.712, sign 0.65")
     assert "agrees with itself" in _gate_line(RefineConfig(rebox_gate="box"), None, {"names": names})
 
 

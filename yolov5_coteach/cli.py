@@ -161,10 +161,11 @@ def get_args_parser() -> argparse.ArgumentParser:
                         "the labels as given (the paper)")
     p.add_argument("--refine-start", type=int, default=None, metavar="E",
                    help="with --refine-every: the first refinement after E epochs (default: T_k, --ramp-epochs)")
-    p.add_argument("--refine-gate", choices=("none", "box", "class"), default=None,
+    p.add_argument("--refine-gate", choices=("none", "box", "class", "spread"), default=None,
                    help="with --refine-every: which labels the refinement's box rule may move: none (any, the "
                         "default), box (where the two models agree with each other better than with the label), "
-                        "class (classes whose labels the pair mostly sees that way)")
+                        "class (classes whose labels the pair mostly sees that way), spread (labels the pair "
+                        "disagrees with more than its two models disagree with each other on 90%% of the class)")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="any other Ultralytics train key")
     return p
 

@@ -34,7 +34,7 @@ AGREE_DEFAULTS = {"agree": (0.0, 0.2), "agree-median": (0.0, 0.2), "agree-frozen
 SELECT_JUDGES = ("none", "max")
 BOX_GAINS = ("noisy", "ultralytics")
 MUTUAL_WHERE = ("all", "background")
-REFINE_GATES = ("none", "box", "class")  # refine.REBOX_GATES (refine is not imported here: it needs numpy)
+REFINE_GATES = ("none", "box", "class", "spread")  # refine.REBOX_GATES (refine is not imported here: it needs numpy)
 EXTENT_CLASSES = ("any", "other")
 CLASS_RATES = ("none", "confidence")
 BOX_TERMS = ("box", "dfl")  # where the object is: dropped together under drop_terms=split
@@ -179,7 +179,9 @@ class CoTeachConfig:
             (``--resume`` trains on them). Under DDP rank 0 reviews and every rank trains on its refinement.
         refine_gate: which labels the in-run refinement's box rule may move (``refine.RefineConfig.rebox_gate``):
             ``none`` (any the rule takes), ``box`` (only where the two models' detections agree with each other
-            better than with the label) or ``class`` (only classes whose median such gap is above 0).
+            better than with the label), ``class`` (only classes whose median such gap is above 0) or ``spread``
+            (only labels the pair disagrees with more than its two models disagree with each other on 90 % of the
+            class's objects).
         noise_rate: r̂, the estimated share of noisy positives (paper: 0.2).
         rate_cap: beyond the paper (issue 15): ``mixture`` caps each epoch's forget rate by the share of the high-loss
             mode of a 2-Gaussian mixture on the previous epoch's selection scores, and at 0 when the scores have no
@@ -257,7 +259,7 @@ class CoTeachConfig:
     refine_every: int | None = 5  # in-run refinement: the pair's refined labels replace the given ones every this
     #                               many epochs (off: None; pairs only)
     refine_start: int | None = None  # ... first after this many epochs; None: T_k (ramp_epochs)
-    refine_gate: str = "none"  # ... which labels its box rule may move: none (any) | box | class
+    refine_gate: str = "none"  # ... which labels its box rule may move: none (any) | box | class | spread
     soft_min_score: float = 0.1  # soft mode: auto labels whose best class score is below this are not targets
     noise_log: str = "auto"  # noise.json of injected noise: 'auto' (found next to the train images), 'none', or a path
 

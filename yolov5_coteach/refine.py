@@ -35,7 +35,10 @@ with the two models' *agreement* standing in for one teacher's confidence. Each 
   the two models' detections agree with each other better than either agrees with the label: ``det_iou_fg`` above
   both ``det_iou_*``) or ``class`` (only the classes where that holds for most labels: the median of the gap over
   the labels both models detect as their class is above 0). Where labels are good, the pair's two detections differ
-  from each other at least as much as from the label, so a class whose median gap is at or below 0 is left alone;
+  from each other at least as much as from the label, so a class whose median gap is at or below 0 is left alone.
+  ``spread`` moves a label only where its IoU with the pair is under the 10th percentile of the two models' IoU
+  with each other over the class (``gate_floors``): the pair's own spread per class is the yardstick of a label
+  worth moving;
 - **add** (``add_conf``): a confident unlabelled detection of the review (both models, the same class, IoU ≥ 0.5
   between them, no label at IoU ≥ 0.3) whose mean confidence is ≥ ``add_conf`` becomes a label;
 - **remove** (``remove_conf``): a box that *both* models' selections drop and that neither model detects at
@@ -68,7 +71,8 @@ from .noise import write_text_atomic
 RULES = ("reclassed", "reboxed", "added", "removed")
 DEBIAS_MIN = 10  # labels of a class the pair must detect before its size offset is used (rebox_debias)
 REBOX_TO = ("fix", "detection")
-REBOX_GATES = ("none", "box", "class")
+REBOX_GATES = ("none", "box", "class", "spread")
+SPREAD_QUANTILE = 0.1  # rebox_gate="spread": the quantile of the pair's own IoUs (det_iou_fg) a label must fall under
 
 
 @dataclass(frozen=True)
@@ -117,7 +121,7 @@ def _flag(v) -> bool:
     return str(v).strip().lower() in ("true", "1", "1.0")
 
 
-def refine_box(row: dict, cfg: RefineConfig, offsets: dict | None = None, movable: set | None = None
+def refine_box(row: dict, cfg: RefineConfig, offsets: dict | None = None, floors: dict | None = None
                ) -> tuple[list | None, tuple[str, ...]]:
     """The refined label of one review ``label`` row: ``[cls, cx, cy, w, h]`` or None (removed), and the rules applied.
 
@@ -149,7 +153,7 @@ def refine_box(row: dict, cfg: RefineConfig, offsets: dict | None = None, movabl
                 and int(_num(cf)) != c and min(seen.values()) >= cfg.class_conf):
             c = int(_num(cf))
             done.append("reclassed")
-    if cfg.rebox and may_move(row, cfg, movable):
+    if cfg.rebox and may_move(row, cfg, floors):
         fix = detection_rebox(row, cfg, offsets) if cfg.rebox_to == "detection" else agree_rebox(row, cfg)
         if fix is not None and fix[2] > 0 and fix[3] > 0:
             box = fix
@@ -175,36 +179,51 @@ def self_agreement(row: dict) -> float:
     return fg - max(_num(row.get("det_iou_f")), _num(row.get("det_iou_g")))
 
 
-def movable_classes(rows: list[dict], cfg: RefineConfig) -> set[int]:
-    """``rebox_gate="class"``: the classes whose labels the pair sees more alike than the labels: the median of
-    ``self_agreement`` over the labels both models detect as their class (the detection rule's gates, any IoU from
-    ``rebox_iou[0]`` up) is above 0, over at least ``DEBIAS_MIN`` such labels.
+def gate_floors(rows: list[dict], cfg: RefineConfig) -> dict[int, float] | None:
+    """Per class, the IoU with the pair under which ``rebox_gate`` lets the box rule move a label (``may_move``),
+    over the labels both models detect as their class (the detection rule's gates, any IoU from ``rebox_iou[0]``
+    up) that have a ``det_iou_fg``; a class with fewer than ``DEBIAS_MIN`` such labels is left out (nothing of it
+    moves). None under ``none`` and ``box`` (no per-class state).
+
+    - ``class``: 1.0 (any label the rule takes) for the classes where the median of ``self_agreement`` is above 0,
+      the pair agreeing with itself better than with most labels; 0.0 (none) for the others;
+    - ``spread``: the ``SPREAD_QUANTILE`` quantile of ``det_iou_fg``, the pair's own spread: a label moves only where
+      it disagrees with the pair more than the two models disagree with each other on 90 % of the class's objects.
 
     Examples:
         >>> row = {"cls": 0, "det_cls_f": 0, "det_conf_f": .5, "det_iou_f": .6, "det_cls_g": 0, "det_conf_g": .5,
         ...        "det_iou_g": .6, "det_iou_fg": .9}
         >>> rows = [row] * 6 + [{**row, "cls": 1, "det_cls_f": 1, "det_cls_g": 1, "det_iou_fg": .5}] * 12
-        >>> sorted(movable_classes(rows + [{**row, "det_iou_fg": .5}] * 5, RefineConfig()))  # class 0: 6 of 11
-        [0]
-        >>> sorted(movable_classes(rows, RefineConfig()))  # class 0 has only 6 such labels
-        []
+        >>> gate_floors(rows + [{**row, "det_iou_fg": .5}] * 5, RefineConfig(rebox_gate="class"))  # 0: 6 of 11
+        {0: 1.0, 1: 0.0}
+        >>> gate_floors(rows, RefineConfig(rebox_gate="class"))  # class 0 has only 6 such labels
+        {1: 0.0}
+        >>> fg = [{**row, "det_iou_fg": v / 20} for v in range(1, 21)]  # 0.05 ... 1.0
+        >>> {c: round(v, 3) for c, v in gate_floors(fg, RefineConfig(rebox_gate="spread")).items()}
+        {0: 0.145}
     """
-    gaps: dict[int, list] = {}
+    if cfg.rebox_gate not in ("class", "spread"):
+        return None
+    seen: dict[int, list] = {}
     for row in rows:
         g = self_agreement(row)
         if not np.isnan(g) and _detects_its_class(row, cfg):
-            gaps.setdefault(int(row["cls"]), []).append(g)
-    return {c for c, v in gaps.items() if len(v) >= DEBIAS_MIN and float(np.median(v)) > 0}
+            seen.setdefault(int(row["cls"]), []).append((g, _num(row.get("det_iou_fg"))))
+    seen = {c: np.array(v) for c, v in sorted(seen.items()) if len(v) >= DEBIAS_MIN}
+    if cfg.rebox_gate == "class":
+        return {c: 1.0 if float(np.median(v[:, 0])) > 0 else 0.0 for c, v in seen.items()}
+    return {c: float(np.quantile(v[:, 1], SPREAD_QUANTILE)) for c, v in seen.items()}
 
 
-def may_move(row: dict, cfg: RefineConfig, movable: set | None = None) -> bool:
+def may_move(row: dict, cfg: RefineConfig, floors: dict | None = None) -> bool:
     """Whether ``rebox_gate`` lets the box rule move this label: always under ``none``; under ``box`` where the two
-    models agree with each other better than with the label (``self_agreement`` > 0); under ``class`` where its class
-    is in ``movable`` (``movable_classes``)."""
+    models agree with each other better than with the label (``self_agreement`` > 0); under ``class`` and
+    ``spread`` where the label's larger IoU with the two detections is under its class's floor (``gate_floors``)."""
     if cfg.rebox_gate == "box":
         return self_agreement(row) > 0
-    if cfg.rebox_gate == "class":
-        return movable is not None and int(row["cls"]) in movable
+    if cfg.rebox_gate in ("class", "spread"):
+        c = int(row["cls"])
+        return bool(floors) and c in floors and max(_num(row.get("det_iou_f")), _num(row.get("det_iou_g"))) < floors[c]
     return True
 
 
@@ -303,10 +322,9 @@ def review_size_offsets(review, cfg: RefineConfig = RefineConfig()) -> dict[int,
     return _offsets_of(_label_rows(review), cfg)
 
 
-def review_movable_classes(review, cfg: RefineConfig = RefineConfig()) -> set[int] | None:
-    """The classes ``cfg``'s ``rebox_gate="class"`` lets the box rule move over a review queue's labels
-    (``movable_classes``); None where the gate is not ``class`` (or the box rule is off)."""
-    return movable_classes(_label_rows(review), cfg) if cfg.rebox and cfg.rebox_gate == "class" else None
+def review_gate_floors(review, cfg: RefineConfig = RefineConfig()) -> dict[int, float] | None:
+    """``gate_floors`` over a review queue's labels; None where the gate has none (or the box rule is off)."""
+    return gate_floors(_label_rows(review), cfg) if cfg.rebox else None
 
 
 def offsets_by_name(offsets: dict, names: dict) -> dict[str, dict[str, float]]:
@@ -358,13 +376,13 @@ def refine_review(review, cfg: RefineConfig = RefineConfig()) -> tuple[dict[str,
 
 
 def refine_with_sources(review, cfg: RefineConfig = RefineConfig(), offsets: dict | None = None,
-                        movable: set | None = None) -> tuple[dict[str, list], dict[str, list], dict[str, int]]:
+                        floors: dict | None = None) -> tuple[dict[str, list], dict[str, list], dict[str, int]]:
     """``refine_review`` plus, per image, the source of each refined box: the label's row in the image's label file
     (the review's ``box``), or −1 for an added box. A removed (or clipped-away) label leaves no row, so the sources
     are what ties a refined box to its original (the in-run refinement keeps each box's selection memory by it).
     ``offsets`` are the pair's size offsets to take out of a moved box, ``review_size_offsets`` when None (a caller
-    that reports them computes them once and passes them in); ``movable`` likewise the classes the ``class`` gate
-    lets move (``review_movable_classes`` when None).
+    that reports them computes them once and passes them in); ``floors`` likewise the gate's per-class floors
+    (``review_gate_floors`` when None).
 
     Examples:
         >>> import pandas as pd
@@ -387,11 +405,11 @@ def refine_with_sources(review, cfg: RefineConfig = RefineConfig(), offsets: dic
     lab = _label_rows(review)
     if offsets is None:
         offsets = _offsets_of(lab, cfg)
-    if movable is None and cfg.rebox and cfg.rebox_gate == "class":
-        movable = movable_classes(lab, cfg)
+    if floors is None and cfg.rebox:
+        floors = gate_floors(lab, cfg)
     for row in lab:
         counts["labels_in"] += 1
-        new, done = refine_box(row, cfg, offsets, movable)
+        new, done = refine_box(row, cfg, offsets, floors)
         for k in done:
             counts[k] += 1
         box = clip_xywh(new[1:]) if new is not None else None
@@ -468,7 +486,7 @@ def prune_stale(out: Path, written: set[Path]) -> int:
 
 
 def write_refined(labels: dict[str, list], data: dict, out: str | Path, counts: dict, cfg: RefineConfig,
-                  source: str = "", offsets: dict | None = None, movable: set | None = None) -> Path:
+                  source: str = "", offsets: dict | None = None, floors: dict | None = None) -> Path:
     """Write the refined dataset (module docstring) and return its ``data.yaml``.
 
     Args:
@@ -480,8 +498,8 @@ def write_refined(labels: dict[str, list], data: dict, out: str | Path, counts: 
         source (str): The review it came from, for ``refine.json``.
         offsets (dict): The size offsets the box rule took out (``review_size_offsets``), written to ``refine.json``
             by class name as ``size_offsets`` (the pair's detection over the label, per class: its size bias).
-        movable (set): The classes ``rebox_gate="class"`` let the box rule move (``review_movable_classes``), written
-            by name as ``movable_classes``; None (not written) under the other gates.
+        floors (dict): The gate's per-class floors (``review_gate_floors``), written by class name as
+            ``gate_floors``; None (not written) under the gates without them.
     """
     import yaml
 
@@ -525,7 +543,7 @@ def write_refined(labels: dict[str, list], data: dict, out: str | Path, counts: 
     write_text_atomic(out / "data.yaml", yaml.safe_dump(y, sort_keys=False))
     meta = {"source": source, "complete": True, "settings": asdict(cfg),
             "size_offsets": offsets_by_name(offsets or {}, names),
-            **({} if movable is None else {"movable_classes": [str(names.get(c, c)) for c in sorted(movable)]}),
+            **({} if floors is None else {"gate_floors": {str(names.get(c, c)): round(v, 3) for c, v in floors.items()}}),
             "counts": {**counts, "images": len(files), "images_not_in_review": unknown, "stale_files_removed": stale}}
     write_text_atomic(out / "refine.json", json.dumps(meta, indent=1))
     return out / "data.yaml"
@@ -553,10 +571,10 @@ def refine_run(review_csv: str | Path, out: str | Path, cfg: RefineConfig = Refi
 
         data = check_det_dataset(str(resolve_config(str(data), "data")))
     review = pd.read_csv(review_csv)
-    offsets, movable = review_size_offsets(review, cfg), review_movable_classes(review, cfg)
-    labels, _, counts = refine_with_sources(review, cfg, offsets, movable)
+    offsets, floors = review_size_offsets(review, cfg), review_gate_floors(review, cfg)
+    labels, _, counts = refine_with_sources(review, cfg, offsets, floors)
     return write_refined(labels, data, out, counts, cfg, source=str(review_csv), offsets=offsets,
-                         movable=movable), counts
+                         floors=floors), counts
 
 
 def _gate(v: str) -> float | None:
@@ -592,7 +610,8 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--rebox-gate", choices=REBOX_GATES, default=d.rebox_gate,
                    help="which labels the box rule may move: none (any it takes, the default), box (where the two "
                         "models' detections agree with each other better than with the label), class (classes whose "
-                        "median such gap is above 0)")
+                        "median such gap is above 0), spread (labels the pair disagrees with more than its two models "
+                        "disagree with each other on 90%% of the class's objects)")
     p.add_argument("--add-conf", type=_gate, default=d.add_conf, help="add confident unlabelled detections, or 'off'")
     p.add_argument("--remove-conf", type=_gate, default=d.remove_conf,
                    help="remove boxes both drop and neither detects at this confidence (default off)")
@@ -610,8 +629,9 @@ def main(args: argparse.Namespace) -> Path:
     print(json.dumps(counts))
     meta = json.loads((Path(args.out) / "refine.json").read_text())
     offsets = meta["size_offsets"]
-    if "movable_classes" in meta:
-        print("classes whose boxes may move (--rebox-gate class):", ", ".join(meta["movable_classes"]) or "none")
+    if "gate_floors" in meta:
+        print(f"--rebox-gate {args.rebox_gate}: a label moves where its IoU with the pair is under (per class; "
+              f"a class left out moves nothing):", json.dumps(meta["gate_floors"]))
     print("size offsets taken out (the pair's detection / label, per class):", json.dumps(offsets) if offsets else "none")
     print(y)
     return y

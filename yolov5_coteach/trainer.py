@@ -39,7 +39,7 @@ from .ignore_regions import IgnoreRegionDataset, points_in_regions, split_ignore
 from .memory import split_box_ids, trainer_memory
 from .soft import SoftLabelDataset, split_soft_scores
 from .resources import find_config
-from .refine import (RefineConfig, offsets_by_name, refine_due, refine_with_sources, review_movable_classes,
+from .refine import (RefineConfig, offsets_by_name, refine_due, refine_with_sources, review_gate_floors,
                      review_size_offsets)
 from .review import build_review, image_key
 from .instrument import NoiseProbe, find_noise_log, selection_quality
@@ -903,8 +903,8 @@ def review_and_refine(trainer: CoTeachTrainer) -> tuple[dict, dict]:
         for m, t in zip(models, modes):
             m.train(t)
     review, cfg = pd.read_csv(out), RefineConfig(rebox_gate=trainer.coteach.refine_gate)
-    offsets, movable = review_size_offsets(review, cfg), review_movable_classes(review, cfg)
-    labels, sources, counts = refine_with_sources(review, cfg, offsets, movable)
+    offsets, floors = review_size_offsets(review, cfg), review_gate_floors(review, cfg)
+    labels, sources, counts = refine_with_sources(review, cfg, offsets, floors)
     root = Path(trainer.data.get("path") or ".")
     refined = {}
     for lb in train_ds.labels:
@@ -914,20 +914,24 @@ def review_and_refine(trainer: CoTeachTrainer) -> tuple[dict, dict]:
             refined[lb["im_file"]] = (rows, torch.tensor(sources[key], dtype=torch.long))
     LOGGER.info(f"co-teaching: labels refined after epoch {trainer.epoch} from {out.name} "
                 f"({', '.join(f'{k} {v}' for k, v in counts.items())}; {_offsets_line(offsets, trainer.data)}"
-                f"{_gate_line(cfg, movable, trainer.data)}); "
+                f"{_gate_line(cfg, floors, trainer.data)}); "
                 f"training on them from now on")
     return refined, counts
 
 
-def _gate_line(cfg: RefineConfig, movable: set | None, data: dict) -> str:
-    """The ``refine_gate`` part of the log line: ``; boxes may move (gate class): car, sign`` (empty without a gate)."""
+def _gate_line(cfg: RefineConfig, floors: dict | None, data: dict) -> str:
+    """The ``refine_gate`` part of the log line (empty without a gate): ``; boxes may move (gate class): car, sign``,
+    or under ``spread`` each class's floor, ``; boxes may move (gate spread) under IoU car 0.71, sign 0.7``."""
     if cfg.rebox_gate == "none" or not cfg.rebox:
         return ""
-    if movable is None:
+    if floors is None:
         return f"; boxes may move (gate {cfg.rebox_gate}): where the pair agrees with itself better than with the label"
     names = {int(k): v for k, v in (data.get("names") or {}).items()}
-    return (f"; boxes may move (gate class): "
-            f"{', '.join(str(names.get(c, c)) for c in sorted(movable)) or 'no class'}")
+    if cfg.rebox_gate == "class":
+        return (f"; boxes may move (gate class): "
+                f"{', '.join(str(names.get(c, c)) for c, v in floors.items() if v > 0) or 'no class'}")
+    return (f"; boxes may move (gate spread) under IoU "
+            f"{', '.join(f'{names.get(c, c)} {round(v, 3)}' for c, v in floors.items()) or 'no class'}")
 
 
 def _offsets_line(offsets: dict, data: dict) -> str:
