@@ -142,6 +142,9 @@ def test_rebox_gates_by_hand():
     assert counts["reboxed"] == 0
     with pytest.raises(ValueError, match="rebox_gate"):
         RefineConfig(rebox_gate="peer")
+    with pytest.raises(ValueError, match="det_iou_fg"):  # an older review queue: the gates cannot read it
+        refine_review(df.drop(columns=["det_iou_fg"]), RefineConfig(rebox_gate="spread"))
+    assert refine_review(df.drop(columns=["det_iou_fg"]), RefineConfig(**base))[1]["reboxed"] == 22
     from yolov5_coteach.config import REFINE_GATES
     from yolov5_coteach.refine import REBOX_GATES, get_args_parser
 

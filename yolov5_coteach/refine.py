@@ -399,6 +399,9 @@ def refine_with_sources(review, cfg: RefineConfig = RefineConfig(), offsets: dic
     missing = {"kind", "image", "box", "cls", "cx", "cy", "w", "h"} - set(review.columns)
     if missing:
         raise ValueError(f"refine: not a review queue (columns {sorted(missing)} missing)")
+    if cfg.rebox and cfg.rebox_gate != "none" and "det_iou_fg" not in review.columns:
+        raise ValueError(f"refine: rebox_gate {cfg.rebox_gate!r} needs the review's det_iou_fg column, which review "
+                         f"queues written before it was added lack; write the review again or use rebox_gate 'none'")
     counts = {"labels_in": 0, "labels_out": 0, **dict.fromkeys(RULES, 0)}
     out: dict[str, list] = {}
     src: dict[str, list] = {}
@@ -543,7 +546,8 @@ def write_refined(labels: dict[str, list], data: dict, out: str | Path, counts: 
     write_text_atomic(out / "data.yaml", yaml.safe_dump(y, sort_keys=False))
     meta = {"source": source, "complete": True, "settings": asdict(cfg),
             "size_offsets": offsets_by_name(offsets or {}, names),
-            **({} if floors is None else {"gate_floors": {str(names.get(c, c)): round(v, 3) for c, v in floors.items()}}),
+            **({} if floors is None else
+               {"gate_floors": {str(names.get(c, c)): round(v, 3) for c, v in floors.items()}}),
             "counts": {**counts, "images": len(files), "images_not_in_review": unknown, "stale_files_removed": stale}}
     write_text_atomic(out / "refine.json", json.dumps(meta, indent=1))
     return out / "data.yaml"
@@ -623,8 +627,7 @@ def main(args: argparse.Namespace) -> Path:
     cfg = RefineConfig(class_conf=args.class_conf, rebox=bool(args.rebox), rebox_conf=args.rebox_conf,
                        rebox_to=args.rebox_to, rebox_iou=tuple(args.rebox_iou), rebox_full=args.rebox_full,
                        rebox_blend=args.rebox_blend, rebox_debias=bool(args.rebox_debias), rebox_gate=args.rebox_gate,
-                       add_conf=args.add_conf,
-                       remove_conf=args.remove_conf)
+                       add_conf=args.add_conf, remove_conf=args.remove_conf)
     y, counts = refine_run(args.csv, args.out, cfg, data=args.data)
     print(json.dumps(counts))
     meta = json.loads((Path(args.out) / "refine.json").read_text())

@@ -15,8 +15,8 @@ box — what that selection ranks — and ``score_*`` and the verdicts follow th
 detection (class, confidence, IoU with the label, box): a suggested correction; where both name the labelled class,
 ``det_iou_fg`` is the IoU of the two detections with each other (how well the pair agrees with itself there).
 ``fix_*`` is the label moved by the ``agree`` gate of box correction (``correction.agreement_weights``, full strength,
-``agree_margin`` of the run) toward the mean of both models' detections where both name the labelled class: ``fix_weight`` 0 where the models
-fit the label, up to 1 where they agree with each other well away from it (a loose box). ``rebox_*`` is the box that
+``agree_margin`` of the run) toward the mean of both models' detections where both name the labelled class:
+``fix_weight`` 0 where the models fit the label, up to 1 where they agree with each other well away from it (a loose box). ``rebox_*`` is the box that
 ``--rebox-conf`` keeps a *dropped* label on (``correction.rebox_dropped`` on the two detections, at the run's
 ``rebox_conf``, 0.5 when it is off), given for every label the rule would accept, dropped or not; empty elsewhere.
 It also lists every *confident unlabelled detection*: both models detect the same class there (confidence ≥
