@@ -230,10 +230,10 @@ def test_refined_dataset_from_a_run(coteach_run, tiny_demo, tmp_path):
     y, counts = refine_run(t.save_dir / "review.csv", out)  # the dataset from the run's args.yaml
     meta = json.loads((out / "refine.json").read_text())
     assert meta["counts"]["images"] == 16 and meta["settings"]["class_conf"] == 0.5
-    assert "movable_classes" not in meta  # only the class gate writes them
+    assert "gate_floors" not in meta  # only the class and spread gates write them
     refine_run(t.save_dir / "review.csv", tmp_path / "gated", RefineConfig(rebox_gate="class"))
     gated = json.loads((tmp_path / "gated" / "refine.json").read_text())
-    assert gated["settings"]["rebox_gate"] == "class" and gated["movable_classes"] == []  # a 2-epoch pair sees nothing
+    assert gated["settings"]["rebox_gate"] == "class" and gated["gate_floors"] == {}  # a 2-epoch pair sees nothing
     n_in = sum(len(f.read_text().split("\n")) - 1 for f in (root / "labels" / "train").glob("*.txt"))
     assert counts["labels_in"] == n_in
     written = sorted((out / "labels" / "train").glob("*.txt"))
@@ -274,7 +274,7 @@ def test_refine_rounds_train_a_second_pair(tiny_demo, tmp_path):
     assert yaml.safe_load((t.save_dir / "args.yaml").read_text())["data"] == str(refined / "data.yaml")
     meta = json.loads((refined / "refine.json").read_text())
     assert meta["source"] == str(tmp_path / "r" / "review.csv") and meta["counts"]["images"] == 16
-    assert meta["settings"]["rebox_gate"] == "class" and "movable_classes" in meta  # the run's gate
+    assert meta["settings"]["rebox_gate"] == "class" and "gate_floors" in meta  # the run's gate
     assert (t.save_dir / "review.csv").is_file()  # the second pair has its own queue: a third round could follow
     assert [r["save_dir"] for r in t.rounds] == [str(tmp_path / "r"), str(t.save_dir)]  # each round's own summary
     assert t.rounds[-1]["f"] == t.metrics and "g" in t.rounds[0]
@@ -474,8 +474,8 @@ NEUTRAL = ["mosaic=0.0", "fliplr=0.0", "hsv_h=0.0", "hsv_s=0.0", "hsv_v=0.0", "t
 def _changing(real):
     """A refinement that changes every image (a 2-epoch pair detects nothing, so the real rules change nothing): the
     real one, then each image's first box takes the next class and a box is added."""
-    def refine(review, cfg, offsets=None):
-        labels, src, counts = real(review, cfg, offsets)
+    def refine(review, cfg, offsets=None, floors=None):
+        labels, src, counts = real(review, cfg, offsets, floors)
         for k in labels:
             if labels[k]:
                 labels[k][0] = [(labels[k][0][0] + 1) % 3, *labels[k][0][1:]]
