@@ -140,6 +140,15 @@ def test_rebox_gates_by_hand():
     assert moved(lab) == sorted([(f"images/train/l{i}.jpg", 0) for i in range(10)] + [("images/train/o.jpg", 1)])
     lab, counts = refine_review(df.iloc[1:], RefineConfig(**base, rebox_gate="class"))  # class 0 with 9: too few
     assert counts["reboxed"] == 0
+    # spread: class 0's pair IoUs are all 0.8, so its floor is 0.8 and its labels (IoU 0.55 and 0.6) move; class 1's
+    # are 0.5 ten times and 0.9 once: its 10th percentile, 0.5, is under its labels' 0.6, so none of class 1 moves
+    lab, counts = refine_review(df, RefineConfig(**base, rebox_gate="spread"))
+    assert moved(lab) == sorted([(f"images/train/l{i}.jpg", 0) for i in range(10)] + [("images/train/o.jpg", 1)])
+    from yolov5_coteach.refine import _label_rows, gate_floors
+
+    assert gate_floors(_label_rows(df), RefineConfig(rebox_gate="spread")) == {0: pytest.approx(0.8),
+                                                                              1: pytest.approx(0.5)}
+    assert gate_floors(_label_rows(df), RefineConfig(rebox_gate="box")) is None
     with pytest.raises(ValueError, match="rebox_gate"):
         RefineConfig(rebox_gate="peer")
     with pytest.raises(ValueError, match="det_iou_fg"):  # an older review queue: the gates cannot read it
@@ -463,6 +472,7 @@ def test_refine_every_flag_default_and_off(tiny_demo):
         get_args_parser().parse_args(["--data", str(tiny_demo), "--refine-every", "0.5"])
     assert cfg().refine_gate == "none" and cfg("--refine-gate", "box").refine_gate == "box"
     assert cfg("--set", "refine_gate=class").refine_gate == "class"
+    assert cfg("--refine-gate", "spread").refine_gate == "spread"
     with pytest.raises(ValueError, match="refine_gate"):
         cfg("--set", "refine_gate=peer")
 

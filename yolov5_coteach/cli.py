@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from .config import REFINE_GATES
 from .offline import offline_env
 from .resources import resolve_config
 
@@ -161,7 +162,7 @@ def get_args_parser() -> argparse.ArgumentParser:
                         "the labels as given (the paper)")
     p.add_argument("--refine-start", type=int, default=None, metavar="E",
                    help="with --refine-every: the first refinement after E epochs (default: T_k, --ramp-epochs)")
-    p.add_argument("--refine-gate", choices=("none", "box", "class", "spread"), default=None,
+    p.add_argument("--refine-gate", choices=REFINE_GATES, default=None,
                    help="with --refine-every: which labels the refinement's box rule may move: none (any, the "
                         "default), box (where the two models agree with each other better than with the label), "
                         "class (classes whose labels the pair mostly sees that way), spread (labels the pair "

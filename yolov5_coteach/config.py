@@ -34,7 +34,7 @@ AGREE_DEFAULTS = {"agree": (0.0, 0.2), "agree-median": (0.0, 0.2), "agree-frozen
 SELECT_JUDGES = ("none", "max")
 BOX_GAINS = ("noisy", "ultralytics")
 MUTUAL_WHERE = ("all", "background")
-REFINE_GATES = ("none", "box", "class", "spread")  # refine.REBOX_GATES (refine is not imported here: it needs numpy)
+REFINE_GATES = ("none", "box", "class", "spread")  # refine_gate, i.e. refine.RefineConfig.rebox_gate
 EXTENT_CLASSES = ("any", "other")
 CLASS_RATES = ("none", "confidence")
 BOX_TERMS = ("box", "dfl")  # where the object is: dropped together under drop_terms=split

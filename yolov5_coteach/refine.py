@@ -66,12 +66,13 @@ from pathlib import Path
 
 import numpy as np
 
+from .config import REFINE_GATES
 from .noise import write_text_atomic
 
 RULES = ("reclassed", "reboxed", "added", "removed")
 DEBIAS_MIN = 10  # labels of a class the pair must detect before its size offset is used (rebox_debias)
 REBOX_TO = ("fix", "detection")
-REBOX_GATES = ("none", "box", "class", "spread")
+REBOX_GATES = REFINE_GATES  # one list: the coteach key refine_gate is this rebox_gate
 SPREAD_QUANTILE = 0.1  # rebox_gate="spread": the quantile of the pair's own IoUs (det_iou_fg) a label must fall under
 
 
