@@ -167,6 +167,9 @@ def get_args_parser() -> argparse.ArgumentParser:
                         "default), box (where the two models agree with each other better than with the label), "
                         "class (classes whose labels the pair mostly sees that way), spread (labels the pair "
                         "disagrees with more than its two models disagree with each other on 90%% of the class)")
+    p.add_argument("--refine-recall", type=_conf_or_off, default=None, metavar="R",
+                   help="with --refine-every: the box rule moves a class's labels only where the pair finds at least "
+                        "this share of them (a class it has not learned keeps its labels); default off")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="any other Ultralytics train key")
     return p
 
@@ -235,10 +238,11 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "select_judges": args.select_judges, "judge_epoch": args.judge_epoch, "select_memory": args.select_memory,
         "mutual": args.mutual, "mutual_where": args.mutual_where, "class_rates": args.class_rates,
         "refine_every": args.refine_every, "refine_start": args.refine_start, "refine_gate": args.refine_gate,
+        "refine_recall": args.refine_recall,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
     ov.update({k: None for k in ("missed_conf", "mine_conf", "mine_pool", "select_memory", "relabel_conf",
-                                 "rebox_conf", "extent_iou", "extent_memory", "refine_every")
+                                 "rebox_conf", "extent_iou", "extent_memory", "refine_every", "refine_recall")
                if flags[k] == OFF})  # 'off' beats a hyp's value
     if args.exist_ok:
         ov["exist_ok"] = True
@@ -268,13 +272,13 @@ def refine_round(trainer, overrides: dict, r: int, base: str, warm: bool = False
     dir, ``refined/``), and a new pair trained on them with the same settings as ``{base}-refined{r}`` (``base``:
     the first round's folder name). ``warm``: the new pair starts from the finished pair's ``last.pt`` (f) and
     ``last_g.pt`` (g), each model from itself, so the two stay as different as they have become."""
-    from .refine import RefineConfig, refine_run
+    from .refine import refine_run
     from .trainer import CoTeachTrainer
 
     review = Path(trainer.save_dir) / "review.csv"
     if not review.is_file():
         raise FileNotFoundError(f"--refine-rounds: {review} was not written (review: false, or the review failed)")
-    cfg = RefineConfig(rebox_gate=trainer.coteach.refine_gate)  # the run's gate, as its in-run refinement uses
+    cfg = trainer.coteach.refine_config()  # the run's gates, as its in-run refinement uses them
     y, counts = refine_run(review, Path(trainer.save_dir) / "refined", cfg, data=trainer.data)
     print(f"refined labels ({', '.join(f'{k} {v}' for k, v in counts.items())}): {y}")
     ov = {**overrides, "data": str(y), "name": f"{base}-refined{r}"}

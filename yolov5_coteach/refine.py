@@ -38,7 +38,8 @@ with the two models' *agreement* standing in for one teacher's confidence. Each 
   from each other at least as much as from the label, so a class whose median gap is at or below 0 is left alone.
   ``spread`` moves a label only where its IoU with the pair is under the 10th percentile of the two models' IoU
   with each other over the class (``gate_floors``): the pair's own spread per class is the yardstick of a label
-  worth moving;
+  worth moving. With ``rebox_recall`` (any gate) a class's labels move only where the pair finds at least that share
+  of them (``known_classes``): a class the pair has not learned yet keeps its labels;
 - **add** (``add_conf``): a confident unlabelled detection of the review (both models, the same class, IoU ≥ 0.5
   between them, no label at IoU ≥ 0.3) whose mean confidence is ≥ ``add_conf`` becomes a label;
 - **remove** (``remove_conf``): a box that *both* models' selections drop and that neither model detects at
@@ -74,6 +75,7 @@ DEBIAS_MIN = 10  # labels of a class the pair must detect before its size offset
 REBOX_TO = ("fix", "detection")
 REBOX_GATES = REFINE_GATES  # one list: the coteach key refine_gate is this rebox_gate
 SPREAD_QUANTILE = 0.1  # rebox_gate="spread": the quantile of the pair's own IoUs (det_iou_fg) a label must fall under
+ANY_IOU = 1.01  # a floor no IoU reaches: the gate lets any label of the class move
 
 
 @dataclass(frozen=True)
@@ -89,13 +91,15 @@ class RefineConfig:
     rebox_debias: bool = True
     rebox_blend: float = 0.8
     rebox_gate: str = "none"
+    rebox_recall: float | None = None
     add_conf: float | None = 0.6
     remove_conf: float | None = None
     match_iou: float = 0.5
 
     def __post_init__(self):
         """Gates are confidences / IoUs in (0, 1]."""
-        for k in ("class_conf", "rebox_conf", "rebox_full", "rebox_blend", "add_conf", "remove_conf", "match_iou"):
+        for k in ("class_conf", "rebox_conf", "rebox_full", "rebox_blend", "rebox_recall", "add_conf", "remove_conf",
+                  "match_iou"):
             v = getattr(self, k)
             if v is not None and not 0.0 < float(v) <= 1.0:
                 raise ValueError(f"refine: {k} must be in (0, 1] or None, got {v}")
@@ -184,7 +188,9 @@ def gate_floors(rows: list[dict], cfg: RefineConfig) -> dict[int, float] | None:
     """Per class, the IoU with the pair under which ``rebox_gate`` lets the box rule move a label (``may_move``),
     over the labels both models detect as their class (the detection rule's gates, any IoU from ``rebox_iou[0]``
     up) that have a ``det_iou_fg``; a class with fewer than ``DEBIAS_MIN`` such labels is left out (nothing of it
-    moves). None under ``none`` and ``box`` (no per-class state).
+    moves). None under ``none`` and ``box`` (no per-class state) unless ``rebox_recall`` is set: then every class the
+    pair has not learned (``known_classes``) gets 0.0 (none of it moves), and under ``none`` / ``box`` the others
+    ``ANY_IOU`` (any label the rule takes).
 
     - ``class``: 1.0 (any label the rule takes) for the classes where the median of ``self_agreement`` is above 0,
       the pair agreeing with itself better than with most labels; 0.0 (none) for the others;
@@ -203,8 +209,9 @@ def gate_floors(rows: list[dict], cfg: RefineConfig) -> dict[int, float] | None:
         >>> {c: round(v, 3) for c, v in gate_floors(fg, RefineConfig(rebox_gate="spread")).items()}
         {0: 0.145}
     """
+    known = known_classes(rows, cfg)
     if cfg.rebox_gate not in ("class", "spread"):
-        return None
+        return None if known is None else {c: ANY_IOU if ok else 0.0 for c, ok in known.items()}
     seen: dict[int, list] = {}
     for row in rows:
         g = self_agreement(row)
@@ -212,17 +219,48 @@ def gate_floors(rows: list[dict], cfg: RefineConfig) -> dict[int, float] | None:
             seen.setdefault(int(row["cls"]), []).append((g, _num(row.get("det_iou_fg"))))
     seen = {c: np.array(v) for c, v in sorted(seen.items()) if len(v) >= DEBIAS_MIN}
     if cfg.rebox_gate == "class":
-        return {c: 1.0 if float(np.median(v[:, 0])) > 0 else 0.0 for c, v in seen.items()}
-    return {c: float(np.quantile(v[:, 1], SPREAD_QUANTILE)) for c, v in seen.items()}
+        floors = {c: 1.0 if float(np.median(v[:, 0])) > 0 else 0.0 for c, v in seen.items()}
+    else:
+        floors = {c: float(np.quantile(v[:, 1], SPREAD_QUANTILE)) for c, v in seen.items()}
+    return floors if known is None else {c: v if known.get(c) else 0.0 for c, v in floors.items()}
+
+
+def known_classes(rows: list[dict], cfg: RefineConfig) -> dict[int, bool] | None:
+    """``rebox_recall``: per class, whether the pair finds at least that share of the class's labels (both models
+    detect the class on the label at the detection rule's gates, ``_detects_its_class``); None when unset.
+
+    A pair that finds a quarter of a class's labels has not learned the class, and its boxes of the few it finds are
+    no better than the labels: on the demo's mix the pair finds 0 %, 2 % and 23 % of the persons at its three
+    reviews (cars and signs 54–72 %), and the persons it moves go from IoU 0.81 with their clean box to 0.66.
+
+    Examples:
+        >>> row = {"cls": 0, "det_cls_f": 0, "det_conf_f": .5, "det_iou_f": .6, "det_cls_g": 0, "det_conf_g": .5,
+        ...        "det_iou_g": .6}
+        >>> rows = [row] * 3 + [{**row, "det_conf_g": .0}] + [{**row, "cls": 1, "det_cls_f": 1, "det_cls_g": 1}]
+        >>> rows += [{**row, "cls": 1, "det_iou_f": .0}] * 3  # class 1: 1 of 4 labels found
+        >>> known_classes(rows, RefineConfig(rebox_recall=0.5))  # class 0: 3 of 4
+        {0: True, 1: False}
+        >>> known_classes(rows, RefineConfig()) is None
+        True
+    """
+    if cfg.rebox_recall is None:
+        return None
+    count: dict[int, list] = {}
+    for row in rows:
+        n = count.setdefault(int(row["cls"]), [0, 0])
+        n[0] += 1
+        n[1] += _detects_its_class(row, cfg)
+    return {c: found >= float(cfg.rebox_recall) * n for c, (n, found) in sorted(count.items())}
 
 
 def may_move(row: dict, cfg: RefineConfig, floors: dict | None = None) -> bool:
     """Whether ``rebox_gate`` lets the box rule move this label: always under ``none``; under ``box`` where the two
     models agree with each other better than with the label (``self_agreement`` > 0); under ``class`` and
-    ``spread`` where the label's larger IoU with the two detections is under its class's floor (``gate_floors``)."""
-    if cfg.rebox_gate == "box":
-        return self_agreement(row) > 0
-    if cfg.rebox_gate in ("class", "spread"):
+    ``spread`` where the label's larger IoU with the two detections is under its class's floor (``gate_floors``);
+    with ``rebox_recall``, in any case only in a class the pair has learned (its floor is 0.0 otherwise)."""
+    if cfg.rebox_gate == "box" and not self_agreement(row) > 0:
+        return False
+    if cfg.rebox_gate in ("class", "spread") or cfg.rebox_recall is not None:
         c = int(row["cls"])
         return bool(floors) and c in floors and max(_num(row.get("det_iou_f")), _num(row.get("det_iou_g"))) < floors[c]
     return True
@@ -617,6 +655,9 @@ def get_args_parser() -> argparse.ArgumentParser:
                         "models' detections agree with each other better than with the label), class (classes whose "
                         "median such gap is above 0), spread (labels the pair disagrees with more than its two models "
                         "disagree with each other on 90%% of the class's objects)")
+    p.add_argument("--rebox-recall", type=_gate, default=d.rebox_recall,
+                   help="move a class's boxes only where the pair finds at least this share of its labels (a class "
+                        "it has not learned keeps them), or 'off' (the default)")
     p.add_argument("--add-conf", type=_gate, default=d.add_conf, help="add confident unlabelled detections, or 'off'")
     p.add_argument("--remove-conf", type=_gate, default=d.remove_conf,
                    help="remove boxes both drop and neither detects at this confidence (default off)")
@@ -628,13 +669,13 @@ def main(args: argparse.Namespace) -> Path:
     cfg = RefineConfig(class_conf=args.class_conf, rebox=bool(args.rebox), rebox_conf=args.rebox_conf,
                        rebox_to=args.rebox_to, rebox_iou=tuple(args.rebox_iou), rebox_full=args.rebox_full,
                        rebox_blend=args.rebox_blend, rebox_debias=bool(args.rebox_debias), rebox_gate=args.rebox_gate,
-                       add_conf=args.add_conf, remove_conf=args.remove_conf)
+                       rebox_recall=args.rebox_recall, add_conf=args.add_conf, remove_conf=args.remove_conf)
     y, counts = refine_run(args.csv, args.out, cfg, data=args.data)
     print(json.dumps(counts))
     meta = json.loads((Path(args.out) / "refine.json").read_text())
     offsets = meta["size_offsets"]
     if "gate_floors" in meta:
-        print(f"--rebox-gate {args.rebox_gate}: a label moves where its IoU with the pair is under (per class; "
+        print(f"--rebox-gate {args.rebox_gate} --rebox-recall {args.rebox_recall or 'off'}: a label moves where its IoU with the pair is under (per class; "
               f"a class left out moves nothing):", json.dumps(meta["gate_floors"]))
     print("size offsets taken out (the pair's detection / label, per class):", json.dumps(offsets) if offsets else "none")
     print(y)

@@ -902,7 +902,7 @@ def review_and_refine(trainer: CoTeachTrainer) -> tuple[dict, dict]:
     finally:
         for m, t in zip(models, modes):
             m.train(t)
-    review, cfg = pd.read_csv(out), RefineConfig(rebox_gate=trainer.coteach.refine_gate)
+    review, cfg = pd.read_csv(out), trainer.coteach.refine_config()
     offsets, floors = review_size_offsets(review, cfg), review_gate_floors(review, cfg)
     labels, sources, counts = refine_with_sources(review, cfg, offsets, floors)
     root = Path(trainer.data.get("path") or ".")
@@ -922,11 +922,14 @@ def review_and_refine(trainer: CoTeachTrainer) -> tuple[dict, dict]:
 def _gate_line(cfg: RefineConfig, floors: dict | None, data: dict) -> str:
     """The ``refine_gate`` part of the log line (empty without a gate): ``; boxes may move (gate class): car, sign``,
     or under ``spread`` each class's floor, ``; boxes may move (gate spread) under IoU car 0.71, sign 0.7``."""
-    if cfg.rebox_gate == "none" or not cfg.rebox:
+    if not cfg.rebox or (cfg.rebox_gate == "none" and cfg.rebox_recall is None):
         return ""
+    names = {int(k): v for k, v in (data.get("names") or {}).items()}
+    if cfg.rebox_gate in ("none", "box") and floors is not None:  # only the recall gate has floors here
+        return (f"; boxes may move (gate {cfg.rebox_gate}, recall >= {cfg.rebox_recall}): "
+                f"{', '.join(str(names.get(c, c)) for c, v in floors.items() if v > 0) or 'no class'}")
     if floors is None:
         return f"; boxes may move (gate {cfg.rebox_gate}): where the pair agrees with itself better than with the label"
-    names = {int(k): v for k, v in (data.get("names") or {}).items()}
     if cfg.rebox_gate == "class":
         return (f"; boxes may move (gate class): "
                 f"{', '.join(str(names.get(c, c)) for c, v in floors.items() if v > 0) or 'no class'}")
