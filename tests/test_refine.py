@@ -161,6 +161,43 @@ def test_rebox_gates_by_hand():
     assert get_args_parser().parse_args(["r.csv", "--out", "o", "--rebox-gate", "box"]).rebox_gate == "box"
 
 
+def test_recall_gate_by_hand():
+    """``rebox_recall``: a class's labels move only where both models find at least that share of them (its class,
+    confidence >= 0.1, IoU >= 0.3 with the label). Class 0: 4 of 5 labels found; class 1: 2 of 5 (three are found by
+    f only, or at a confidence of 0.05, or at IoU 0.2). It composes with ``rebox_gate``."""
+    det = {"det_cx": 0.52, "det_cy": 0.5, "det_w": 0.12, "det_h": 0.2, "det_iou_fg": 0.8}
+    rows = [_label(f"images/train/a{i}.jpg", 0, 0, 0.5, **_seen(0, 0.6, 0.6, iou=0.55), **det) for i in range(4)]
+    rows += [_label("images/train/a4.jpg", 0, 0, 0.5)]  # not found at all
+    rows += [_label(f"images/train/p{i}.jpg", 0, 1, 0.5, **_seen(1, 0.6, 0.6, iou=0.55), **det) for i in range(2)]
+    rows += [_label("images/train/p2.jpg", 0, 1, 0.5, **{**_seen(1, 0.6, 0.6, iou=0.55), "det_cls_g": 0}, **det),
+             _label("images/train/p3.jpg", 0, 1, 0.5, **_seen(1, 0.6, 0.05, iou=0.55), **det),
+             _label("images/train/p4.jpg", 0, 1, 0.5, **_seen(1, 0.6, 0.6, iou=0.2), **det)]
+    df = pd.DataFrame(rows)
+    base = dict(class_conf=None, add_conf=None, rebox_blend=1.0, rebox_debias=False)
+    moved = lambda lab: sorted(k for k, v in lab.items() for b in v if b[3] != 0.2)
+    assert moved(refine_review(df, RefineConfig(**base))[0]) == sorted(
+        [f"images/train/a{i}.jpg" for i in range(4)] + ["images/train/p0.jpg", "images/train/p1.jpg"])
+    for r, want in ((0.4, 6), (0.41, 4), (0.8, 4), (0.81, 0)):  # class 1 at 2 / 5 = 0.4, class 0 at 4 / 5 = 0.8
+        assert refine_review(df, RefineConfig(**base, rebox_recall=r))[1]["reboxed"] == want, r
+    lab, counts = refine_review(df, RefineConfig(**base, rebox_recall=0.5))
+    assert moved(lab) == [f"images/train/a{i}.jpg" for i in range(4)]
+    from yolov5_coteach.refine import _label_rows, gate_floors, known_classes
+
+    assert known_classes(_label_rows(df), RefineConfig(rebox_recall=0.5)) == {0: True, 1: False}
+    assert gate_floors(_label_rows(df), RefineConfig(rebox_recall=0.5)) == {0: 1.01, 1: 0.0}
+    assert gate_floors(_label_rows(df), RefineConfig()) is None
+    # with the box gate too: class 1 stays, and in class 0 only where det_iou_fg beats the label's IoU
+    df.loc[1, "det_iou_fg"] = 0.5
+    lab, counts = refine_review(df, RefineConfig(**base, rebox_gate="box", rebox_recall=0.5))
+    assert moved(lab) == ["images/train/a0.jpg", "images/train/a2.jpg", "images/train/a3.jpg"]
+    with pytest.raises(ValueError, match="rebox_recall"):
+        RefineConfig(rebox_recall=0.0)
+    from yolov5_coteach.refine import get_args_parser
+
+    assert get_args_parser().parse_args(["r.csv", "--out", "o"]).rebox_recall is None
+    assert get_args_parser().parse_args(["r.csv", "--out", "o", "--rebox-recall", "0.5"]).rebox_recall == 0.5
+
+
 def test_the_pairs_size_offset_is_taken_out_of_a_moved_box():
     """rebox_debias: ten class-0 labels the pair agrees with (IoU 0.8, not moved) all drawn 1.2 x wider and 0.9 x
     as tall by the pair, and one loose label it moves; class 1 has too few labels for an offset."""
@@ -209,6 +246,8 @@ def test_the_in_run_log_names_each_offset():
     assert _gate_line(RefineConfig(rebox_gate="spread"), {0: 0.7123, 2: 0.65}, {"names": names}) == (
         "; boxes may move (gate spread) under IoU car 0.712, sign 0.65")
     assert "agrees with itself" in _gate_line(RefineConfig(rebox_gate="box"), None, {"names": names})
+    assert _gate_line(RefineConfig(rebox_recall=0.5), {0: 1.01, 1: 0.0, 2: 1.01}, {"names": names}) == (
+        "; boxes may move (gate none, recall >= 0.5): car, sign")
 
 
 def test_bad_input():
@@ -475,6 +514,13 @@ def test_refine_every_flag_default_and_off(tiny_demo):
     assert cfg("--refine-gate", "spread").refine_gate == "spread"
     with pytest.raises(ValueError, match="refine_gate"):
         cfg("--set", "refine_gate=peer")
+    assert cfg().refine_recall is None and cfg("--refine-recall", "0.5").refine_recall == 0.5
+    assert cfg("--set", "refine_recall=0.4").refine_config().rebox_recall == 0.4
+    assert cfg("--refine-gate", "class", "--refine-recall", "0.5").refine_config() == RefineConfig(
+        rebox_gate="class", rebox_recall=0.5)
+    assert cfg("--refine-recall", "off").refine_recall is None
+    with pytest.raises(ValueError, match="refine_recall"):
+        cfg("--set", "refine_recall=1.5")
 
 
 NEUTRAL = ["mosaic=0.0", "fliplr=0.0", "hsv_h=0.0", "hsv_s=0.0", "hsv_v=0.0", "translate=0.0", "scale=0.0",
