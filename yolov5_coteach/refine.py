@@ -675,8 +675,9 @@ def main(args: argparse.Namespace) -> Path:
     meta = json.loads((Path(args.out) / "refine.json").read_text())
     offsets = meta["size_offsets"]
     if "gate_floors" in meta:
-        print(f"--rebox-gate {args.rebox_gate} --rebox-recall {args.rebox_recall or 'off'}: a label moves where its IoU with the pair is under (per class; "
-              f"a class left out moves nothing):", json.dumps(meta["gate_floors"]))
+        print(f"--rebox-gate {args.rebox_gate} --rebox-recall {args.rebox_recall or 'off'}: a label moves where "
+              f"its IoU with the pair is under (per class; a class left out moves nothing):",
+              json.dumps(meta["gate_floors"]))
     print("size offsets taken out (the pair's detection / label, per class):", json.dumps(offsets) if offsets else "none")
     print(y)
     return y
