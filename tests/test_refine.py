@@ -248,6 +248,10 @@ def test_the_in_run_log_names_each_offset():
     assert "agrees with itself" in _gate_line(RefineConfig(rebox_gate="box"), None, {"names": names})
     assert _gate_line(RefineConfig(rebox_recall=0.5), {0: 1.01, 1: 0.0, 2: 1.01}, {"names": names}) == (
         "; boxes may move (gate none, recall >= 0.5): car, sign")
+    assert _gate_line(RefineConfig(rebox_gate="class", rebox_recall=0.5), {0: 1.0, 1: 0.0}, {"names": names}) == (
+        "; boxes may move (gate class, recall >= 0.5): car")
+    assert _gate_line(RefineConfig(rebox_gate="spread", rebox_recall=0.5), {0: 0.7, 1: 0.0}, {"names": names}) == (
+        "; boxes may move (gate spread, recall >= 0.5) under IoU car 0.7, person 0.0")
 
 
 def test_bad_input():

@@ -940,10 +940,11 @@ def _gate_line(cfg: RefineConfig, floors: dict | None, data: dict) -> str:
                 f"{', '.join(str(names.get(c, c)) for c, v in floors.items() if v > 0) or 'no class'}")
     if floors is None:
         return f"; boxes may move (gate {cfg.rebox_gate}): where the pair agrees with itself better than with the label"
+    recall = "" if cfg.rebox_recall is None else f", recall >= {cfg.rebox_recall}"  # a class below it: floor 0
     if cfg.rebox_gate == "class":
-        return (f"; boxes may move (gate class): "
+        return (f"; boxes may move (gate class{recall}): "
                 f"{', '.join(str(names.get(c, c)) for c, v in floors.items() if v > 0) or 'no class'}")
-    return (f"; boxes may move (gate spread) under IoU "
+    return (f"; boxes may move (gate spread{recall}) under IoU "
             f"{', '.join(f'{names.get(c, c)} {round(v, 3)}' for c, v in floors.items()) or 'no class'}")
 
 
