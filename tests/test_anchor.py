@@ -275,44 +275,6 @@ def test_missed_objects_in_the_anchor_head():
         assert torch.count_nonzero(grads[~is_pos[t]]) == 0  # both see an object there: no background gradient
 
 
-def test_missed_gate_class_in_the_anchor_head():
-    # g sure of an object everywhere, class 0's threshold at f's median class-0 score: every cell where f reaches it
-    # and whose mean box overlaps no label is out of the background BCE of objectness, and only those
-    from yolov5_coteach.anchor.loss import AnchorLoss
-    from yolov5_coteach.config import CoTeachConfig
-    from yolov5_coteach.criterion import CoTeachCriterion
-    from yolov5_coteach.mining import seen_unlabelled
-
-    f, g = _model(3), _model(3)
-    batch = _batch(3)
-    p = [t.detach().requires_grad_(True) for t in f(batch["img"])]
-    with torch.no_grad():
-        q = [t.detach().clone() for t in g(batch["img"])]
-    for t in q:
-        t[..., 4:] = 5.0
-    fam, fam_g = AnchorLoss(f), AnchorLoss(g)
-    crit = CoTeachCriterion(fam, fam_g, CoTeachConfig(missed_conf=0.5, missed_gate="class", mine_conf=None))
-    det_f = fam.detections([t.detach() for t in p])
-    thr = torch.tensor([float(det_f[..., 4].median()), 1.1, 1.1])  # class 0 at f's median score, the others never
-    crit.missed_thresholds = thr
-    crit.rate = 0.2
-    loss, _ = crit(p, q, batch)
-    loss[:3].sum().backward()
-    flat = seen_unlabelled(det_f, fam_g.detections(q), thr, batch)
-    cells = fam.background_masks(p, flat)
-    a = fam.assign([t.detach() for t in p], batch)
-    n_ign = n_kept = 0
-    for lvl, m in enumerate(cells):
-        grads = p[lvl].grad[..., 4].abs().sum(1)  # (B, ny, nx) objectness gradient over the cell's anchors
-        b, an, gj, gi = a.pos.indices[lvl]
-        pos = torch.zeros_like(m[:, 0])
-        pos[b, gj, gi] = True
-        ign, kept = m[:, 0] & ~pos, ~m[:, 0] & ~pos
-        assert torch.count_nonzero(grads[ign]) == 0 and torch.count_nonzero(grads[kept]) == int(kept.sum())
-        n_ign, n_kept = n_ign + int(ign.sum()), n_kept + int(kept.sum())
-    assert n_ign > 0 and n_kept > 0 and crit.missed_ignored == int(flat.sum())
-
-
 def test_class_balance_in_the_anchor_head():
     # objects 0, 2, 4 are class 0 with the peer's class loss 10, 11, 12 at each of their positives; object 1 (class 2)
     # 0.1; object 3 (the sliver) has no positive. Rate 0.5 over the 4 objects with positives: one ranking keeps

@@ -1,7 +1,5 @@
 """The loss adapter on a tiny model with a synthetic batch (STYLE.md §12, layer 2)."""
 
-import math
-
 import pytest
 import torch
 
@@ -196,63 +194,6 @@ def test_split_keep_masks_box_and_class_terms_apart(model):
     joint, _ = fam.masked_loss(d, a, box_keep & cls_keep)
     same, _ = fam.masked_loss(d, a, box_keep & cls_keep, None, box_keep & cls_keep)
     assert torch.allclose(joint, same)
-
-
-def test_missed_gate_class_reads_each_class_at_its_own_level():
-    # both models give class 1 probability 0.3 at every anchor, classes 0 and 2 ~0. At missed_conf 0.5 (gate conf)
-    # nothing is ignored; with gate class and class 1's labelled boxes read at ~0.25 (its threshold), the background
-    # anchors both models see and no label overlaps get no background gradient; read at ~0.35, none is ignored.
-    from yolov5_coteach.class_rates import add_readings
-    from yolov5_coteach.mining import seen_unlabelled
-
-    f, g = make_model(0), make_model(1)
-    for m in (f, g):
-        for seq in m.model[-1].cv3:
-            seq[-1].weight.data.zero_()  # the same class scores at every anchor, whatever the image
-            seq[-1].bias.data.copy_(torch.tensor([-12.0, math.log(0.3 / 0.7), -12.0]))
-    batch = make_batch()
-
-    def bg_grad(cfg, class1=None):
-        crit = CoTeachCriterion(AnchorFreeLoss(f), AnchorFreeLoss(g), cfg)
-        if class1 is not None:  # what last epoch's labelled boxes gave: class 1 at class1, 40 times; class 0 at 0.9
-            add_readings(crit.class_hist, torch.tensor([1] * 40 + [0] * 40), torch.tensor([class1] * 40 + [0.9] * 40))
-            crit.update_class_scales()
-            assert crit.class_scales is None  # class_rates none: the drops are not scaled
-            assert crit.missed_thresholds.tolist() == pytest.approx([0.5, class1, 0.5], abs=0.006)
-        crit.rate = 0.2
-        lf = crit.loss_f
-        d_f = lf.decode(f(batch["img"]))
-        d_f.pred_scores.retain_grad()
-        decode = lf.decode
-        lf.decode = lambda preds: d_f
-        loss, _ = crit(None, g(batch["img"]), batch)
-        lf.decode = decode
-        loss[:3].sum().backward()
-        a = lf.assign(d_f, batch)
-        with torch.no_grad():
-            det_g = crit.loss_g.detections(crit.loss_g.decode(g(batch["img"])))
-        seen = seen_unlabelled(lf.detections(d_f), det_g, crit.missed_thresholds, batch) if class1 else None
-        assert torch.count_nonzero(d_f.pred_scores.grad[a.fg]) > 0  # positives are taught either way
-        return d_f.pred_scores.grad.abs().sum(-1), a.fg, seen, crit
-
-    base = dict(missed_conf=0.5, mine_conf=None, refine_every=None)
-    grad, fg, _, _ = bg_grad(CoTeachConfig(**base))
-    assert torch.count_nonzero(grad[~fg]) == int((~fg).sum())  # 0.3 < 0.5: all background is taught
-    grad, fg, seen, crit = bg_grad(CoTeachConfig(**base, missed_gate="class"), class1=0.255)
-    ignored = seen & ~fg
-    assert ignored.sum() > 0.5 * (~fg).sum()  # most of the background: no label overlaps it
-    assert torch.count_nonzero(grad[ignored]) == 0
-    assert torch.count_nonzero(grad[~seen & ~fg]) == int((~seen & ~fg).sum())
-    assert crit.missed_ignored == int(seen.sum())
-    grad, fg, seen, crit = bg_grad(CoTeachConfig(**base, missed_gate="class"), class1=0.355)
-    assert not seen.any() and torch.count_nonzero(grad[~fg]) == int((~fg).sum()) and crit.missed_ignored == 0
-
-
-def test_missed_gate_class_needs_its_cap():
-    with pytest.raises(ValueError, match="missed_gate: class' needs missed_conf"):
-        CoTeachConfig(missed_gate="class").validate()
-    with pytest.raises(ValueError, match="missed_gate"):
-        CoTeachConfig(missed_conf=0.5, missed_gate="median").validate()
 
 
 @pytest.mark.parametrize("tau, ignored", [(0.5, True), (0.999, False)])

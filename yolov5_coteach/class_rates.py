@@ -81,29 +81,4 @@ def detectability_scales(hist: torch.Tensor, min_readings: int = MIN_READINGS) -
     return scales
 
 
-def class_thresholds(hist: torch.Tensor, cap: float, floor: float = 0.1,
-                     min_readings: int = MIN_READINGS) -> torch.Tensor:
-    """(C,) a confidence per class at which an unlabelled detection counts as an object (``missed_gate: class``): the
-    class's median reading (the pair's confidence in its typical labelled box), within ``[floor, cap]``; ``cap`` for a
-    class with fewer than ``min_readings`` readings.
-
-    A detection as confident as the class's median label is as much an object as that label; a class the pair has
-    learned well keeps ``cap``, a hard one (persons on the demo) is read at its own level.
-
-    Examples:
-        >>> h = torch.zeros(3, 10)
-        >>> h[0, 8], h[1, 2], h[2, 0] = 30, 30, 5  # class 0 read at ~0.85, class 1 at ~0.25, class 2 five times
-        >>> [round(v, 3) for v in class_thresholds(h, 0.5).tolist()]
-        [0.5, 0.25, 0.5]
-        >>> h[1, 2], h[1, 0] = 0, 30  # class 1 now read at ~0.05: the floor
-        >>> [round(v, 3) for v in class_thresholds(h, 0.5).tolist()]
-        [0.5, 0.1, 0.5]
-    """
-    med = histogram_medians(hist)
-    enough = hist.sum(1) >= min_readings
-    out = torch.full_like(med, float(cap))
-    out[enough] = med[enough].clamp(min=float(floor), max=float(cap))
-    return out
-
-
-__all__ = ["BINS", "MIN_READINGS", "add_readings", "class_thresholds", "detectability_scales", "histogram_medians"]
+__all__ = ["BINS", "MIN_READINGS", "add_readings", "detectability_scales", "histogram_medians"]

@@ -37,7 +37,6 @@ MUTUAL_WHERE = ("all", "background")
 REFINE_GATES = ("none", "box", "class", "spread")  # refine_gate, i.e. refine.RefineConfig.rebox_gate
 EXTENT_CLASSES = ("any", "other")
 CLASS_RATES = ("none", "confidence")
-MISSED_GATES = ("conf", "class")  # missed_conf: one confidence for every class | each class's own, up to it
 BOX_TERMS = ("box", "dfl")  # where the object is: dropped together under drop_terms=split
 CLASS_TERMS = ("cls", "obj")  # what (and whether) it is
 
@@ -127,12 +126,6 @@ class CoTeachConfig:
         missed_conf: beyond the paper (issue 12): background anchors (anchor head: cells) where *both* models
             predict an object with confidence above this are left out of the background term, as a missed object
             there would be (never taught as background); ``None`` turns it off. Active once the forget rate is > 0.
-            ``missed_gate``: ``conf`` (each model's best class at ``missed_conf``) or ``class``: an anchor counts where
-            both models give one class at least that class's threshold, the median of the pair's confidence in the
-            class's labelled boxes over the previous epoch within [0.1, ``missed_conf``] (``class_rates``'
-            readings; ``missed_conf`` until a class has 20), and no label overlaps the pair's box there (IoU < 0.3).
-            A detection as confident as the class's typical label is as much an object; the hard class, which the pair
-            never sees at 0.5, is read at its own level. Per-object mode.
         select_balance: beyond the paper (issue 15), default ``median``: the whole mini-batch is ranked at once on each
             candidate's score divided by its class's median score in the batch (``selection.center_per_group``), so
             what is unusually bad *for its class* goes, with no quota per class; ``none`` (the paper) ranks the raw
@@ -258,7 +251,6 @@ class CoTeachConfig:
     extent_class: str = "other"  # ... only where both also name one other class (other) | for every such box (any)
     extent_memory: float | None = None  # ... and (other) only where they did so in most readings of the box, decay β
     missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
-    missed_gate: str = "conf"  # ... at that confidence for every class (conf) | each class's median label, up to it
     mine_conf: float | None = 0.5  # add boxes both models detect above this and no label covers (paper: None, off)
     mine_pool: int | None = None  # mined boxes both EMA models find in this many epoch-start passes in a row join
     #                               the image's labels (off: None)
@@ -317,11 +309,6 @@ class CoTeachConfig:
         if self.class_rates != "none" and self.coteach_mode != "per-object":
             raise ValueError(f"coteach key 'class_rates: {self.class_rates}' needs coteach_mode per-object (it scales "
                              f"the drops of each labelled class), got {self.coteach_mode}")
-        _in("missed_gate", MISSED_GATES)
-        if self.missed_gate == "class" and (self.missed_conf is None or self.coteach_mode != "per-object"):
-            raise ValueError("coteach key 'missed_gate: class' needs missed_conf (its cap) and coteach_mode per-object "
-                             f"(it reads the labelled boxes' confidence), got missed_conf {self.missed_conf}, "
-                             f"coteach_mode {self.coteach_mode}")
         _in("box_gains", BOX_GAINS)
         if self.drop_rule == "both" and self.coteach_mode == "per-object" and self.select != "object":
             raise ValueError("coteach key 'drop_rule: both' needs select: object (the two models must rank the same "

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from .class_rates import BINS, add_readings, class_thresholds, detectability_scales
+from .class_rates import BINS, add_readings, detectability_scales
 from .compat import xywh2xyxy
 from .config import BOX_TERMS, CLASS_TERMS, CoTeachConfig
 from .correction import (
@@ -27,7 +27,7 @@ from .correction import (
 )
 from .distributed import gather_candidates, world_size
 from .memory import SelectionMemory, remembered_majority
-from .mining import mine_batch, seen_unlabelled
+from .mining import mine_batch
 from .selection import (
     aggregate_terms,
     candidate_scores,
@@ -157,13 +157,10 @@ class CoTeachCriterion:
                               and cfg.coteach_mode == "per-object" else None)
         self.size_edges = None  # size_strata: the train labels' size edges, set by the trainer (selection.size_edges)
         # class_rates: this epoch's readings of the pair's confidence per labelled class, and the scales in use
-        # (missed_gate class reads the same histogram for its per-class thresholds)
         self.class_hist = (torch.zeros(int(loss_f.nc), BINS)
-                           if (cfg.class_rates != "none" or cfg.missed_gate == "class") and loss_g is not None
-                           and cfg.coteach_mode == "per-object" else None)
+                           if cfg.class_rates != "none" and loss_g is not None and cfg.coteach_mode == "per-object"
+                           else None)
         self.class_scales = None  # (C,) set by update_class_scales at each epoch start; None: every class 1
-        self.missed_thresholds = None  # missed_gate class: (C,) set with them; None: missed_conf for every class
-        self.missed_ignored = 0  # background anchors (anchor head: cells) left out as missed objects, f's, this epoch
         names = tuple(loss_f.loss_names)
         self.loss_names = names + (tuple(f"g_{n}" for n in names) + ("keep_f", "keep_g") if loss_g else ())
 
@@ -506,17 +503,13 @@ class CoTeachCriterion:
 
     def update_class_scales(self) -> torch.Tensor | None:
         """``class_rates``: the scales for the coming epoch from the readings since the last call (summed over DDP
-        ranks, so every rank drops alike), which are then cleared; None when off. ``missed_gate: class``: the same
-        readings set ``missed_thresholds``."""
+        ranks, so every rank drops alike), which are then cleared; None when off."""
         if self.class_hist is None:
             return None
         hist = self.class_hist.clone()
         if world_size() > 1:
             torch.distributed.all_reduce(hist)
-        if self.cfg.class_rates != "none":
-            self.class_scales = detectability_scales(hist)
-        if self.cfg.missed_gate == "class":
-            self.missed_thresholds = class_thresholds(hist, float(self.cfg.missed_conf))
+        self.class_scales = detectability_scales(hist)
         self.class_hist = torch.zeros_like(self.class_hist)
         return self.class_scales
 
@@ -545,14 +538,7 @@ class CoTeachCriterion:
         a_g = lg_fam.assign(d_g, batch)
         bs = a_f.n_images
         keep_f = keep_g = ignore_f = ignore_g = None
-        if self.rate > 0 and self.cfg.missed_conf is not None and self.cfg.missed_gate == "class":
-            thr = self.missed_thresholds  # each class at its own level (before the first epoch's readings: the cap)
-            thr = torch.full((int(lf_fam.nc),), float(self.cfg.missed_conf)) if thr is None else thr
-            flat = seen_unlabelled(lf_fam.detections(d_f), lg_fam.detections(d_g), thr, batch)
-            self.missed_ignored += int(flat.sum())
-            a_f = lf_fam.with_background_ignored(a_f, lf_fam.background_masks(d_f, flat))
-            a_g = lg_fam.with_background_ignored(a_g, lg_fam.background_masks(d_g, flat))
-        elif self.rate > 0 and self.cfg.missed_conf is not None:  # both see an object no label covers: not background
+        if self.rate > 0 and self.cfg.missed_conf is not None:  # both see an object no label covers: not background
             tau = float(self.cfg.missed_conf)
             seen = [c_f > tau for c_f in _as_list(lf_fam.confidence(d_f))]
             seen = [s_f & (c_g > tau) for s_f, c_g in zip(seen, _as_list(lg_fam.confidence(d_g)))]

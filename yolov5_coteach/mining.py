@@ -144,44 +144,6 @@ def mine_batch(batch: dict, det_f: torch.Tensor, det_g: torch.Tensor, conf: floa
     return append_targets(batch, mined), int(sum(len(m) for m in mined))
 
 
-def seen_unlabelled(det_f: torch.Tensor, det_g: torch.Tensor, thresholds: torch.Tensor, batch: dict,
-                    iou_label: float = 0.3) -> torch.Tensor:
-    """(B, N) the anchors where both models see an object of one class at its threshold and no label is there.
-
-    ``missed_gate: class``: an anchor counts where, for some class c, each model's probability of c is at least
-    ``thresholds[c]`` (``class_rates.class_thresholds``) and the mean of the two models' boxes there overlaps every
-    labelled box of its image (any class) by less than ``iou_label``: an anchor next to a label is that object's
-    neighbour, which background training keeps sharp, not a missed object.
-
-    Args:
-        det_f, det_g (torch.Tensor): (B, N, 4 + nc) each model's detections (normalised xyxy, class scores).
-        thresholds (torch.Tensor): (nc,) the confidence each class needs.
-        batch (dict): Ultralytics batch (``batch_idx``, ``bboxes`` normalised xywh).
-
-    Examples:
-        >>> f = torch.tensor([[[0.1, 0.1, 0.3, 0.3, 0.3, 0.0], [0.6, 0.6, 0.8, 0.8, 0.3, 0.0],
-        ...                    [0.6, 0.1, 0.8, 0.3, 0.0, 0.9]]])
-        >>> b = {"batch_idx": torch.tensor([0.0]), "bboxes": torch.tensor([[0.2, 0.2, 0.2, 0.2]])}
-        >>> seen_unlabelled(f, f, torch.tensor([0.25, 0.5]), b).tolist()  # 1st: on the label; 3rd: class 1 at 0.9
-        [[False, True, True]]
-    """
-    dev = det_f.device
-    thr = thresholds.to(dev, det_f.dtype)
-    seen = ((det_f[..., 4:] >= thr) & (det_g[..., 4:] >= thr)).any(-1)  # (B, N)
-    if not bool(seen.any()):
-        return seen
-    bidx = batch["batch_idx"].view(-1).long().to(dev)
-    labels = xywh2xyxy(batch["bboxes"].float().to(dev))
-    boxes = (det_f[..., :4] + det_g[..., :4]) / 2
-    for b in range(det_f.shape[0]):
-        lab = labels[bidx == b]
-        idx = seen[b].nonzero().view(-1)
-        if len(lab) and len(idx):
-            near = torchvision.ops.box_iou(boxes[b, idx].float(), lab).amax(1) >= iou_label
-            seen[b, idx[near]] = False
-    return seen
-
-
 def update_pool(pool: torch.Tensor, found: torch.Tensor, iou: float = 0.5) -> torch.Tensor:
     """One image's mined pool after one more epoch's pass: ``(p, 6)`` class, xyxy, streak (``mine_pool``).
 

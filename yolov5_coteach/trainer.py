@@ -469,8 +469,6 @@ class CoTeachTrainer(DetectionTrainer):
                     out[f"{prefix}/share{i}"] = round(float(v), 4)
             if self.coteach.mine_conf is not None:  # boxes mined so far this epoch
                 out[f"{prefix}/mined"] = int(getattr(unwrap_model(self.model).criterion, "mined", 0))
-            if self.coteach.missed_conf is not None and self.coteach.missed_gate == "class":  # so far this epoch
-                out[f"{prefix}/missed_ignored"] = int(getattr(unwrap_model(self.model).criterion, "missed_ignored", 0))
             if self.coteach.mine_pool is not None:  # pooled mined boxes in the train labels this epoch
                 out[f"{prefix}/pooled"] = int(self.pooled)
             if self.coteach.relabel_conf is not None:  # dropped boxes kept under another class so far this epoch
@@ -772,28 +770,20 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
                        f"{trainer.rate_cap:.3f}" if cfg.rate_cap == "mixture" and trainer.has_peer else ""))
     if cfg.mine_pool is not None and trainer.has_peer and rate > 0 and trainer.epoch > 0:  # resumed: as unbroken
         refresh_mined_pool(trainer)
-    missed_class = cfg.missed_conf is not None and cfg.missed_gate == "class"
-    if trainer.has_peer and (cfg.class_rates != "none" or missed_class):  # from last epoch's readings
+    if trainer.has_peer and cfg.class_rates != "none":  # each class's share of its drops, from last epoch's readings
         if pair.criterion is None:  # a resumed run's first epoch starts before its first loss builds it
             pair.criterion = pair.init_criterion()
         scales = pair.criterion.update_class_scales()
-        names = trainer.data.get("names", {})  # a dict once Ultralytics has checked the dataset
-        if cfg.class_rates != "none":  # each class's share of its drops
-            trainer.class_scales = scales.tolist()
-            if rate > 0 and RANK in {-1, 0}:
-                shares = ", ".join(f"{names.get(i, i)} {v:.2f}" for i, v in enumerate(trainer.class_scales))
-                LOGGER.info(f"co-teaching: class_rates: each class keeps this share of its drops: {shares}")
-        if missed_class and rate > 0 and RANK in {-1, 0}:
-            thr = pair.criterion.missed_thresholds
-            text = ", ".join(f"{names.get(i, i)} {float(v):.2f}" for i, v in enumerate(thr)) if thr is not None else (
-                f"{cfg.missed_conf} for every class (no readings yet)")
-            LOGGER.info(f"co-teaching: missed_gate class: background both models see at this confidence is not "
-                        f"taught: {text}")
+        trainer.class_scales = scales.tolist()
+        if rate > 0 and RANK in {-1, 0}:
+            names = trainer.data.get("names", {})  # a dict once Ultralytics has checked the dataset
+            shares = ", ".join(f"{names.get(i, i)} {v:.2f}" for i, v in enumerate(trainer.class_scales))
+            LOGGER.info(f"co-teaching: class_rates: each class keeps this share of its drops: {shares}")
     if trainer.has_peer and refine_due(trainer.epoch, cfg.refine_start or cfg.ramp_epochs, cfg.refine_every):
         refine_in_run(trainer)  # every rank: rank 0 reviews, all train on its refinement
     if pair.criterion is not None:
         crit = pair.criterion  # counted per epoch
-        crit.mined = crit.relabelled = crit.reboxed = crit.extents_kept = crit.class_corrected = crit.missed_ignored = 0
+        crit.mined = crit.relabelled = crit.reboxed = crit.extents_kept = crit.class_corrected = 0
         pair.criterion.moved_sum, pair.criterion.moved_n = 0.0, 0  # so is the share of moved boxes
 
 
