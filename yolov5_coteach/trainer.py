@@ -921,21 +921,20 @@ def review_and_refine(trainer: CoTeachTrainer) -> tuple[dict, dict]:
 
 def _gate_line(cfg: RefineConfig, floors: dict | None, data: dict) -> str:
     """The ``refine_gate`` part of the log line (empty without a gate): ``; boxes may move (gate class): car, sign``,
-    or under ``spread`` each class's floor, ``; boxes may move (gate spread) under IoU car 0.71, sign 0.7``."""
+    or under ``spread`` each class's floor, ``; boxes may move (gate spread) under IoU car 0.71, sign 0.7``; with
+    ``rebox_recall`` the gate names it, ``(gate none, recall >= 0.5)`` (a class below it has floor 0)."""
     if not cfg.rebox or (cfg.rebox_gate == "none" and cfg.rebox_recall is None):
         return ""
     names = {int(k): v for k, v in (data.get("names") or {}).items()}
-    if cfg.rebox_gate in ("none", "box") and floors is not None:  # only the recall gate has floors here
-        return (f"; boxes may move (gate {cfg.rebox_gate}, recall >= {cfg.rebox_recall}): "
-                f"{', '.join(str(names.get(c, c)) for c, v in floors.items() if v > 0) or 'no class'}")
     if floors is None:
         return f"; boxes may move (gate {cfg.rebox_gate}): where the pair agrees with itself better than with the label"
-    recall = "" if cfg.rebox_recall is None else f", recall >= {cfg.rebox_recall}"  # a class below it: floor 0
-    if cfg.rebox_gate == "class":
-        return (f"; boxes may move (gate class{recall}): "
-                f"{', '.join(str(names.get(c, c)) for c, v in floors.items() if v > 0) or 'no class'}")
-    return (f"; boxes may move (gate spread{recall}) under IoU "
-            f"{', '.join(f'{names.get(c, c)} {round(v, 3)}' for c, v in floors.items()) or 'no class'}")
+    gate = f"gate {cfg.rebox_gate}" + ("" if cfg.rebox_recall is None else f", recall >= {cfg.rebox_recall}")
+    if cfg.rebox_gate == "spread":
+        return (f"; boxes may move ({gate}) under IoU "
+                f"{', '.join(f'{names.get(c, c)} {round(v, 3)}' for c, v in floors.items()) or 'no class'}")
+    # class, or none / box with the recall gate (their only floors): the classes that may move
+    moving = ", ".join(str(names.get(c, c)) for c, v in floors.items() if v > 0)
+    return f"; boxes may move ({gate}): {moving or 'no class'}"
 
 
 def _offsets_line(offsets: dict, data: dict) -> str:
