@@ -52,6 +52,8 @@ PROFILES = {
     "wrong": {**_OFF, "wrong": 0.3},
     "halluc": {**_OFF, "halluc": 1.0},
     "harsh": {"miss": 0.25, "loose": 1.0, "loose_scale": 0.2, "wrong": 0.15, "halluc": 0.5, "background": 1.0},
+    # a held-out mix no option was tuned on (session 47): many misses, half the boxes a little loose, some of everything
+    "mix-b": {"miss": 0.3, "loose": 0.5, "loose_scale": 0.2, "wrong": 0.2, "halluc": 0.3, "background": 0.5},
     # the sweep: one knob at a time, two non-zero levels
     "loose-all-0.15": {**_OFF, "loose": 1.0, "loose_scale": 0.15},
     "loose-all-0.3": {**_OFF, "loose": 1.0, "loose_scale": 0.3},
