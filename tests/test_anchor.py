@@ -1,6 +1,5 @@
 """The anchor-based YOLOv5 head and its ported loss (layer 2: a tiny model, fixed tensors)."""
 
-import math
 from types import SimpleNamespace
 
 import pytest
@@ -274,45 +273,6 @@ def test_missed_objects_in_the_anchor_head():
         is_pos = torch.zeros_like(t)
         is_pos[b, gj, gi] = True
         assert torch.count_nonzero(grads[~is_pos[t]]) == 0  # both see an object there: no background gradient
-
-
-def test_missed_gate_rank_in_the_anchor_head():
-    # g sure of an object everywhere (the less sure model is f); class 0 may leave out 40 cell-anchors: the cells
-    # of those f scores highest and whose mean box overlaps no label leave the background BCE of objectness, only them
-    from yolov5_coteach.anchor.loss import AnchorLoss
-    from yolov5_coteach.config import CoTeachConfig
-    from yolov5_coteach.criterion import CoTeachCriterion
-    from yolov5_coteach.mining import ranked_unlabelled
-
-    f, g = _model(3), _model(3)
-    batch = _batch(3)
-    p = [t.detach().requires_grad_(True) for t in f(batch["img"])]
-    with torch.no_grad():
-        q = [t.detach().clone() for t in g(batch["img"])]
-    for t in q:
-        t[..., 4:] = 5.0
-    fam, fam_g = AnchorLoss(f), AnchorLoss(g)
-    crit = CoTeachCriterion(fam, fam_g, CoTeachConfig(missed_conf=1e-6, missed_gate="rank", mine_conf=None))
-    crit.rate = 0.2
-    loss, _ = crit(p, q, batch)
-    loss[:3].sum().backward()
-    a = fam.assign([t.detach() for t in p], batch)
-    labels = batch["cls"].view(-1).long()[a.fg_rows.long()]
-    budget = torch.tensor([math.ceil(0.2 * int((labels == c).sum())) for c in range(3)])
-    det_f = fam.detections([t.detach() for t in p])
-    flat = ranked_unlabelled(det_f, fam_g.detections(q), budget, batch, 1e-6)
-    assert 0 < int(flat.sum()) <= int(budget.sum()) and crit.missed_ignored == int(flat.sum())
-    cells = fam.background_masks(p, flat)
-    n_ign = n_kept = 0
-    for lvl, m in enumerate(cells):
-        grads = p[lvl].grad[..., 4].abs().sum(1)  # (B, ny, nx) objectness gradient over the cell's anchors
-        b, an, gj, gi = a.pos.indices[lvl]
-        pos = torch.zeros_like(m[:, 0])
-        pos[b, gj, gi] = True
-        ign, kept = m[:, 0] & ~pos, ~m[:, 0] & ~pos
-        assert torch.count_nonzero(grads[ign]) == 0 and torch.count_nonzero(grads[kept]) == int(kept.sum())
-        n_ign, n_kept = n_ign + int(ign.sum()), n_kept + int(kept.sum())
-    assert n_ign > 0 and n_kept > 0
 
 
 def test_class_balance_in_the_anchor_head():

@@ -1,7 +1,5 @@
 """The loss adapter on a tiny model with a synthetic batch (STYLE.md §12, layer 2)."""
 
-import math
-
 import pytest
 import torch
 
@@ -196,57 +194,6 @@ def test_split_keep_masks_box_and_class_terms_apart(model):
     joint, _ = fam.masked_loss(d, a, box_keep & cls_keep)
     same, _ = fam.masked_loss(d, a, box_keep & cls_keep, None, box_keep & cls_keep)
     assert torch.allclose(joint, same)
-
-
-def test_missed_gate_rank_leaves_out_each_class_share_of_the_background():
-    # two random models at rate 0.2 with a floor of 1e-6: each class may leave out ceil(0.2 x its positive anchors, the
-    # mean of the two assignments) background anchors, those the less sure model scores highest for it away from
-    # every label; exactly those get no background gradient, every other background anchor keeps one
-    from yolov5_coteach.mining import ranked_unlabelled
-
-    f, g = make_model(0), make_model(1)
-    batch = make_batch()
-    crit = CoTeachCriterion(AnchorFreeLoss(f), AnchorFreeLoss(g),
-                            CoTeachConfig(missed_conf=1e-6, missed_gate="rank", mine_conf=None, refine_every=None))
-    crit.rate = 0.2
-    lf, lg = crit.loss_f, crit.loss_g
-    d_f = lf.decode(f(batch["img"]))
-    d_f.pred_scores.retain_grad()
-    decode = lf.decode
-    lf.decode = lambda preds: d_f
-    loss, _ = crit(None, g(batch["img"]), batch)
-    lf.decode = decode
-    loss[:3].sum().backward()
-    with torch.no_grad():
-        d_g = lg.decode(g(batch["img"]))
-        a_f, a_g = lf.assign(d_f, batch), lg.assign(d_g, batch)
-        det_f, det_g = lf.detections(d_f), lg.detections(d_g)
-    labels = batch["cls"].view(-1).long()
-    n_pos = [(int((labels[a_f.fg_rows] == c).sum()) + int((labels[a_g.fg_rows] == c).sum())) / 2 for c in range(3)]
-    budget = torch.tensor([math.ceil(0.2 * n) for n in n_pos])
-    assert (budget > 0).all()
-    flat = ranked_unlabelled(det_f, det_g, budget, batch, 1e-6)
-    for c in range(3):  # each class marks exactly its budget (plenty of unlabelled background over the floor)
-        one = torch.zeros(3, dtype=torch.long)
-        one[c] = budget[c]
-        assert int(ranked_unlabelled(det_f, det_g, one, batch, 1e-6).sum()) == int(budget[c])
-    fg = a_f.fg
-    grad = d_f.pred_scores.grad.abs().sum(-1)
-    ignored = flat & ~fg
-    assert 0 < int(ignored.sum()) <= int(budget.sum())
-    assert torch.count_nonzero(grad[ignored]) == 0
-    assert torch.count_nonzero(grad[~flat & ~fg]) == int((~flat & ~fg).sum())
-    assert torch.count_nonzero(grad[fg]) > 0 and crit.missed_ignored == int(flat.sum())
-    crit.rate, crit.missed_ignored = 0.0, 0  # no forget rate yet: nothing is left out
-    crit(f(batch["img"]), g(batch["img"]), batch)
-    assert crit.missed_ignored == 0
-
-
-def test_missed_gate_rank_needs_its_floor():
-    with pytest.raises(ValueError, match="missed_gate: rank' needs missed_conf"):
-        CoTeachConfig(missed_gate="rank").validate()
-    with pytest.raises(ValueError, match="missed_gate"):
-        CoTeachConfig(missed_conf=0.5, missed_gate="class").validate()
 
 
 @pytest.mark.parametrize("tau, ignored", [(0.5, True), (0.999, False)])

@@ -2,7 +2,7 @@
 
 import torch
 
-from yolov5_coteach.mining import agreed_unlabelled, append_targets, mine_batch, ranked_unlabelled, top_detections
+from yolov5_coteach.mining import agreed_unlabelled, append_targets, mine_batch, top_detections
 
 
 def test_agreement_label_overlap_and_one_g_box_per_mined_box():
@@ -90,54 +90,6 @@ def test_anchor_head_detections_match_its_inference_output():
     ref = y.permute(0, 2, 1)  # (B, N, 4 + nc): xywh pixels, class × objectness
     assert torch.allclose(det[..., :4] * IMGSZ, xywh2xyxy(ref[..., :4]), atol=1e-3)
     assert torch.allclose(det[..., 4:], ref[..., 4:], atol=1e-6)
-
-
-def test_ranked_unlabelled_by_hand_per_class_across_the_batch():
-    # score = the less sure model's probability. Image 0: anchor 0 class 1 min(0.3, 0.3) = 0.3; anchor 1 class 1
-    # min(0.4, 0.2) = 0.2; anchor 2 class 0 0.45. Image 1: anchor 0 class 1 0.5 but on image 1's label (IoU 1: a
-    # neighbour of it, never marked); anchor 1 class 1 0.35, the box of image 0's anchors (no label of image 1 there);
-    # anchor 2 class 1 0.6, but the mean of f's [0.5, 0.5, 0.7, 0.7] and g's [0.6, 0.6, 0.8, 0.8] boxes overlaps image
-    # 1's label [0.5, 0.5, 0.8, 0.8] at IoU 0.04 / 0.09 = 0.44 >= 0.3: never marked.
-    box = [0.1, 0.1, 0.3, 0.3]
-    lab = [0.5, 0.5, 0.8, 0.8]
-    f = torch.tensor([[box + [0.0, 0.3], box + [0.0, 0.4], box + [0.45, 0.0]],
-                      [lab + [0.0, 0.5], box + [0.0, 0.35], [0.5, 0.5, 0.7, 0.7, 0.0, 0.6]]])
-    g = torch.tensor([[box + [0.0, 0.3], box + [0.0, 0.2], box + [0.45, 0.0]],
-                      [lab + [0.0, 0.5], box + [0.0, 0.35], [0.6, 0.6, 0.8, 0.8, 0.0, 0.6]]])
-    batch = {"batch_idx": torch.tensor([0.0, 1.0]),
-             "bboxes": torch.tensor([[0.7, 0.7, 0.2, 0.2], [0.65, 0.65, 0.3, 0.3]])}  # xywh: image 0's is elsewhere
-    # class 1 may mark two anchors: its two best unlabelled ones over the batch (0.35 in image 1, 0.3 in image 0)
-    assert ranked_unlabelled(f, g, torch.tensor([0, 2]), batch, 0.01).tolist() == [[True, False, False],
-                                                                                    [False, True, False]]
-    # three: the 0.2 of image 0 too; a fourth has nothing left to mark (the others are near a label or score 0)
-    assert ranked_unlabelled(f, g, torch.tensor([0, 4]), batch, 0.01).tolist() == [[True, True, False],
-                                                                                    [False, True, False]]
-    # class 0's one mark takes its 0.45; the floor 0.32 keeps class 1 to its 0.35
-    assert ranked_unlabelled(f, g, torch.tensor([1, 4]), batch, 0.32).tolist() == [[False, False, True],
-                                                                                    [False, True, False]]
-    assert not ranked_unlabelled(f, g, torch.tensor([0, 0]), batch, 0.0).any()  # no budget, no mark
-
-
-def test_anchor_head_background_masks_follow_its_detection_rows():
-    from tests.test_anchor import IMGSZ, _model
-    from yolov5_coteach.anchor.loss import AnchorLoss
-
-    model = _model(3)
-    fam = AnchorLoss(model)
-    with torch.no_grad():
-        p = model(torch.rand(2, 3, IMGSZ, IMGSZ))
-    det = fam.detections(p)
-    flat = torch.zeros(det.shape[:2], dtype=torch.bool)
-    level, (bs, na, ny, nx, _) = 1, p[1].shape
-    start = sum(t.shape[1] * t.shape[2] * t.shape[3] for t in p[:level])
-    row = start + 2 * ny * nx + 1 * nx + 2  # image 1, level 1, anchor 2, cell (y 1, x 2)
-    flat[1, row] = True
-    masks = fam.background_masks(p, flat)
-    assert [tuple(m.shape) for m in masks] == [(bs, 1, t.shape[2], t.shape[3]) for t in p]
-    assert sum(int(m.sum()) for m in masks) == 1 and bool(masks[level][1, 0, 1, 2])
-    # the row's decoded box is that cell's: its centre is within 1.5 cells of the cell's (x 2.5, y 1.5)
-    cx, cy = (det[1, row, 0] + det[1, row, 2]) / 2 * nx, (det[1, row, 1] + det[1, row, 3]) / 2 * ny
-    assert abs(float(cx) - 2.5) <= 1.5 and abs(float(cy) - 1.5) <= 1.5
 
 
 class _Fam:

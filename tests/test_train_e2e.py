@@ -355,7 +355,7 @@ def test_training_never_opens_the_noise_record_or_the_clean_labels(tiny_demo, tm
         assert seen == [str(root / "noise.json")]
         seen.clear()
         t = run(tmp_path, tiny_demo, "--epochs", "2", "--name", "honest", "--box-correct", "1.0", "--correct-gate",
-                "agree", "--class-correct", "0.5", "--missed-conf", "0.05", "--missed-gate", "rank", "--mine-conf", "0.3",
+                "agree", "--class-correct", "0.5", "--missed-conf", "0.5", "--mine-conf", "0.3",
                 "--select-memory", "1", "--rate-cap", "none", "--refine-rounds", "1", "--class-rates", "confidence",
                 "--refine-every", "1",
                 "--set", "noise_log=none")  # no cap: rate > 0
@@ -365,7 +365,6 @@ def test_training_never_opens_the_noise_record_or_the_clean_labels(tiny_demo, tm
     # and the second round trained on them) made none
     assert (t.save_dir / "review.csv").is_file() and float(t.model.rate) > 0  # the options were live
     assert t.model.criterion.class_scales is not None
-    assert "train/missed_ignored" in (t.save_dir / "results.csv").read_text().splitlines()[0].replace(" ", "")
     assert t.save_dir.name == "honest-refined1" and (tmp_path / "honest" / "refined" / "refine.json").is_file()
     assert (tmp_path / "honest" / "refine" / "review_e1.csv").is_file()  # the in-run refinement ran too
 

@@ -118,10 +118,6 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--missed-conf", type=_conf_or_off, default=None,
                    help="beyond the paper: background where both models see an object above this confidence is not "
                         "taught as background (missed objects); off by default ('off' turns a hyp's value off)")
-    p.add_argument("--missed-gate", choices=("conf", "rank"), default=None,
-                   help="--missed-conf: one confidence for every class (conf, default), or rank: per class, the "
-                        "ceil(r_e x its positives) background anchors the pair scores highest (the less sure model, "
-                        "at least --missed-conf) whose box no label overlaps")
     p.add_argument("--mine-conf", type=_conf_or_off, default=None,
                    help="beyond the paper: objects both models detect above this confidence and no label covers are "
                         "added as boxes (mining missed objects; default 0.5, 'off' for the paper's method)")
@@ -231,7 +227,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "select_signal": args.select_signal, "select_combine": args.select_combine,
         "object_reduce": args.object_reduce, "noise_rate": args.noise_rate, "ramp_epochs": args.ramp_epochs,
         "cpu_threads": args.threads, "drop_obj": args.drop_obj, "drop_terms": args.drop_terms,
-        "missed_conf": args.missed_conf, "missed_gate": args.missed_gate, "box_correct": args.box_correct,
+        "missed_conf": args.missed_conf, "box_correct": args.box_correct,
         "class_correct": args.class_correct, "class_conf": args.class_conf, "rate_cap": args.rate_cap,
         "relabel_conf": args.relabel_conf, "rebox_conf": args.rebox_conf,
         "extent_iou": args.extent_iou, "extent_conf": args.extent_conf,

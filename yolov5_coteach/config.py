@@ -37,7 +37,6 @@ MUTUAL_WHERE = ("all", "background")
 REFINE_GATES = ("none", "box", "class", "spread")  # refine_gate, i.e. refine.RefineConfig.rebox_gate
 EXTENT_CLASSES = ("any", "other")
 CLASS_RATES = ("none", "confidence")
-MISSED_GATES = ("conf", "rank")  # missed_conf: one confidence for every class | the floor of a per-class budget
 BOX_TERMS = ("box", "dfl")  # where the object is: dropped together under drop_terms=split
 CLASS_TERMS = ("cls", "obj")  # what (and whether) it is
 
@@ -127,12 +126,6 @@ class CoTeachConfig:
         missed_conf: beyond the paper (issue 12): background anchors (anchor head: cells) where *both* models
             predict an object with confidence above this are left out of the background term, as a missed object
             there would be (never taught as background); ``None`` turns it off. Active once the forget rate is > 0.
-            ``missed_gate``: ``conf`` (each model's best class at ``missed_conf``) or ``rank``: the forget rate applied
-            to the labels that are not there. Per class c and mini-batch, the ``ceil(r_e · P_c)`` anchors (P_c: the
-            class's positive anchors, the mean of the two assignments) where the *less* sure model's probability of
-            c is highest, at least ``missed_conf`` (a floor), and the mean of the two models' boxes there overlaps no
-            label (IoU < 0.3) are left out of the background term. No absolute confidence is needed, so a class the
-            pair sees only faintly gets its share too. Both heads; per-object mode.
         select_balance: beyond the paper (issue 15), default ``median``: the whole mini-batch is ranked at once on each
             candidate's score divided by its class's median score in the batch (``selection.center_per_group``), so
             what is unusually bad *for its class* goes, with no quota per class; ``none`` (the paper) ranks the raw
@@ -258,7 +251,6 @@ class CoTeachConfig:
     extent_class: str = "other"  # ... only where both also name one other class (other) | for every such box (any)
     extent_memory: float | None = None  # ... and (other) only where they did so in most readings of the box, decay β
     missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
-    missed_gate: str = "conf"  # ... at that confidence (conf) | r_e of each class's positives, the pair's top (rank)
     mine_conf: float | None = 0.5  # add boxes both models detect above this and no label covers (paper: None, off)
     mine_pool: int | None = None  # mined boxes both EMA models find in this many epoch-start passes in a row join
     #                               the image's labels (off: None)
@@ -317,11 +309,6 @@ class CoTeachConfig:
         if self.class_rates != "none" and self.coteach_mode != "per-object":
             raise ValueError(f"coteach key 'class_rates: {self.class_rates}' needs coteach_mode per-object (it scales "
                              f"the drops of each labelled class), got {self.coteach_mode}")
-        _in("missed_gate", MISSED_GATES)
-        if self.missed_gate == "rank" and (self.missed_conf is None or self.coteach_mode != "per-object"):
-            raise ValueError("coteach key 'missed_gate: rank' needs missed_conf (its floor) and coteach_mode per-object "
-                             f"(the budget is the forget rate of each class's positives), got missed_conf "
-                             f"{self.missed_conf}, coteach_mode {self.coteach_mode}")
         _in("box_gains", BOX_GAINS)
         if self.drop_rule == "both" and self.coteach_mode == "per-object" and self.select != "object":
             raise ValueError("coteach key 'drop_rule: both' needs select: object (the two models must rank the same "

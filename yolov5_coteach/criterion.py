@@ -27,7 +27,7 @@ from .correction import (
 )
 from .distributed import gather_candidates, world_size
 from .memory import SelectionMemory, remembered_majority
-from .mining import mine_batch, ranked_unlabelled
+from .mining import mine_batch
 from .selection import (
     aggregate_terms,
     candidate_scores,
@@ -161,7 +161,6 @@ class CoTeachCriterion:
                            if cfg.class_rates != "none" and loss_g is not None and cfg.coteach_mode == "per-object"
                            else None)
         self.class_scales = None  # (C,) set by update_class_scales at each epoch start; None: every class 1
-        self.missed_ignored = 0  # background anchors (anchor head: cells) left out as missed objects, f's, this epoch
         names = tuple(loss_f.loss_names)
         self.loss_names = names + (tuple(f"g_{n}" for n in names) + ("keep_f", "keep_g") if loss_g else ())
 
@@ -539,19 +538,7 @@ class CoTeachCriterion:
         a_g = lg_fam.assign(d_g, batch)
         bs = a_f.n_images
         keep_f = keep_g = ignore_f = ignore_g = None
-        if self.rate > 0 and self.cfg.missed_conf is not None and self.cfg.missed_gate == "rank":
-            # each class's background that the pair ranks most object-like, as many anchors as the forget rate of the
-            # class's positives: the forget rate read for the labels that are not there
-            labels_now = _box_classes(batch["cls"], a_f.fg.device)
-            n_pos = sum(torch.bincount(labels_now[a.fg_rows.long()], minlength=int(lf_fam.nc)).float()
-                        for a in (a_f, a_g)) / 2
-            budget = torch.ceil(self.rate * n_pos).long()
-            flat = ranked_unlabelled(lf_fam.detections(d_f), lg_fam.detections(d_g), budget, batch,
-                                     float(self.cfg.missed_conf))
-            self.missed_ignored += int(flat.sum())
-            a_f = lf_fam.with_background_ignored(a_f, lf_fam.background_masks(d_f, flat))
-            a_g = lg_fam.with_background_ignored(a_g, lg_fam.background_masks(d_g, flat))
-        elif self.rate > 0 and self.cfg.missed_conf is not None:  # both see an object no label covers: not background
+        if self.rate > 0 and self.cfg.missed_conf is not None:  # both see an object no label covers: not background
             tau = float(self.cfg.missed_conf)
             seen = [c_f > tau for c_f in _as_list(lf_fam.confidence(d_f))]
             seen = [s_f & (c_g > tau) for s_f, c_g in zip(seen, _as_list(lg_fam.confidence(d_g)))]

@@ -209,11 +209,6 @@ class AnchorFreeLoss(v8DetectionLoss):
         return d.pred_scores.detach().sigmoid().amax(-1)
 
     @staticmethod
-    def background_masks(d: Decoded, flat: torch.Tensor) -> list[torch.Tensor]:
-        """``flat`` ((B, N) bool over ``detections``' rows) in ``with_background_ignored``'s form: one (B, A) mask."""
-        return [flat]
-
-    @staticmethod
     def with_background_ignored(a: Assignment, masks: list[torch.Tensor]) -> Assignment:
         """``a`` with the background anchors of ``masks`` ((B, A) bool, one entry) added to its ignore regions."""
         extra = masks[0] & ~a.fg

@@ -144,54 +144,6 @@ def mine_batch(batch: dict, det_f: torch.Tensor, det_g: torch.Tensor, conf: floa
     return append_targets(batch, mined), int(sum(len(m) for m in mined))
 
 
-def ranked_unlabelled(det_f: torch.Tensor, det_g: torch.Tensor, budget: torch.Tensor, batch: dict, floor: float,
-                      iou_label: float = 0.3) -> torch.Tensor:
-    """(B, N) the anchors the pair ranks most object-like among those no label is near, ``budget[c]`` per class c.
-
-    ``missed_gate: rank``: an anchor's score for class c is the *less* sure model's probability of c there (both must
-    see it); anchors where the mean of the two models' boxes overlaps a labelled box of its image (any class) by
-    ``iou_label`` or more are left out (a label's neighbour, which background training keeps sharp, not a missed
-    object), as are scores under ``floor``. For each class the ``budget[c]`` best-scored anchors of the whole batch
-    are marked (fewer where fewer pass), so a class the pair sees only faintly still has its share.
-
-    Args:
-        det_f, det_g (torch.Tensor): (B, N, 4 + nc) each model's detections (normalised xyxy, class scores).
-        budget (torch.Tensor): (nc,) how many anchors each class may mark.
-        batch (dict): Ultralytics batch (``batch_idx``, ``bboxes`` normalised xywh).
-        floor (float): The least score that may be marked.
-
-    Examples:
-        >>> f = torch.tensor([[[0.1, 0.1, 0.3, 0.3, 0.3, 0.0], [0.6, 0.6, 0.8, 0.8, 0.2, 0.0],
-        ...                    [0.6, 0.1, 0.8, 0.3, 0.1, 0.0], [0.1, 0.6, 0.3, 0.8, 0.0, 0.05]]])
-        >>> b = {"batch_idx": torch.tensor([0.0]), "bboxes": torch.tensor([[0.2, 0.2, 0.2, 0.2]])}
-        >>> ranked_unlabelled(f, f, torch.tensor([1, 1]), b, 0.01).tolist()  # 1st: on the label
-        [[False, True, False, True]]
-        >>> ranked_unlabelled(f, f, torch.tensor([2, 1]), b, 0.06).tolist()  # class 1's 0.05 under the floor
-        [[False, True, True, False]]
-    """
-    dev = det_f.device
-    score = torch.minimum(det_f[..., 4:], det_g[..., 4:]).float()  # (B, N, nc)
-    out = torch.zeros(score.shape[:2], dtype=torch.bool, device=dev)
-    budget = budget.to(dev).long()
-    if not len(budget) or int(budget.max()) <= 0:
-        return out
-    bidx = batch["batch_idx"].view(-1).long().to(dev)
-    labels = xywh2xyxy(batch["bboxes"].float().to(dev))
-    boxes = (det_f[..., :4] + det_g[..., :4]).float() / 2
-    near = torch.zeros_like(out)
-    for b in range(score.shape[0]):
-        lab = labels[bidx == b]
-        if len(lab):
-            near[b] = torchvision.ops.box_iou(boxes[b], lab).amax(1) >= iou_label
-    flat = score.masked_fill(near[..., None], -1.0).view(-1, score.shape[-1])
-    hit = out.view(-1)
-    for c in range(flat.shape[1]):
-        k = min(int(budget[c]), int((flat[:, c] >= floor).sum()))
-        if k > 0:
-            hit[flat[:, c].topk(k).indices] = True
-    return out
-
-
 def update_pool(pool: torch.Tensor, found: torch.Tensor, iou: float = 0.5) -> torch.Tensor:
     """One image's mined pool after one more epoch's pass: ``(p, 6)`` class, xyxy, streak (``mine_pool``).
 

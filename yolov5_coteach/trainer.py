@@ -469,8 +469,6 @@ class CoTeachTrainer(DetectionTrainer):
                     out[f"{prefix}/share{i}"] = round(float(v), 4)
             if self.coteach.mine_conf is not None:  # boxes mined so far this epoch
                 out[f"{prefix}/mined"] = int(getattr(unwrap_model(self.model).criterion, "mined", 0))
-            if self.coteach.missed_conf is not None and self.coteach.missed_gate == "rank":  # so far this epoch
-                out[f"{prefix}/missed_ignored"] = int(getattr(unwrap_model(self.model).criterion, "missed_ignored", 0))
             if self.coteach.mine_pool is not None:  # pooled mined boxes in the train labels this epoch
                 out[f"{prefix}/pooled"] = int(self.pooled)
             if self.coteach.relabel_conf is not None:  # dropped boxes kept under another class so far this epoch
@@ -785,7 +783,7 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
         refine_in_run(trainer)  # every rank: rank 0 reviews, all train on its refinement
     if pair.criterion is not None:
         crit = pair.criterion  # counted per epoch
-        crit.mined = crit.relabelled = crit.reboxed = crit.extents_kept = crit.class_corrected = crit.missed_ignored = 0
+        crit.mined = crit.relabelled = crit.reboxed = crit.extents_kept = crit.class_corrected = 0
         pair.criterion.moved_sum, pair.criterion.moved_n = 0.0, 0  # so is the share of moved boxes
 
 

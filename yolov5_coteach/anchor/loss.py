@@ -358,20 +358,6 @@ class AnchorLoss(ComputeLoss):
         return out
 
     @staticmethod
-    def background_masks(p, flat: torch.Tensor) -> list[torch.Tensor]:
-        """``flat`` ((B, N) bool over ``detections``' rows, level by level, each (na, ny, nx) in order) in
-        ``with_background_ignored``'s form: per level (B, 1, ny, nx), a cell marked where any of its anchors is."""
-        out, start = [], 0
-        for pi in p:
-            bs, na, ny, nx, _ = pi.shape
-            n = na * ny * nx
-            out.append(flat[:, start:start + n].reshape(bs, na, ny, nx).any(1, keepdim=True))
-            start += n
-        if start != flat.shape[1]:
-            raise ValueError(f"{flat.shape[1]} detections for {start} cell-anchors")
-        return out
-
-    @staticmethod
     def with_background_ignored(a: AnchorAssignment, masks: list[torch.Tensor]) -> AnchorAssignment:
         """``a`` with the cells of ``masks`` (per level (B, 1, ny, nx) bool) out of the background BCE (kept positives
         there are still taught, as for ignore regions)."""
