@@ -219,3 +219,47 @@ def test_missed_objects_seen_by_both_models_are_not_background(tau, ignored):
     bg_grad = d_f.pred_scores.grad[~a.fg]
     assert (torch.count_nonzero(bg_grad) == 0) == ignored
     assert torch.count_nonzero(d_f.pred_scores.grad[a.fg]) > 0  # positives are taught either way
+
+
+def test_background_norm_all_divides_the_background_by_all_positives():
+    # a third of the positives dropped: 'kept' divides the whole class BCE (kept positives + background) by the kept
+    # positives' target mass; 'all' divides its background part by all positives' mass, as plain training does,
+    # the kept positives' part still by the kept mass; the box and DFL terms are the same either way
+    import torch.nn.functional as F
+
+    _, fam, batch, d, a = decoded_and_assigned()
+    # one-hot targets of weight 1 at every positive, so both masses (the positives' counts) are over the clamp at 1
+    ts = torch.zeros_like(a.target_scores)
+    ts[a.fg] = torch.nn.functional.one_hot(batch["cls"].view(-1).long()[a.fg_rows], ts.shape[-1]).to(ts.dtype)
+    a.target_scores = ts
+    keep = a.fg.clone()
+    idx = a.fg.nonzero()
+    keep[idx[::3, 0], idx[::3, 1]] = False
+    assert 1 < int((a.fg & keep).sum()) < int(a.fg.sum())
+    with torch.no_grad():
+        bce = F.binary_cross_entropy_with_logits(d.pred_scores.float(), ts.float(), reduction="none")
+        bce = bce * (~(a.fg & ~keep))[..., None]
+        pos, bg = float(bce[a.fg].sum()), float(bce[~a.fg].sum())
+        kept_mass, all_mass = float((ts * (a.fg & keep)[..., None]).sum()), float(ts.sum())
+        assert kept_mass < all_mass
+        fam.background_norm = "kept"
+        l_kept, _ = fam.masked_loss(d, a, keep)
+        full_kept, _ = fam.masked_loss(d, a)
+        fam.background_norm = "all"
+        l_all, _ = fam.masked_loss(d, a, keep)
+        full_all, _ = fam.masked_loss(d, a)
+    gain = fam.hyp.cls
+    assert float(l_kept[1]) == pytest.approx((pos + bg) / kept_mass * gain, rel=1e-5)
+    assert float(l_all[1]) == pytest.approx((pos / kept_mass + bg / all_mass) * gain, rel=1e-5)
+    assert float(l_all[1]) < float(l_kept[1])
+    assert torch.equal(l_kept[[0, 2]], l_all[[0, 2]])
+    assert torch.equal(full_kept, full_all)  # nothing dropped: the upstream loss either way
+
+
+def test_background_norm_reaches_both_families_and_is_checked():
+    f, g = make_model(0), make_model(1)
+    crit = CoTeachCriterion(AnchorFreeLoss(f), AnchorFreeLoss(g), CoTeachConfig(background_norm="all"))
+    assert crit.loss_f.background_norm == crit.loss_g.background_norm == "all"
+    assert AnchorFreeLoss(f).background_norm == "kept"  # the class default: a new family is unchanged
+    with pytest.raises(ValueError, match="background_norm"):
+        CoTeachConfig(background_norm="none").validate()
