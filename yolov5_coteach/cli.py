@@ -134,10 +134,6 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="beyond the paper: mutual learning, each model's predictions pulled toward its peer's (class "
                         "scores, objectness, box-edge distributions) with this weight, ramped like the forget rate; "
                         "0 = off (the paper), the default")
-    p.add_argument("--background-norm", choices=("kept", "all"), default=None,
-                   help="anchor-free head: divide the class BCE's background part by the kept positives' mass "
-                        "('kept', default: the drops strengthen the background by 1 / (1 - r_e)) or by all positives' "
-                        "('all', as plain training)")
     p.add_argument("--mutual-where", choices=("all", "background"), default=None,
                    help="mutual learning: pull the class scores / objectness toward the peer's at every anchor ('all', "
                         "the default) or only where this model has no positive ('background': where the label says "
@@ -240,7 +236,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "mine_pool": args.mine_pool,
         "drop_rule": args.drop_rule, "box_gains": args.box_gains, "correct_gate": args.correct_gate,
         "select_judges": args.select_judges, "judge_epoch": args.judge_epoch, "select_memory": args.select_memory,
-        "mutual": args.mutual, "mutual_where": args.mutual_where, "background_norm": args.background_norm, "class_rates": args.class_rates,
+        "mutual": args.mutual, "mutual_where": args.mutual_where, "class_rates": args.class_rates,
         "refine_every": args.refine_every, "refine_start": args.refine_start, "refine_gate": args.refine_gate,
         "refine_recall": args.refine_recall,
     }

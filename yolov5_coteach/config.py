@@ -34,7 +34,6 @@ AGREE_DEFAULTS = {"agree": (0.0, 0.2), "agree-median": (0.0, 0.2), "agree-frozen
 SELECT_JUDGES = ("none", "max")
 BOX_GAINS = ("noisy", "ultralytics")
 MUTUAL_WHERE = ("all", "background")
-BACKGROUND_NORMS = ("kept", "all")  # the anchor-free class BCE's background: over the kept | all positives' mass
 REFINE_GATES = ("none", "box", "class", "spread")  # refine_gate, i.e. refine.RefineConfig.rebox_gate
 EXTENT_CLASSES = ("any", "other")
 CLASS_RATES = ("none", "confidence")
@@ -124,12 +123,6 @@ class CoTeachConfig:
             at its positives; ``mutual.py``), with this weight × the forget-rate ramp. 0 (the paper) turns it off.
             ``mutual_where``: ``all`` (every anchor) or ``background`` (the class and objectness terms only where this
             model has no positive, i.e. where the label says nothing is there; the edge term is unchanged).
-        background_norm: anchor-free head: what the background part of the class BCE is divided by once positives are
-            dropped. ``kept`` (default): the kept positives' target mass, as the whole term (so the background weighs
-            1 / (1 − r_e) more than in plain training, 1.25 at r̂ 0.2); ``all``: the mass of all positives, dropped
-            ones too, as plain training divides it (the kept positives' part stays a mean over the kept mass), so the
-            drops do not strengthen the background against the objects. The anchor head's objectness is a mean over
-            cells, already as ``all``.
         missed_conf: beyond the paper (issue 12): background anchors (anchor head: cells) where *both* models
             predict an object with confidence above this are left out of the background term, as a missed object
             there would be (never taught as background); ``None`` turns it off. Active once the forget rate is > 0.
@@ -263,7 +256,6 @@ class CoTeachConfig:
     #                               the image's labels (off: None)
     mutual: float = 0.0  # mutual learning: weight of the pull toward the peer's predictions (0 = off, the paper)
     mutual_where: str = "all"  # mutual learning's class terms: all anchors | background (off this model's positives)
-    background_norm: str = "kept"  # anchor-free class BCE's background over the kept (kept) | all positives' mass (all)
     review: bool = True  # pairs: write review.csv (every train box's verdict, confident unlabelled detections) at the end
     review_conf: float = 0.5  # review queue: confidence both models need for an unlabelled detection to be listed
     refine_every: int | None = 5  # in-run refinement: the pair's refined labels replace the given ones every this
@@ -363,7 +355,6 @@ class CoTeachConfig:
         if self.size_strata > 1 and self.select_balance == "none":
             raise ValueError("coteach key 'size_strata' needs select_balance median or class (groups to cut), got none")
         _in("mutual_where", MUTUAL_WHERE)
-        _in("background_norm", BACKGROUND_NORMS)
         _in("refine_gate", REFINE_GATES)
         _in("extent_class", EXTENT_CLASSES)
         if not 0.0 <= float(self.mutual) <= 10.0:

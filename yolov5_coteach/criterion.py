@@ -136,9 +136,6 @@ class CoTeachCriterion:
 
     def __init__(self, loss_f, loss_g, cfg: CoTeachConfig):
         """Store both loss families and the settings."""
-        for fam in (loss_f, loss_g):  # the anchor-free class BCE's background normaliser (the anchor head has none)
-            if fam is not None and hasattr(fam, "background_norm"):
-                fam.background_norm = cfg.background_norm
         if loss_g is not None and cfg.terms and "obj" in cfg.terms and not loss_f.has_objectness:
             raise ValueError("select_loss term 'obj' needs a head with objectness; this head has none")
         self.loss_f, self.loss_g, self.cfg = loss_f, loss_g, cfg

@@ -105,7 +105,6 @@ class AnchorFreeLoss(v8DetectionLoss):
 
     family = "anchor-free"
     has_objectness = False
-    background_norm = "kept"  # the class BCE's background over the kept (kept) | all (all) positives' mass
 
     def __init__(self, model, tal_topk: int = 10):
         """Build from a detection model; heads with the end-to-end loss are refused (never trained wrongly)."""
@@ -273,9 +272,7 @@ class AnchorFreeLoss(v8DetectionLoss):
         BCE, so it is neither a positive nor taught as background. All three terms are normalised by the kept
         target-score mass (the upstream normaliser restricted to kept positives): the loss stays an average over
         the objects the model is trained on, as in co-teaching's mean over the selected samples; the background
-        share of the BCE grows by the ratio of all to kept target mass, about 1 / (1 − r_e) (1.25 at r̂ = 0.2), unless
-        ``background_norm`` is ``all`` (set by the criterion from ``CoTeachConfig``): then the background part is
-        divided by all positives' target mass, as in plain training.
+        share of the BCE grows by the ratio of all to kept target mass, about 1 / (1 − r_e) (1.25 at r̂ = 0.2).
 
         Args:
             d (Decoded): This model's predictions (with gradient).
@@ -313,11 +310,7 @@ class AnchorFreeLoss(v8DetectionLoss):
             bce = bce * self.class_weights
         if ignore is not None:
             bce = bce * (~ignore)[..., None].to(bce.dtype)
-        if self.background_norm == "all" and keep_cls is not None:  # the background over all positives' mass
-            pos = a.fg[..., None].to(bce.dtype)
-            loss[1] = (bce * pos).sum() / tss_cls + (bce * (1 - pos)).sum() / ts.sum().clamp(min=1)
-        else:
-            loss[1] = bce.sum() / tss_cls
+        loss[1] = bce.sum() / tss_cls
         loss[0], loss[2] = self.bbox_loss(
             d.pred_distri,
             d.pred_bboxes,
