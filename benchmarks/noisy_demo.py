@@ -39,7 +39,18 @@ RUNS = {
     # the package's own defaults, nothing pinned: what `train-coteach` does with no flag (--extra adds options to it,
     # so an option measured "on the defaults" cannot silently run on the paper's ranking instead)
     "defaults": ["--mode", "per-object"],
+    # the pair's own control (session 48): two plain models trained in lockstep from the pair's two initialisations
+    # (f: the seed, g: seed + 1000) on the same batches. At forget rate 0 nothing is dropped, mined or class-corrected
+    # (each model's loss is upstream's, tests/test_loss.py) and --refine-every off refines nothing. Base is one model
+    # from f's initialisation only, so a pair's f+g against Base also measures how good g's initialisation happened to
+    # be; against this control (noisy labels, and "clean-pair" on clean labels) it does not. --runs pair-plain
+    # clean-pair adds the paired gap column.
+    "pair-plain": ["--mode", "per-object", "--noise-rate", "0", "--refine-every", "off"],
+    "clean-pair": ["--mode", "per-object", "--noise-rate", "0", "--refine-every", "off"],
 }
+# the references: never given --extra or --tag; the clean ones train on the clean labels of any profile
+REFERENCES = ("clean", "noisy", "pair-plain", "clean-pair")
+CLEAN = ("clean", "clean-pair")
 # noise profiles: the demo's default mix, one noise type at a time (same images and clean labels), and "harsh", a mix
 # like the independent benchmark of issue 15 (every box loose, many misses, random background boxes). "miss" uses the
 # default mix's own rate: the part of its gap that no box selection can touch (nothing is there to drop). The sweep
@@ -86,18 +97,18 @@ def profile_yaml(profile: str, clean: bool) -> str:
 
 def run_one(name: str, seed: int, args) -> dict:
     tag = "" if args.cfg == "yolov5n.yaml" else "_" + Path(args.cfg).stem  # every run of another model has its own
-    tag += "" if args.profile == "default" or name == "clean" else f"_{args.profile}"
+    tag += "" if args.profile == "default" or name in CLEAN else f"_{args.profile}"
     tag += f"_e{args.epochs}_i{args.imgsz}"  # a cached run is reused only for the same length and size
-    if args.tag and name not in ("clean", "noisy"):
+    if args.tag and name not in REFERENCES:
         tag += f"_{args.tag}"
     out = ROOT / "benchmarks" / "out" / "noisy_demo" / f"{name.replace('/', '_')}{tag}_s{seed}"
     done = out / "metrics.json"
-    data = profile_yaml(args.profile, clean=name == "clean")
+    data = profile_yaml(args.profile, clean=name in CLEAN)
     flags = ["--data", data, *RUNS[name], "--cfg", args.cfg, "--imgsz", str(args.imgsz),
              "--epochs", str(args.epochs), "--batch-size", str(args.batch), "--seed", str(seed), "--device", "cpu",
              "--workers", str(args.workers), *(["--threads", str(args.threads)] if args.threads else []),
              "--project", str(out.parent), "--name", out.name, "--exist-ok", "--no-plots",
-             *([] if name in ("clean", "noisy") else args.extra)]
+             *([] if name in REFERENCES else args.extra)]
     if done.exists() and not args.force:  # resumable: a finished run is not redone, unless its settings are not these
         changed = stale_keys(out, flags, args.epochs)
         if not changed:
@@ -249,6 +260,18 @@ def with_last_epochs(m: dict, out: Path) -> dict:
     return m
 
 
+def paired_gap(v: float, lo: float, hi: float, model: str) -> str:
+    """The table cell of the gap a pair's f+g closes between the pair's own controls (pair-plain's and clean-pair's
+    f+g): the same two initialisations and batches at both ends. Empty for a single model's row.
+
+        >>> paired_gap(0.45, 0.40, 0.50, "f+g"), paired_gap(0.45, 0.40, 0.50, "f"), paired_gap(0.45, 0.5, 0.5, "f+g")
+        (' +50% |', ' |', ' nan |')
+    """
+    if model != "f+g":
+        return " |"
+    return f" {(v - lo) / (hi - lo):+.0%} |" if hi > lo else " nan |"
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--epochs", type=int, default=25)
@@ -257,7 +280,8 @@ def main():
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--cfg", default="yolov5n.yaml", help="model (yolov5n-anchor.yaml: the paper's anchor-based head)")
     p.add_argument("--jobs", type=int, default=1, help="runs at a time (each in its own process; use --threads 1)")
-    p.add_argument("--runs", nargs="+", default=list(RUNS))
+    p.add_argument("--runs", nargs="+", default=[r for r in RUNS if r not in ("pair-plain", "clean-pair")],
+                   help="add pair-plain clean-pair for the paired gap (two more pair runs per seed)")
     p.add_argument("--profile", choices=list(PROFILES), default="default", help="noise profile of the train labels")
     p.add_argument("--force", action="store_true")
     p.add_argument("--threads", type=int, default=None, help="CPU threads per run (default: all cores)")
@@ -267,10 +291,11 @@ def main():
     args = p.parse_args()
     from concurrent.futures import ThreadPoolExecutor
 
-    names = list(dict.fromkeys(["clean", "noisy", *args.runs]))  # the two references are needed for the gap (cached)
+    refs = ["clean", "noisy", *[r for r in ("pair-plain", "clean-pair") if r in args.runs]]
+    names = list(dict.fromkeys([*refs, *args.runs]))  # the references are needed for the gap (cached)
     done = {}
     with ThreadPoolExecutor(max(1, args.jobs)) as pool:
-        for group in (names[:2], names[2:]):  # references first, so variants never race them for the same folder
+        for group in (refs, names[len(refs):]):  # references first, so variants never race them for the same folder
             futs = {(n, s): pool.submit(run_one, n, s, args) for n in group for s in args.seeds}
             for (n, s), f in futs.items():
                 done[n, s] = f.result()
@@ -298,8 +323,11 @@ def main():
     lo, hi = mean("noisy", key), mean("clean", key)
     print(f"\n{args.cfg}, profile {args.profile}, seeds {args.seeds}, {args.epochs} epochs, imgsz {args.imgsz}")
     lo5, hi5 = mean("noisy", "last5"), mean("clean", "last5")
+    paired = "pair-plain" in results and "clean-pair" in results
+    lo_p, hi_p = (mean("pair-plain", key, "f+g"), mean("clean-pair", key, "f+g")) if paired else (0.0, 0.0)
     print("| method | model | mAP50 | mAP50-95 (mean ± half-range) | gap closed (50-95) | mAP50-95, mean of the last "
-          f"{LAST} epochs | gap closed (last {LAST}) |\n|---|---|---|---|---|---|---|")
+          f"{LAST} epochs | gap closed (last {LAST}) |" + (" paired gap closed (f+g) |" if paired else "")
+          + "\n|---|---|---|---|---|---|---|" + ("---|" if paired else ""))
     for name in results:
         for model in ("f", "g", "f+g"):
             if not vals(name, key, model):
@@ -308,7 +336,7 @@ def main():
             gap = (v - lo) / (hi - lo) if hi > lo else float("nan")
             gap5 = (v5 - lo5) / (hi5 - lo5) if hi5 > lo5 else float("nan")
             print(f"| {name} | {model} | {mean(name, 'metrics/mAP50(B)', model):.3f} | {v:.3f} ± {spread(name, key, model):.3f} "
-                  f"| {gap:+.0%} | {v5:.3f} | {gap5:+.0%} |")
+                  f"| {gap:+.0%} | {v5:.3f} | {gap5:+.0%} |" + (paired_gap(v, lo_p, hi_p, model) if paired else ""))
     cfg = "" if args.cfg == "yolov5n.yaml" else "_" + Path(args.cfg).stem
     out = ROOT / "benchmarks" / "out" / f"noisy_demo{cfg}_{args.profile}{'_' + args.tag if args.tag else ''}.json"
     out.write_text(json.dumps({"args": vars(args), "results": results}, indent=1))

@@ -176,3 +176,36 @@ def test_a_refined_run_records_its_last_round_and_every_round(tmp_path, monkeypa
     m = noisy_demo.json.loads((out / "metrics.json").read_text())
     assert m["f"]["metrics/mAP50-95(B)"] == 0.4 and m["run"] == out.name + "-refined1"  # the last round's result
     assert [(r["run"], r["f"]["metrics/mAP50-95(B)"]) for r in m["rounds"]] == [(out.name, 0.3), (m["run"], 0.4)]
+
+
+def test_the_pairs_control_drops_mines_and_refines_nothing_and_takes_no_extra(tmp_path, monkeypatch):
+    ct = split_overrides(resolve_overrides(get_args_parser().parse_args(_flags("pair-plain"))))[1]
+    cfg = CoTeachConfig.from_dict(ct).resolve_ramp(25)
+    assert cfg.coteach_mode == "per-object" and cfg.noise_rate == 0.0 and cfg.refine_every is None
+    monkeypatch.setattr(noisy_demo, "ROOT", tmp_path)
+    (tmp_path / "benchmarks" / "out" / "noisy_demo").mkdir(parents=True)
+    monkeypatch.setattr(noisy_demo, "profile_yaml", lambda profile, clean: f"{profile}-{'clean' if clean else 'noisy'}")
+    trained = []
+
+    def fake_run(cmd, **kw):
+        trained.append(cmd)
+        return subprocess.CompletedProcess(cmd, 1, "", "")
+
+    monkeypatch.setattr(noisy_demo.subprocess, "run", fake_run)
+    args = argparse.Namespace(cfg="yolov5n.yaml", profile="mix-b", epochs=25, imgsz=128, batch=32, workers=2,
+                              threads=1, tag="opt", extra=["--mine-conf", "0.3"], force=False)
+    for name in ("pair-plain", "clean-pair", "defaults"):
+        with pytest.raises(RuntimeError, match="failed"):
+            noisy_demo.run_one(name, 0, args)
+    plain, clean, method = trained
+    assert plain[plain.index("--data") + 1] == "mix-b-noisy" and clean[clean.index("--data") + 1] == "mix-b-clean"
+    assert "--mine-conf" not in plain + clean and method[-2:] == ["--mine-conf", "0.3"]  # the option is the method's
+    names = [c[c.index("--name") + 1] for c in trained]
+    assert names == ["pair-plain_mix-b_e25_i128_s0", "clean-pair_e25_i128_s0", "defaults_mix-b_e25_i128_opt_s0"]
+
+
+def test_paired_gap_is_measured_between_the_pairs_controls():
+    # f+g 0.432 between the noisy control 0.418 and the clean control 0.488: (0.432 - 0.418) / 0.070 = 20 %
+    assert noisy_demo.paired_gap(0.432, 0.418, 0.488, "f+g") == " +20% |"
+    assert noisy_demo.paired_gap(0.410, 0.418, 0.488, "f+g") == " -11% |"
+    assert noisy_demo.paired_gap(0.432, 0.418, 0.488, "f") == " |"  # a single model has no paired gap
