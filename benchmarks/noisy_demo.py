@@ -40,7 +40,8 @@ RUNS = {
     # so an option measured "on the defaults" cannot silently run on the paper's ranking instead)
     "defaults": ["--mode", "per-object"],
     # the pair's own control (session 48): two plain models trained in lockstep from the pair's two initialisations
-    # (f: the seed, g: seed + 1000) on the same batches. At forget rate 0 nothing is dropped, mined or class-corrected
+    # (f: the seed, g: seed + 1000), the images in the same order (the augmentation draws differ from Base's, so f is a
+    # second sample of plain training, not a copy of Base). At forget rate 0 nothing is dropped, mined or class-corrected
     # (each model's loss is upstream's, tests/test_loss.py) and --refine-every off refines nothing. Base is one model
     # from f's initialisation only, so a pair's f+g against Base also measures how good g's initialisation happened to
     # be; against this control (noisy labels, and "clean-pair" on clean labels) it does not. --runs pair-plain
@@ -262,7 +263,7 @@ def with_last_epochs(m: dict, out: Path) -> dict:
 
 def paired_gap(v: float, lo: float, hi: float, model: str) -> str:
     """The table cell of the gap a pair's f+g closes between the pair's own controls (pair-plain's and clean-pair's
-    f+g): the same two initialisations and batches at both ends. Empty for a single model's row.
+    f+g): the same two initialisations at both ends. Empty for a single model's row.
 
         >>> paired_gap(0.45, 0.40, 0.50, "f+g"), paired_gap(0.45, 0.40, 0.50, "f"), paired_gap(0.45, 0.5, 0.5, "f+g")
         (' +50% |', ' |', ' nan |')
