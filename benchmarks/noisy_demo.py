@@ -50,7 +50,8 @@ RUNS = {
     "clean-pair": ["--mode", "per-object", "--noise-rate", "0", "--refine-every", "off"],
 }
 # the references: never given --extra or --tag; the clean ones train on the clean labels of any profile
-REFERENCES = ("clean", "noisy", "pair-plain", "clean-pair")
+PAIRED = ("pair-plain", "clean-pair")  # the pair's controls, not run unless named in --runs
+REFERENCES = ("clean", "noisy", *PAIRED)
 CLEAN = ("clean", "clean-pair")
 # noise profiles: the demo's default mix, one noise type at a time (same images and clean labels), and "harsh", a mix
 # like the independent benchmark of issue 15 (every box loose, many misses, random background boxes). "miss" uses the
@@ -261,6 +262,11 @@ def with_last_epochs(m: dict, out: Path) -> dict:
     return m
 
 
+def gap_closed(v: float, lo: float, hi: float) -> float:
+    """The share of the gap from ``lo`` (noisy) to ``hi`` (clean) that ``v`` closes; NaN without a gap."""
+    return (v - lo) / (hi - lo) if hi > lo else float("nan")
+
+
 def paired_gap(v: float, lo: float, hi: float, model: str) -> str:
     """The table cell of the gap a pair's f+g closes between the pair's own controls (pair-plain's and clean-pair's
     f+g): the same two initialisations at both ends. Empty for a single model's row.
@@ -270,7 +276,7 @@ def paired_gap(v: float, lo: float, hi: float, model: str) -> str:
     """
     if model != "f+g":
         return " |"
-    return f" {(v - lo) / (hi - lo):+.0%} |" if hi > lo else " nan |"
+    return f" {gap_closed(v, lo, hi):+.0%} |" if hi > lo else " nan |"
 
 
 def main():
@@ -281,7 +287,7 @@ def main():
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--cfg", default="yolov5n.yaml", help="model (yolov5n-anchor.yaml: the paper's anchor-based head)")
     p.add_argument("--jobs", type=int, default=1, help="runs at a time (each in its own process; use --threads 1)")
-    p.add_argument("--runs", nargs="+", default=[r for r in RUNS if r not in ("pair-plain", "clean-pair")],
+    p.add_argument("--runs", nargs="+", default=[r for r in RUNS if r not in PAIRED],
                    help="add pair-plain clean-pair for the paired gap (two more pair runs per seed)")
     p.add_argument("--profile", choices=list(PROFILES), default="default", help="noise profile of the train labels")
     p.add_argument("--force", action="store_true")
@@ -292,7 +298,7 @@ def main():
     args = p.parse_args()
     from concurrent.futures import ThreadPoolExecutor
 
-    refs = ["clean", "noisy", *[r for r in ("pair-plain", "clean-pair") if r in args.runs]]
+    refs = ["clean", "noisy", *[r for r in PAIRED if r in args.runs]]
     names = list(dict.fromkeys([*refs, *args.runs]))  # the references are needed for the gap (cached)
     done = {}
     with ThreadPoolExecutor(max(1, args.jobs)) as pool:
@@ -324,7 +330,7 @@ def main():
     lo, hi = mean("noisy", key), mean("clean", key)
     print(f"\n{args.cfg}, profile {args.profile}, seeds {args.seeds}, {args.epochs} epochs, imgsz {args.imgsz}")
     lo5, hi5 = mean("noisy", "last5"), mean("clean", "last5")
-    paired = "pair-plain" in results and "clean-pair" in results
+    paired = all(r in results for r in PAIRED)
     lo_p, hi_p = (mean("pair-plain", key, "f+g"), mean("clean-pair", key, "f+g")) if paired else (0.0, 0.0)
     print("| method | model | mAP50 | mAP50-95 (mean ± half-range) | gap closed (50-95) | mAP50-95, mean of the last "
           f"{LAST} epochs | gap closed (last {LAST}) |" + (" paired gap closed (f+g) |" if paired else "")
@@ -334,8 +340,7 @@ def main():
             if not vals(name, key, model):
                 continue
             v, v5 = mean(name, key, model), mean(name, "last5", model)
-            gap = (v - lo) / (hi - lo) if hi > lo else float("nan")
-            gap5 = (v5 - lo5) / (hi5 - lo5) if hi5 > lo5 else float("nan")
+            gap, gap5 = gap_closed(v, lo, hi), gap_closed(v5, lo5, hi5)
             print(f"| {name} | {model} | {mean(name, 'metrics/mAP50(B)', model):.3f} | {v:.3f} ± {spread(name, key, model):.3f} "
                   f"| {gap:+.0%} | {v5:.3f} | {gap5:+.0%} |" + (paired_gap(v, lo_p, hi_p, model) if paired else ""))
     cfg = "" if args.cfg == "yolov5n.yaml" else "_" + Path(args.cfg).stem
