@@ -69,3 +69,20 @@ def test_letterbox_to_original_by_hand():
     assert b[0, 0] == 64.0  # the input is not modified
     out = compat.letterbox_to_original(b.double(), [128, 128], [100, 200], rp)  # lists, other dtypes
     assert out.dtype == torch.float32
+
+
+def test_global_rng_kept_restores_python_numpy_and_torch_even_on_error():
+    import random
+
+    import numpy as np
+    import torch
+
+    random.seed(1), np.random.seed(1), torch.manual_seed(1)
+    want = (random.random(), float(np.random.rand()), float(torch.rand(())))
+    random.seed(1), np.random.seed(1), torch.manual_seed(1)
+    with compat.global_rng_kept():
+        random.random(), np.random.rand(3), torch.rand(3)
+    with pytest.raises(RuntimeError), compat.global_rng_kept():
+        random.random(), np.random.rand(3), torch.rand(3)
+        raise RuntimeError
+    assert (random.random(), float(np.random.rand()), float(torch.rand(()))) == want

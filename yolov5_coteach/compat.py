@@ -6,7 +6,9 @@ imported here; ``tests/test_compat.py`` imports each one, so an upgrade that mov
 
 from __future__ import annotations
 
+import random
 import re
+from contextlib import contextmanager
 
 SUPPORTED_ULTRALYTICS = (">=8.4.150", "<8.5")
 """The Ultralytics range this plugin is tested on (pyproject pins the same range)."""
@@ -49,7 +51,7 @@ ULTRALYTICS_VERSION = check_ultralytics_version()
 
 # Private / semi-private Ultralytics symbols the plugin uses. Keep this list complete.
 from ultralytics.cfg import cfg2dict, get_cfg
-from ultralytics.data.build import build_yolo_dataset  # noqa: E402
+from ultralytics.data.build import build_dataloader, build_yolo_dataset  # noqa: E402
 from ultralytics.data.dataset import YOLODataset  # noqa: E402
 from ultralytics.utils import DEFAULT_CFG, DEFAULT_CFG_DICT, DEFAULT_CFG_KEYS  # noqa: E402
 from ultralytics.engine.trainer import BaseTrainer  # noqa: E402
@@ -93,6 +95,35 @@ def letterbox_to_original(xyxy, img_hw, ori_hw, ratio_pad):
     b = scale_boxes(tuple(img_hw), xyxy.clone().float(), tuple(ori_hw), ratio_pad=ratio_pad)
     h, w = ori_hw
     return b / b.new_tensor([w, h, w, h])
+
+
+@contextmanager
+def global_rng_kept():
+    """Python's, NumPy's and torch's (CPU) global random states as they were on entry, restored on exit."""
+    import numpy as np
+    import torch
+
+    py, npy = random.getstate(), np.random.get_state()
+    with torch.random.fork_rng(devices=[]):
+        try:
+            yield
+        finally:
+            random.setstate(py)
+            np.random.set_state(npy)
+
+
+def train_split_loader(trainer):
+    """The train split as validation sees it (no augmentation, in order, in this process): the loader of the pair's own
+    passes over its train images (the noise probe, the review, the mined pool).
+
+    Ultralytics' dataset constructor draws from Python's global ``random`` (``check_file_speeds`` samples the files it
+    times, ultralytics 8.4 data/base.py:226), and the train augmentation draws from the same stream after it. Built
+    plainly, a loader that plain training does not build would change every augmentation after it, so a run's training
+    would depend on whether the noise probe watches it. It is built with the global states kept.
+    """
+    with global_rng_kept():
+        ds = trainer.build_dataset(trainer.data["train"], mode="val", batch=trainer.batch_size)
+        return build_dataloader(ds, trainer.batch_size, 0, shuffle=False, rank=-1)
 
 
 def is_end2end_head(model) -> bool:

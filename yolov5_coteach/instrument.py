@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .compat import global_rng_kept, train_split_loader
 from .criterion import object_scores
 from .memory import remembered_scores, trainer_memory
 from .selection import center_per_group
@@ -157,14 +158,11 @@ class NoiseProbe:
         images = json.loads(Path(noise_log).read_text())["images"]
         self.tags = {k: v["tags"] for k, v in images.items()}
         self.missed = {k: v.get("missed", []) for k, v in images.items()}  # the removed objects (mined pool's truth)
-        data = trainer.data["train"]
-        ds = trainer.build_dataset(data, mode="val", batch=trainer.batch_size)
-        from ultralytics.data import build_dataloader
-
-        self.loader = build_dataloader(ds, trainer.batch_size, 0, shuffle=False, rank=-1)
+        self.loader = train_split_loader(trainer)
         self.skipped = 0
 
     @torch.no_grad()
+    @global_rng_kept()  # a pass the plain trainer does not make: the augmentation stream stays as it was
     def __call__(self, trainer, rate: float) -> dict[str, float]:
         """Return the ``noise/...`` metrics for both models at rate ``rate``."""
         pair = trainer.ema.ema

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .compat import letterbox_to_original, xywh2xyxy, xyxy2xywh
+from .compat import global_rng_kept, letterbox_to_original, train_split_loader, xywh2xyxy, xyxy2xywh
 from .correction import agreement_weights, blend, rebox_dropped
 from .memory import remembered_scores, trainer_memory
 from .selection import center_per_group, normalized_rank, scale_drops, strata_groups
@@ -208,10 +208,10 @@ def image_key(im_file: str, root: Path) -> str:
     return os.path.relpath(im_file, root) if root.is_dir() else im_file
 
 
+@global_rng_kept()  # mid-run (refine_every) too: the train augmentation stream stays as it was
 def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
     """Score every train box with both EMA models and write ``review.csv`` (see the module docstring)."""
     import torchvision
-    from ultralytics.data import build_dataloader
     from ultralytics.utils.nms import non_max_suppression
 
     from .criterion import object_scores
@@ -221,10 +221,10 @@ def build_review(trainer, out: Path | None = None, conf: float = 0.5) -> Path:
     if crit is None or crit.loss_g is None:
         raise ValueError("the review queue needs a co-teaching pair (not mode none/soft)")
     root = Path(trainer.data.get("path") or ".")
-    ds = trainer.build_dataset(trainer.data["train"], mode="val", batch=trainer.batch_size)
-    loader = build_dataloader(ds, trainer.batch_size, 0, shuffle=False, rank=-1)
-    models = {"f": pair.model_f, "g": pair.model_g}
     from .compat import unwrap_model
+
+    loader = train_split_loader(trainer)
+    models = {"f": pair.model_f, "g": pair.model_g}
 
     judges = getattr(unwrap_model(trainer.model), "judges", None) if crit.cfg.select_judges != "none" else None
     memory = trainer_memory(trainer)

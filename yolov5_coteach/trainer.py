@@ -26,9 +26,11 @@ from .compat import (
     DetectionValidator,
     __version__,
     convert_optimizer_state_dict_to_fp16,
+    global_rng_kept,
     is_end2end_head,
     letterbox_to_original,
     load_checkpoint,
+    train_split_loader,
     unwrap_model,
     xywh2xyxy,
     xyxy2xywh,
@@ -444,7 +446,8 @@ class CoTeachTrainer(DetectionTrainer):
         metrics, fitness = super().validate()
         if self.validator_g is None:
             return metrics, fitness
-        mg = self.validator_g(self)
+        with global_rng_kept():  # g's pass, which plain training does not make: the augmentation stream stays as it was
+            mg = self.validator_g(self)
         if metrics is None or mg is None:
             return metrics, fitness
         self.fitness_g = mg.pop("fitness", None)
@@ -788,13 +791,12 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
 
 
 @torch.no_grad()
+@global_rng_kept()  # a pass the plain trainer does not make: the augmentation stream stays as it was
 def refresh_mined_pool(trainer: CoTeachTrainer) -> int:
     """``mine_pool``: both EMA models detect on every train image without augmentation; the objects both find at
     ``mine_conf`` that no label covers (``mining.agreed_unlabelled``, outside the ignore regions) extend each image's
     pool (``mining.update_pool``), and those found ``mine_pool`` passes in a row become boxes of that image for the
     coming epoch (``IgnoreRegionDataset.mined_pool``, in memory only: no label file is touched). Returns how many."""
-    from ultralytics.data import build_dataloader
-
     from .mining import agreed_unlabelled, pooled_boxes, top_detections, update_pool
 
     cfg, live = trainer.coteach, unwrap_model(trainer.model)
@@ -805,8 +807,7 @@ def refresh_mined_pool(trainer: CoTeachTrainer) -> int:
     if not isinstance(train_ds, IgnoreRegionDataset):
         raise ValueError(f"coteach key 'mine_pool' needs a detection dataset, got {type(train_ds).__name__}")
     if trainer._pool_loader is None:  # the train split as validation sees it: no augmentation
-        ds = trainer.build_dataset(trainer.data["train"], mode="val", batch=trainer.batch_size)
-        trainer._pool_loader = build_dataloader(ds, trainer.batch_size, 0, shuffle=False, rank=-1)
+        trainer._pool_loader = train_split_loader(trainer)
     if trainer._pool is None:  # a resumed run has last.pt's
         trainer._pool = {}
     src = trainer.ema.ema if trainer.ema is not None else live
