@@ -40,9 +40,10 @@ RUNS = {
     # so an option measured "on the defaults" cannot silently run on the paper's ranking instead)
     "defaults": ["--mode", "per-object"],
     # the pair's own control (session 48): two plain models trained in lockstep from the pair's two initialisations
-    # (f: the seed, g: seed + 1000), the images in the same order (the augmentation draws differ from Base's, so f is
-    # a second sample of plain training, not a copy of Base). At forget rate 0 nothing is dropped, mined or
-    # class-corrected (each model's loss is upstream's, tests/test_loss.py) and --refine-every off refines nothing.
+    # (f: the seed, g: seed + 1000), the images in the same order and the same augmentations (since session 49 the
+    # pair's own passes keep the global RNG, so f is Base bit for bit; before, f was a second sample of plain
+    # training, tests/test_train_e2e.py). At forget rate 0 nothing is dropped, mined or class-corrected (each model's
+    # loss is upstream's, tests/test_loss.py) and --refine-every off refines nothing.
     # Base is one model from f's initialisation only, so a pair's f+g against Base also measures how good g's
     # initialisation happened to be; against this control (noisy labels, and "clean-pair" on clean labels) it does
     # not. --runs pair-plain clean-pair adds the paired gap column.
