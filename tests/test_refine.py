@@ -161,6 +161,38 @@ def test_rebox_gates_by_hand():
     assert get_args_parser().parse_args(["r.csv", "--out", "o", "--rebox-gate", "box"]).rebox_gate == "box"
 
 
+def test_persist_gate_moves_only_what_the_review_before_moved_too(tmp_path):
+    """``rebox_gate="persist"``: a label moves only where the box rule, ungated, also moves it in the review before
+    (``rebox_candidates``); without that review nothing may be assumed, so it is required."""
+    from yolov5_coteach.refine import rebox_candidates, refine_with_sources
+
+    det = {"det_cx": 0.52, "det_cy": 0.5, "det_w": 0.12, "det_h": 0.2, "det_iou_fg": 0.8}
+    off = _seen(0, 0.6, 0.6, iou=0.55)  # in the rule's IoU band (0.3, 0.7): the rule moves it
+    on = _seen(0, 0.6, 0.6, iou=0.9)  # the pair agrees with the label: the rule leaves it
+    rows = lambda a, b, c: [_label("images/train/a.jpg", 0, 0, 0.5, **a, **det),
+                            _label("images/train/a.jpg", 1, 0, 0.2, **b, **det),
+                            _label("images/train/b.jpg", 0, 0, 0.5, **c, **det)]
+    as_read = lambda r: pd.read_csv(pd.io.common.StringIO(pd.DataFrame(r).to_csv(index=False)))
+    before, now = as_read(rows(off, off, on)), as_read(rows(off, on, off))
+    base = dict(class_conf=None, add_conf=None, rebox_blend=1.0, rebox_debias=False)
+    assert rebox_candidates(before, RefineConfig(**base)) == {("images/train/a.jpg", 0), ("images/train/a.jpg", 1)}
+    cfg = RefineConfig(**base, rebox_gate="persist")
+    assert rebox_candidates(before, cfg) == rebox_candidates(before, RefineConfig(**base))  # ungated, any gate
+    moved = refine_with_sources(now, cfg, moved_before=rebox_candidates(before, cfg))
+    assert moved[2]["reboxed"] == 1  # a.jpg box 0 moved both times; a.jpg 1 only before, b.jpg 0 only now
+    assert moved[0]["images/train/a.jpg"][0] == [0, 0.52, 0.5, 0.12, 0.2]
+    assert moved[0]["images/train/b.jpg"][0] == [0, 0.5, 0.5, 0.2, 0.2]
+    assert refine_with_sources(now, RefineConfig(**base))[2]["reboxed"] == 2  # no gate: both of now's
+    assert refine_with_sources(now, cfg, moved_before=set())[2]["reboxed"] == 0  # no review before: nothing moves
+    with pytest.raises(ValueError, match="persist.*previous"):
+        refine_with_sources(now, cfg)
+    # the command line takes the review before as --previous
+    from yolov5_coteach.refine import get_args_parser
+
+    a = get_args_parser().parse_args(["r.csv", "--out", "o", "--rebox-gate", "persist", "--previous", "p.csv"])
+    assert (a.rebox_gate, a.previous) == ("persist", "p.csv")
+
+
 def test_recall_gate_by_hand():
     """``rebox_recall``: a class's labels move only where both models find at least that share of them (its class,
     confidence >= 0.1, IoU >= 0.3 with the label). Class 0: 4 of 5 labels found; class 1: 2 of 5 (three are found by
@@ -534,8 +566,8 @@ NEUTRAL = ["mosaic=0.0", "fliplr=0.0", "hsv_h=0.0", "hsv_s=0.0", "hsv_v=0.0", "t
 def _changing(real):
     """A refinement that changes every image (a 2-epoch pair detects nothing, so the real rules change nothing): the
     real one, then each image's first box takes the next class and a box is added."""
-    def refine(review, cfg, offsets=None, floors=None):
-        labels, src, counts = real(review, cfg, offsets, floors)
+    def refine(review, cfg, offsets=None, floors=None, moved_before=None):
+        labels, src, counts = real(review, cfg, offsets, floors, moved_before)
         for k in labels:
             if labels[k]:
                 labels[k][0] = [(labels[k][0][0] + 1) % 3, *labels[k][0][1:]]
@@ -604,6 +636,38 @@ def test_refine_every_trains_on_the_pairs_refinement_of_the_given_labels(tiny_de
     y, c = refine_run(t.save_dir / "refine" / "review_e2.csv", tmp_path / "as-dataset")  # the run's data found
     assert c == refine_review(last)[1] and y.is_file()
     assert "refined_labels" not in torch.load(t.best, weights_only=False)
+
+
+@pytest.mark.slow
+def test_persist_gate_reviews_once_before_the_first_refinement(tiny_demo, tmp_path, monkeypatch):
+    """``--refine-gate persist``: one review more, ``refine_every`` epochs before the first refinement (nothing
+    refined there), and each refinement's gate gets the moves of the review before it."""
+    from yolov5_coteach import trainer as trainer_mod
+    from yolov5_coteach.cli import get_args_parser, main
+    from yolov5_coteach.refine import rebox_candidates
+
+    got = []
+    real = trainer_mod.refine_with_sources
+
+    def spy(review, cfg, offsets=None, floors=None, moved_before=None):
+        got.append(moved_before)
+        return real(review, cfg, offsets, floors, moved_before)
+
+    monkeypatch.setattr(trainer_mod, "refine_with_sources", spy)
+    args = ["--data", str(tiny_demo), "--project", str(tmp_path), "--cfg", "yolov5n.yaml", "--imgsz", "64",
+            "--batch-size", "8", "--device", "cpu", "--workers", "0", "--no-plots", "--noise-rate", "0.3",
+            "--ramp-epochs", "1", "--epochs", "4", "--name", "pg", "--refine-every", "1", "--refine-start", "2",
+            "--refine-gate", "persist", "--set", "review_conf=0.05", *NEUTRAL]
+    t = main(get_args_parser().parse_args(args))
+    d = t.save_dir / "refine"
+    assert sorted(p.name for p in d.glob("*.csv")) == ["review_e1.csv", "review_e2.csv", "review_e3.csv"]
+    cfg = t.coteach.refine_config()
+    assert cfg.rebox_gate == "persist" and len(got) == 2  # refined after epochs 2 and 3, not after the first review
+    assert got == [rebox_candidates(pd.read_csv(d / f"review_e{e}.csv"), cfg) for e in (1, 2)]
+    from yolov5_coteach.trainer import latest_review
+
+    assert latest_review(d) == d / "review_e3.csv" and latest_review(d, before=3) == d / "review_e2.csv"
+    assert latest_review(d, before=1) is None
 
 
 @pytest.mark.slow

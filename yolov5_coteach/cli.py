@@ -166,7 +166,9 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="with --refine-every: which labels the refinement's box rule may move: none (any, the "
                         "default), box (where the two models agree with each other better than with the label), "
                         "class (classes whose labels the pair mostly sees that way), spread (labels the pair "
-                        "disagrees with more than its two models disagree with each other on 90%% of the class)")
+                        "disagrees with more than its two models disagree with each other on 90%% of the class), "
+                        "persist (labels the rule also moved at the review before; one more review runs K epochs "
+                        "before the first refinement)")
     p.add_argument("--refine-recall", type=_conf_or_off, default=None, metavar="R",
                    help="with --refine-every: the box rule moves a class's labels only where the pair finds at least "
                         "this share of them (a class it has not learned keeps its labels); default off")
@@ -273,13 +275,15 @@ def refine_round(trainer, overrides: dict, r: int, base: str, warm: bool = False
     the first round's folder name). ``warm``: the new pair starts from the finished pair's ``last.pt`` (f) and
     ``last_g.pt`` (g), each model from itself, so the two stay as different as they have become."""
     from .refine import refine_run
-    from .trainer import CoTeachTrainer
+    from .trainer import CoTeachTrainer, latest_review
 
     review = Path(trainer.save_dir) / "review.csv"
     if not review.is_file():
         raise FileNotFoundError(f"--refine-rounds: {review} was not written (review: false, or the review failed)")
     cfg = trainer.coteach.refine_config()  # the run's gates, as its in-run refinement uses them
-    y, counts = refine_run(review, Path(trainer.save_dir) / "refined", cfg, data=trainer.data)
+    before = latest_review(Path(trainer.save_dir) / "refine")  # persist: the last in-run review is the one before
+    y, counts = refine_run(review, Path(trainer.save_dir) / "refined", cfg, data=trainer.data,
+                           previous=before if cfg.rebox_gate == "persist" else None)
     print(f"refined labels ({', '.join(f'{k} {v}' for k, v in counts.items())}): {y}")
     ov = {**overrides, "data": str(y), "name": f"{base}-refined{r}"}
     if warm:

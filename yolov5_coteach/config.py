@@ -34,7 +34,7 @@ AGREE_DEFAULTS = {"agree": (0.0, 0.2), "agree-median": (0.0, 0.2), "agree-frozen
 SELECT_JUDGES = ("none", "max")
 BOX_GAINS = ("noisy", "ultralytics")
 MUTUAL_WHERE = ("all", "background")
-REFINE_GATES = ("none", "box", "class", "spread")  # refine_gate, i.e. refine.RefineConfig.rebox_gate
+REFINE_GATES = ("none", "box", "class", "spread", "persist")  # refine_gate, i.e. refine.RefineConfig.rebox_gate
 EXTENT_CLASSES = ("any", "other")
 CLASS_RATES = ("none", "confidence")
 BOX_TERMS = ("box", "dfl")  # where the object is: dropped together under drop_terms=split
@@ -181,7 +181,9 @@ class CoTeachConfig:
             ``none`` (any the rule takes), ``box`` (only where the two models' detections agree with each other
             better than with the label), ``class`` (only classes whose median such gap is above 0) or ``spread``
             (only labels the pair disagrees with more than its two models disagree with each other on 90 % of the
-            class's objects).
+            class's objects) or ``persist`` (only labels the rule would also have moved at the review before: a
+            loose label is off the same way at every review, a good label the pair draws badly mostly is not; one
+            review more, without a refinement, runs ``refine_every`` epochs before the first refinement).
         refine_recall: with ``refine_every``, the box rule moves a class's labels only where the pair finds at least
             this share of them (``refine.RefineConfig.rebox_recall``, ``refine.known_classes``); None: any class.
         noise_rate: r̂, the estimated share of noisy positives (paper: 0.2).

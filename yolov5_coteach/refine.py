@@ -38,7 +38,11 @@ with the two models' *agreement* standing in for one teacher's confidence. Each 
   from each other at least as much as from the label, so a class whose median gap is at or below 0 is left alone.
   ``spread`` moves a label only where its IoU with the pair is under the 10th percentile of the two models' IoU
   with each other over the class (``gate_floors``): the pair's own spread per class is the yardstick of a label
-  worth moving. With ``rebox_recall`` (any gate) a class's labels move only where the pair finds at least that share
+  worth moving. ``persist`` moves a label only where the rule, ungated, would also have moved it at the review
+  before (``moved_before``, :func:`rebox_candidates` of that review): a loose label is off the same way at every
+  review, while the good labels the pair draws badly change from review to review (session 49, on the mix: of the
+  boxes moved at two reviews in a row 93-100 % of the cars and signs moved closer to their clean box, of the others
+  33-84 %; on clean labels 5 of the 38 moved after epoch 17 were moved after epoch 12 too). With ``rebox_recall`` (any gate) a class's labels move only where the pair finds at least that share
   of them (``known_classes``): a class the pair has not learned yet keeps its labels;
 - **add** (``add_conf``): a confident unlabelled detection of the review (both models, the same class, IoU ≥ 0.5
   between them, no label at IoU ≥ 0.3) whose mean confidence is ≥ ``add_conf`` becomes a label;
@@ -62,7 +66,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -126,8 +130,8 @@ def _flag(v) -> bool:
     return str(v).strip().lower() in ("true", "1", "1.0")
 
 
-def refine_box(row: dict, cfg: RefineConfig, offsets: dict | None = None, floors: dict | None = None
-               ) -> tuple[list | None, tuple[str, ...]]:
+def refine_box(row: dict, cfg: RefineConfig, offsets: dict | None = None, floors: dict | None = None,
+               moved_before: set | None = None) -> tuple[list | None, tuple[str, ...]]:
     """The refined label of one review ``label`` row: ``[cls, cx, cy, w, h]`` or None (removed), and the rules applied.
 
     Examples:
@@ -158,7 +162,7 @@ def refine_box(row: dict, cfg: RefineConfig, offsets: dict | None = None, floors
                 and int(_num(cf)) != c and min(seen.values()) >= cfg.class_conf):
             c = int(_num(cf))
             done.append("reclassed")
-    if cfg.rebox and may_move(row, cfg, floors):
+    if cfg.rebox and may_move(row, cfg, floors, moved_before):
         fix = detection_rebox(row, cfg, offsets) if cfg.rebox_to == "detection" else agree_rebox(row, cfg)
         if fix is not None and fix[2] > 0 and fix[3] > 0:
             box = fix
@@ -253,12 +257,15 @@ def known_classes(rows: list[dict], cfg: RefineConfig) -> dict[int, bool] | None
     return {c: found >= float(cfg.rebox_recall) * n for c, (n, found) in sorted(count.items())}
 
 
-def may_move(row: dict, cfg: RefineConfig, floors: dict | None = None) -> bool:
+def may_move(row: dict, cfg: RefineConfig, floors: dict | None = None, moved_before: set | None = None) -> bool:
     """Whether ``rebox_gate`` lets the box rule move this label: always under ``none``; under ``box`` where the two
     models agree with each other better than with the label (``self_agreement`` > 0); under ``class`` and
     ``spread`` where the label's larger IoU with the two detections is under its class's floor (``gate_floors``);
-    with ``rebox_recall``, in any case only in a class the pair has learned (its floor is 0.0 otherwise)."""
+    with ``rebox_recall``, in any case only in a class the pair has learned (its floor is 0.0 otherwise); under
+    ``persist`` only a label in ``moved_before`` (its ``(image, box)``)."""
     if cfg.rebox_gate == "box" and not self_agreement(row) > 0:
+        return False
+    if cfg.rebox_gate == "persist" and (row["image"], int(row["box"])) not in (moved_before or set()):
         return False
     if cfg.rebox_gate in ("class", "spread") or cfg.rebox_recall is not None:
         c = int(row["cls"])
@@ -415,13 +422,15 @@ def refine_review(review, cfg: RefineConfig = RefineConfig()) -> tuple[dict[str,
 
 
 def refine_with_sources(review, cfg: RefineConfig = RefineConfig(), offsets: dict | None = None,
-                        floors: dict | None = None) -> tuple[dict[str, list], dict[str, list], dict[str, int]]:
+                        floors: dict | None = None, moved_before: set | None = None
+                        ) -> tuple[dict[str, list], dict[str, list], dict[str, int]]:
     """``refine_review`` plus, per image, the source of each refined box: the label's row in the image's label file
     (the review's ``box``), or −1 for an added box. A removed (or clipped-away) label leaves no row, so the sources
     are what ties a refined box to its original (the in-run refinement keeps each box's selection memory by it).
     ``offsets`` are the pair's size offsets to take out of a moved box, ``review_size_offsets`` when None (a caller
     that reports them computes them once and passes them in); ``floors`` likewise the gate's per-class floors
-    (``review_gate_floors`` when None).
+    (``review_gate_floors`` when None). ``moved_before``: under ``rebox_gate="persist"``, the labels the previous
+    review's rule moved (:func:`rebox_candidates`); required there (an empty set where there was none: nothing moves).
 
     Examples:
         >>> import pandas as pd
@@ -441,6 +450,9 @@ def refine_with_sources(review, cfg: RefineConfig = RefineConfig(), offsets: dic
     if cfg.rebox and cfg.rebox_gate != "none" and "det_iou_fg" not in review.columns:
         raise ValueError(f"refine: rebox_gate {cfg.rebox_gate!r} needs the review's det_iou_fg column, which review "
                          f"queues written before it was added lack; write the review again or use rebox_gate 'none'")
+    if cfg.rebox and cfg.rebox_gate == "persist" and moved_before is None:
+        raise ValueError("refine: rebox_gate 'persist' needs the previous review's moves (moved_before, "
+                         "rebox_candidates of that review; python -m yolov5_coteach.refine --previous REVIEW)")
     counts = {"labels_in": 0, "labels_out": 0, **dict.fromkeys(RULES, 0)}
     out: dict[str, list] = {}
     src: dict[str, list] = {}
@@ -451,7 +463,7 @@ def refine_with_sources(review, cfg: RefineConfig = RefineConfig(), offsets: dic
         floors = gate_floors(lab, cfg)
     for row in lab:
         counts["labels_in"] += 1
-        new, done = refine_box(row, cfg, offsets, floors)
+        new, done = refine_box(row, cfg, offsets, floors, moved_before)
         for k in done:
             counts[k] += 1
         box = clip_xywh(new[1:]) if new is not None else None
@@ -471,6 +483,24 @@ def refine_with_sources(review, cfg: RefineConfig = RefineConfig(), offsets: dic
                     counts["added"] += 1
     counts["labels_out"] = sum(len(v) for v in out.values())
     return out, src, counts
+
+
+def rebox_candidates(review, cfg: RefineConfig = RefineConfig()) -> set[tuple[str, int]]:
+    """The labels (``(image, box)``) the box rule moves in ``review`` with no gate (its own size offsets): what
+    ``rebox_gate="persist"`` asks of the next review's moves.
+
+    Examples:
+        >>> import pandas as pd
+        >>> row = {"kind": "label", "image": "a.jpg", "cls": 0, "cx": .5, "cy": .5, "w": .2, "h": .2,
+        ...        "det_cls_f": 0, "det_conf_f": .9, "det_iou_f": .6, "det_cls_g": 0, "det_conf_g": .8, "det_iou_g": .6,
+        ...        "det_iou_fg": .9, "det_cx": .5, "det_cy": .5, "det_w": .3, "det_h": .3}
+        >>> rebox_candidates(pd.DataFrame([{**row, "box": 0}, {**row, "box": 1, "det_iou_f": .9, "det_iou_g": .9}]))
+        {('a.jpg', 0)}
+    """
+    free = replace(cfg, rebox_gate="none", rebox_recall=None)
+    rows = _label_rows(review)
+    offsets = _offsets_of(rows, free)
+    return {(r["image"], int(r["box"])) for r in rows if "reboxed" in refine_box(r, free, offsets)[1]}
 
 
 def refine_due(epochs_done: int, start: int, every: int | None) -> bool:
@@ -593,9 +623,10 @@ def write_refined(labels: dict[str, list], data: dict, out: str | Path, counts: 
 
 
 def refine_run(review_csv: str | Path, out: str | Path, cfg: RefineConfig = RefineConfig(),
-               data: str | dict | None = None) -> tuple[Path, dict]:
+               data: str | dict | None = None, previous: str | Path | None = None) -> tuple[Path, dict]:
     """Refine a run's labels from its ``review.csv`` (or an in-run ``refine/review_e<E>.csv``); the dataset comes from
-    the run's ``args.yaml`` unless given."""
+    the run's ``args.yaml`` unless given. ``previous``: an earlier review of the same labels, which
+    ``rebox_gate="persist"`` needs (its moves, :func:`rebox_candidates`)."""
     import pandas as pd
     import yaml
 
@@ -615,7 +646,12 @@ def refine_run(review_csv: str | Path, out: str | Path, cfg: RefineConfig = Refi
         data = check_det_dataset(str(resolve_config(str(data), "data")))
     review = pd.read_csv(review_csv)
     offsets, floors = review_size_offsets(review, cfg), review_gate_floors(review, cfg)
-    labels, _, counts = refine_with_sources(review, cfg, offsets, floors)
+    moved_before = None
+    if previous is not None:
+        if not Path(previous).is_file():
+            raise FileNotFoundError(f"refine: the previous review {previous} not found")
+        moved_before = rebox_candidates(pd.read_csv(previous), cfg)
+    labels, _, counts = refine_with_sources(review, cfg, offsets, floors, moved_before)
     return write_refined(labels, data, out, counts, cfg, source=str(review_csv), offsets=offsets,
                          floors=floors), counts
 
@@ -654,7 +690,11 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="which labels the box rule may move: none (any it takes, the default), box (where the two "
                         "models' detections agree with each other better than with the label), class (classes whose "
                         "median such gap is above 0), spread (labels the pair disagrees with more than its two models "
-                        "disagree with each other on 90%% of the class's objects)")
+                        "disagree with each other on 90%% of the class's objects), persist (labels the rule also moves "
+                        "in --previous)")
+    p.add_argument("--previous", default=None,
+                   help="an earlier review of the same labels (e.g. the run's last refine/review_e<E>.csv): "
+                        "--rebox-gate persist moves only the labels the rule moves in both")
     p.add_argument("--rebox-recall", type=_gate, default=d.rebox_recall,
                    help="move a class's boxes only where the pair finds at least this share of its labels (a class "
                         "it has not learned keeps them), or 'off' (the default)")
@@ -670,7 +710,7 @@ def main(args: argparse.Namespace) -> Path:
                        rebox_to=args.rebox_to, rebox_iou=tuple(args.rebox_iou), rebox_full=args.rebox_full,
                        rebox_blend=args.rebox_blend, rebox_debias=bool(args.rebox_debias), rebox_gate=args.rebox_gate,
                        rebox_recall=args.rebox_recall, add_conf=args.add_conf, remove_conf=args.remove_conf)
-    y, counts = refine_run(args.csv, args.out, cfg, data=args.data)
+    y, counts = refine_run(args.csv, args.out, cfg, data=args.data, previous=args.previous)
     print(json.dumps(counts))
     meta = json.loads((Path(args.out) / "refine.json").read_text())
     offsets = meta["size_offsets"]

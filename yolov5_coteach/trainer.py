@@ -41,8 +41,8 @@ from .ignore_regions import IgnoreRegionDataset, points_in_regions, split_ignore
 from .memory import split_box_ids, trainer_memory
 from .soft import SoftLabelDataset, split_soft_scores
 from .resources import find_config
-from .refine import (RefineConfig, offsets_by_name, refine_due, refine_with_sources, review_gate_floors,
-                     review_size_offsets)
+from .refine import (RefineConfig, offsets_by_name, rebox_candidates, refine_due, refine_with_sources,
+                     review_gate_floors, review_size_offsets)
 from .review import build_review, image_key
 from .instrument import NoiseProbe, find_noise_log, selection_quality
 from .pair import CoTeachPair, models_identical
@@ -782,8 +782,12 @@ def _update_forget_rate(trainer: CoTeachTrainer) -> None:
             names = trainer.data.get("names", {})  # a dict once Ultralytics has checked the dataset
             shares = ", ".join(f"{names.get(i, i)} {v:.2f}" for i, v in enumerate(trainer.class_scales))
             LOGGER.info(f"co-teaching: class_rates: each class keeps this share of its drops: {shares}")
-    if trainer.has_peer and refine_due(trainer.epoch, cfg.refine_start or cfg.ramp_epochs, cfg.refine_every):
+    start = cfg.refine_start or cfg.ramp_epochs
+    if trainer.has_peer and refine_due(trainer.epoch, start, cfg.refine_every):
         refine_in_run(trainer)  # every rank: rank 0 reviews, all train on its refinement
+    elif (trainer.has_peer and cfg.refine_gate == "persist" and cfg.refine_every is not None
+          and trainer.epoch == start - cfg.refine_every > 0 and RANK in {-1, 0}):
+        review_in_run(trainer)  # the review the first refinement's gate compares with; nothing is refined yet
     if pair.criterion is not None:
         crit = pair.criterion  # counted per epoch
         crit.mined = crit.relabelled = crit.reboxed = crit.extents_kept = crit.class_corrected = 0
@@ -882,15 +886,13 @@ def refine_in_run(trainer: CoTeachTrainer) -> dict | None:
     return counts
 
 
-def review_and_refine(trainer: CoTeachTrainer) -> tuple[dict, dict]:
-    """The review and refinement of :func:`refine_in_run` (rank 0): the refined labels (im_file → (rows, sources),
-    as :func:`give_refined` takes them) and the counts."""
-    import pandas as pd
-
+def review_in_run(trainer: CoTeachTrainer) -> Path:
+    """Both EMA models review the train split's given labels now (``refine/review_e<E>.csv``, E the epochs done):
+    the review of an in-run refinement (:func:`review_and_refine`), or under ``refine_gate: persist`` the one before
+    the first refinement, which its gate compares with. Returns the review's path."""
     pair = unwrap_model(trainer.model)
     if pair.criterion is None:  # a resumed run's first epoch starts before its first loss builds it
         pair.criterion = pair.init_criterion()
-    train_ds = trainer.train_loader.dataset
     out = trainer.save_dir / "refine" / f"review_e{trainer.epoch}.csv"
     out.parent.mkdir(parents=True, exist_ok=True)
     ema = trainer.ema.ema if trainer.ema is not None else pair
@@ -903,9 +905,31 @@ def review_and_refine(trainer: CoTeachTrainer) -> tuple[dict, dict]:
     finally:
         for m, t in zip(models, modes):
             m.train(t)
+    return out
+
+
+def latest_review(folder: Path, before: int | None = None) -> Path | None:
+    """The latest in-run review in ``folder`` (``review_e<E>.csv``), of those with E < ``before`` when given."""
+    found = [(int(p.stem[len("review_e"):]), p) for p in Path(folder).glob("review_e*.csv")
+             if p.stem[len("review_e"):].isdigit()]
+    found = [(e, p) for e, p in found if before is None or e < before]
+    return max(found)[1] if found else None
+
+
+def review_and_refine(trainer: CoTeachTrainer) -> tuple[dict, dict]:
+    """The review and refinement of :func:`refine_in_run` (rank 0): the refined labels (im_file → (rows, sources),
+    as :func:`give_refined` takes them) and the counts."""
+    import pandas as pd
+
+    train_ds = trainer.train_loader.dataset
+    out = review_in_run(trainer)
     review, cfg = pd.read_csv(out), trainer.coteach.refine_config()
     offsets, floors = review_size_offsets(review, cfg), review_gate_floors(review, cfg)
-    labels, sources, counts = refine_with_sources(review, cfg, offsets, floors)
+    moved_before = None
+    if cfg.rebox and cfg.rebox_gate == "persist":  # what the review before would have moved (none: nothing moves)
+        before = latest_review(out.parent, before=trainer.epoch)
+        moved_before = rebox_candidates(pd.read_csv(before), cfg) if before is not None else set()
+    labels, sources, counts = refine_with_sources(review, cfg, offsets, floors, moved_before)
     root = Path(trainer.data.get("path") or ".")
     refined = {}
     for lb in train_ds.labels:
@@ -927,6 +951,8 @@ def _gate_line(cfg: RefineConfig, floors: dict | None, data: dict) -> str:
     if not cfg.rebox or (cfg.rebox_gate == "none" and cfg.rebox_recall is None):
         return ""
     names = {int(k): v for k, v in (data.get("names") or {}).items()}
+    if floors is None and cfg.rebox_gate == "persist":
+        return "; boxes may move (gate persist): those the review before would have moved too"
     if floors is None:
         return f"; boxes may move (gate {cfg.rebox_gate}): where the pair agrees with itself better than with the label"
     gate = f"gate {cfg.rebox_gate}" + ("" if cfg.rebox_recall is None else f", recall >= {cfg.rebox_recall}")
@@ -944,4 +970,5 @@ def _offsets_line(offsets: dict, data: dict) -> str:
     return "size offsets w x h: " + (", ".join(f"{n} {o['w']}x{o['h']}" for n, o in named.items()) or "none")
 
 
-__all__ = ["CoTeachTrainer", "CoTeachValidator", "atomic_write_bytes", "refine_in_run", "refresh_mined_pool"]
+__all__ = ["CoTeachTrainer", "CoTeachValidator", "atomic_write_bytes", "latest_review", "refine_in_run",
+           "refresh_mined_pool"]
