@@ -42,8 +42,10 @@ with the two models' *agreement* standing in for one teacher's confidence. Each 
   before (``moved_before``, :func:`rebox_candidates` of that review): a loose label is off the same way at every
   review, while the good labels the pair draws badly change from review to review (session 49, on the mix: of the
   boxes moved at two reviews in a row 93-100 % of the cars and signs moved closer to their clean box, of the others
-  33-84 %; on clean labels 5 of the 38 moved after epoch 17 were moved after epoch 12 too). With ``rebox_recall`` (any gate) a class's labels move only where the pair finds at least that share
-  of them (``known_classes``): a class the pair has not learned yet keeps its labels;
+  33-84 %; on clean labels 3-5 of the 31-38 moved after epoch 17 were moved after epoch 12 too). Trained, it is
+  opt-in: on all-loose labels the moves it holds back were as good as the ones it keeps. With ``rebox_recall`` (any
+  gate) a class's labels move only where the pair finds at least that share of them (``known_classes``): a class
+  the pair has not learned yet keeps its labels;
 - **add** (``add_conf``): a confident unlabelled detection of the review (both models, the same class, IoU ≥ 0.5
   between them, no label at IoU ≥ 0.3) whose mean confidence is ≥ ``add_conf`` becomes a label;
 - **remove** (``remove_conf``): a box that *both* models' selections drop and that neither model detects at
