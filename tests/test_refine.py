@@ -557,6 +557,11 @@ def test_refine_every_flag_default_and_off(tiny_demo):
     assert cfg("--refine-recall", "off").refine_recall is None
     with pytest.raises(ValueError, match="refine_recall"):
         cfg("--set", "refine_recall=1.5")
+    assert cfg().refine_config().add_conf == RefineConfig().add_conf == 0.6  # the add rule's gate, as before the key
+    assert cfg("--refine-add", "0.8").refine_config().add_conf == 0.8
+    assert cfg("--refine-add", "off").refine_add is None and cfg("--refine-add", "off").refine_config().add_conf is None
+    with pytest.raises(ValueError, match="refine_add"):
+        cfg("--set", "refine_add=0")
 
 
 NEUTRAL = ["mosaic=0.0", "fliplr=0.0", "hsv_h=0.0", "hsv_s=0.0", "hsv_v=0.0", "translate=0.0", "scale=0.0",

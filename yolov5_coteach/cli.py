@@ -172,6 +172,9 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--refine-recall", type=_conf_or_off, default=None, metavar="R",
                    help="with --refine-every: the box rule moves a class's labels only where the pair finds at least "
                         "this share of them (a class it has not learned keeps its labels); default off")
+    p.add_argument("--refine-add", type=_conf_or_off, default=None, metavar="C",
+                   help="with --refine-every: an unlabelled object both models detect as one class at mean "
+                        "confidence C becomes a label (default 0.6; 'off' adds nothing)")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="any other Ultralytics train key")
     return p
 
@@ -240,11 +243,12 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "select_judges": args.select_judges, "judge_epoch": args.judge_epoch, "select_memory": args.select_memory,
         "mutual": args.mutual, "mutual_where": args.mutual_where, "class_rates": args.class_rates,
         "refine_every": args.refine_every, "refine_start": args.refine_start, "refine_gate": args.refine_gate,
-        "refine_recall": args.refine_recall,
+        "refine_recall": args.refine_recall, "refine_add": args.refine_add,
     }
     ov.update({k: v for k, v in flags.items() if v is not None})
     ov.update({k: None for k in ("missed_conf", "mine_conf", "mine_pool", "select_memory", "relabel_conf",
-                                 "rebox_conf", "extent_iou", "extent_memory", "refine_every", "refine_recall")
+                                 "rebox_conf", "extent_iou", "extent_memory", "refine_every", "refine_recall",
+                                 "refine_add")
                if flags[k] == OFF})  # 'off' beats a hyp's value
     if args.exist_ok:
         ov["exist_ok"] = True

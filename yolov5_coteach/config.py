@@ -186,6 +186,9 @@ class CoTeachConfig:
             review more, without a refinement, runs ``refine_every`` epochs before the first refinement).
         refine_recall: with ``refine_every``, the box rule moves a class's labels only where the pair finds at least
             this share of them (``refine.RefineConfig.rebox_recall``, ``refine.known_classes``); None: any class.
+        refine_add: with ``refine_every``, the refinement's add rule (``refine.RefineConfig.add_conf``, 0.6): an
+            unlabelled object both models detect as one class (IoU ≥ 0.5 between them, no label at IoU ≥ 0.3) at this
+            mean confidence becomes a label; None adds nothing (the refinement then only relabels and moves boxes).
         noise_rate: r̂, the estimated share of noisy positives (paper: 0.2).
         rate_cap: beyond the paper (issue 15): ``mixture`` caps each epoch's forget rate by the share of the high-loss
             mode of a 2-Gaussian mixture on the previous epoch's selection scores, and at 0 when the scores have no
@@ -265,6 +268,8 @@ class CoTeachConfig:
     refine_start: int | None = None  # ... first after this many epochs; None: T_k (ramp_epochs)
     refine_gate: str = "none"  # ... which labels its box rule may move: none (any) | box | class | spread
     refine_recall: float | None = None  # ... and only in classes the pair finds at least this share of (None: any)
+    refine_add: float | None = 0.6  # ... and adds the unlabelled objects both models detect at this mean confidence
+    #                                 (refine.RefineConfig.add_conf; off: None)
     soft_min_score: float = 0.1  # soft mode: auto labels whose best class score is below this are not targets
     noise_log: str = "auto"  # noise.json of injected noise: 'auto' (found next to the train images), 'none', or a path
 
@@ -395,8 +400,9 @@ class CoTeachConfig:
             if getattr(self, key) is not None and self.coteach_mode == "per-object" and self.drop_terms != "all":
                 raise ValueError(f"coteach key '{key}' needs drop_terms: all (a box is dropped or kept whole), got "
                                  f"drop_terms: {self.drop_terms}")
-        if self.refine_recall is not None and not 0.0 < float(self.refine_recall) <= 1.0:
-            raise ValueError(f"coteach key 'refine_recall' must be in (0, 1] or None, got {self.refine_recall}")
+        for key in ("refine_recall", "refine_add"):
+            if getattr(self, key) is not None and not 0.0 < float(getattr(self, key)) <= 1.0:
+                raise ValueError(f"coteach key '{key}' must be in (0, 1] or None, got {getattr(self, key)}")
         if not 0.0 < float(self.review_conf) < 1.0:
             raise ValueError(f"coteach key 'review_conf' must be in (0, 1), got {self.review_conf}")
         if not 0.0 <= float(self.soft_min_score) < 1.0:
@@ -413,11 +419,12 @@ class CoTeachConfig:
 
     def refine_config(self):
         """The ``refine.RefineConfig`` of the in-run refinement (and of ``--refine-rounds``): its defaults with this
-        run's gates (``refine_gate``, ``refine_recall``)."""
+        run's gates (``refine_gate``, ``refine_recall``, ``refine_add``)."""
         from .refine import RefineConfig
 
         return RefineConfig(rebox_gate=self.refine_gate,
-                            rebox_recall=None if self.refine_recall is None else float(self.refine_recall))
+                            rebox_recall=None if self.refine_recall is None else float(self.refine_recall),
+                            add_conf=None if self.refine_add is None else float(self.refine_add))
 
     def resolve_ramp(self, epochs: int) -> CoTeachConfig:
         """Fix ``ramp_epochs`` for a run of ``epochs`` epochs if unset: half of them, at least 1 (the paper: 150/300)."""
