@@ -562,6 +562,9 @@ def test_refine_every_flag_default_and_off(tiny_demo):
     assert cfg("--refine-add", "off").refine_add is None and cfg("--refine-add", "off").refine_config().add_conf is None
     with pytest.raises(ValueError, match="refine_add"):
         cfg("--set", "refine_add=0")
+    with pytest.warns(UserWarning, match="review_conf"):  # the review never lists what both see under review_conf
+        cfg("--refine-add", "0.3")
+    assert cfg("--refine-add", "0.3", "--set", "review_conf=0.3").refine_config().add_conf == 0.3
 
 
 NEUTRAL = ["mosaic=0.0", "fliplr=0.0", "hsv_h=0.0", "hsv_s=0.0", "hsv_v=0.0", "translate=0.0", "scale=0.0",

@@ -174,7 +174,7 @@ def get_args_parser() -> argparse.ArgumentParser:
                         "this share of them (a class it has not learned keeps its labels); default off")
     p.add_argument("--refine-add", type=_conf_or_off, default=None, metavar="C",
                    help="with --refine-every: an unlabelled object both models detect as one class at mean "
-                        "confidence C becomes a label (default 0.6; 'off' adds nothing)")
+                        "confidence C becomes a label (default 0.6, at least review_conf; 'off' adds nothing)")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="any other Ultralytics train key")
     return p
 

@@ -9,6 +9,7 @@ co-teaching mode is ``coteach_mode`` (the CLI flag stays ``--mode``).
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,7 @@ SELECT_JUDGES = ("none", "max")
 BOX_GAINS = ("noisy", "ultralytics")
 MUTUAL_WHERE = ("all", "background")
 REFINE_GATES = ("none", "box", "class", "spread", "persist")  # refine_gate, i.e. refine.RefineConfig.rebox_gate
+REFINE_ADD_CONF = 0.6  # the refinement's add gate: refine_add, i.e. refine.RefineConfig.add_conf (one default for both)
 EXTENT_CLASSES = ("any", "other")
 CLASS_RATES = ("none", "confidence")
 BOX_TERMS = ("box", "dfl")  # where the object is: dropped together under drop_terms=split
@@ -189,6 +191,8 @@ class CoTeachConfig:
         refine_add: with ``refine_every``, the refinement's add rule (``refine.RefineConfig.add_conf``, 0.6): an
             unlabelled object both models detect as one class (IoU ≥ 0.5 between them, no label at IoU ≥ 0.3) at this
             mean confidence becomes a label; None adds nothing (the refinement then only relabels and moves boxes).
+            The review lists an unlabelled detection only where both models reach ``review_conf``, so under it the
+            gate is ``review_conf`` in effect (a warning says so).
         noise_rate: r̂, the estimated share of noisy positives (paper: 0.2).
         rate_cap: beyond the paper (issue 15): ``mixture`` caps each epoch's forget rate by the share of the high-loss
             mode of a 2-Gaussian mixture on the previous epoch's selection scores, and at 0 when the scores have no
@@ -268,7 +272,7 @@ class CoTeachConfig:
     refine_start: int | None = None  # ... first after this many epochs; None: T_k (ramp_epochs)
     refine_gate: str = "none"  # ... which labels its box rule may move: none (any) | box | class | spread
     refine_recall: float | None = None  # ... and only in classes the pair finds at least this share of (None: any)
-    refine_add: float | None = 0.6  # ... and adds the unlabelled objects both models detect at this mean confidence
+    refine_add: float | None = REFINE_ADD_CONF  # ... and adds the unlabelled objects both models detect at this mean confidence
     #                                 (refine.RefineConfig.add_conf; off: None)
     soft_min_score: float = 0.1  # soft mode: auto labels whose best class score is below this are not targets
     noise_log: str = "auto"  # noise.json of injected noise: 'auto' (found next to the train images), 'none', or a path
@@ -403,6 +407,10 @@ class CoTeachConfig:
         for key in ("refine_recall", "refine_add"):
             if getattr(self, key) is not None and not 0.0 < float(getattr(self, key)) <= 1.0:
                 raise ValueError(f"coteach key '{key}' must be in (0, 1] or None, got {getattr(self, key)}")
+        if self.refine_add is not None and float(self.refine_add) < float(self.review_conf):
+            warnings.warn(f"coteach key 'refine_add' ({self.refine_add}) is under review_conf ({self.review_conf}): the "
+                          "review lists only detections both models make at review_conf, so the refinement adds those; "
+                          "lower review_conf too for the gate asked for", stacklevel=2)
         if not 0.0 < float(self.review_conf) < 1.0:
             raise ValueError(f"coteach key 'review_conf' must be in (0, 1), got {self.review_conf}")
         if not 0.0 <= float(self.soft_min_score) < 1.0:

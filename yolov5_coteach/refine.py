@@ -73,7 +73,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import REFINE_GATES
+from .config import REFINE_ADD_CONF, REFINE_GATES
 from .noise import write_text_atomic
 
 RULES = ("reclassed", "reboxed", "added", "removed")
@@ -98,7 +98,7 @@ class RefineConfig:
     rebox_blend: float = 0.8
     rebox_gate: str = "none"
     rebox_recall: float | None = None
-    add_conf: float | None = 0.6
+    add_conf: float | None = REFINE_ADD_CONF
     remove_conf: float | None = None
     match_iou: float = 0.5
 
