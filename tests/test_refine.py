@@ -545,7 +545,8 @@ def test_refine_every_flag_default_and_off(tiny_demo):
     assert cfg("--refine-every", "off").refine_every is None and cfg("--refine-every", "none").refine_every is None
     with pytest.raises(SystemExit):
         get_args_parser().parse_args(["--data", str(tiny_demo), "--refine-every", "0.5"])
-    assert cfg().refine_gate == "none" and cfg("--refine-gate", "box").refine_gate == "box"
+    assert cfg().refine_gate == "class" and cfg("--refine-gate", "box").refine_gate == "box"  # class: session 51
+    assert cfg("--refine-gate", "none").refine_config().rebox_gate == "none" == RefineConfig().rebox_gate
     assert cfg("--set", "refine_gate=class").refine_gate == "class"
     assert cfg("--refine-gate", "spread").refine_gate == "spread"
     with pytest.raises(ValueError, match="refine_gate"):
@@ -621,8 +622,8 @@ def test_refine_every_trains_on_the_pairs_refinement_of_the_given_labels(tiny_de
     n_given = sum(len(f.read_text().splitlines()) for f in (root / "labels" / "train").glob("*.txt"))
     last = pd.read_csv(t.save_dir / "refine" / "review_e2.csv")
     assert (last["kind"] == "label").sum() == n_given  # from the given labels, not from the first refinement
-    labels, src, counts = changing(last, RefineConfig())
-    assert counts["added"] == 16  # the refinement changed labels
+    labels, src, counts = changing(last, t.coteach.refine_config())  # the run's gates (class, the default)
+    assert t.coteach.refine_gate == "class" and counts["added"] == 16  # the refinement changed labels
     ds = t.train_loader.dataset
     by_key = {str(Path(f).relative_to(root)): f for f in ds.im_files}
     assert {by_key[k] for k in labels} == set(ds.refined)

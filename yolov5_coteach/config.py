@@ -180,8 +180,10 @@ class CoTeachConfig:
             forward. A refined box keeps its box's selection memory. ``last.pt`` carries the refined labels
             (``--resume`` trains on them). Under DDP rank 0 reviews and every rank trains on its refinement.
         refine_gate: which labels the in-run refinement's box rule may move (``refine.RefineConfig.rebox_gate``):
-            ``none`` (any the rule takes), ``box`` (only where the two models' detections agree with each other
-            better than with the label), ``class`` (only classes whose median such gap is above 0) or ``spread``
+            ``class`` (the default since session 51: only classes whose median such gap is above 0, so a class whose
+            labels the pair mostly agrees with keeps its boxes as given), ``none`` (any the rule takes; the default
+            of sessions 43-50 and of ``python -m yolov5_coteach.refine``), ``box`` (only where the two models'
+            detections agree with each other better than with the label) or ``spread``
             (only labels the pair disagrees with more than its two models disagree with each other on 90 % of the
             class's objects) or ``persist`` (only labels the rule would also have moved at the review before: a
             loose label is off the same way at every review, a good label the pair draws badly mostly is not; one
@@ -270,7 +272,8 @@ class CoTeachConfig:
     refine_every: int | None = 5  # in-run refinement: the pair's refined labels replace the given ones every this
     #                               many epochs (off: None; pairs only)
     refine_start: int | None = None  # ... first after this many epochs; None: T_k (ramp_epochs)
-    refine_gate: str = "none"  # ... which labels its box rule may move: none (any) | box | class | spread
+    refine_gate: str = "class"  # ... which labels its box rule may move: class (since session 51) | none (any) | box |
+    #                             spread | persist
     refine_recall: float | None = None  # ... and only in classes the pair finds at least this share of (None: any)
     refine_add: float | None = REFINE_ADD_CONF  # ... and adds the unlabelled objects both models detect at this mean confidence
     #                                 (refine.RefineConfig.add_conf; off: None)
