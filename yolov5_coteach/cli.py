@@ -165,9 +165,9 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--refine-gate", choices=REFINE_GATES, default=None,
                    help="with --refine-every: which labels the refinement's box rule may move: class (the default: "
                         "only in a class where, for most of its labels, the two models agree with each other better "
-                        "than with the label: a class boxed mostly loose), none (any), box (where the two models agree with each other better than "
-                        "with the label), spread (labels the pair "
-                        "disagrees with more than its two models disagree with each other on 90%% of the class), "
+                        "than with the label: a class boxed mostly loose), none (any), box (where the two models "
+                        "agree with each other better than with the label), spread (labels the pair disagrees with "
+                        "more than its two models disagree with each other on 90%% of the class), "
                         "persist (labels the rule also moved at the review before; one more review runs K epochs "
                         "before the first refinement)")
     p.add_argument("--refine-recall", type=_conf_or_off, default=None, metavar="R",
