@@ -275,8 +275,8 @@ class CoTeachConfig:
     refine_gate: str = "class"  # ... which labels its box rule may move: class (since session 51) | none (any) | box |
     #                             spread | persist
     refine_recall: float | None = None  # ... and only in classes the pair finds at least this share of (None: any)
-    refine_add: float | None = REFINE_ADD_CONF  # ... and adds the unlabelled objects both models detect at this mean confidence
-    #                                 (refine.RefineConfig.add_conf; off: None)
+    refine_add: float | None = REFINE_ADD_CONF  # ... and adds the unlabelled objects both models detect at this
+    #                                             mean confidence (refine.RefineConfig.add_conf; off: None)
     soft_min_score: float = 0.1  # soft mode: auto labels whose best class score is below this are not targets
     noise_log: str = "auto"  # noise.json of injected noise: 'auto' (found next to the train images), 'none', or a path
 
@@ -410,12 +410,12 @@ class CoTeachConfig:
         for key in ("refine_recall", "refine_add"):
             if getattr(self, key) is not None and not 0.0 < float(getattr(self, key)) <= 1.0:
                 raise ValueError(f"coteach key '{key}' must be in (0, 1] or None, got {getattr(self, key)}")
+        if not 0.0 < float(self.review_conf) < 1.0:
+            raise ValueError(f"coteach key 'review_conf' must be in (0, 1), got {self.review_conf}")
         if self.refine_add is not None and float(self.refine_add) < float(self.review_conf):
             warnings.warn(f"coteach key 'refine_add' ({self.refine_add}) is under review_conf ({self.review_conf}): the "
                           "review lists only detections both models make at review_conf, so the refinement adds those; "
                           "lower review_conf too for the gate asked for", stacklevel=2)
-        if not 0.0 < float(self.review_conf) < 1.0:
-            raise ValueError(f"coteach key 'review_conf' must be in (0, 1), got {self.review_conf}")
         if not 0.0 <= float(self.soft_min_score) < 1.0:
             raise ValueError(f"coteach key 'soft_min_score' must be in [0, 1), got {self.soft_min_score}")
         if self.cpu_threads is not None and int(self.cpu_threads) < 1:
