@@ -425,6 +425,25 @@ def test_class_rates_read_the_pairs_confidence_and_scale_the_next_epochs_drops()
     assert f.seen[0].tolist() == [[True, False, False, False], [True, False, True, False]]
 
 
+@pytest.mark.parametrize("p1, scale", [(0.2, 0.0), (0.5, 0.509)])
+def test_class_rates_known_gates_the_ratio(p1, scale):
+    # as above, with class 1 read at p1 (bin middle p1 + 0.005): its ratio to class 0's 0.805 is 0.255 (under the
+    # gate's 0.5: no drops at all) or 0.627 ((0.627 - 0.5) / 0.25 = 0.509 of its drops)
+    probs = torch.tensor([[0.8, 0.1, 0.1], [0.8, 0.1, 0.1], [0.1, p1, 0.1], [0.1, p1, 0.1]])
+    f = ProbsFamily(torch.zeros(4), probs)
+    g = ProbsFamily(torch.tensor([0.1, 5.0, 0.1, 5.0]), probs)
+    batch = {"cls": torch.tensor([[0.0], [0.0], [1.0], [1.0]])}
+    crit = CoTeachCriterion(f, g, _cfg(class_rates="known", select_balance="none"))
+    crit.rate = 0.5
+    for _ in range(10):
+        crit(None, None, batch)
+    assert [round(v, 3) for v in crit.update_class_scales().tolist()] == [1.0, scale, 1.0]
+    crit(None, None, batch)
+    # f's second image (the anchors of objects 2, 3, as in the test above): object 3 is given back where class 1
+    # keeps round(scale * 1) = 0 of its one drop, and stays dropped at 0.509
+    assert f.seen[0].tolist()[1] == [True, False, scale < 0.5, False]
+
+
 def test_class_rates_need_per_object_mode():
     with pytest.raises(ValueError, match="class_rates"):
         CoTeachConfig(class_rates="confidence", coteach_mode="per-image")

@@ -11,6 +11,12 @@ class keeps the full forget rate; a class the pair barely detects loses almost n
 A median is read, not a mean, so a class's noisy boxes (which the pair does not confirm) move it only once they are
 half of the class. Everything here is a pure tensor function; the criterion keeps the histogram, the trainer turns it
 into scales at each epoch start.
+
+``class_rates: known`` (session 53) reads the same ratio as a gate, not as the share itself: a class under
+``KNOWN_RAMP[0]`` of the top class's median keeps every box, one over ``KNOWN_RAMP[1]`` loses its full share, linear in
+between. ``confidence`` still thins a half-learned class by its ratio (persons on the demo keep 40 % of their drops,
+while signs at 0.84-0.90 lose 10-16 % of theirs, their hallucinations among them); the gate spares a class the pair
+has not learned whole and leaves a learned one untouched.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import torch
 
 BINS = 100  # histogram bins over [0, 1] of the pair's probability of the labelled class
 MIN_READINGS = 20  # fewer readings of a class in an epoch: its scale stays 1 (too few for a median)
+KNOWN_RAMP = (0.5, 0.75)  # class_rates=known: ratios to the top class's median at which a class's share is 0 and 1
 
 
 def add_readings(hist: torch.Tensor, classes: torch.Tensor, conf: torch.Tensor) -> torch.Tensor:
@@ -61,15 +68,20 @@ def histogram_medians(hist: torch.Tensor) -> torch.Tensor:
     return torch.where(n > 0, med, torch.full_like(med, float("nan")))
 
 
-def detectability_scales(hist: torch.Tensor, min_readings: int = MIN_READINGS) -> torch.Tensor:
+def detectability_scales(hist: torch.Tensor, min_readings: int = MIN_READINGS,
+                          ramp: tuple[float, float] | None = None) -> torch.Tensor:
     """(C,) each class's share of its drops: its median over the largest median of the classes with at least
-    ``min_readings`` readings; 1 for a class with fewer (and for every class when none has enough).
+    ``min_readings`` readings; 1 for a class with fewer (and for every class when none has enough). With ``ramp``
+    ``(lo, hi)`` the ratio ``q`` becomes ``clamp((q − lo) / (hi − lo), 0, 1)`` (``class_rates: known``).
 
     Examples:
         >>> h = torch.zeros(3, 10)
         >>> h[0, 8], h[1, 2], h[2, 0] = 30, 30, 5  # class 0 read at ~0.85, class 1 at ~0.25, class 2 five times
         >>> [round(v, 3) for v in detectability_scales(h).tolist()]
         [1.0, 0.294, 1.0]
+        >>> h[1, 2], h[1, 5] = 0, 30  # class 1 now read at ~0.55: 0.647 of class 0, (0.647 - 0.5) / 0.25 under the gate
+        >>> [round(v, 3) for v in detectability_scales(h, ramp=KNOWN_RAMP).tolist()]
+        [1.0, 0.588, 1.0]
     """
     med = histogram_medians(hist)
     enough = hist.sum(1) >= min_readings
@@ -77,8 +89,12 @@ def detectability_scales(hist: torch.Tensor, min_readings: int = MIN_READINGS) -
     if not enough.any():
         return scales
     top = med[enough].max().clamp(min=1e-12)
-    scales[enough] = (med[enough] / top).clamp(0, 1)
+    q = med[enough] / top
+    if ramp is not None:
+        lo, hi = ramp
+        q = (q - lo) / max(hi - lo, 1e-12)
+    scales[enough] = q.clamp(0, 1)
     return scales
 
 
-__all__ = ["BINS", "MIN_READINGS", "add_readings", "detectability_scales", "histogram_medians"]
+__all__ = ["BINS", "KNOWN_RAMP", "MIN_READINGS", "add_readings", "detectability_scales", "histogram_medians"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .config import REFINE_GATES
+from .config import CLASS_RATES, REFINE_GATES
 from .offline import offline_env
 from .resources import resolve_config
 
@@ -125,11 +125,12 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="beyond the paper: objects both EMA models find (at --mine-conf, no label covering them) on "
                         "the unaugmented train images in this many epoch-start passes in a row join the image's labels "
                         "until a pass misses them; off by default ('off' turns a hyp's value off)")
-    p.add_argument("--class-rates", choices=("none", "confidence"), default=None,
+    p.add_argument("--class-rates", choices=CLASS_RATES, default=None,
                    help="beyond the paper: 'confidence' scales each class's drops by how confidently the pair detects "
                         "the class (its median confidence in the class's labelled boxes over the most confident "
-                        "class's), so a class the pair barely detects is not thinned at random; 'none' (the paper), "
-                        "the default")
+                        "class's), so a class the pair barely detects is not thinned at random; 'known' reads that "
+                        "ratio as a gate (under 0.5: no drops, over 0.75: all of them); 'none' (the paper), the "
+                        "default")
     p.add_argument("--mutual", type=float, default=None,
                    help="beyond the paper: mutual learning, each model's predictions pulled toward its peer's (class "
                         "scores, objectness, box-edge distributions) with this weight, ramped like the forget rate; "

@@ -38,7 +38,7 @@ MUTUAL_WHERE = ("all", "background")
 REFINE_GATES = ("none", "box", "class", "spread", "persist")  # refine_gate, i.e. refine.RefineConfig.rebox_gate
 REFINE_ADD_CONF = 0.6  # the refinement's add gate: refine_add, i.e. refine.RefineConfig.add_conf (one default for both)
 EXTENT_CLASSES = ("any", "other")
-CLASS_RATES = ("none", "confidence")
+CLASS_RATES = ("none", "confidence", "known")
 BOX_TERMS = ("box", "dfl")  # where the object is: dropped together under drop_terms=split
 CLASS_TERMS = ("cls", "obj")  # what (and whether) it is
 
@@ -144,7 +144,9 @@ class CoTeachConfig:
             puts it; ``confidence`` lets each class keep only a share of the drops the ranking gives it, the pair's
             median confidence in the class's labelled boxes over the previous epoch divided by the largest class's
             (``class_rates.py``, ``selection.scale_drops``): a class the pair barely detects, whose small-loss ranking
-            is noise, loses few of its boxes. Per-object mode only.
+            is noise, loses few of its boxes. ``known`` reads that ratio as a gate: a class under half the top
+            class's median keeps every box, one over three quarters loses its full share, linear in between
+            (``class_rates.KNOWN_RAMP``). Per-object mode only.
         drop_rule: who decides that an object is dropped (per-object mode, ``select=object``): ``peer`` (the paper:
             each model loses what its peer ranks among the worst) or ``both`` (beyond the paper, issue 15: an object is
             dropped, for both models, only when each model ranks it among the worst; where one model has no positive
@@ -223,7 +225,7 @@ class CoTeachConfig:
     drop_terms: str = "all"  # all (paper) | split (box and class terms selected apart)
     select_balance: str = "median"  # median (beyond the paper, issue 15) | none (paper: one raw ranking) | class
     size_strata: int = 1  # select_balance median / class: groups are (class, size stratum) with this many strata
-    class_rates: str = "none"  # none (paper) | confidence (each class's drops scaled by the pair's confidence in it)
+    class_rates: str = "none"  # none (paper) | confidence (drops scaled by the pair's confidence) | known (gated by it)
     drop_rule: str = "peer"  # peer (paper: the peer's ranking drops) | both (dropped only if both models rank it worst)
     box_gains: str = "ultralytics"  # anchor-free head, unless box/dfl are given: ultralytics (7.5, 1.5) | noisy (3, 3)
     noise_rate: float = 0.2  # r̂ (paper 0.2)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from .class_rates import BINS, add_readings, detectability_scales
+from .class_rates import BINS, KNOWN_RAMP, add_readings, detectability_scales
 from .compat import xywh2xyxy
 from .config import BOX_TERMS, CLASS_TERMS, CoTeachConfig
 from .correction import (
@@ -509,7 +509,7 @@ class CoTeachCriterion:
         hist = self.class_hist.clone()
         if world_size() > 1:
             torch.distributed.all_reduce(hist)
-        self.class_scales = detectability_scales(hist)
+        self.class_scales = detectability_scales(hist, ramp=KNOWN_RAMP if self.cfg.class_rates == "known" else None)
         self.class_hist = torch.zeros_like(self.class_hist)
         return self.class_scales
 
