@@ -39,10 +39,9 @@ class FakeFamily:
 
 
 def _cfg(**kw) -> CoTeachConfig:
-    """Settings for the fake families, which have no detections to mine nor class probabilities to correct with or
-    to read per class (mining on a real pair: test_mining.py; class correction: test_correction.py; class_rates:
-    ProbsFamily below)."""
-    return CoTeachConfig(**{"mine_conf": None, "class_correct": 0.0, "class_rates": "none", **kw})
+    """Settings for the fake families, which have no detections to mine nor class probabilities to correct with
+    (mining on a real pair: test_mining.py; class correction: test_correction.py)."""
+    return CoTeachConfig(**{"mine_conf": None, "class_correct": 0.0, **kw})
 
 
 def test_each_model_is_masked_by_its_peer():
@@ -443,14 +442,6 @@ def test_class_rates_known_gates_the_ratio(p1, scale):
     # f's second image (the anchors of objects 2, 3, as in the test above): object 3 is given back where class 1
     # keeps round(scale * 1) = 0 of its one drop, and stays dropped at 0.509
     assert f.seen[0].tolist()[1] == [True, False, scale < 0.5, False]
-
-
-def test_class_rates_default_to_the_gate_in_per_object_mode_only():
-    assert CoTeachConfig().class_rates == "known"
-    for mode in ("per-image", "none", "soft"):
-        assert CoTeachConfig(coteach_mode=mode).class_rates == "none", mode
-    assert "class_rates" not in CoTeachConfig().given()  # filled in, so a mode override resolves it anew
-    assert CoTeachConfig(class_rates="known").given()["class_rates"] == "known"
 
 
 def test_class_rates_need_per_object_mode():

@@ -129,8 +129,8 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="beyond the paper: 'confidence' scales each class's drops by how confidently the pair detects "
                         "the class (its median confidence in the class's labelled boxes over the most confident "
                         "class's), so a class the pair barely detects is not thinned at random; 'known' reads that "
-                        "ratio as a gate (under 0.5: no drops, over 0.75: all of them; the default in per-object "
-                        "mode); 'none' (the paper)")
+                        "ratio as a gate (under 0.5: no drops, over 0.75: all of them); 'none' (the paper), the "
+                        "default")
     p.add_argument("--mutual", type=float, default=None,
                    help="beyond the paper: mutual learning, each model's predictions pulled toward its peer's (class "
                         "scores, objectness, box-edge distributions) with this weight, ramped like the forget rate; "

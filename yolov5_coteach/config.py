@@ -144,11 +144,9 @@ class CoTeachConfig:
             puts it; ``confidence`` lets each class keep only a share of the drops the ranking gives it, the pair's
             median confidence in the class's labelled boxes over the previous epoch divided by the largest class's
             (``class_rates.py``, ``selection.scale_drops``): a class the pair barely detects, whose small-loss ranking
-            is noise, loses few of its boxes. ``known`` (the default since session 53; unset: ``known`` in per-object
-            mode, ``none`` in the others) reads that ratio as a gate: a class under half the top class's median keeps
-            every box, one over three quarters loses its full share, linear in between (``class_rates.KNOWN_RAMP``):
-            on the demo the persons keep every box all run and the signs while the pair is still learning them
-            (benchmarks/README.md, "Sparing the classes the pair has not learned"). Per-object mode only.
+            is noise, loses few of its boxes. ``known`` reads that ratio as a gate: a class under half the top
+            class's median keeps every box, one over three quarters loses its full share, linear in between
+            (``class_rates.KNOWN_RAMP``). Per-object mode only.
         drop_rule: who decides that an object is dropped (per-object mode, ``select=object``): ``peer`` (the paper:
             each model loses what its peer ranks among the worst) or ``both`` (beyond the paper, issue 15: an object is
             dropped, for both models, only when each model ranks it among the worst; where one model has no positive
@@ -227,8 +225,7 @@ class CoTeachConfig:
     drop_terms: str = "all"  # all (paper) | split (box and class terms selected apart)
     select_balance: str = "median"  # median (beyond the paper, issue 15) | none (paper: one raw ranking) | class
     size_strata: int = 1  # select_balance median / class: groups are (class, size stratum) with this many strata
-    class_rates: str | None = None  # none (paper) | confidence (drops scaled by the pair's confidence) | known (gated
-    # by it); None: known in per-object mode (the default since session 53), none in the others
+    class_rates: str = "none"  # none (paper) | confidence (drops scaled by the pair's confidence) | known (gated by it)
     drop_rule: str = "peer"  # peer (paper: the peer's ranking drops) | both (dropped only if both models rank it worst)
     box_gains: str = "ultralytics"  # anchor-free head, unless box/dfl are given: ultralytics (7.5, 1.5) | noisy (3, 3)
     noise_rate: float = 0.2  # r̂ (paper 0.2)
@@ -324,9 +321,6 @@ class CoTeachConfig:
         _in("rate_cap", RATE_CAPS)
         _in("select_balance", BALANCES)
         _in("drop_rule", DROP_RULES)
-        if self.class_rates is None:  # the default since session 53 (README "Why these defaults"), per-object only
-            self.class_rates = "known" if self.coteach_mode == "per-object" else "none"
-            derived["class_rates"] = self.class_rates
         _in("class_rates", CLASS_RATES)
         if self.class_rates != "none" and self.coteach_mode != "per-object":
             raise ValueError(f"coteach key 'class_rates: {self.class_rates}' needs coteach_mode per-object (it scales "
@@ -457,7 +451,7 @@ class CoTeachConfig:
 
     def given(self) -> dict[str, Any]:
         """``to_dict`` without the values ``validate`` filled in for unset keys (``rate_cap``, ``agree_floor``,
-        ``agree_margin``, ``class_rates``), so that merging other keys into it and building anew resolves those for the new settings,
+        ``agree_margin``), so that merging other keys into it and building anew resolves those for the new settings,
         e.g. the ``agree-frozen`` gate's own floor when an override switches the gate."""
         derived = self.__dict__.get("_derived", {})
         return {k: v for k, v in self.to_dict().items() if not (k in derived and derived[k] == v)}

@@ -40,12 +40,11 @@ from .noise import write_text_atomic
 # the paper's reported numbers (../shared/method.md), mAP % on val: (@0.5, @0.5:0.95) per dataset
 # the paper's co-teaching rows rank the raw l_sel, add no boxes, move no class and train on the labels as given (the
 # package's defaults centre it on each class's median, mine boxes both models see, move a box's class where both name
-# another, refine the labels within the run every 5 epochs and spare the classes the pair has not learned, issues 12
-# and 15)
+# another and refine the labels within the run every 5 epochs, issues 12 and 15)
 # the paper's training: Ultralytics' loss gains on the anchor-free head (the anchor head keeps the paper's either way)
 PAPER_TRAINING = ["--box-gains", "ultralytics"]
 PAPER_METHOD = ["--select-balance", "none", "--mine-conf", "off", "--class-correct", "0", "--refine-every", "off",
-                "--class-rates", "none", *PAPER_TRAINING]
+                *PAPER_TRAINING]
 PAPER_MAIN = {
     "OWLv2": {"kitti": (32.34, 16.52), "acdc": (18.82, 8.92), "bdd": (30.81, 15.86)},
     "Base": {"kitti": (31.12, 16.18), "acdc": (20.12, 9.27), "bdd": (32.14, 16.2)},
