@@ -183,6 +183,34 @@ def test_label_dataset_resume_settings_shards_and_training(tiny_owlv2, tiny_demo
     assert t.best.is_file()
 
 
+def test_label_dataset_keeps_val_ignore_regions_and_writes_the_band(tiny_owlv2, tiny_demo, tmp_path):
+    """val keeps its ground truth's ignore regions (evaluation honours them); ``--ignore-conf`` writes the band from
+    the auto labels just written (``ignore_band.write_band``), which a rerun of the band replaces."""
+    import shutil
+
+    from yolov5_coteach.ignore_band import MANIFEST, band_regions
+
+    src = tmp_path / "src"
+    shutil.copytree(tiny_demo.parent / "demo", src, ignore=shutil.ignore_patterns("*.cache"))
+    val = sorted((src / "images" / "val").glob("*.jpg"))[0]
+    (src / "ignore" / "val").mkdir(parents=True)
+    (src / "ignore" / "val" / f"{val.stem}.txt").write_text("0.5 0.5 0.2 0.2\n")
+    data = tmp_path / "src.yaml"
+    data.write_text(yaml.safe_dump({"path": str(src), "train": "images/train", "val": "images/val", "names": NAMES}))
+    out = tmp_path / "lab"
+    c = label_dataset(args_for(tiny_owlv2, data, out, "--conf", "0.5", "--ignore-conf", "0.01"))
+    assert (out / "ignore" / "val" / f"{val.stem}.txt").read_text() == "0.5 0.5 0.2 0.2\n"
+    band = c["ignore_band"]
+    assert band["images"] == c["labelled"] and band["regions"] > 0  # a random teacher scores plenty over 0.01
+    assert json.loads((out / MANIFEST).read_text())["conf"] == 0.01
+    stem = sorted((out / "ignore" / "train").glob("*.txt"))[0].stem
+    with np.load(out / "auto_labels" / "train" / f"{stem}.npz") as z:
+        boxes, scores = np.asarray(z["boxes"], np.float32), np.asarray(z["scores"], np.float32)
+    rows = np.loadtxt(out / "labels" / "train" / f"{stem}.txt", ndmin=2).reshape(-1, 5)
+    expected = band_regions(boxes, scores, rows[:, 1:], 0.01)
+    assert np.allclose(np.loadtxt(out / "ignore" / "train" / f"{stem}.txt", ndmin=2), expected, atol=1e-5)
+
+
 def test_shards_cover_once_and_corrupt_images_are_counted(tiny_owlv2, tmp_path):
     src = tmp_path / "imgs"
     src.mkdir()
@@ -203,6 +231,10 @@ def test_shards_cover_once_and_corrupt_images_are_counted(tiny_owlv2, tmp_path):
     labels = sorted(p.stem for p in (tmp_path / "o" / "labels" / "train").glob("*.txt"))
     assert sum(seen) == 8 and labels == [str(i) for i in range(7)]  # each once; the corrupt one has no label
     assert "7.png" in (tmp_path / "o" / "corrupt.txt").read_text()
+    # the band of a sharded run is written once every shard is in: at --merge
+    merge = ["--out", str(tmp_path / "o"), "--merge", "--ignore-conf", "0.01"]
+    merged = label_main(get_args_parser().parse_args(merge))
+    assert merged["ignore_band"]["images"] == 7 and (tmp_path / "o" / "ignore_band.json").is_file()
     data = yaml.safe_load((tmp_path / "o" / "data.yaml").read_text())
     assert data["names"] == NAMES
 

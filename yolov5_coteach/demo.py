@@ -209,7 +209,8 @@ def _generate(root: Path, marker: Path, spec: dict, n_train: int, n_val: int, si
 
 
 
-def simulated_auto_labels(demo_root: str | Path, out: str | Path, seed: int = 0) -> Path:
+def simulated_auto_labels(demo_root: str | Path, out: str | Path, seed: int = 0, missed_seen: float = 1.0,
+                          false_boxes: float = 0.0) -> Path:
     """A demo dataset with *simulated* teacher auto labels (``auto_labels/train/*.npz``) for soft distillation.
 
     The demo has no real teacher (the offline OWLv2 is random), so the experiment runner's demo preset simulates the
@@ -219,6 +220,12 @@ def simulated_auto_labels(demo_root: str | Path, out: str | Path, seed: int = 0)
     becomes an auto label of its class scored U(0.05, 0.3), below the 0.3 pseudo-label threshold (what a VLM saw but
     pseudo labelling threw away). Other classes get U(0, 0.1). Images are linked, labels copied (the pseudo labels
     are the demo's noisy ones). Returns the new dataset's yaml.
+
+    Two knobs make the teacher less kind (their defaults keep the scores above): ``missed_seen``, the share of missed
+    objects scored U(0.05, 0.3) (the others U(0, 0.05): the teacher did not see them); ``false_boxes``, the mean
+    (Poisson) number of boxes per train image the teacher scores U(0.05, 0.3) for a random class at a random place,
+    sized like a random one of the image's labels (U(0.05, 0.2) per side in an image without labels), which match
+    nothing. The noise log and the clean twin are copied along, for the noise probe.
     """
     from .labeller import save_npz_atomic
 
@@ -254,12 +261,26 @@ def simulated_auto_labels(demo_root: str | Path, out: str | Path, seed: int = 0)
             scores.append(s)
         for m in missed:
             s = rng.uniform(0.0, 0.05, nc)
-            s[int(m[0])] = rng.uniform(0.05, 0.3)
+            seen = missed_seen >= 1.0 or rng.random() < missed_seen
+            s[int(m[0])] = rng.uniform(0.05, 0.3) if seen else rng.uniform(0.0, 0.05)
             boxes.append(m[1:])
+            scores.append(s)
+        for _ in range(int(rng.poisson(false_boxes)) if false_boxes > 0 else 0):
+            s = rng.uniform(0.0, 0.05, nc)
+            s[int(rng.integers(nc))] = rng.uniform(0.05, 0.3)
+            w, h = noisy[int(rng.integers(len(noisy)))][3:5] if noisy else rng.uniform(0.05, 0.2, 2)
+            cx, cy = float(rng.uniform(w / 2, 1 - w / 2)), float(rng.uniform(h / 2, 1 - h / 2))
+            boxes.append((cx, cy, float(w), float(h)))
             scores.append(s)
         save_npz_atomic(out / "auto_labels" / "train" / f"{stem}.npz",
                         boxes=np.array(boxes, np.float32).reshape(-1, 4), scores=np.array(scores, np.float16).reshape(-1, nc),
                         objectness=np.array([max(s) for s in scores], np.float16), image_size=np.array([0, 0], np.int32))
+    for extra in ("noise.json", "clean"):  # the noise probe's truth: read by the probe only, never by training
+        src = demo_root / extra
+        if src.is_file():
+            write_text_atomic(out / extra, src.read_text())
+        elif src.is_dir() and not (out / extra).exists():
+            shutil.copytree(src, out / extra, symlinks=True)
     import yaml
 
     y = out / "data.yaml"

@@ -4,7 +4,11 @@ Output root (``--out``):
 
 - ``images/train/...`` links to the source train images; ``labels/train/...`` OWLv2 pseudo labels (YOLO txt; an
   empty file for an image without boxes); ``auto_labels/train/....npz`` scored auto labels (``labeller.py``);
-- ``images/{val,test}`` linked with their **ground-truth** labels copied, so evaluation stays honest;
+- ``images/{val,test}`` linked with their **ground-truth** labels copied, so evaluation stays honest, and their ignore
+  regions (``ignore/{val,test}/``: KITTI DontCare, crowds; ``ignore_regions.py``) with them, so it is scored as on
+  the source dataset;
+- with ``--ignore-conf C``, the *ignore band* (``ignore_band.py``): auto labels scored at least C that no pseudo
+  label covers, written as ``ignore/train/`` sidecars, so what the teacher half-saw is not taught as background;
 - ``data.yaml`` (names, prompts) for ``train_coteach.py --data``; ``manifest.json`` (model, prompts, thresholds,
   TTA, versions, counts). A re-run with other settings refuses to mix labels unless ``--overwrite``.
 
@@ -36,6 +40,8 @@ from .labeller import (
     settings_hash,
     to_yolo_lines,
 )
+from .ignore_band import write_band
+from .ignore_regions import ignore_path_of
 from .noise import write_text_atomic
 
 
@@ -236,6 +242,9 @@ def label_dataset(args) -> dict:
             gt = label_path_of(f)
             if gt.exists():
                 write_text_atomic(out / "labels" / s / rel.with_suffix(".txt"), gt.read_text())
+            side = ignore_path_of(f)  # the ground truth's ignore regions, which evaluation honours
+            if side.is_file():
+                write_text_atomic(out / "ignore" / s / rel.with_suffix(".txt"), side.read_text())
     files = splits["train"][shard_i::shard_n]
     todo = []
     for f in files:
@@ -284,6 +293,9 @@ def label_dataset(args) -> dict:
         _barrier(world)
         if dist_rank == 0:
             counts = merge_manifests(out)["counts"]
+    if getattr(args, "ignore_conf", None) is not None and dist_rank == 0:
+        if args.shard is None:  # every train image is labelled now (shards: after --merge)
+            counts["ignore_band"] = write_band(out, args.ignore_conf)
     if args.eval and splits.get("val") and dist_rank == 0:
         counts["eval"] = evaluate_owlv2(lab_model or OwlLabeller(cfg, names, args.device), splits["val"], names, args)
         write_text_atomic(out / "eval.json", json.dumps(counts["eval"], indent=1))
@@ -406,6 +418,10 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--agnostic-iou", type=float, default=0.7,
                    help="one label per object: boxes of different classes overlapping above this IoU keep only the "
                         "best (1.0 turns it off)")
+    p.add_argument("--ignore-conf", type=float, default=None,
+                   help="the ignore band: auto labels scored at least this that no pseudo label "
+                        "covers become ignore regions, not taught as background (e.g. 0.1; with --shard: give it "
+                        "to --merge); off by default")
     p.add_argument("--eval", action="store_true", help="also evaluate OWLv2 as a detector on val (eval.json)")
     p.add_argument("--offline", action="store_true",
                    help="local checkpoints only, no downloads (HF_HUB_OFFLINE=1, YOLO_OFFLINE=1 for this process)")
@@ -416,7 +432,13 @@ def main(args: argparse.Namespace) -> dict:
     """Label and print the counts (or, with ``--merge``, join the shard manifests)."""
     if args.merge:
         merged = merge_manifests(args.out)
-        print(json.dumps({"counts": merged["counts"], "missing_shards": merged["missing_shards"]}))
+        if args.ignore_conf is not None:
+            if merged["missing_shards"]:
+                raise RuntimeError(f"--ignore-conf with --merge: shards {merged['missing_shards']} are missing; "
+                                   f"label them first (the band needs every train image's pseudo labels)")
+            merged["ignore_band"] = write_band(args.out, args.ignore_conf)
+        print(json.dumps({"counts": merged["counts"], "missing_shards": merged["missing_shards"],
+                          **({"ignore_band": merged["ignore_band"]} if "ignore_band" in merged else {})}))
         return merged
     counts = label_dataset(args)
     print(json.dumps(counts))

@@ -1,0 +1,104 @@
+"""The ignore band (``ignore_band.py``): sub-threshold auto labels no pseudo label covers become ignore regions."""
+
+import json
+
+import numpy as np
+import pytest
+
+from tests.conftest import augment_free_train_set
+from yolov5_coteach.ignore_band import MANIFEST, band_regions, write_band
+
+
+def test_band_regions_by_hand():
+    labels = np.array([[0.5, 0.5, 0.2, 0.2]])
+    boxes = np.array([
+        [0.5, 0.5, 0.2, 0.2],  # the label's own object (IoU 1): covered
+        [0.55, 0.5, 0.2, 0.2],  # IoU 0.15 / 0.25 = 0.6 with the label: still covered at 0.5
+        [0.2, 0.2, 0.1, 0.1],  # free, score 0.2: a region
+        [0.8, 0.2, 0.1, 0.1],  # free, score 0.25: a region, and the first (best score first)
+        [0.8, 0.8, 0.1, 0.1],  # free, but 0.09 < 0.1
+    ])
+    scores = np.array([[0.9, 0.0], [0.2, 0.0], [0.0, 0.2], [0.25, 0.1], [0.09, 0.05]])
+    r = band_regions(boxes, scores, labels, 0.1)
+    assert r.tolist() == [[0.8, 0.2, 0.1, 0.1], [0.2, 0.2, 0.1, 0.1]]
+    # a stricter cover: the half-overlapping box is no longer the label's object
+    assert len(band_regions(boxes, scores, labels, 0.1, cover_iou=0.7)) == 3
+    assert band_regions(boxes, scores, np.zeros((0, 4)), 0.1).shape == (4, 4)  # no labels: every box over 0.1
+    assert band_regions(np.zeros((0, 4)), np.zeros((0, 2)), labels, 0.1).shape == (0, 4)
+
+
+def _band_dataset(tmp_path, tiny_demo, **kw):
+    from yolov5_coteach.demo import simulated_auto_labels
+
+    out = tmp_path / "band"
+    simulated_auto_labels(tiny_demo.parent / "demo", out, seed=0, **kw)
+    return out
+
+
+def test_write_band_on_simulated_auto_labels(tmp_path, tiny_demo):
+    out = _band_dataset(tmp_path, tiny_demo, missed_seen=1.0, false_boxes=2.0)
+    counts = write_band(out, 0.1)
+    side = sorted((out / "ignore" / "train").glob("*.txt"))
+    assert counts["images"] == 16 and counts["images_with_regions"] == len(side) > 0
+    assert counts["regions"] == sum(len(p.read_text().splitlines()) for p in side)
+    man = json.loads((out / MANIFEST).read_text())
+    assert man["conf"] == 0.1 and len(man["sidecars"]) == len(side)
+    for p in side:  # every region is an auto label scored >= 0.1 that no label covers
+        with np.load(out / "auto_labels" / "train" / f"{p.stem}.npz") as z:
+            boxes, scores = np.asarray(z["boxes"]), np.asarray(z["scores"], np.float32)
+        for r in np.loadtxt(p, ndmin=2):
+            i = np.abs(boxes - r).max(1).argmin()
+            assert np.abs(boxes[i] - r).max() < 1e-5 and scores[i].max() >= 0.1
+    # the trainer's dataset reads them through the image links: what training leaves out of the background
+    ds = augment_free_train_set(out / "data.yaml")
+    assert sum(len(r) for r in ds.regions.values()) == counts["regions"]
+    # a stricter band replaces the sidecars, and removes those it no longer writes
+    stricter = write_band(out, 0.29)
+    assert stricter["regions"] < counts["regions"]
+    assert len(list((out / "ignore" / "train").glob("*.txt"))) == stricter["images_with_regions"]
+
+
+def test_write_band_refuses_foreign_sidecars_and_skips_bad_files(tmp_path, tiny_demo, capsys):
+    out = _band_dataset(tmp_path, tiny_demo)
+    with pytest.raises(FileNotFoundError, match="no auto labels"):
+        write_band(tmp_path / "nowhere", 0.1)
+    with pytest.raises(ValueError, match="conf"):
+        write_band(out, 1.5)
+    foreign = out / "ignore" / "train" / "dontcare.txt"
+    foreign.parent.mkdir(parents=True)
+    foreign.write_text("0.5 0.5 0.1 0.1\n")
+    with pytest.raises(FileExistsError, match="did not write"):
+        write_band(out, 0.1)
+    foreign.unlink()
+    autos = sorted((out / "auto_labels" / "train").glob("*.npz"))
+    autos[0].write_bytes(b"not an npz")
+    lab = out / "labels" / "train" / f"{autos[1].stem}.txt"
+    lab.write_text(lab.read_text() + "7 0.5 0.5 oops 0.1\n")
+    (out / "labels" / "train" / f"{autos[2].stem}.txt").unlink()
+    counts = write_band(out, 0.1)
+    assert counts["bad"] == 1 and counts["no_labels"] == 1 and counts["bad_label_lines"] == 1
+    assert counts["images"] == 14
+    err = capsys.readouterr().out
+    assert str(autos[0]) in err and f"{autos[1].stem}.txt:" in err
+
+
+def test_simulated_teacher_knobs(tmp_path, tiny_demo):
+    """``missed_seen`` 0: no missed object reaches 0.05; ``false_boxes``: extra boxes that match no object."""
+    log = json.loads((tiny_demo.parent / "demo" / "noise.json").read_text())["images"]
+    n_missed = sum(len(r["missed"]) for r in log.values())
+    n_labels = sum(len(r["tags"]) for r in log.values())
+    assert n_missed > 0
+    blind = _band_dataset(tmp_path / "a", tiny_demo, missed_seen=0.0)
+    kind = _band_dataset(tmp_path / "b", tiny_demo, false_boxes=3.0)
+
+    def autos(root):
+        out = []
+        for p in sorted((root / "auto_labels" / "train").glob("*.npz")):
+            with np.load(p) as z:
+                out.append(np.asarray(z["scores"], np.float32).max(1))
+        return np.concatenate(out)
+
+    a, b = autos(blind), autos(kind)
+    assert len(a) == n_labels + n_missed and (a < 0.05).sum() == n_missed  # the labels' own scores are >= 0.3
+    assert len(b) > n_labels + n_missed and ((b >= 0.05) & (b < 0.3)).sum() >= len(b) - n_labels
+    assert (blind / "noise.json").is_file() and (blind / "clean" / "labels" / "train").is_dir()  # the probe's truth

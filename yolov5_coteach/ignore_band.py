@@ -1,0 +1,177 @@
+"""The ignore band: what the teacher half-saw is not taught as background (beyond the paper).
+
+Pseudo labels keep the auto labels scored at least 0.3; everything under it is taught as background. But a VLM's
+missed objects are often not unseen: OWLv2 scores many of them between 0.1 and 0.3, under the pseudo-label threshold.
+Teaching such a place as background punishes the detector for finding an object the labels lack, the one kind of
+label noise no box selection can touch (nothing is there to drop). The band turns every auto label whose best class
+score is at least ``conf`` and that no pseudo label covers (IoU under ``cover_iou`` with each) into an *ignore
+region* (``ignore_regions.py``): the background anchors inside it are left out of the loss; no box is added and
+nothing else changes. A false box in the band costs only the background inside it.
+
+``write_band`` writes the regions as the dataset's train sidecars (``ignore/train/<stem>.txt``) from its auto labels
+(``auto_labels/train/<stem>.npz``, the labeller's output) and its labels, which the trainer then honours like any
+ignore region, in every mode (plain training too). It reads only what the labeller wrote, never a clean label.
+
+    python -m yolov5_coteach.ignore_band --data runs/label/kitti --conf 0.1
+
+The sidecars it writes are listed in ``ignore_band.json``; a rerun with another ``conf`` replaces them, and sidecars
+it did not write (e.g. a converter's) are never touched: the run refuses until they are moved.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .noise import read_label_file, write_text_atomic
+
+COVER_IOU = 0.5  # an auto label overlapping a pseudo label this much is that label's object, not a missed one
+MERGE_IOU = 0.7  # band boxes overlapping each other this much are one region (the higher-scored is kept)
+MANIFEST = "ignore_band.json"
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(len(a), len(b)) IoU of two sets of normalised ``cx cy w h`` boxes."""
+    if not len(a) or not len(b):
+        return np.zeros((len(a), len(b)))
+    ea = np.concatenate([a[:, :2] - a[:, 2:] / 2, a[:, :2] + a[:, 2:] / 2], 1)
+    eb = np.concatenate([b[:, :2] - b[:, 2:] / 2, b[:, :2] + b[:, 2:] / 2], 1)
+    lt = np.maximum(ea[:, None, :2], eb[None, :, :2])
+    rb = np.minimum(ea[:, None, 2:], eb[None, :, 2:])
+    inter = np.clip(rb - lt, 0, None).prod(2)
+    area = lambda e: np.clip(e[:, 2:] - e[:, :2], 0, None).prod(1)  # noqa: E731
+    union = area(ea)[:, None] + area(eb)[None, :] - inter
+    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+
+
+def band_regions(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, conf: float,
+                 cover_iou: float = COVER_IOU, merge_iou: float = MERGE_IOU) -> np.ndarray:
+    """The ignore regions of one image: its auto labels with best class score ≥ ``conf`` that no label covers.
+
+    Args:
+        boxes (np.ndarray): (K, 4) auto-label boxes, normalised ``cx cy w h``.
+        scores (np.ndarray): (K, C) their per-class scores.
+        labels (np.ndarray): (N, 4) the image's (pseudo) label boxes, normalised ``cx cy w h``.
+        conf (float): The band's floor; a box at or over it and not covered becomes a region.
+        cover_iou (float): IoU with a label at or over which an auto label is that label's object.
+        merge_iou (float): Band boxes overlapping a higher-scored band box this much are dropped (one region each).
+
+    Returns:
+        (np.ndarray): (M, 4) regions, normalised ``cx cy w h``, best score first.
+
+    Examples:
+        >>> boxes = np.array([[.5, .5, .2, .2], [.2, .2, .1, .1], [.21, .2, .1, .1], [.8, .8, .1, .1]])
+        >>> scores = np.array([[.9, 0], [.2, .1], [0, .15], [.05, .02]])
+        >>> band_regions(boxes, scores, np.array([[.5, .5, .2, .2]]), 0.1).tolist()  # 0: labelled; 2 merged; 3 < 0.1
+        [[0.2, 0.2, 0.1, 0.1]]
+    """
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    labels = np.asarray(labels, np.float64).reshape(-1, 4)
+    best = np.asarray(scores, np.float64).reshape(len(boxes), -1).max(1, initial=0.0) if len(boxes) else np.zeros(0)
+    cand = (best >= conf) & (boxes[:, 2] > 0) & (boxes[:, 3] > 0)
+    if len(labels) and cand.any():
+        cand &= ~(_iou(boxes, labels) >= cover_iou).any(1)
+    idx = np.nonzero(cand)[0]
+    idx = idx[np.argsort(-best[idx], kind="stable")]
+    kept = []
+    for i in idx:  # greedy merge, best first
+        if not kept or not (_iou(boxes[i:i + 1], boxes[kept])[0] >= merge_iou).any():
+            kept.append(i)
+    return boxes[kept].reshape(-1, 4)
+
+
+def _auto_files(root: Path, split: str) -> list[Path]:
+    return sorted((root / "auto_labels" / split).rglob("*.npz"))
+
+
+def write_band(root: str | Path, conf: float, split: str = "train", cover_iou: float = COVER_IOU,
+               nc: int | None = None) -> dict:
+    """Write the ignore band of every auto-labelled image of a labelled dataset (``label_owlv2.py --out``) as its
+    ``ignore/<split>/`` sidecars; return the counts (also written to ``ignore_band.json``).
+
+    An auto-label file whose image has no label file is skipped and counted (``no_labels``); one that cannot be read
+    (corrupt, wrong arrays) is skipped with a warning naming it and counted (``bad``). A label line that does not
+    parse is skipped with the reader's ``file:line`` warning. Sidecars written by an earlier run that are not
+    rewritten (its image lost its auto labels) are removed; a sidecar this tool did not write stops the run.
+    """
+    root = Path(root)
+    files = _auto_files(root, split)
+    if not files:
+        raise FileNotFoundError(f"ignore band: no auto labels under {root / 'auto_labels' / split} (label the "
+                                f"dataset with label_owlv2.py first, which writes them)")
+    if not 0.0 < float(conf) < 1.0:
+        raise ValueError(f"ignore band: conf must be in (0, 1), got {conf}")
+    man_path = root / MANIFEST
+    before = set(json.loads(man_path.read_text()).get("sidecars", [])) if man_path.is_file() else set()
+    side_dir = root / "ignore" / split
+    ours = lambda q: str(q.relative_to(root)) in before  # noqa: E731
+    foreign = [q for q in side_dir.rglob("*.txt") if not ours(q)] if side_dir.is_dir() else []
+    if foreign:
+        raise FileExistsError(f"ignore band: {side_dir} holds {len(foreign)} sidecars it did not write (e.g. "
+                              f"{foreign[0]}); move them, the band would mix with them")
+    counts = {"images": 0, "regions": 0, "images_with_regions": 0, "no_labels": 0, "bad": 0, "bad_label_lines": 0}
+    written = set()
+    for f in files:
+        rel = f.relative_to(root / "auto_labels" / split).with_suffix(".txt")
+        lab = root / "labels" / split / rel
+        if not lab.is_file():
+            counts["no_labels"] += 1
+            continue
+        try:
+            with np.load(f) as z:
+                boxes = np.asarray(z["boxes"], np.float32).reshape(-1, 4)
+                scores = np.asarray(z["scores"], np.float32)
+            scores = scores.reshape(len(boxes), -1) if len(boxes) else np.zeros((0, 1), np.float32)  # none found
+        except Exception as e:  # a corrupt or foreign file: skipped, never the whole run
+            counts["bad"] += 1
+            print(f"WARNING ignore band: skipping {f}: {e}")
+            continue
+        rows, warnings = read_label_file(lab, nc)
+        for w in warnings:
+            print(f"WARNING ignore band: {w}")
+        counts["bad_label_lines"] += len(warnings)
+        regions = band_regions(boxes, scores, np.array([r[1:] for r in rows]).reshape(-1, 4), conf, cover_iou)
+        side = side_dir / rel
+        if len(regions):
+            write_text_atomic(side, "".join(" ".join(f"{v:.6f}" for v in r) + "\n" for r in regions))
+            written.add(str(side.relative_to(root)))
+            counts["images_with_regions"] += 1
+        counts["images"] += 1
+        counts["regions"] += len(regions)
+    for stale in before - written:  # this tool's earlier sidecars that this run did not write again
+        (root / stale).unlink(missing_ok=True)
+    write_text_atomic(man_path, json.dumps({"conf": float(conf), "cover_iou": float(cover_iou), "split": split,
+                                            "counts": counts, "sidecars": sorted(written)}, indent=1))
+    return counts
+
+
+def get_args_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description="Write a labelled dataset's ignore band: auto labels scored at least "
+                                            "--conf that no pseudo label covers become ignore regions")
+    p.add_argument("--data", required=True, help="the labelled dataset's root (label_owlv2.py --out)")
+    p.add_argument("--conf", type=float, default=0.1, help="the band's floor (the pseudo labels' threshold is its top)")
+    p.add_argument("--cover-iou", type=float, default=COVER_IOU,
+                   help="IoU with a pseudo label at which an auto label is that label's object")
+    p.add_argument("--split", default="train")
+    return p
+
+
+def main(args: argparse.Namespace) -> dict:
+    counts = write_band(args.data, args.conf, args.split, args.cover_iou)
+    print(f"ignore band: {counts['regions']} regions in {counts['images_with_regions']} of {counts['images']} images "
+          f"(skipped: {counts['no_labels']} without labels, {counts['bad']} unreadable)")
+    return counts
+
+
+def cli(argv=None):
+    main(get_args_parser().parse_args(argv))
+
+
+if __name__ == "__main__":
+    cli()
+
+
+__all__ = ["COVER_IOU", "MERGE_IOU", "band_regions", "write_band"]
