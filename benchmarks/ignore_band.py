@@ -81,7 +81,7 @@ def band_truth(profile: str, args) -> dict:
     log = json.loads((out / "noise.json").read_text())["images"]
     regions = hits = missed = covered = 0
     for stem, rec in log.items():
-        r = read_ignore_regions(out / "ignore" / "train" / f"{stem}.txt").numpy()
+        r = read_ignore_regions(out / "ignore_band" / "train" / f"{stem}.txt").numpy()
         m = np.array([x[1:] for x in rec.get("missed", [])]).reshape(-1, 4)
         iou = _iou(r, m)
         regions += len(r)

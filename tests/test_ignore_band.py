@@ -1,12 +1,14 @@
 """The ignore band (``ignore_band.py``): sub-threshold auto labels no pseudo label covers become ignore regions."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from tests.conftest import augment_free_train_set
 from yolov5_coteach.ignore_band import MANIFEST, band_regions, write_band
+from yolov5_coteach.ignore_regions import BAND_CLASS, split_ignore_rows
 
 
 def test_band_regions_by_hand():
@@ -38,7 +40,7 @@ def _band_dataset(tmp_path, tiny_demo, **kw):
 def test_write_band_on_simulated_auto_labels(tmp_path, tiny_demo):
     out = _band_dataset(tmp_path, tiny_demo, missed_seen=1.0, false_boxes=2.0)
     counts = write_band(out, 0.1)
-    side = sorted((out / "ignore" / "train").glob("*.txt"))
+    side = sorted((out / "ignore_band" / "train").glob("*.txt"))
     assert counts["images"] == 16 and counts["images_with_regions"] == len(side) > 0
     assert counts["regions"] == sum(len(p.read_text().splitlines()) for p in side)
     man = json.loads((out / MANIFEST).read_text())
@@ -49,27 +51,29 @@ def test_write_band_on_simulated_auto_labels(tmp_path, tiny_demo):
         for r in np.loadtxt(p, ndmin=2):
             i = np.abs(boxes - r).max(1).argmin()
             assert np.abs(boxes[i] - r).max() < 1e-5 and scores[i].max() >= 0.1
-    # the trainer's dataset reads them through the image links: what training leaves out of the background
+    # the trainer's dataset reads them through the image links as band rows (class -2): what training leaves out of
+    # the background, while mining may still take an object inside one
     ds = augment_free_train_set(out / "data.yaml")
-    assert sum(len(r) for r in ds.regions.values()) == counts["regions"]
+    assert sum(len(r) for r in ds.band.values()) == counts["regions"] and not ds.regions
+    stem = side[0].stem
+    i = next(k for k, lb in enumerate(ds.labels) if Path(lb["im_file"]).stem == stem)
+    batch = split_ignore_rows(ds.collate_fn([ds[i]]))
+    assert batch["ignore_kind"].tolist() == [BAND_CLASS] * len(np.loadtxt(side[0], ndmin=2))
     # a stricter band replaces the sidecars, and removes those it no longer writes
     stricter = write_band(out, 0.29)
     assert stricter["regions"] < counts["regions"]
-    assert len(list((out / "ignore" / "train").glob("*.txt"))) == stricter["images_with_regions"]
+    assert len(list((out / "ignore_band" / "train").glob("*.txt"))) == stricter["images_with_regions"]
 
 
-def test_write_band_refuses_foreign_sidecars_and_skips_bad_files(tmp_path, tiny_demo, capsys):
+def test_write_band_leaves_ignore_regions_alone_and_skips_bad_files(tmp_path, tiny_demo, capsys):
     out = _band_dataset(tmp_path, tiny_demo)
     with pytest.raises(FileNotFoundError, match="no auto labels"):
         write_band(tmp_path / "nowhere", 0.1)
     with pytest.raises(ValueError, match="conf"):
         write_band(out, 1.5)
-    foreign = out / "ignore" / "train" / "dontcare.txt"
-    foreign.parent.mkdir(parents=True)
-    foreign.write_text("0.5 0.5 0.1 0.1\n")
-    with pytest.raises(FileExistsError, match="did not write"):
-        write_band(out, 0.1)
-    foreign.unlink()
+    dontcare = out / "ignore" / "train" / "train_00000.txt"  # a converter's region: never the band's to touch
+    dontcare.parent.mkdir(parents=True)
+    dontcare.write_text("0.5 0.5 0.1 0.1\n")
     autos = sorted((out / "auto_labels" / "train").glob("*.npz"))
     autos[0].write_bytes(b"not an npz")
     lab = out / "labels" / "train" / f"{autos[1].stem}.txt"
@@ -80,6 +84,7 @@ def test_write_band_refuses_foreign_sidecars_and_skips_bad_files(tmp_path, tiny_
     assert counts["images"] == 14
     err = capsys.readouterr().out
     assert str(autos[0]) in err and f"{autos[1].stem}.txt:" in err
+    assert dontcare.read_text() == "0.5 0.5 0.1 0.1\n"
 
 
 def test_simulated_teacher_knobs(tmp_path, tiny_demo):

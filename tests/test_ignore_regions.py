@@ -7,6 +7,8 @@ import torch
 import yaml
 
 from yolov5_coteach.ignore_regions import (
+    BAND_CLASS,
+    IGNORE_CLASS,
     IgnoreRegionDataset,
     points_in_regions,
     regions_to_pixels,
@@ -97,16 +99,16 @@ def test_anchor_head_cells_in_a_region_leave_the_objectness_bce():
     assert torch.count_nonzero(q[0].grad[b[m], an[m], gj[m], gi[m], 4]) > 0
 
 
-def _dataset_with_regions(tmp_path, tiny_demo):
+def _dataset_with_regions(tmp_path, tiny_demo, folder="ignore"):
     import shutil
 
     root = tmp_path / "d"
     shutil.copytree(tiny_demo.parent / "demo", root, ignore=shutil.ignore_patterns("*.cache"))
     ims = sorted((root / "images" / "train").glob("*.jpg"))
-    (root / "ignore" / "train").mkdir(parents=True)
+    (root / folder / "train").mkdir(parents=True)
     for im in ims[:8]:
-        (root / "ignore" / "train" / f"{im.stem}.txt").write_text("0.1 0.1 0.15 0.15\n0.9 0.9 0.1 0.1\n")
-    (root / "ignore" / "train" / f"{ims[8].stem}.txt").write_text("0.5 0.5 oops 0.1\n")  # a bad sidecar: skipped
+        (root / folder / "train" / f"{im.stem}.txt").write_text("0.1 0.1 0.15 0.15\n0.9 0.9 0.1 0.1\n")
+    (root / folder / "train" / f"{ims[8].stem}.txt").write_text("0.5 0.5 oops 0.1\n")  # a bad sidecar: skipped
     data = tmp_path / "d.yaml"
     data.write_text(yaml.safe_dump({"path": str(root), "train": "images/train", "val": "images/val",
                                     "names": {0: "car", 1: "person", 2: "sign"}}))
@@ -135,10 +137,13 @@ def test_dataset_carries_regions_through_mosaic_and_skips_a_bad_sidecar(tmp_path
 
 
 @pytest.mark.slow
-def test_training_with_ignore_regions(tmp_path, tiny_demo):
+@pytest.mark.parametrize("folder", ["ignore", "ignore_band"])
+def test_training_with_ignore_regions(tmp_path, tiny_demo, folder):
+    """A pair trains with ignore regions (``ignore/``) or the ignore band (``ignore_band/``, ``ignore_band.py``): the
+    loss never sees a region row, and each batch carries its regions' kind."""
     from yolov5_coteach import CoTeachTrainer
 
-    _, data = _dataset_with_regions(tmp_path, tiny_demo)
+    _, data = _dataset_with_regions(tmp_path, tiny_demo, folder)
     t = CoTeachTrainer(overrides={"model": "yolov5n.yaml", "data": str(data), "epochs": 1, "imgsz": 64, "batch": 8,
                                   "device": "cpu", "workers": 0, "plots": False, "project": str(tmp_path),
                                   "name": "r", "ramp_epochs": 0, "drop_terms": "split", "val": False})
@@ -149,11 +154,13 @@ def test_training_with_ignore_regions(tmp_path, tiny_demo):
         out = preprocess(batch)
         regions.append(len(out["ignore_bboxes"]))
         assert (out["cls"] >= 0).all()
+        assert (out["ignore_kind"] == (BAND_CLASS if folder == "ignore_band" else IGNORE_CLASS)).all()
         return out
 
     t.preprocess_batch = spy
     t.add_callback("on_train_batch_end", lambda tr: seen.append(float(tr.loss.detach())))
     t.train()
-    assert isinstance(t.train_loader.dataset, IgnoreRegionDataset) and t.train_loader.dataset.regions
+    ds = t.train_loader.dataset
+    assert isinstance(ds, IgnoreRegionDataset) and (ds.band if folder == "ignore_band" else ds.regions)
     assert sum(regions) > 0 and seen and all(np.isfinite(x) for x in seen)
     assert (t.save_dir / "weights" / "last.pt").is_file()

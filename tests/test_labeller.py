@@ -203,12 +203,12 @@ def test_label_dataset_keeps_val_ignore_regions_and_writes_the_band(tiny_owlv2, 
     band = c["ignore_band"]
     assert band["images"] == c["labelled"] and band["regions"] > 0  # a random teacher scores plenty over 0.01
     assert json.loads((out / MANIFEST).read_text())["conf"] == 0.01
-    stem = sorted((out / "ignore" / "train").glob("*.txt"))[0].stem
+    stem = sorted((out / "ignore_band" / "train").glob("*.txt"))[0].stem
     with np.load(out / "auto_labels" / "train" / f"{stem}.npz") as z:
         boxes, scores = np.asarray(z["boxes"], np.float32), np.asarray(z["scores"], np.float32)
     rows = np.loadtxt(out / "labels" / "train" / f"{stem}.txt", ndmin=2).reshape(-1, 5)
     expected = band_regions(boxes, scores, rows[:, 1:], 0.01)
-    assert np.allclose(np.loadtxt(out / "ignore" / "train" / f"{stem}.txt", ndmin=2), expected, atol=1e-5)
+    assert np.allclose(np.loadtxt(out / "ignore_band" / "train" / f"{stem}.txt", ndmin=2), expected, atol=1e-5)
 
 
 def test_shards_cover_once_and_corrupt_images_are_counted(tiny_owlv2, tmp_path):

@@ -28,6 +28,11 @@ def test_nothing_is_mined_inside_an_ignore_region():
     det[:, 0] = torch.tensor([0.1, 0.1, 0.3, 0.3, 0.9])  # the same object in both images; image 0 has the region
     out, n = mine_batch(batch, det, det.clone(), 0.5)
     assert n == 1 and out["batch_idx"].tolist() == [1.0]
+    # an ignore-band region (class -2: the teacher half-saw something there) is no bar: both images are mined
+    _, n = mine_batch({**batch, "ignore_kind": torch.tensor([-2])}, det, det.clone(), 0.5)
+    assert n == 2
+    _, n = mine_batch({**batch, "ignore_kind": torch.tensor([-1])}, det, det.clone(), 0.5)
+    assert n == 1
     assert agreed_unlabelled(f, f, torch.zeros(0, 4), regions=torch.tensor([[0.5, 0.5, 0.9, 0.9]])).shape == (1, 5)
 
 

@@ -8,14 +8,16 @@ score is at least ``conf`` and that no pseudo label covers (IoU under ``cover_io
 region* (``ignore_regions.py``): the background anchors inside it are left out of the loss; no box is added and
 nothing else changes. A false box in the band costs only the background inside it.
 
-``write_band`` writes the regions as the dataset's train sidecars (``ignore/train/<stem>.txt``) from its auto labels
-(``auto_labels/train/<stem>.npz``, the labeller's output) and its labels, which the trainer then honours like any
-ignore region, in every mode (plain training too). It reads only what the labeller wrote, never a clean label.
+``write_band`` writes the regions as the dataset's band sidecars (``ignore_band/train/<stem>.txt``, beside a
+converter's ``ignore/``) from its auto labels (``auto_labels/train/<stem>.npz``, the labeller's output) and its
+labels. The trainer leaves them out of the background like any ignore region, in every mode (plain training too),
+but, unlike a DontCare region, lets the pair mine an object inside one (``ignore_regions.BAND_CLASS``). It reads only
+what the labeller wrote, never a clean label.
 
     python -m yolov5_coteach.ignore_band --data runs/label/kitti --conf 0.1
 
-The sidecars it writes are listed in ``ignore_band.json``; a rerun with another ``conf`` replaces them, and sidecars
-it did not write (e.g. a converter's) are never touched: the run refuses until they are moved.
+A rerun with another ``conf`` replaces the band (``ignore_band.json`` records the last one); ``ignore/`` is never
+touched.
 """
 
 from __future__ import annotations
@@ -94,8 +96,8 @@ def write_band(root: str | Path, conf: float, split: str = "train", cover_iou: f
 
     An auto-label file whose image has no label file is skipped and counted (``no_labels``); one that cannot be read
     (corrupt, wrong arrays) is skipped with a warning naming it and counted (``bad``). A label line that does not
-    parse is skipped with the reader's ``file:line`` warning. Sidecars written by an earlier run that are not
-    rewritten (its image lost its auto labels) are removed; a sidecar this tool did not write stops the run.
+    parse is skipped with the reader's ``file:line`` warning. An earlier band's sidecars that are not rewritten (no
+    region this time) are removed.
     """
     root = Path(root)
     files = _auto_files(root, split)
@@ -105,13 +107,8 @@ def write_band(root: str | Path, conf: float, split: str = "train", cover_iou: f
     if not 0.0 < float(conf) < 1.0:
         raise ValueError(f"ignore band: conf must be in (0, 1), got {conf}")
     man_path = root / MANIFEST
-    before = set(json.loads(man_path.read_text()).get("sidecars", [])) if man_path.is_file() else set()
-    side_dir = root / "ignore" / split
-    ours = lambda q: str(q.relative_to(root)) in before  # noqa: E731
-    foreign = [q for q in side_dir.rglob("*.txt") if not ours(q)] if side_dir.is_dir() else []
-    if foreign:
-        raise FileExistsError(f"ignore band: {side_dir} holds {len(foreign)} sidecars it did not write (e.g. "
-                              f"{foreign[0]}); move them, the band would mix with them")
+    side_dir = root / "ignore_band" / split
+    before = {str(q.relative_to(root)) for q in side_dir.rglob("*.txt")} if side_dir.is_dir() else set()
     counts = {"images": 0, "regions": 0, "images_with_regions": 0, "no_labels": 0, "bad": 0, "bad_label_lines": 0}
     written = set()
     for f in files:
@@ -141,7 +138,7 @@ def write_band(root: str | Path, conf: float, split: str = "train", cover_iou: f
             counts["images_with_regions"] += 1
         counts["images"] += 1
         counts["regions"] += len(regions)
-    for stale in before - written:  # this tool's earlier sidecars that this run did not write again
+    for stale in before - written:  # an earlier band's sidecars that this run did not write again
         (root / stale).unlink(missing_ok=True)
     write_text_atomic(man_path, json.dumps({"conf": float(conf), "cover_iou": float(cover_iou), "split": split,
                                             "counts": counts, "sidecars": sorted(written)}, indent=1))

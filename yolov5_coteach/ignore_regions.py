@@ -12,6 +12,12 @@ punish the detector for finding them. In training:
    centre lies inside a region from the background term (``points_in_regions``); positives are untouched.
 
 Evaluation honours the same sidecars (``evaluate.IgnoreRegionValidator``).
+
+The *ignore band* (``ignore_band.py``) is a second kind of region, in its own sidecars
+(``<root>/ignore_band/<split>/<stem>.txt``, same format): places where the teacher half-saw an object the labels lack.
+Its rows are class ``-2`` (``BAND_CLASS``) and leave the background term like the others, but unlike a DontCare
+region a band region may hold an object the pair then mines (``mining.py`` skips only class ``-1`` regions):
+``batch["ignore_kind"]`` keeps each region's class. Training reads the band; evaluation does not.
 """
 
 from __future__ import annotations
@@ -25,12 +31,20 @@ import torch
 from .compat import LOGGER, YOLODataset, xywh2xyxy
 
 IGNORE_CLASS = -1
+BAND_CLASS = -2  # an ignore-band region (ignore_band.py): not background, but no bar to mining
 
 
 def ignore_path_of(im_file: str | Path) -> Path:
     """The ignore sidecar of an image: the last ``/images/`` becomes ``/ignore/``, suffix ``.txt``."""
     s = str(im_file)
     a, b = f"{os.sep}images{os.sep}", f"{os.sep}ignore{os.sep}"
+    return Path(b.join(s.rsplit(a, 1)) if a in s else s).with_suffix(".txt")
+
+
+def band_path_of(im_file: str | Path) -> Path:
+    """The ignore-band sidecar of an image: the last ``/images/`` becomes ``/ignore_band/``, suffix ``.txt``."""
+    s = str(im_file)
+    a, b = f"{os.sep}images{os.sep}", f"{os.sep}ignore_band{os.sep}"
     return Path(b.join(s.rsplit(a, 1)) if a in s else s).with_suffix(".txt")
 
 
@@ -53,21 +67,25 @@ def read_ignore_regions(path: Path) -> torch.Tensor:
 
 
 def split_ignore_rows(batch: dict) -> dict:
-    """Move the class ``-1`` rows of a collated batch into ``ignore_bboxes`` (K, 4) and ``ignore_batch_idx`` (K,).
+    """Move the region rows (class ``-1``, ignore regions, and ``-2``, the ignore band) of a collated batch into
+    ``ignore_bboxes`` (K, 4), ``ignore_batch_idx`` (K,) and ``ignore_kind`` (K,) (their class).
 
     The remaining ``cls`` / ``bboxes`` / ``batch_idx`` keep their order (Ultralytics' collate sorts by image, and a
     boolean mask preserves it). A batch without such rows gets empty ``ignore_*`` tensors, so the keys always exist.
 
     Examples:
-        >>> b = {"cls": torch.tensor([[0.0], [-1.0]]), "bboxes": torch.rand(2, 4), "batch_idx": torch.tensor([0.0, 1.0])}
+        >>> b = {"cls": torch.tensor([[0.0], [-1.0], [-2.0]]), "bboxes": torch.rand(3, 4),
+        ...      "batch_idx": torch.tensor([0.0, 1.0, 1.0])}
         >>> b = split_ignore_rows(b)
-        >>> b["cls"].shape[0], b["ignore_batch_idx"].tolist()
-        (1, [1.0])
+        >>> b["cls"].shape[0], b["ignore_batch_idx"].tolist(), b["ignore_kind"].tolist()
+        (1, [1.0, 1.0], [-1, -2])
     """
     cls = batch["cls"]
-    region = (cls[:, 0] if cls.ndim == 2 else cls.view(-1)) < 0
+    first = cls[:, 0] if cls.ndim == 2 else cls.view(-1)
+    region = first < 0
     batch["ignore_bboxes"] = batch["bboxes"][region]
     batch["ignore_batch_idx"] = batch["batch_idx"].view(-1)[region]
+    batch["ignore_kind"] = first[region].round().long()
     if region.any():
         keep = ~region
         batch["cls"] = batch["cls"][keep]
@@ -153,21 +171,28 @@ class IgnoreRegionDataset(YOLODataset):
         return YOLODataset.collate_fn(batch)
 
     def load_regions(self) -> None:
-        """Read the sidecars into ``regions`` (im_file → (K, 4) normalised cx cy w h); bad ones skipped and counted."""
-        self.regions, self.bad_sidecars = {}, 0
+        """Read the sidecars into ``regions`` and the ignore band's into ``band`` (im_file → (K, 4) normalised cx cy
+        w h); bad ones skipped and counted in ``bad_sidecars``."""
+        self.regions, self.band, self.bad_sidecars = {}, {}, 0
         for lb in self.labels:
             f = lb["im_file"]
-            try:
-                r = read_ignore_regions(ignore_path_of(f)).numpy().astype(np.float32)
-            except ValueError as e:
-                self.bad_sidecars += 1
-                LOGGER.warning(f"{self.prefix}skipping ignore regions: {e}")
-                continue
-            if len(r):
-                self.regions[f] = np.clip(r, 0.0, 1.0)
+            for store, path, what in ((self.regions, ignore_path_of(f), "ignore regions"),
+                                      (self.band, band_path_of(f), "ignore band")):
+                try:
+                    r = read_ignore_regions(path).numpy().astype(np.float32)
+                except ValueError as e:
+                    self.bad_sidecars += 1
+                    LOGGER.warning(f"{self.prefix}skipping {what}: {e}")
+                    continue
+                if len(r):
+                    store[f] = np.clip(r, 0.0, 1.0)
         n = sum(len(r) for r in self.regions.values())
         if n:
             LOGGER.info(f"{self.prefix}{n} ignore regions in {len(self.regions)} images (not taught as background)")
+        n = sum(len(r) for r in self.band.values())
+        if n:
+            LOGGER.info(f"{self.prefix}{n} ignore-band regions in {len(self.band)} images (the teacher's uncovered "
+                        f"sub-threshold boxes: not taught as background)")
 
     def enable_box_ids(self) -> int:
         """Carry each label row's *box id* (its row in the train set's labels, in label order) as a last ``cls``
@@ -213,11 +238,12 @@ class IgnoreRegionDataset(YOLODataset):
             rows[:, 0] = pool[:, 0]
             label["cls"] = np.concatenate([cls, rows]).astype(np.float32)
             label["bboxes"] = np.concatenate([label["bboxes"].reshape(-1, 4), pool[:, 1:5]]).astype(np.float32)
-        r = self.regions.get(label.get("im_file"))
-        if r is not None and len(r) and plain:
-            c0 = label["cls"]
-            cls = c0.reshape(-1, c0.shape[-1]) if c0.ndim == 2 else c0.reshape(-1, 1)
-            width = cls.shape[1]  # 1, or 1 + C with soft scores (soft.py): every column of a region row is -1
-            label["cls"] = np.concatenate([cls, np.full((len(r), width), IGNORE_CLASS, np.float32)]).astype(np.float32)
-            label["bboxes"] = np.concatenate([label["bboxes"].reshape(-1, 4), r]).astype(np.float32)
+        for store, kind in ((self.regions, IGNORE_CLASS), (getattr(self, "band", {}), BAND_CLASS)):
+            r = store.get(label.get("im_file"))
+            if r is not None and len(r) and plain:
+                c0 = label["cls"]
+                cls = c0.reshape(-1, c0.shape[-1]) if c0.ndim == 2 else c0.reshape(-1, 1)
+                width = cls.shape[1]  # 1, or 1 + C with soft scores (soft.py): every column of a region row is kind
+                label["cls"] = np.concatenate([cls, np.full((len(r), width), kind, np.float32)]).astype(np.float32)
+                label["bboxes"] = np.concatenate([label["bboxes"].reshape(-1, 4), r]).astype(np.float32)
         return super().update_labels_info(label)

@@ -24,7 +24,7 @@ import torch
 import torchvision
 
 from .compat import xywh2xyxy, xyxy2xywh
-from .ignore_regions import points_in_regions
+from .ignore_regions import IGNORE_CLASS, points_in_regions
 
 
 def top_detections(boxes: torch.Tensor, scores: torch.Tensor, conf: float, iou: float = 0.6) -> torch.Tensor:
@@ -133,8 +133,12 @@ def mine_batch(batch: dict, det_f: torch.Tensor, det_g: torch.Tensor, conf: floa
     bidx = batch["batch_idx"].view(-1).long().to(dev)
     labels = xywh2xyxy(batch["bboxes"].float().to(dev))
     regions = batch.get("ignore_bboxes")  # ignore regions (ignore_regions.split_ignore_rows), normalised xywh
-    regions = xywh2xyxy(regions.float().to(dev)) if regions is not None and len(regions) else None
-    ridx = batch["ignore_batch_idx"].view(-1).long().to(dev) if regions is not None else None
+    ridx = batch["ignore_batch_idx"].view(-1).long().to(dev) if regions is not None and len(regions) else None
+    kind = batch.get("ignore_kind")
+    if ridx is not None and kind is not None:  # the ignore band may hold the very objects mining finds: not a bar
+        bar = kind.view(-1).to(dev) == IGNORE_CLASS
+        regions, ridx = regions.to(dev)[bar], ridx[bar]
+    regions = xywh2xyxy(regions.float().to(dev)) if ridx is not None and len(regions) else None
     mined = []
     for b in range(det_f.shape[0]):
         df = top_detections(det_f[b, :, :4], det_f[b, :, 4:], conf)
