@@ -59,8 +59,10 @@ def test_write_band_on_simulated_auto_labels(tmp_path, tiny_demo):
     i = next(k for k, lb in enumerate(ds.labels) if Path(lb["im_file"]).stem == stem)
     batch = split_ignore_rows(ds.collate_fn([ds[i]]))
     assert batch["ignore_kind"].tolist() == [BAND_CLASS] * len(np.loadtxt(side[0], ndmin=2))
-    # a stricter band replaces the sidecars, and removes those it no longer writes
-    stricter = write_band(out, 0.29)
+    # a stricter band replaces the sidecars, and removes those it no longer writes (here through the CLI)
+    from yolov5_coteach.ignore_band import get_args_parser, main
+
+    stricter = main(get_args_parser().parse_args(["--data", str(out), "--conf", "0.29"]))
     assert stricter["regions"] < counts["regions"]
     assert len(list((out / "ignore_band" / "train").glob("*.txt"))) == stricter["images_with_regions"]
 
