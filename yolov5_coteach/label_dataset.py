@@ -8,7 +8,7 @@ Output root (``--out``):
   regions (``ignore/{val,test}/``: KITTI DontCare, crowds; ``ignore_regions.py``) with them, so it is scored as on
   the source dataset;
 - with ``--ignore-conf C``, the *ignore band* (``ignore_band.py``): auto labels scored at least C that no pseudo
-  label covers, written as ``ignore/train/`` sidecars, so what the teacher half-saw is not taught as background;
+  label covers, written as ``ignore_band/train/`` sidecars, so what the teacher half-saw is not taught as background;
 - ``data.yaml`` (names, prompts) for ``train_coteach.py --data``; ``manifest.json`` (model, prompts, thresholds,
   TTA, versions, counts). A re-run with other settings refuses to mix labels unless ``--overwrite``.
 
