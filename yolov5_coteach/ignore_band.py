@@ -109,9 +109,11 @@ def write_band(root: str | Path, conf: float, split: str = "train", cover_iou: f
     man_path = root / MANIFEST
     side_dir = root / "ignore_band" / split
     before = {str(q.relative_to(root)) for q in side_dir.rglob("*.txt")} if side_dir.is_dir() else set()
+    from tqdm import tqdm
+
     counts = {"images": 0, "regions": 0, "images_with_regions": 0, "no_labels": 0, "bad": 0, "bad_label_lines": 0}
     written = set()
-    for f in files:
+    for f in tqdm(files, desc="ignore band", unit="image", leave=False):
         rel = f.relative_to(root / "auto_labels" / split).with_suffix(".txt")
         lab = root / "labels" / split / rel
         if not lab.is_file():
