@@ -126,11 +126,11 @@ def write_band(root: str | Path, conf: float, split: str = "train", cover_iou: f
             scores = scores.reshape(len(boxes), -1) if len(boxes) else np.zeros((0, 1), np.float32)  # none found
         except Exception as e:  # a corrupt or foreign file: skipped, never the whole run
             counts["bad"] += 1
-            print(f"WARNING ignore band: skipping {f}: {e}")
+            tqdm.write(f"WARNING ignore band: skipping {f}: {e}")
             continue
         rows, warnings = read_label_file(lab, nc)
         for w in warnings:
-            print(f"WARNING ignore band: {w}")
+            tqdm.write(f"WARNING ignore band: {w}")
         counts["bad_label_lines"] += len(warnings)
         regions = band_regions(boxes, scores, np.array([r[1:] for r in rows]).reshape(-1, 4), conf, cover_iou)
         side = side_dir / rel
