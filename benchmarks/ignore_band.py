@@ -74,7 +74,7 @@ def band_truth(profile: str, args) -> dict:
     """How many band regions are missed objects (IoU ≥ 0.5 with one) and how many missed objects the band holds."""
     import numpy as np
 
-    from yolov5_coteach.ignore_band import _iou
+    from yolov5_coteach.ignore_band import iou_cxcywh
     from yolov5_coteach.ignore_regions import read_ignore_regions
 
     out = ROOT / "benchmarks" / "out" / "datasets" / band_name(profile, args)
@@ -83,7 +83,7 @@ def band_truth(profile: str, args) -> dict:
     for stem, rec in log.items():
         r = read_ignore_regions(out / "ignore_band" / "train" / f"{stem}.txt").numpy()
         m = np.array([x[1:] for x in rec.get("missed", [])]).reshape(-1, 4)
-        iou = _iou(r, m)
+        iou = iou_cxcywh(r, m)
         regions += len(r)
         missed += len(m)
         hits += int((iou >= 0.5).any(1).sum()) if iou.size else 0

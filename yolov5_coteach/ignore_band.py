@@ -27,6 +27,8 @@ import json
 from pathlib import Path
 
 import numpy as np
+import torch
+from torchvision.ops import box_convert, box_iou, nms
 
 from .noise import read_label_file, write_text_atomic
 
@@ -35,18 +37,10 @@ MERGE_IOU = 0.7  # band boxes overlapping each other this much are one region (t
 MANIFEST = "ignore_band.json"
 
 
-def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(len(a), len(b)) IoU of two sets of normalised ``cx cy w h`` boxes."""
-    if not len(a) or not len(b):
-        return np.zeros((len(a), len(b)))
-    ea = np.concatenate([a[:, :2] - a[:, 2:] / 2, a[:, :2] + a[:, 2:] / 2], 1)
-    eb = np.concatenate([b[:, :2] - b[:, 2:] / 2, b[:, :2] + b[:, 2:] / 2], 1)
-    lt = np.maximum(ea[:, None, :2], eb[None, :, :2])
-    rb = np.minimum(ea[:, None, 2:], eb[None, :, 2:])
-    inter = np.clip(rb - lt, 0, None).prod(2)
-    area = lambda e: np.clip(e[:, 2:] - e[:, :2], 0, None).prod(1)  # noqa: E731
-    union = area(ea)[:, None] + area(eb)[None, :] - inter
-    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+def iou_cxcywh(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(len(a), len(b)) IoU of two sets of normalised ``cx cy w h`` boxes (torchvision's ``box_iou``)."""
+    ta, tb = (box_convert(torch.as_tensor(np.asarray(v, np.float64).reshape(-1, 4)), "cxcywh", "xyxy") for v in (a, b))
+    return box_iou(ta, tb).numpy()
 
 
 def band_regions(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, conf: float,
@@ -59,7 +53,8 @@ def band_regions(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, conf
         labels (np.ndarray): (N, 4) the image's (pseudo) label boxes, normalised ``cx cy w h``.
         conf (float): The band's floor; a box at or over it and not covered becomes a region.
         cover_iou (float): IoU with a label at or over which an auto label is that label's object.
-        merge_iou (float): Band boxes overlapping a higher-scored band box this much are dropped (one region each).
+        merge_iou (float): Band boxes overlapping a higher-scored band box more than this are dropped (one region
+            each; torchvision's ``nms``).
 
     Returns:
         (np.ndarray): (M, 4) regions, normalised ``cx cy w h``, best score first.
@@ -75,24 +70,18 @@ def band_regions(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, conf
     best = np.asarray(scores, np.float64).reshape(len(boxes), -1).max(1, initial=0.0) if len(boxes) else np.zeros(0)
     cand = (best >= conf) & (boxes[:, 2] > 0) & (boxes[:, 3] > 0)
     if len(labels) and cand.any():
-        cand &= ~(_iou(boxes, labels) >= cover_iou).any(1)
+        cand &= ~(iou_cxcywh(boxes, labels) >= cover_iou).any(1)
     idx = np.nonzero(cand)[0]
-    idx = idx[np.argsort(-best[idx], kind="stable")]
-    kept = []
-    for i in idx:  # greedy merge, best first
-        if not kept or not (_iou(boxes[i:i + 1], boxes[kept])[0] >= merge_iou).any():
-            kept.append(i)
-    return boxes[kept].reshape(-1, 4)
+    if not len(idx):
+        return np.zeros((0, 4))
+    # class-agnostic NMS among the band's boxes: overlapping ones are one region (best score first)
+    keep = nms(box_convert(torch.as_tensor(boxes[idx]), "cxcywh", "xyxy"), torch.as_tensor(best[idx]), merge_iou)
+    return boxes[idx[keep.numpy()]].reshape(-1, 4)
 
 
-def _auto_files(root: Path, split: str) -> list[Path]:
-    return sorted((root / "auto_labels" / split).rglob("*.npz"))
-
-
-def write_band(root: str | Path, conf: float, split: str = "train", cover_iou: float = COVER_IOU,
-               nc: int | None = None) -> dict:
+def write_band(root: str | Path, conf: float, split: str = "train", cover_iou: float = COVER_IOU) -> dict:
     """Write the ignore band of every auto-labelled image of a labelled dataset (``label_owlv2.py --out``) as its
-    ``ignore/<split>/`` sidecars; return the counts (also written to ``ignore_band.json``).
+    ``ignore_band/<split>/`` sidecars; return the counts (also written to ``ignore_band.json``).
 
     An auto-label file whose image has no label file is skipped and counted (``no_labels``); one that cannot be read
     (corrupt, wrong arrays) is skipped with a warning naming it and counted (``bad``). A label line that does not
@@ -100,7 +89,7 @@ def write_band(root: str | Path, conf: float, split: str = "train", cover_iou: f
     region this time) are removed.
     """
     root = Path(root)
-    files = _auto_files(root, split)
+    files = sorted((root / "auto_labels" / split).rglob("*.npz"))
     if not files:
         raise FileNotFoundError(f"ignore band: no auto labels under {root / 'auto_labels' / split} (label the "
                                 f"dataset with label_owlv2.py first, which writes them)")
@@ -128,7 +117,7 @@ def write_band(root: str | Path, conf: float, split: str = "train", cover_iou: f
             counts["bad"] += 1
             tqdm.write(f"WARNING ignore band: skipping {f}: {e}")
             continue
-        rows, warnings = read_label_file(lab, nc)
+        rows, warnings = read_label_file(lab)  # only the boxes count: any class id will do
         for w in warnings:
             tqdm.write(f"WARNING ignore band: {w}")
         counts["bad_label_lines"] += len(warnings)
@@ -173,4 +162,4 @@ if __name__ == "__main__":
     cli()
 
 
-__all__ = ["COVER_IOU", "MERGE_IOU", "band_regions", "write_band"]
+__all__ = ["COVER_IOU", "MERGE_IOU", "band_regions", "iou_cxcywh", "write_band"]

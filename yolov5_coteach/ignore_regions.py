@@ -238,7 +238,7 @@ class IgnoreRegionDataset(YOLODataset):
             rows[:, 0] = pool[:, 0]
             label["cls"] = np.concatenate([cls, rows]).astype(np.float32)
             label["bboxes"] = np.concatenate([label["bboxes"].reshape(-1, 4), pool[:, 1:5]]).astype(np.float32)
-        for store, kind in ((self.regions, IGNORE_CLASS), (getattr(self, "band", {}), BAND_CLASS)):
+        for store, kind in ((self.regions, IGNORE_CLASS), (self.band, BAND_CLASS)):
             r = store.get(label.get("im_file"))
             if r is not None and len(r) and plain:
                 c0 = label["cls"]

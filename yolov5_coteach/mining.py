@@ -133,12 +133,14 @@ def mine_batch(batch: dict, det_f: torch.Tensor, det_g: torch.Tensor, conf: floa
     bidx = batch["batch_idx"].view(-1).long().to(dev)
     labels = xywh2xyxy(batch["bboxes"].float().to(dev))
     regions = batch.get("ignore_bboxes")  # ignore regions (ignore_regions.split_ignore_rows), normalised xywh
-    ridx = batch["ignore_batch_idx"].view(-1).long().to(dev) if regions is not None and len(regions) else None
-    kind = batch.get("ignore_kind")
-    if ridx is not None and kind is not None:  # the ignore band may hold the very objects mining finds: not a bar
-        bar = kind.view(-1).to(dev) == IGNORE_CLASS
-        regions, ridx = regions.to(dev)[bar], ridx[bar]
-    regions = xywh2xyxy(regions.float().to(dev)) if ridx is not None and len(regions) else None
+    ridx = None
+    if regions is not None and len(regions):
+        ridx = batch["ignore_batch_idx"].view(-1).long().to(dev)
+        regions = xywh2xyxy(regions.float().to(dev))
+        kind = batch.get("ignore_kind")
+        if kind is not None:  # the ignore band may hold the very objects mining finds: no bar to it
+            bar = kind.view(-1).to(dev) == IGNORE_CLASS
+            regions, ridx = regions[bar], ridx[bar]
     mined = []
     for b in range(det_f.shape[0]):
         df = top_detections(det_f[b, :, :4], det_f[b, :, 4:], conf)
