@@ -293,7 +293,7 @@ def label_dataset(args) -> dict:
         _barrier(world)
         if dist_rank == 0:
             counts = merge_manifests(out)["counts"]
-    if getattr(args, "ignore_conf", None) is not None and dist_rank == 0:
+    if args.ignore_conf is not None and dist_rank == 0:
         if args.shard is None:  # every train image is labelled now (shards: after --merge)
             counts["ignore_band"] = write_band(out, args.ignore_conf)
     if args.eval and splits.get("val") and dist_rank == 0:
