@@ -18,7 +18,6 @@ with the band; ``--refs`` adds the same runs without it and plain training on cl
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -70,25 +69,12 @@ def build(profile: str, args) -> str:
     return str(out / "data.yaml")
 
 
-def band_truth(profile: str, args) -> dict:
-    """How many band regions are missed objects (IoU ≥ 0.5 with one) and how many missed objects the band holds."""
-    import numpy as np
-
-    from yolov5_coteach.ignore_band import iou_cxcywh
-    from yolov5_coteach.ignore_regions import read_ignore_regions
+def band_audit(profile: str, args) -> list[dict]:
+    """``ignore_band.audit_band`` against the profile's clean train labels (the demo's truth), at a few floors."""
+    from yolov5_coteach.ignore_band import audit_band
 
     out = ROOT / "benchmarks" / "out" / "datasets" / band_name(profile, args)
-    log = json.loads((out / "noise.json").read_text())["images"]
-    regions = hits = missed = covered = 0
-    for stem, rec in log.items():
-        r = read_ignore_regions(out / "ignore_band" / "train" / f"{stem}.txt").numpy()
-        m = np.array([x[1:] for x in rec.get("missed", [])]).reshape(-1, 4)
-        iou = iou_cxcywh(r, m)
-        regions += len(r)
-        missed += len(m)
-        hits += int((iou >= 0.5).any(1).sum()) if iou.size else 0
-        covered += int((iou >= 0.5).any(0).sum()) if iou.size else 0
-    return {"regions": regions, "on_missed_objects": hits, "missed_objects": missed, "missed_in_band": covered}
+    return audit_band(out, out / "clean" / "labels" / "train", sorted({0.05, args.conf, 0.2}))
 
 
 def main():
@@ -146,7 +132,10 @@ def main():
     print(f"\nsimulated teacher: {args.missed_seen:.0%} of missed objects scored U(0.05, 0.3), {args.false_boxes:g} "
           f"false boxes per image in U(0.05, 0.3); band at {args.conf:g}")
     for pr in args.profiles:
-        print(f"{pr}: {band_truth(pr, args)}")
+        audit = band_audit(pr, args)
+        print(f"{pr}: {audit[0]['missed']} clean objects no label covers; band (floor: regions, on missed objects, "
+              f"missed objects held) " + ", ".join(f"{r['conf']:g}: {r['regions']}, {r['on_missed']}, {r['in_band']}"
+                                                      for r in audit))
         for name in args.runs:
             b = [res[name, band_name(pr, args), s] for s in args.seeds]
             line = f"  {name:9s} with the band " + " / ".join(f"{v:.3f}" for v in b)

@@ -109,3 +109,37 @@ def test_simulated_teacher_knobs(tmp_path, tiny_demo):
     assert len(a) == n_labels + n_missed and (a < 0.05).sum() == n_missed  # the labels' own scores are >= 0.3
     assert len(b) > n_labels + n_missed and ((b >= 0.05) & (b < 0.3)).sum() >= len(b) - n_labels
     assert (blind / "noise.json").is_file() and (blind / "clean" / "labels" / "train").is_dir()  # the probe's truth
+
+
+def test_audit_band_by_hand(tmp_path, capsys):
+    """Against hand labels: which share of the band is missed objects (precision), which share of the missed objects
+    the band holds (recall), per floor; images without hand labels are not audited; nothing is written."""
+    from yolov5_coteach.ignore_band import audit_band, get_args_parser, main
+    from yolov5_coteach.labeller import save_npz_atomic
+    from yolov5_coteach.noise import write_text_atomic
+
+    free_a, free_b, obj = [0.2, 0.2, 0.1, 0.1], [0.7, 0.7, 0.1, 0.1], [0.5, 0.5, 0.2, 0.2]
+    save_npz_atomic(tmp_path / "auto_labels/train/a.npz", boxes=np.array([free_a, free_b, obj]),
+                    scores=np.array([[0.2, 0.0], [0.0, 0.15], [0.9, 0.0]]))
+    save_npz_atomic(tmp_path / "auto_labels/train/b.npz", boxes=np.array([free_a]), scores=np.array([[0.5, 0.0]]))
+    write_text_atomic(tmp_path / "labels/train/a.txt", "0 0.5 0.5 0.2 0.2\n")  # the pseudo label covers `obj`
+    write_text_atomic(tmp_path / "labels/train/b.txt", "")
+    # a's hand labels: the labelled object, one missed object the band holds (free_a), one it does not, a bad line
+    write_text_atomic(tmp_path / "truth/a.txt", "0 0.5 0.5 0.2 0.2\n1 0.2 0.2 0.1 0.1\n0 0.9 0.1 0.05 0.05\n0 x\n")
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    rows = audit_band(tmp_path, tmp_path / "truth", [0.25, 0.1, 0.18])
+    assert [(r["conf"], r["regions"], r["on_missed"], r["precision"], r["in_band"], r["recall"]) for r in rows] == [
+        (0.1, 2, 1, 0.5, 1, 0.5), (0.18, 1, 1, 1.0, 1, 0.5), (0.25, 0, 0, None, 0, 0.0)]
+    assert rows[0]["missed"] == 2 and rows[0]["images"] == 1 and rows[0]["unaudited"] == 1
+    assert rows[0]["bad_truth_lines"] == 1
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
+    # the CLI prints the table
+    out = main(get_args_parser().parse_args(["--data", str(tmp_path), "--audit", str(tmp_path / "truth"),
+                                             "--confs", "0.1", "0.25"]))
+    text = capsys.readouterr().out
+    assert [r["regions"] for r in out] == [2, 0] and "1 images with hand labels (1 without" in text
+    assert "2 hand-labelled objects no pseudo label covers" in text and "50 %" in text
+    with pytest.raises(FileNotFoundError, match="truth label folder"):
+        audit_band(tmp_path, tmp_path / "nowhere", [0.1])
+    with pytest.raises(ValueError, match="every conf"):
+        audit_band(tmp_path, tmp_path / "truth", [0.1, 1.0])

@@ -79,30 +79,21 @@ def band_regions(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, conf
     return boxes[idx[keep.numpy()]].reshape(-1, 4)
 
 
-def write_band(root: str | Path, conf: float, split: str = "train", cover_iou: float = COVER_IOU) -> dict:
-    """Write the ignore band of every auto-labelled image of a labelled dataset (``label_owlv2.py --out``) as its
-    ``ignore_band/<split>/`` sidecars; return the counts (also written to ``ignore_band.json``).
-
-    An auto-label file whose image has no label file is skipped and counted (``no_labels``); one that cannot be read
-    (corrupt, wrong arrays) is skipped with a warning naming it and counted (``bad``). A label line that does not
-    parse is skipped with the reader's ``file:line`` warning. An earlier band's sidecars that are not rewritten (no
-    region this time) are removed.
-    """
-    root = Path(root)
+def _auto_files(root: Path, split: str) -> list[Path]:
     files = sorted((root / "auto_labels" / split).rglob("*.npz"))
     if not files:
         raise FileNotFoundError(f"ignore band: no auto labels under {root / 'auto_labels' / split} (label the "
                                 f"dataset with label_owlv2.py first, which writes them)")
-    if not 0.0 < float(conf) < 1.0:
-        raise ValueError(f"ignore band: conf must be in (0, 1), got {conf}")
-    man_path = root / MANIFEST
-    side_dir = root / "ignore_band" / split
-    before = {str(q.relative_to(root)) for q in side_dir.rglob("*.txt")} if side_dir.is_dir() else set()
+    return files
+
+
+def _auto_labelled(root: Path, split: str, files: list[Path], counts: dict, desc: str):
+    """Yield ``(rel, boxes, scores, label boxes)`` per auto-labelled image, ``rel`` its path under the split as
+    ``.txt``; an image without a label file (``no_labels``) or with an unreadable npz (``bad``, warned) is skipped
+    and counted in ``counts``, a label line that does not parse too (``bad_label_lines``, the reader's warning)."""
     from tqdm import tqdm
 
-    counts = {"images": 0, "regions": 0, "images_with_regions": 0, "no_labels": 0, "bad": 0, "bad_label_lines": 0}
-    written = set()
-    for f in tqdm(files, desc="ignore band", unit="image", leave=False):
+    for f in tqdm(files, desc=desc, unit="image", leave=False):
         rel = f.relative_to(root / "auto_labels" / split).with_suffix(".txt")
         lab = root / "labels" / split / rel
         if not lab.is_file():
@@ -115,13 +106,35 @@ def write_band(root: str | Path, conf: float, split: str = "train", cover_iou: f
             scores = scores.reshape(len(boxes), -1) if len(boxes) else np.zeros((0, 1), np.float32)  # none found
         except Exception as e:  # a corrupt or foreign file: skipped, never the whole run
             counts["bad"] += 1
-            tqdm.write(f"WARNING ignore band: skipping {f}: {e}")
+            tqdm.write(f"WARNING {desc}: skipping {f}: {e}")
             continue
         rows, warnings = read_label_file(lab)  # only the boxes count: any class id will do
         for w in warnings:
-            tqdm.write(f"WARNING ignore band: {w}")
+            tqdm.write(f"WARNING {desc}: {w}")
         counts["bad_label_lines"] += len(warnings)
-        regions = band_regions(boxes, scores, np.array([r[1:] for r in rows]).reshape(-1, 4), conf, cover_iou)
+        yield rel, boxes, scores, np.array([r[1:] for r in rows]).reshape(-1, 4)
+
+
+def write_band(root: str | Path, conf: float, split: str = "train", cover_iou: float = COVER_IOU) -> dict:
+    """Write the ignore band of every auto-labelled image of a labelled dataset (``label_owlv2.py --out``) as its
+    ``ignore_band/<split>/`` sidecars; return the counts (also written to ``ignore_band.json``).
+
+    An auto-label file whose image has no label file is skipped and counted (``no_labels``); one that cannot be read
+    (corrupt, wrong arrays) is skipped with a warning naming it and counted (``bad``). A label line that does not
+    parse is skipped with the reader's ``file:line`` warning. An earlier band's sidecars that are not rewritten (no
+    region this time) are removed.
+    """
+    root = Path(root)
+    files = _auto_files(root, split)
+    if not 0.0 < float(conf) < 1.0:
+        raise ValueError(f"ignore band: conf must be in (0, 1), got {conf}")
+    man_path = root / MANIFEST
+    side_dir = root / "ignore_band" / split
+    before = {str(q.relative_to(root)) for q in side_dir.rglob("*.txt")} if side_dir.is_dir() else set()
+    counts = {"images": 0, "regions": 0, "images_with_regions": 0, "no_labels": 0, "bad": 0, "bad_label_lines": 0}
+    written = set()
+    for rel, boxes, scores, labels in _auto_labelled(root, split, files, counts, "ignore band"):
+        regions = band_regions(boxes, scores, labels, conf, cover_iou)
         side = side_dir / rel
         if len(regions):
             write_text_atomic(side, "".join(" ".join(f"{v:.6f}" for v in r) + "\n" for r in regions))
@@ -136,6 +149,64 @@ def write_band(root: str | Path, conf: float, split: str = "train", cover_iou: f
     return counts
 
 
+def audit_band(root: str | Path, truth: str | Path, confs: list[float], split: str = "train",
+               cover_iou: float = COVER_IOU, hit_iou: float = 0.5) -> list[dict]:
+    """How much of the band is objects the pseudo labels missed, at each floor in ``confs``, against hand labels.
+
+    ``truth`` is a folder of YOLO label files for some (or all) of the split's images, at the same relative paths as
+    ``labels/<split>/`` (e.g. a few hundred images a person checked). Only images with a truth file are audited; the
+    others are counted (``unaudited``). A truth object is *missed* when no pseudo label covers it (IoU under
+    ``cover_iou`` with each, any class). At each floor: ``regions`` the band's regions in the audited images,
+    ``on_missed`` those on a missed object (IoU ≥ ``hit_iou``), ``precision`` their share, ``missed`` the missed
+    objects, ``in_band`` how many of them a region holds, ``recall`` that share (None where there is nothing to
+    divide). Writes nothing: it is the evidence for choosing ``--conf`` (or for not using the band), never read by
+    training. Unreadable auto labels, label or truth lines are skipped and counted as in ``write_band``.
+
+    Examples:
+        >>> import tempfile, numpy as np
+        >>> from pathlib import Path
+        >>> from yolov5_coteach.labeller import save_npz_atomic
+        >>> d = Path(tempfile.mkdtemp())
+        >>> save_npz_atomic(d / "auto_labels/train/a.npz", boxes=np.array([[.2, .2, .1, .1], [.7, .7, .1, .1]]),
+        ...                 scores=np.array([[.2], [.15]]))
+        >>> write_text_atomic(d / "labels/train/a.txt", "")
+        >>> write_text_atomic(d / "truth/a.txt", "0 0.2 0.2 0.1 0.1\\n")  # the first box is a missed object
+        >>> [(r["conf"], r["regions"], r["precision"], r["recall"]) for r in audit_band(d, d / "truth", [0.1, 0.18])]
+        [(0.1, 2, 0.5, 1.0), (0.18, 1, 1.0, 1.0)]
+    """
+    root, truth = Path(root), Path(truth)
+    if not truth.is_dir():
+        raise FileNotFoundError(f"ignore band audit: truth label folder not found: {truth}")
+    confs = sorted(float(c) for c in confs)
+    if not confs or not all(0.0 < c < 1.0 for c in confs):
+        raise ValueError(f"ignore band audit: every conf must be in (0, 1), got {confs}")
+    counts = {"images": 0, "unaudited": 0, "no_labels": 0, "bad": 0, "bad_label_lines": 0, "bad_truth_lines": 0}
+    rows = [{"conf": c, "regions": 0, "on_missed": 0, "missed": 0, "in_band": 0} for c in confs]
+    for rel, boxes, scores, labels in _auto_labelled(root, split, _auto_files(root, split), counts, "band audit"):
+        t = truth / rel
+        if not t.is_file():
+            counts["unaudited"] += 1
+            continue
+        true, warnings = read_label_file(t)
+        counts["bad_truth_lines"] += len(warnings)
+        true = np.array([r[1:] for r in true]).reshape(-1, 4)
+        if len(true) and len(labels):
+            true = true[~(iou_cxcywh(true, labels) >= cover_iou).any(1)]
+        counts["images"] += 1
+        for row in rows:
+            regions = band_regions(boxes, scores, labels, row["conf"], cover_iou)
+            hit = iou_cxcywh(regions, true) >= hit_iou if len(regions) and len(true) else np.zeros((len(regions), 0))
+            row["regions"] += len(regions)
+            row["missed"] += len(true)
+            row["on_missed"] += int(hit.any(1).sum()) if hit.size else 0
+            row["in_band"] += int(hit.any(0).sum()) if hit.size else 0
+    for row in rows:
+        row["precision"] = row["on_missed"] / row["regions"] if row["regions"] else None
+        row["recall"] = row["in_band"] / row["missed"] if row["missed"] else None
+        row.update(counts)
+    return rows
+
+
 def get_args_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description="Write a labelled dataset's ignore band: auto labels scored at least "
                                             "--conf that no pseudo label covers become ignore regions")
@@ -144,10 +215,29 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--cover-iou", type=float, default=COVER_IOU,
                    help="IoU with a pseudo label at which an auto label is that label's object")
     p.add_argument("--split", default="train")
+    p.add_argument("--audit", metavar="TRUTH", default=None,
+                   help="write nothing: compare the band at each --confs floor with hand labels of (some of) the "
+                        "split's images in this folder (same relative paths as labels/<split>/)")
+    p.add_argument("--confs", type=float, nargs="+", default=[0.05, 0.1, 0.15, 0.2, 0.25], help="floors to audit")
     return p
 
 
-def main(args: argparse.Namespace) -> dict:
+def _pct(v: float | None) -> str:
+    return "-" if v is None else f"{100 * v:.0f} %"
+
+
+def main(args: argparse.Namespace) -> dict | list[dict]:
+    if args.audit is not None:
+        rows = audit_band(args.data, args.audit, args.confs, args.split, args.cover_iou)
+        c = rows[0]
+        print(f"ignore band audit: {c['images']} images with hand labels ({c['unaudited']} without; skipped: "
+              f"{c['no_labels']} without labels, {c['bad']} unreadable, {c['bad_truth_lines']} bad truth lines); "
+              f"{c['missed']} hand-labelled objects no pseudo label covers")
+        print(f"{'conf':>6} {'regions':>8} {'on missed':>10} {'precision':>10} {'recall':>8}")
+        for r in rows:
+            print(f"{r['conf']:>6g} {r['regions']:>8d} {r['on_missed']:>10d} {_pct(r['precision']):>10} "
+                  f"{_pct(r['recall']):>8}")
+        return rows
     counts = write_band(args.data, args.conf, args.split, args.cover_iou)
     print(f"ignore band: {counts['regions']} regions in {counts['images_with_regions']} of {counts['images']} images "
           f"(skipped: {counts['no_labels']} without labels, {counts['bad']} unreadable)")
@@ -162,4 +252,4 @@ if __name__ == "__main__":
     cli()
 
 
-__all__ = ["COVER_IOU", "MERGE_IOU", "band_regions", "iou_cxcywh", "write_band"]
+__all__ = ["COVER_IOU", "MERGE_IOU", "audit_band", "band_regions", "iou_cxcywh", "write_band"]
