@@ -13,6 +13,8 @@ with the band; ``--refs`` adds the same runs without it and plain training on cl
 ``--profiles clean-sim`` is the demo's images with every label kept (no noise): only false band boxes.
 
     python benchmarks/ignore_band.py --profiles miss-0.3 default clean-sim --seeds 0 1 2 --jobs 2 --refs
+    python benchmarks/ignore_band.py --profiles miss-0.3 --seeds 0 1 2 --runs defaults --tag known \
+        --extra --class-rates known  # an option of the pair with the band
 """
 
 from __future__ import annotations
@@ -93,6 +95,10 @@ def main():
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--tag", default="", help="name suffix of the pair runs (use with --extra)")
+    p.add_argument("--extra", nargs=argparse.REMAINDER, default=[],
+                   help="more train_coteach.py flags for the pair runs, with the band and without (noisy_demo.py's "
+                        "references, Base and clean, take none); last on the line")
     args = p.parse_args()
     from concurrent.futures import ThreadPoolExecutor
 
@@ -120,8 +126,8 @@ def main():
     def one(job):
         name, profile, seed = job
         a = argparse.Namespace(epochs=args.epochs, imgsz=args.imgsz, batch=args.batch, cfg="yolov5n.yaml",
-                               profile=profile, force=False, threads=args.threads, workers=args.workers, tag="",
-                               extra=[], cached_only=False)
+                               profile=profile, force=False, threads=args.threads, workers=args.workers, tag=args.tag,
+                               extra=args.extra, cached_only=False)
         m = nd.run_one(name, seed, a)
         f = m["f"][KEY] if "g" not in m else (m["f"][KEY] + m["g"][KEY]) / 2
         print(f"{name} {profile} seed {seed}: {f:.4f}", flush=True)
