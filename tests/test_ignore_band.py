@@ -143,3 +143,18 @@ def test_audit_band_by_hand(tmp_path, capsys):
         audit_band(tmp_path, tmp_path / "nowhere", [0.1])
     with pytest.raises(ValueError, match="every conf"):
         audit_band(tmp_path, tmp_path / "truth", [0.1, 1.0])
+
+
+def test_cli_errors_name_the_problem(tmp_path, capsys):
+    from yolov5_coteach.ignore_band import cli
+
+    with pytest.raises(SystemExit, match=r"ignore band: error: .*no auto labels under .*nowhere"):
+        cli(["--data", str(tmp_path / "nowhere")])
+    (tmp_path / "auto_labels" / "train").mkdir(parents=True)
+    np.savez(tmp_path / "auto_labels" / "train" / "a.npz", boxes=np.zeros((0, 4)), scores=np.zeros((0, 1)))
+    with pytest.raises(SystemExit, match="truth label folder not found"):
+        cli(["--data", str(tmp_path), "--audit", str(tmp_path / "truth")])
+    for bad in (["--conf", "1.5"], ["--audit", str(tmp_path), "--confs", "0.1", "0"]):
+        with pytest.raises(SystemExit) as e:
+            cli(["--data", str(tmp_path), *bad])
+        assert e.value.code == 2 and "a floor must be in (0, 1)" in capsys.readouterr().err

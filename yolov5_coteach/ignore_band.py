@@ -207,18 +207,25 @@ def audit_band(root: str | Path, truth: str | Path, confs: list[float], split: s
     return rows
 
 
+def _floor(v: str) -> float:
+    f = float(v)
+    if not 0.0 < f < 1.0:
+        raise argparse.ArgumentTypeError(f"a floor must be in (0, 1), got {v}")
+    return f
+
+
 def get_args_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description="Write a labelled dataset's ignore band: auto labels scored at least "
                                             "--conf that no pseudo label covers become ignore regions")
     p.add_argument("--data", required=True, help="the labelled dataset's root (label_owlv2.py --out)")
-    p.add_argument("--conf", type=float, default=0.1, help="the band's floor (the pseudo labels' threshold is its top)")
+    p.add_argument("--conf", type=_floor, default=0.1, help="the band's floor (the pseudo labels' threshold is its top)")
     p.add_argument("--cover-iou", type=float, default=COVER_IOU,
                    help="IoU with a pseudo label at which an auto label is that label's object")
     p.add_argument("--split", default="train")
     p.add_argument("--audit", metavar="TRUTH", default=None,
                    help="write nothing: compare the band at each --confs floor with hand labels of (some of) the "
                         "split's images in this folder (same relative paths as labels/<split>/)")
-    p.add_argument("--confs", type=float, nargs="+", default=[0.05, 0.1, 0.15, 0.2, 0.25], help="floors to audit")
+    p.add_argument("--confs", type=_floor, nargs="+", default=[0.05, 0.1, 0.15, 0.2, 0.25], help="floors to audit")
     return p
 
 
@@ -245,7 +252,14 @@ def main(args: argparse.Namespace) -> dict | list[dict]:
 
 
 def cli(argv=None):
-    main(get_args_parser().parse_args(argv))
+    """Command-line entry point: a dataset without auto labels or a missing truth folder ends with its message, not a
+    traceback; output piped into ``head`` ends it quietly."""
+    from .console import run
+
+    try:
+        return run(main, get_args_parser().parse_args(argv))
+    except FileNotFoundError as e:
+        raise SystemExit(f"ignore band: error: {e}") from None
 
 
 if __name__ == "__main__":
