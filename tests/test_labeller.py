@@ -232,6 +232,8 @@ def test_shards_cover_once_and_corrupt_images_are_counted(tiny_owlv2, tmp_path):
     assert sum(seen) == 8 and labels == [str(i) for i in range(7)]  # each once; the corrupt one has no label
     assert "7.png" in (tmp_path / "o" / "corrupt.txt").read_text()
     # the band of a sharded run is written once every shard is in: at --merge
+    with pytest.raises(SystemExit):  # a floor out of (0, 1) is refused before any image is labelled
+        get_args_parser().parse_args(["--out", str(tmp_path / "o"), "--merge", "--ignore-conf", "1.5"])
     merge = ["--out", str(tmp_path / "o"), "--merge", "--ignore-conf", "0.01"]
     merged = label_main(get_args_parser().parse_args(merge))
     assert merged["ignore_band"]["images"] == 7 and (tmp_path / "o" / "ignore_band.json").is_file()

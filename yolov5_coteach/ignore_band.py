@@ -207,7 +207,8 @@ def audit_band(root: str | Path, truth: str | Path, confs: list[float], split: s
     return rows
 
 
-def _floor(v: str) -> float:
+def band_floor(v: str) -> float:
+    """``argparse`` type of a band floor (``--conf``, ``label_owlv2.py --ignore-conf``): a float in (0, 1)."""
     f = float(v)
     if not 0.0 < f < 1.0:
         raise argparse.ArgumentTypeError(f"a floor must be in (0, 1), got {v}")
@@ -218,14 +219,15 @@ def get_args_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description="Write a labelled dataset's ignore band: auto labels scored at least "
                                             "--conf that no pseudo label covers become ignore regions")
     p.add_argument("--data", required=True, help="the labelled dataset's root (label_owlv2.py --out)")
-    p.add_argument("--conf", type=_floor, default=0.1, help="the band's floor (the pseudo labels' threshold is its top)")
+    p.add_argument("--conf", type=band_floor, default=0.1,
+                   help="the band's floor (the pseudo labels' threshold is its top)")
     p.add_argument("--cover-iou", type=float, default=COVER_IOU,
                    help="IoU with a pseudo label at which an auto label is that label's object")
     p.add_argument("--split", default="train")
     p.add_argument("--audit", metavar="TRUTH", default=None,
                    help="write nothing: compare the band at each --confs floor with hand labels of (some of) the "
                         "split's images in this folder (same relative paths as labels/<split>/)")
-    p.add_argument("--confs", type=_floor, nargs="+", default=[0.05, 0.1, 0.15, 0.2, 0.25], help="floors to audit")
+    p.add_argument("--confs", type=band_floor, nargs="+", default=[0.05, 0.1, 0.15, 0.2, 0.25], help="floors to audit")
     return p
 
 
@@ -266,4 +268,4 @@ if __name__ == "__main__":
     cli()
 
 
-__all__ = ["COVER_IOU", "MERGE_IOU", "audit_band", "band_regions", "iou_cxcywh", "write_band"]
+__all__ = ["COVER_IOU", "MERGE_IOU", "audit_band", "band_floor", "band_regions", "iou_cxcywh", "write_band"]

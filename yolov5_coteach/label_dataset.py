@@ -40,7 +40,7 @@ from .labeller import (
     settings_hash,
     to_yolo_lines,
 )
-from .ignore_band import write_band
+from .ignore_band import band_floor, write_band
 from .ignore_regions import ignore_path_of
 from .noise import write_text_atomic
 
@@ -418,7 +418,7 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--agnostic-iou", type=float, default=0.7,
                    help="one label per object: boxes of different classes overlapping above this IoU keep only the "
                         "best (1.0 turns it off)")
-    p.add_argument("--ignore-conf", type=float, default=None,
+    p.add_argument("--ignore-conf", type=band_floor, default=None,
                    help="the ignore band: auto labels scored at least this that no pseudo label "
                         "covers become ignore regions, not taught as background (e.g. 0.1; with --shard: give it "
                         "to --merge); off by default")
