@@ -190,16 +190,15 @@ def audit_band(root: str | Path, truth: str | Path, confs: list[float], split: s
         true, warnings = read_label_file(t)
         counts["bad_truth_lines"] += len(warnings)
         true = np.array([r[1:] for r in true]).reshape(-1, 4)
-        if len(true) and len(labels):
-            true = true[~(iou_cxcywh(true, labels) >= cover_iou).any(1)]
+        true = true[~(iou_cxcywh(true, labels) >= cover_iou).any(1)]  # the missed ones (IoU is (n, 0) without labels)
         counts["images"] += 1
         for row in rows:
             regions = band_regions(boxes, scores, labels, row["conf"], cover_iou)
-            hit = iou_cxcywh(regions, true) >= hit_iou if len(regions) and len(true) else np.zeros((len(regions), 0))
+            hit = iou_cxcywh(regions, true) >= hit_iou
             row["regions"] += len(regions)
             row["missed"] += len(true)
-            row["on_missed"] += int(hit.any(1).sum()) if hit.size else 0
-            row["in_band"] += int(hit.any(0).sum()) if hit.size else 0
+            row["on_missed"] += int(hit.any(1).sum())
+            row["in_band"] += int(hit.any(0).sum())
     for row in rows:
         row["precision"] = row["on_missed"] / row["regions"] if row["regions"] else None
         row["recall"] = row["in_band"] / row["missed"] if row["missed"] else None
