@@ -182,12 +182,11 @@ def audit_band(root: str | Path, truth: str | Path, confs: list[float], split: s
         raise ValueError(f"ignore band audit: every conf must be in (0, 1), got {confs}")
     counts = {"images": 0, "unaudited": 0, "no_labels": 0, "bad": 0, "bad_label_lines": 0, "bad_truth_lines": 0}
     rows = [{"conf": c, "regions": 0, "on_missed": 0, "missed": 0, "in_band": 0} for c in confs]
-    for rel, boxes, scores, labels in _auto_labelled(root, split, _auto_files(root, split), counts, "band audit"):
-        t = truth / rel
-        if not t.is_file():
-            counts["unaudited"] += 1
-            continue
-        true, warnings = read_label_file(t)
+    files, autos = _auto_files(root, split), root / "auto_labels" / split
+    audited = [f for f in files if (truth / f.relative_to(autos).with_suffix(".txt")).is_file()]  # only these are read
+    counts["unaudited"] = len(files) - len(audited)
+    for rel, boxes, scores, labels in _auto_labelled(root, split, audited, counts, "band audit"):
+        true, warnings = read_label_file(truth / rel)
         counts["bad_truth_lines"] += len(warnings)
         true = np.array([r[1:] for r in true]).reshape(-1, 4)
         true = true[~(iou_cxcywh(true, labels) >= cover_iou).any(1)]  # the missed ones (IoU is (n, 0) without labels)
