@@ -82,7 +82,7 @@ def band_regions(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, conf
 def _auto_files(root: Path, split: str) -> list[Path]:
     files = sorted((root / "auto_labels" / split).rglob("*.npz"))
     if not files:
-        raise FileNotFoundError(f"ignore band: no auto labels under {root / 'auto_labels' / split} (label the "
+        raise FileNotFoundError(f"no auto labels under {root / 'auto_labels' / split} (label the "
                                 f"dataset with label_owlv2.py first, which writes them)")
     return files
 
@@ -176,7 +176,7 @@ def audit_band(root: str | Path, truth: str | Path, confs: list[float], split: s
     """
     root, truth = Path(root), Path(truth)
     if not truth.is_dir():
-        raise FileNotFoundError(f"ignore band audit: truth label folder not found: {truth}")
+        raise FileNotFoundError(f"truth label folder not found: {truth}")
     confs = sorted(float(c) for c in confs)
     if not confs or not all(0.0 < c < 1.0 for c in confs):
         raise ValueError(f"ignore band audit: every conf must be in (0, 1), got {confs}")
