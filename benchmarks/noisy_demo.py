@@ -68,6 +68,13 @@ PROFILES = {
     "harsh": {"miss": 0.25, "loose": 1.0, "loose_scale": 0.2, "wrong": 0.15, "halluc": 0.5, "background": 1.0},
     # a held-out mix no option was tuned on (session 47): many misses, half the boxes a little loose, some of everything
     "mix-b": {"miss": 0.3, "loose": 0.5, "loose_scale": 0.2, "wrong": 0.2, "halluc": 0.3, "background": 0.5},
+    # systematic noise (session 57), as a VLM's is more often than random: small objects missed (longer side under
+    # 0.18 of the image: ~90 % of the signs, ~30 % of the persons, ~5 % of the cars), one prompt absorbing the others
+    # (persons and signs labelled "car"), and a held-out mix of both with loose boxes and look-alikes
+    "miss-small": {**_OFF, "miss": 0.05, "small_side": 0.18, "miss_small": 0.5},
+    "confuse-car": {**_OFF, "wrong": 0.3, "wrong_to": 0},
+    "mix-c": {"miss": 0.05, "small_side": 0.18, "miss_small": 0.4, "loose": 0.4, "loose_scale": 0.25, "wrong": 0.15,
+              "wrong_to": 0, "halluc": 0.5, "background": 0.3},
     # the sweep: one knob at a time, two non-zero levels
     "loose-all-0.15": {**_OFF, "loose": 1.0, "loose_scale": 0.15},
     "loose-all-0.3": {**_OFF, "loose": 1.0, "loose_scale": 0.3},

@@ -68,9 +68,61 @@ def test_corrupt_boxes_extremes():
     assert all(0 <= v <= 1 for b in noisy for v in b[1:]) and noisy != boxes
 
 
+def test_systematic_noise_by_hand():
+    rng = np.random.default_rng(0)
+    # longer sides 0.2, 0.1, 0.15: with small_side 0.16 the last two are small
+    boxes = [(0, 0.5, 0.5, 0.2, 0.1), (1, 0.2, 0.2, 0.05, 0.1), (2, 0.7, 0.7, 0.15, 0.15)]
+    small = NoiseRates(miss=0, small_side=0.16, miss_small=1, loose=0, wrong=0, halluc=0)
+    assert corrupt_boxes(boxes, small, 3, rng) == ([boxes[0]], ["clean"], [1, 2])
+    spare = NoiseRates(miss=1, small_side=0.16, miss_small=0, loose=0, wrong=0, halluc=0)
+    assert corrupt_boxes(boxes, spare, 3, rng) == (boxes[1:], ["clean", "clean"], [0])
+    # every box confused into class 0: class 0 stays itself (not tagged), the others become 0
+    absorb = NoiseRates(miss=0, loose=0, wrong=1, wrong_to=0, halluc=0)
+    noisy, tags, _ = corrupt_boxes(boxes, absorb, 3, rng)
+    assert [b[0] for b in noisy] == [0, 0, 0] and tags == ["clean", "wrong", "wrong"]
+    one_way = NoiseRates(miss=0, loose=0, wrong=1, wrong_from=2, wrong_to=1, halluc=0)
+    noisy, tags, _ = corrupt_boxes(boxes, one_way, 3, rng)
+    assert [b[0] for b in noisy] == [0, 1, 1] and tags == ["clean", "clean", "wrong"]
+    from_only = NoiseRates(miss=0, loose=0, wrong=1, wrong_from=1, halluc=0)
+    noisy, tags, _ = corrupt_boxes(boxes, from_only, 3, rng)
+    assert noisy[0][0] == 0 and noisy[1][0] in (0, 2) and noisy[2][0] == 2 and tags == ["clean", "wrong", "clean"]
+
+
+def test_systematic_options_keep_the_default_stream():
+    """Off, the new options draw nothing: the profiles measured before them get the very same labels."""
+    boxes = [(i % 3, 0.1 + 0.08 * i, 0.5, 0.1 + 0.01 * i, 0.12) for i in range(10)]
+    a = corrupt_boxes(boxes, NoiseRates(), 3, np.random.default_rng(5), [(1, 0.5, 0.5, 0.1, 0.1)])
+    b = corrupt_boxes(boxes, NoiseRates(small_side=0.0, miss_small=0.9, wrong_from=-1, wrong_to=-1), 3,
+                      np.random.default_rng(5), [(1, 0.5, 0.5, 0.1, 0.1)])
+    assert a == b
+
+
 def test_rates_validated():
     with pytest.raises(ValueError, match="miss"):
         NoiseRates(miss=1.5).validate()
+    with pytest.raises(ValueError, match="miss_small"):
+        NoiseRates(miss_small=-0.1).validate()
+    with pytest.raises(ValueError, match=r"'wrong_to' must be -1 \(any\) or a class id in \[0, 2\], got 3"):
+        NoiseRates(wrong_to=3).validate(nc=3)
+    with pytest.raises(ValueError, match="wrong_from"):
+        NoiseRates(wrong_from=-2).validate()
+    with pytest.raises(ValueError, match="same class"):
+        NoiseRates(wrong_from=1, wrong_to=1).validate()
+
+
+def test_cli_errors_are_one_line(tmp_path):
+    from yolov5_coteach.noise import get_args_parser, main
+
+    src = tmp_path / "labels"
+    src.mkdir()
+    (src / "a.txt").write_text("0 0.5 0.5 0.2 0.2\n1 0.2 0.2 0.1 0.1\n")
+    args = ["--src", str(src), "--out", str(tmp_path / "out"), "--nc", "2", "--miss", "0", "--loose", "0", "--halluc", "0"]
+    res = main(get_args_parser().parse_args([*args, "--wrong", "1", "--wrong-to", "0"]))
+    assert res["counts"]["wrong"] == 1 and (tmp_path / "out" / "a.txt").read_text().split()[::5] == ["0", "0"]
+    with pytest.raises(SystemExit, match=r"noise: error: noise option 'wrong_to' .* got 2"):
+        main(get_args_parser().parse_args([*args, "--wrong-to", "2"]))
+    with pytest.raises(SystemExit, match="noise: error: label folder not found"):
+        main(get_args_parser().parse_args(["--src", str(tmp_path / "nope"), "--out", str(tmp_path / "o"), "--nc", "2"]))
 
 
 def test_corrupt_dataset_on_foreign_labels(tmp_path):

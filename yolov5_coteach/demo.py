@@ -155,7 +155,7 @@ def make_demo(
         (Path): ``root``.
     """
     root = Path(root)
-    rates = (rates or NoiseRates()).validate()
+    rates = (rates or NoiseRates()).validate(len(NAMES))
     spec = {"version": VERSION, "n_train": n_train, "n_val": n_val, "size": size, "seed": seed, "rates": asdict(rates)}
     marker = root / "demo.json"
     if not force and _is_built(marker, spec):

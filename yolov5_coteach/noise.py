@@ -2,9 +2,12 @@
 
 Noise types (each with its own rate, applied independently per box):
 
-- ``miss``: a true object gets no box (a VLM miss);
+- ``miss``: a true object gets no box (a VLM miss); with ``small_side`` set, an object whose longer side is under
+  that share of the image is missed with ``miss_small`` instead (a VLM missing far, small objects);
 - ``loose``: each box edge moves by up to ``loose_scale`` × the box size (a loose or shifted box);
-- ``wrong``: the class is replaced by another class (a confused prompt);
+- ``wrong``: the class is replaced by another class (a confused prompt): a random other class, or, with
+  ``wrong_to``, always that class (one prompt absorbing others, as "car" firing on vans and signs), and with
+  ``wrong_from`` only boxes of that class are confused (systematic, one-way confusion rather than random);
 - ``halluc``: a box on an object-like *distractor* (something resembling a class), labelled with the class it
   resembles. Only a generator that knows its distractors (``demo.py``) can place these; on a foreign dataset
   ``--halluc`` instead copies a real box of another image to a random place (weaker: such boxes usually land on
@@ -40,15 +43,26 @@ class NoiseRates:
     wrong: float = 0.1  # replace the class
     halluc: float = 0.7  # label a distractor (demo) / add a copied box (foreign datasets), per distractor or image
     background: float = 0.0  # mean number of random background boxes per image (Poisson)
+    small_side: float = 0.0  # objects whose longer side is under this share of the image are "small" (0: none is)
+    miss_small: float = 0.0  # the miss rate of small objects (used instead of ``miss`` for them)
+    wrong_from: int = -1  # only boxes of this class get a wrong class (-1: any class)
+    wrong_to: int = -1  # a wrong class is always this one (-1: a random other class)
 
-    def validate(self) -> NoiseRates:
-        """Raise ``ValueError`` naming the key for a rate outside [0, 1] (``background``: [0, 20] boxes per image)."""
+    def validate(self, nc: int | None = None) -> NoiseRates:
+        """Raise ``ValueError`` naming the key for a rate outside [0, 1] (``background``: [0, 20] boxes per image),
+        or a ``wrong_from`` / ``wrong_to`` that is not -1 or a class id (under ``nc`` when given)."""
         for k, v in asdict(self).items():
-            if k == "background":  # a mean count per image, not a probability
+            if k in ("wrong_from", "wrong_to"):
+                if int(v) != v or v < -1 or (nc is not None and v >= nc):
+                    top = f"{nc - 1}" if nc is not None else "nc - 1"
+                    raise ValueError(f"noise option '{k}' must be -1 (any) or a class id in [0, {top}], got {v}")
+            elif k == "background":  # a mean count per image, not a probability
                 if not 0.0 <= float(v) <= 20.0:
                     raise ValueError(f"noise rate 'background' (boxes per image) must be in [0, 20], got {v}")
             elif not 0.0 <= float(v) <= 1.0:
                 raise ValueError(f"noise rate '{k}' must be in [0, 1], got {v}")
+        if self.wrong_to >= 0 and self.wrong_to == self.wrong_from:
+            raise ValueError(f"noise options 'wrong_from' and 'wrong_to' are the same class ({self.wrong_to})")
         return self
 
 
@@ -103,7 +117,8 @@ def corrupt_boxes(
     """
     noisy, tags, missed = [], [], []
     for i, (c, cx, cy, w, h) in enumerate(boxes):
-        if rng.random() < rates.miss:
+        small = rates.small_side > 0 and max(w, h) < rates.small_side
+        if rng.random() < (rates.miss_small if small else rates.miss):
             missed.append(i)
             continue
         tag = []
@@ -114,8 +129,9 @@ def corrupt_boxes(
             if x2 - x1 > 0.2 * w and y2 - y1 > 0.2 * h:
                 cx, cy, w, h = _clip_xywh(x1, y1, x2, y2)
                 tag.append("loose")
-        if nc > 1 and rng.random() < rates.wrong:
-            c = int((c + rng.integers(1, nc)) % nc)
+        # the draw comes first and always, so a one-way confusion keeps the other boxes' random stream
+        if nc > 1 and rng.random() < rates.wrong and rates.wrong_from in (-1, c) and rates.wrong_to != c:
+            c = rates.wrong_to if rates.wrong_to >= 0 else int((c + rng.integers(1, nc)) % nc)
             tag.append("wrong")
         noisy.append((c, cx, cy, w, h))
         tags.append("+".join(tag) or "clean")
@@ -163,7 +179,7 @@ def corrupt_dataset(src: Path, out: Path, rates: NoiseRates, nc: int, seed: int 
     Returns:
         (dict): Counts per noise type and the list of skipped bad lines.
     """
-    rates.validate()
+    rates.validate(nc)
     src, out = Path(src), Path(out)
     if not src.is_dir():
         raise FileNotFoundError(f"label folder not found: {src}")
@@ -198,7 +214,7 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder for the noisy labels and noise.json")
     p.add_argument("--nc", type=int, required=True, help="number of classes")
     for k, v in asdict(NoiseRates()).items():
-        p.add_argument(f"--{k.replace('_', '-')}", type=float, default=v)
+        p.add_argument(f"--{k.replace('_', '-')}", type=type(v), default=v)
     p.add_argument("--seed", type=int, default=0)
     return p
 
@@ -206,7 +222,10 @@ def get_args_parser() -> argparse.ArgumentParser:
 def main(args: argparse.Namespace) -> dict:
     """Run the injector and print a summary."""
     rates = NoiseRates(**{k: getattr(args, k) for k in asdict(NoiseRates())})
-    res = corrupt_dataset(Path(args.src), Path(args.out), rates, args.nc, args.seed)
+    try:
+        res = corrupt_dataset(Path(args.src), Path(args.out), rates, args.nc, args.seed)
+    except (ValueError, FileNotFoundError) as e:  # a bad rate or class id, a missing folder: one line, no traceback
+        raise SystemExit(f"noise: error: {e}") from None
     for w in res["skipped_lines"]:
         print(f"WARNING skipped {w}")
     print(json.dumps(res["counts"]))
