@@ -29,6 +29,34 @@ def test_band_regions_by_hand():
     assert band_regions(np.zeros((0, 4)), np.zeros((0, 2)), labels, 0.1).shape == (0, 4)
 
 
+def test_size_guard_by_hand(tmp_path):
+    """A band box over max_area of the image (a whole street scored "car") is no region, and is counted."""
+    from yolov5_coteach.ignore_band import get_args_parser, main, too_large
+    from yolov5_coteach.labeller import save_npz_atomic
+    from yolov5_coteach.noise import write_text_atomic
+
+    # areas 0.01, 0.3, 0.63 and 0.81; the 0.81 one scores under the floor
+    boxes = np.array([[0.2, 0.2, 0.1, 0.1], [0.5, 0.5, 0.6, 0.5], [0.5, 0.5, 0.9, 0.7], [0.5, 0.5, 0.9, 0.9]])
+    scores = np.array([[0.2], [0.2], [0.25], [0.05]])
+    assert sorted(band_regions(boxes, scores, np.zeros((0, 4)), 0.1).tolist()) == sorted(boxes[:2].tolist())
+    assert too_large(boxes, scores, 0.1) == 1 and too_large(boxes, scores, 0.01) == 2
+    # no limit: the 0.63 box is a region too (IoU 0.48 with the 0.3 one, under the merge IoU); a limit of 0.2: one
+    assert len(band_regions(boxes, scores, np.zeros((0, 4)), 0.1, max_area=1.0)) == 3
+    assert band_regions(boxes, scores, np.zeros((0, 4)), 0.1, max_area=0.2).tolist() == [boxes[0].tolist()]
+    assert too_large(boxes, scores, 0.1, max_area=0.2) == 2
+    save_npz_atomic(tmp_path / "auto_labels/train/a.npz", boxes=boxes, scores=scores)
+    write_text_atomic(tmp_path / "labels/train/a.txt", "")
+    counts = main(get_args_parser().parse_args(["--data", str(tmp_path)]))
+    assert counts["regions"] == 2 and counts["too_large"] == 1
+    assert json.loads((tmp_path / MANIFEST).read_text())["max_area"] == 0.4
+    counts = write_band(tmp_path, 0.1, max_area=1.0)
+    assert counts["too_large"] == 0 and json.loads((tmp_path / MANIFEST).read_text())["max_area"] == 1.0
+    with pytest.raises(ValueError, match=r"max_area must be in \(0, 1\]"):
+        write_band(tmp_path, 0.1, max_area=0.0)
+    with pytest.raises(SystemExit):
+        get_args_parser().parse_args(["--data", str(tmp_path), "--max-area", "1.5"])
+
+
 def _band_dataset(tmp_path, tiny_demo, **kw):
     from yolov5_coteach.demo import simulated_auto_labels
 
@@ -131,7 +159,9 @@ def test_audit_band_by_hand(tmp_path, capsys):
     assert [(r["conf"], r["regions"], r["on_missed"], r["precision"], r["in_band"], r["recall"]) for r in rows] == [
         (0.1, 2, 1, 0.5, 1, 0.5), (0.18, 1, 1, 1.0, 1, 0.5), (0.25, 0, 0, None, 0, 0.0)]
     assert rows[0]["missed"] == 2 and rows[0]["images"] == 1 and rows[0]["unaudited"] == 1
-    assert rows[0]["bad_truth_lines"] == 1
+    assert rows[0]["bad_truth_lines"] == 1 and [r["too_large"] for r in rows] == [0, 0, 0]
+    # with a limit under obj's area (0.04) the labelled object is too large at every floor; free_a (0.01) is not
+    assert [r["too_large"] for r in audit_band(tmp_path, tmp_path / "truth", [0.1, 0.25], max_area=0.02)] == [1, 1]
     assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
     # the CLI prints the table
     out = main(get_args_parser().parse_args(["--data", str(tmp_path), "--audit", str(tmp_path / "truth"),

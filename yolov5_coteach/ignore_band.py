@@ -6,7 +6,9 @@ Teaching such a place as background punishes the detector for finding an object 
 label noise no box selection can touch (nothing is there to drop). The band turns every auto label whose best class
 score is at least ``conf`` and that no pseudo label covers (IoU under ``cover_iou`` with each) into an *ignore
 region* (``ignore_regions.py``): the background anchors inside it are left out of the loss; no box is added and
-nothing else changes. A false box in the band costs only the background inside it.
+nothing else changes. A false box in the band costs only the background inside it, so a huge one (an open-vocabulary
+detector scoring a whole street as "car") costs most of an image's background: boxes over ``max_area`` of the image
+(0.4 by default) are never regions, and are counted (``too_large``).
 
 ``write_band`` writes the regions as the dataset's band sidecars (``ignore_band/train/<stem>.txt``, beside a
 converter's ``ignore/``) from its auto labels (``auto_labels/train/<stem>.npz``, the labeller's output) and its
@@ -34,6 +36,7 @@ from .noise import read_label_file, write_text_atomic
 
 COVER_IOU = 0.5  # an auto label overlapping a pseudo label this much is that label's object, not a missed one
 MERGE_IOU = 0.7  # band boxes overlapping each other this much are one region (the higher-scored is kept)
+MAX_AREA = 0.4  # a band box over this share of the image is no region: it would leave the image's background untaught
 MANIFEST = "ignore_band.json"
 
 
@@ -43,9 +46,14 @@ def iou_cxcywh(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return box_iou(ta, tb).numpy()
 
 
+def _best(boxes: np.ndarray, scores: np.ndarray) -> np.ndarray:
+    return np.asarray(scores, np.float64).reshape(len(boxes), -1).max(1, initial=0.0) if len(boxes) else np.zeros(0)
+
+
 def band_regions(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, conf: float,
-                 cover_iou: float = COVER_IOU, merge_iou: float = MERGE_IOU) -> np.ndarray:
-    """The ignore regions of one image: its auto labels with best class score ≥ ``conf`` that no label covers.
+                 cover_iou: float = COVER_IOU, merge_iou: float = MERGE_IOU, max_area: float = MAX_AREA) -> np.ndarray:
+    """The ignore regions of one image: its auto labels with best class score ≥ ``conf``, no larger than
+    ``max_area``, that no label covers.
 
     Args:
         boxes (np.ndarray): (K, 4) auto-label boxes, normalised ``cx cy w h``.
@@ -55,6 +63,7 @@ def band_regions(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, conf
         cover_iou (float): IoU with a label at or over which an auto label is that label's object.
         merge_iou (float): Band boxes overlapping a higher-scored band box more than this are dropped (one region
             each; torchvision's ``nms``).
+        max_area (float): Boxes whose area (``w * h``, normalised) is over this share of the image are no region.
 
     Returns:
         (np.ndarray): (M, 4) regions, normalised ``cx cy w h``, best score first.
@@ -64,11 +73,13 @@ def band_regions(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, conf
         >>> scores = np.array([[.9, 0], [.2, .1], [0, .15], [.05, .02]])
         >>> band_regions(boxes, scores, np.array([[.5, .5, .2, .2]]), 0.1).tolist()  # 0: labelled; 2 merged; 3 < 0.1
         [[0.2, 0.2, 0.1, 0.1]]
+        >>> band_regions(np.array([[.5, .5, .9, .9]]), np.array([[.2]]), np.zeros((0, 4)), 0.1).tolist()  # 0.81 > 0.4
+        []
     """
     boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
     labels = np.asarray(labels, np.float64).reshape(-1, 4)
-    best = np.asarray(scores, np.float64).reshape(len(boxes), -1).max(1, initial=0.0) if len(boxes) else np.zeros(0)
-    cand = (best >= conf) & (boxes[:, 2] > 0) & (boxes[:, 3] > 0)
+    best = _best(boxes, scores)
+    cand = (best >= conf) & (boxes[:, 2] > 0) & (boxes[:, 3] > 0) & (boxes[:, 2] * boxes[:, 3] <= max_area)
     if len(labels) and cand.any():
         cand &= ~(iou_cxcywh(boxes, labels) >= cover_iou).any(1)
     idx = np.nonzero(cand)[0]
@@ -77,6 +88,18 @@ def band_regions(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, conf
     # class-agnostic NMS among the band's boxes: overlapping ones are one region (best score first)
     keep = nms(box_convert(torch.as_tensor(boxes[idx]), "cxcywh", "xyxy"), torch.as_tensor(best[idx]), merge_iou)
     return boxes[idx[keep.numpy()]].reshape(-1, 4)
+
+
+def too_large(boxes: np.ndarray, scores: np.ndarray, conf: float, max_area: float = MAX_AREA) -> int:
+    """How many of an image's auto labels are over the floor but over ``max_area`` too (no region, however placed)."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    return int(((_best(boxes, scores) >= conf) & (boxes[:, 2] * boxes[:, 3] > max_area)).sum())
+
+
+def _check_area(max_area: float) -> float:
+    if not 0.0 < float(max_area) <= 1.0:
+        raise ValueError(f"ignore band: max_area must be in (0, 1] (a share of the image), got {max_area}")
+    return float(max_area)
 
 
 def _auto_files(root: Path, split: str) -> list[Path]:
@@ -115,26 +138,30 @@ def _auto_labelled(root: Path, split: str, files: list[Path], counts: dict, desc
         yield rel, boxes, scores, np.array([r[1:] for r in rows]).reshape(-1, 4)
 
 
-def write_band(root: str | Path, conf: float, split: str = "train", cover_iou: float = COVER_IOU) -> dict:
+def write_band(root: str | Path, conf: float, split: str = "train", cover_iou: float = COVER_IOU,
+               max_area: float = MAX_AREA) -> dict:
     """Write the ignore band of every auto-labelled image of a labelled dataset (``label_owlv2.py --out``) as its
     ``ignore_band/<split>/`` sidecars; return the counts (also written to ``ignore_band.json``).
 
     An auto-label file whose image has no label file is skipped and counted (``no_labels``); one that cannot be read
     (corrupt, wrong arrays) is skipped with a warning naming it and counted (``bad``). A label line that does not
     parse is skipped with the reader's ``file:line`` warning. An earlier band's sidecars that are not rewritten (no
-    region this time) are removed.
+    region this time) are removed. ``too_large`` counts the auto labels over the floor left out for their size.
     """
     root = Path(root)
     files = _auto_files(root, split)
     if not 0.0 < float(conf) < 1.0:
         raise ValueError(f"ignore band: conf must be in (0, 1), got {conf}")
+    max_area = _check_area(max_area)
     man_path = root / MANIFEST
     side_dir = root / "ignore_band" / split
     before = {str(q.relative_to(root)) for q in side_dir.rglob("*.txt")} if side_dir.is_dir() else set()
-    counts = {"images": 0, "regions": 0, "images_with_regions": 0, "no_labels": 0, "bad": 0, "bad_label_lines": 0}
+    counts = {"images": 0, "regions": 0, "images_with_regions": 0, "too_large": 0, "no_labels": 0, "bad": 0,
+              "bad_label_lines": 0}
     written = set()
     for rel, boxes, scores, labels in _auto_labelled(root, split, files, counts, "ignore band"):
-        regions = band_regions(boxes, scores, labels, conf, cover_iou)
+        regions = band_regions(boxes, scores, labels, conf, cover_iou, max_area=max_area)
+        counts["too_large"] += too_large(boxes, scores, conf, max_area)
         side = side_dir / rel
         if len(regions):
             write_text_atomic(side, "".join(" ".join(f"{v:.6f}" for v in r) + "\n" for r in regions))
@@ -144,13 +171,13 @@ def write_band(root: str | Path, conf: float, split: str = "train", cover_iou: f
         counts["regions"] += len(regions)
     for stale in before - written:  # an earlier band's sidecars that this run did not write again
         (root / stale).unlink(missing_ok=True)
-    write_text_atomic(man_path, json.dumps({"conf": float(conf), "cover_iou": float(cover_iou), "split": split,
-                                            "counts": counts, "sidecars": sorted(written)}, indent=1))
+    write_text_atomic(man_path, json.dumps({"conf": float(conf), "cover_iou": float(cover_iou), "max_area": max_area,
+                                            "split": split, "counts": counts, "sidecars": sorted(written)}, indent=1))
     return counts
 
 
 def audit_band(root: str | Path, truth: str | Path, confs: list[float], split: str = "train",
-               cover_iou: float = COVER_IOU, hit_iou: float = 0.5) -> list[dict]:
+               cover_iou: float = COVER_IOU, hit_iou: float = 0.5, max_area: float = MAX_AREA) -> list[dict]:
     """How much of the band is objects the pseudo labels missed, at each floor in ``confs``, against hand labels.
 
     ``truth`` is a folder of YOLO label files for some (or all) of the split's images, at the same relative paths as
@@ -159,7 +186,8 @@ def audit_band(root: str | Path, truth: str | Path, confs: list[float], split: s
     ``cover_iou`` with each, any class). At each floor: ``regions`` the band's regions in the audited images,
     ``on_missed`` those on a missed object (IoU ≥ ``hit_iou``), ``precision`` their share, ``missed`` the missed
     objects, ``in_band`` how many of them a region holds, ``recall`` that share (None where there is nothing to
-    divide). Writes nothing: it is the evidence for choosing ``--conf`` (or for not using the band), never read by
+    divide), ``too_large`` the auto labels over the floor left out for their size (``max_area``). Writes nothing:
+    it is the evidence for choosing ``--conf`` and ``--max-area`` (or for not using the band), never read by
     training. Unreadable auto labels, label or truth lines are skipped and counted as in ``write_band``.
 
     Examples:
@@ -180,8 +208,9 @@ def audit_band(root: str | Path, truth: str | Path, confs: list[float], split: s
     confs = sorted(float(c) for c in confs)
     if not confs or not all(0.0 < c < 1.0 for c in confs):
         raise ValueError(f"ignore band audit: every conf must be in (0, 1), got {confs}")
+    max_area = _check_area(max_area)
     counts = {"images": 0, "unaudited": 0, "no_labels": 0, "bad": 0, "bad_label_lines": 0, "bad_truth_lines": 0}
-    rows = [{"conf": c, "regions": 0, "on_missed": 0, "missed": 0, "in_band": 0} for c in confs]
+    rows = [{"conf": c, "regions": 0, "on_missed": 0, "missed": 0, "in_band": 0, "too_large": 0} for c in confs]
     files, autos = _auto_files(root, split), root / "auto_labels" / split
     audited = [f for f in files if (truth / f.relative_to(autos).with_suffix(".txt")).is_file()]  # only these are read
     counts["unaudited"] = len(files) - len(audited)
@@ -192,7 +221,8 @@ def audit_band(root: str | Path, truth: str | Path, confs: list[float], split: s
         true = true[~(iou_cxcywh(true, labels) >= cover_iou).any(1)]  # the missed ones (IoU is (n, 0) without labels)
         counts["images"] += 1
         for row in rows:
-            regions = band_regions(boxes, scores, labels, row["conf"], cover_iou)
+            regions = band_regions(boxes, scores, labels, row["conf"], cover_iou, max_area=max_area)
+            row["too_large"] += too_large(boxes, scores, row["conf"], max_area)
             hit = iou_cxcywh(regions, true) >= hit_iou
             row["regions"] += len(regions)
             row["missed"] += len(true)
@@ -203,6 +233,14 @@ def audit_band(root: str | Path, truth: str | Path, confs: list[float], split: s
         row["recall"] = row["in_band"] / row["missed"] if row["missed"] else None
         row.update(counts)
     return rows
+
+
+def share_of_image(v: str) -> float:
+    """``argparse`` type of ``--max-area``: a float in (0, 1]."""
+    f = float(v)
+    if not 0.0 < f <= 1.0:
+        raise argparse.ArgumentTypeError(f"a share of the image must be in (0, 1], got {v}")
+    return f
 
 
 def band_floor(v: str) -> float:
@@ -221,6 +259,8 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="the band's floor (the pseudo labels' threshold is its top)")
     p.add_argument("--cover-iou", type=float, default=COVER_IOU,
                    help="IoU with a pseudo label at which an auto label is that label's object")
+    p.add_argument("--max-area", type=share_of_image, default=MAX_AREA,
+                   help="auto labels larger than this share of the image are never regions (1: no limit)")
     p.add_argument("--split", default="train")
     p.add_argument("--audit", metavar="TRUTH", default=None,
                    help="write nothing: compare the band at each --confs floor with hand labels of (some of) the "
@@ -235,19 +275,20 @@ def _pct(v: float | None) -> str:
 
 def main(args: argparse.Namespace) -> dict | list[dict]:
     if args.audit is not None:
-        rows = audit_band(args.data, args.audit, args.confs, args.split, args.cover_iou)
+        rows = audit_band(args.data, args.audit, args.confs, args.split, args.cover_iou, max_area=args.max_area)
         c = rows[0]
         print(f"ignore band audit: {c['images']} images with hand labels ({c['unaudited']} without; skipped: "
               f"{c['no_labels']} without labels, {c['bad']} unreadable, {c['bad_truth_lines']} bad truth lines); "
               f"{c['missed']} hand-labelled objects no pseudo label covers")
-        print(f"{'conf':>6} {'regions':>8} {'on missed':>10} {'precision':>10} {'recall':>8}")
+        print(f"{'conf':>6} {'regions':>8} {'on missed':>10} {'precision':>10} {'recall':>8} {'too large':>10}")
         for r in rows:
             print(f"{r['conf']:>6g} {r['regions']:>8d} {r['on_missed']:>10d} {_pct(r['precision']):>10} "
-                  f"{_pct(r['recall']):>8}")
+                  f"{_pct(r['recall']):>8} {r['too_large']:>10d}")
         return rows
-    counts = write_band(args.data, args.conf, args.split, args.cover_iou)
+    counts = write_band(args.data, args.conf, args.split, args.cover_iou, args.max_area)
     print(f"ignore band: {counts['regions']} regions in {counts['images_with_regions']} of {counts['images']} images "
-          f"(skipped: {counts['no_labels']} without labels, {counts['bad']} unreadable)")
+          f"({counts['too_large']} auto labels over {args.max_area:g} of the image left out; skipped: "
+          f"{counts['no_labels']} without labels, {counts['bad']} unreadable)")
     return counts
 
 
@@ -266,4 +307,5 @@ if __name__ == "__main__":
     cli()
 
 
-__all__ = ["COVER_IOU", "MERGE_IOU", "audit_band", "band_floor", "band_regions", "iou_cxcywh", "write_band"]
+__all__ = ["COVER_IOU", "MAX_AREA", "MERGE_IOU", "audit_band", "band_floor", "band_regions", "iou_cxcywh",
+           "share_of_image", "too_large", "write_band"]
