@@ -39,11 +39,14 @@ def test_size_guard_by_hand(tmp_path):
     boxes = np.array([[0.2, 0.2, 0.1, 0.1], [0.5, 0.5, 0.6, 0.5], [0.5, 0.5, 0.9, 0.7], [0.5, 0.5, 0.9, 0.9]])
     scores = np.array([[0.2], [0.2], [0.25], [0.05]])
     assert sorted(band_regions(boxes, scores, np.zeros((0, 4)), 0.1).tolist()) == sorted(boxes[:2].tolist())
-    assert too_large(boxes, scores, 0.1) == 1 and too_large(boxes, scores, 0.01) == 2
+    none = np.zeros((0, 4))
+    assert too_large(boxes, scores, none, 0.1) == 1 and too_large(boxes, scores, none, 0.01) == 2
+    # a label on the big box: it is that label's object, not a region left out for its size
+    assert too_large(boxes, scores, boxes[2:3], 0.1) == 0
     # no limit: the 0.63 box is a region too (IoU 0.48 with the 0.3 one, under the merge IoU); a limit of 0.2: one
     assert len(band_regions(boxes, scores, np.zeros((0, 4)), 0.1, max_area=1.0)) == 3
     assert band_regions(boxes, scores, np.zeros((0, 4)), 0.1, max_area=0.2).tolist() == [boxes[0].tolist()]
-    assert too_large(boxes, scores, 0.1, max_area=0.2) == 2
+    assert too_large(boxes, scores, none, 0.1, max_area=0.2) == 2
     save_npz_atomic(tmp_path / "auto_labels/train/a.npz", boxes=boxes, scores=scores)
     write_text_atomic(tmp_path / "labels/train/a.txt", "")
     counts = main(get_args_parser().parse_args(["--data", str(tmp_path)]))
@@ -160,8 +163,10 @@ def test_audit_band_by_hand(tmp_path, capsys):
         (0.1, 2, 1, 0.5, 1, 0.5), (0.18, 1, 1, 1.0, 1, 0.5), (0.25, 0, 0, None, 0, 0.0)]
     assert rows[0]["missed"] == 2 and rows[0]["images"] == 1 and rows[0]["unaudited"] == 1
     assert rows[0]["bad_truth_lines"] == 1 and [r["too_large"] for r in rows] == [0, 0, 0]
-    # with a limit under obj's area (0.04) the labelled object is too large at every floor; free_a (0.01) is not
-    assert [r["too_large"] for r in audit_band(tmp_path, tmp_path / "truth", [0.1, 0.25], max_area=0.02)] == [1, 1]
+    # with a limit under the free boxes' area (0.01) both are too large at 0.1, none at 0.25 (under it); obj (0.04)
+    # never counts: a pseudo label covers it
+    rows = audit_band(tmp_path, tmp_path / "truth", [0.1, 0.25], max_area=0.005)
+    assert [(r["too_large"], r["regions"]) for r in rows] == [(2, 0), (0, 0)]
     assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
     # the CLI prints the table
     out = main(get_args_parser().parse_args(["--data", str(tmp_path), "--audit", str(tmp_path / "truth"),

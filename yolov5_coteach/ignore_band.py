@@ -46,8 +46,16 @@ def iou_cxcywh(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return box_iou(ta, tb).numpy()
 
 
-def _best(boxes: np.ndarray, scores: np.ndarray) -> np.ndarray:
-    return np.asarray(scores, np.float64).reshape(len(boxes), -1).max(1, initial=0.0) if len(boxes) else np.zeros(0)
+def _uncovered(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, conf: float, cover_iou: float):
+    """``(mask, best)``: which boxes score at least ``conf`` (their best class), have an extent, and overlap no label
+    by ``cover_iou``; ``best`` their best scores."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    labels = np.asarray(labels, np.float64).reshape(-1, 4)
+    best = np.asarray(scores, np.float64).reshape(len(boxes), -1).max(1, initial=0.0) if len(boxes) else np.zeros(0)
+    cand = (best >= conf) & (boxes[:, 2] > 0) & (boxes[:, 3] > 0)
+    if len(labels) and cand.any():
+        cand &= ~(iou_cxcywh(boxes, labels) >= cover_iou).any(1)
+    return cand, best
 
 
 def band_regions(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, conf: float,
@@ -77,12 +85,8 @@ def band_regions(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, conf
         []
     """
     boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
-    labels = np.asarray(labels, np.float64).reshape(-1, 4)
-    best = _best(boxes, scores)
-    cand = (best >= conf) & (boxes[:, 2] > 0) & (boxes[:, 3] > 0) & (boxes[:, 2] * boxes[:, 3] <= max_area)
-    if len(labels) and cand.any():
-        cand &= ~(iou_cxcywh(boxes, labels) >= cover_iou).any(1)
-    idx = np.nonzero(cand)[0]
+    cand, best = _uncovered(boxes, scores, labels, conf, cover_iou)
+    idx = np.nonzero(cand & (boxes[:, 2] * boxes[:, 3] <= max_area))[0]
     if not len(idx):
         return np.zeros((0, 4))
     # class-agnostic NMS among the band's boxes: overlapping ones are one region (best score first)
@@ -90,10 +94,13 @@ def band_regions(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, conf
     return boxes[idx[keep.numpy()]].reshape(-1, 4)
 
 
-def too_large(boxes: np.ndarray, scores: np.ndarray, conf: float, max_area: float = MAX_AREA) -> int:
-    """How many of an image's auto labels are over the floor but over ``max_area`` too (no region, however placed)."""
+def too_large(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, conf: float, cover_iou: float = COVER_IOU,
+              max_area: float = MAX_AREA) -> int:
+    """How many of an image's auto labels ``band_regions`` leaves out for their size alone: scored at least ``conf``,
+    covered by no label, but larger than ``max_area`` of the image (before the band's merge)."""
     boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
-    return int(((_best(boxes, scores) >= conf) & (boxes[:, 2] * boxes[:, 3] > max_area)).sum())
+    cand, _ = _uncovered(boxes, scores, labels, conf, cover_iou)
+    return int((cand & (boxes[:, 2] * boxes[:, 3] > max_area)).sum())
 
 
 def _check_area(max_area: float) -> float:
@@ -146,7 +153,7 @@ def write_band(root: str | Path, conf: float, split: str = "train", cover_iou: f
     An auto-label file whose image has no label file is skipped and counted (``no_labels``); one that cannot be read
     (corrupt, wrong arrays) is skipped with a warning naming it and counted (``bad``). A label line that does not
     parse is skipped with the reader's ``file:line`` warning. An earlier band's sidecars that are not rewritten (no
-    region this time) are removed. ``too_large`` counts the auto labels over the floor left out for their size.
+    region this time) are removed. ``too_large`` counts the auto labels left out for their size alone (``max_area``).
     """
     root = Path(root)
     files = _auto_files(root, split)
@@ -161,7 +168,7 @@ def write_band(root: str | Path, conf: float, split: str = "train", cover_iou: f
     written = set()
     for rel, boxes, scores, labels in _auto_labelled(root, split, files, counts, "ignore band"):
         regions = band_regions(boxes, scores, labels, conf, cover_iou, max_area=max_area)
-        counts["too_large"] += too_large(boxes, scores, conf, max_area)
+        counts["too_large"] += too_large(boxes, scores, labels, conf, cover_iou, max_area)
         side = side_dir / rel
         if len(regions):
             write_text_atomic(side, "".join(" ".join(f"{v:.6f}" for v in r) + "\n" for r in regions))
@@ -186,7 +193,7 @@ def audit_band(root: str | Path, truth: str | Path, confs: list[float], split: s
     ``cover_iou`` with each, any class). At each floor: ``regions`` the band's regions in the audited images,
     ``on_missed`` those on a missed object (IoU ≥ ``hit_iou``), ``precision`` their share, ``missed`` the missed
     objects, ``in_band`` how many of them a region holds, ``recall`` that share (None where there is nothing to
-    divide), ``too_large`` the auto labels over the floor left out for their size (``max_area``). Writes nothing:
+    divide), ``too_large`` the auto labels left out for their size alone (``max_area``). Writes nothing:
     it is the evidence for choosing ``--conf`` and ``--max-area`` (or for not using the band), never read by
     training. Unreadable auto labels, label or truth lines are skipped and counted as in ``write_band``.
 
@@ -222,7 +229,7 @@ def audit_band(root: str | Path, truth: str | Path, confs: list[float], split: s
         counts["images"] += 1
         for row in rows:
             regions = band_regions(boxes, scores, labels, row["conf"], cover_iou, max_area=max_area)
-            row["too_large"] += too_large(boxes, scores, row["conf"], max_area)
+            row["too_large"] += too_large(boxes, scores, labels, row["conf"], cover_iou, max_area)
             hit = iou_cxcywh(regions, true) >= hit_iou
             row["regions"] += len(regions)
             row["missed"] += len(true)
