@@ -84,23 +84,27 @@ def band_regions(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, conf
         >>> band_regions(np.array([[.5, .5, .9, .9]]), np.array([[.2]]), np.zeros((0, 4)), 0.1).tolist()  # 0.81 > 0.4
         []
     """
-    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
-    cand, best = _uncovered(boxes, scores, labels, conf, cover_iou)
-    idx = np.nonzero(cand & (boxes[:, 2] * boxes[:, 3] <= max_area))[0]
-    if not len(idx):
-        return np.zeros((0, 4))
-    # class-agnostic NMS among the band's boxes: overlapping ones are one region (best score first)
-    keep = nms(box_convert(torch.as_tensor(boxes[idx]), "cxcywh", "xyxy"), torch.as_tensor(best[idx]), merge_iou)
-    return boxes[idx[keep.numpy()]].reshape(-1, 4)
+    return _band(boxes, scores, labels, conf, cover_iou, merge_iou, max_area)[0]
 
 
 def too_large(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, conf: float, cover_iou: float = COVER_IOU,
               max_area: float = MAX_AREA) -> int:
     """How many of an image's auto labels ``band_regions`` leaves out for their size alone: scored at least ``conf``,
     covered by no label, but larger than ``max_area`` of the image (before the band's merge)."""
+    return _band(boxes, scores, labels, conf, cover_iou, MERGE_IOU, max_area)[1]
+
+
+def _band(boxes, scores, labels, conf: float, cover_iou: float, merge_iou: float, max_area: float):
+    """``(band_regions, too_large)`` of one image in one pass (the IoU with the labels is the costly part)."""
     boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
-    cand, _ = _uncovered(boxes, scores, labels, conf, cover_iou)
-    return int((cand & (boxes[:, 2] * boxes[:, 3] > max_area)).sum())
+    cand, best = _uncovered(boxes, scores, labels, conf, cover_iou)
+    big = cand & (boxes[:, 2] * boxes[:, 3] > max_area)
+    idx = np.nonzero(cand & ~big)[0]
+    if not len(idx):
+        return np.zeros((0, 4)), int(big.sum())
+    # class-agnostic NMS among the band's boxes: overlapping ones are one region (best score first)
+    keep = nms(box_convert(torch.as_tensor(boxes[idx]), "cxcywh", "xyxy"), torch.as_tensor(best[idx]), merge_iou)
+    return boxes[idx[keep.numpy()]].reshape(-1, 4), int(big.sum())
 
 
 def _check_area(max_area: float) -> float:
@@ -167,8 +171,8 @@ def write_band(root: str | Path, conf: float, split: str = "train", cover_iou: f
               "bad_label_lines": 0}
     written = set()
     for rel, boxes, scores, labels in _auto_labelled(root, split, files, counts, "ignore band"):
-        regions = band_regions(boxes, scores, labels, conf, cover_iou, max_area=max_area)
-        counts["too_large"] += too_large(boxes, scores, labels, conf, cover_iou, max_area)
+        regions, big = _band(boxes, scores, labels, conf, cover_iou, MERGE_IOU, max_area)
+        counts["too_large"] += big
         side = side_dir / rel
         if len(regions):
             write_text_atomic(side, "".join(" ".join(f"{v:.6f}" for v in r) + "\n" for r in regions))
@@ -228,8 +232,8 @@ def audit_band(root: str | Path, truth: str | Path, confs: list[float], split: s
         true = true[~(iou_cxcywh(true, labels) >= cover_iou).any(1)]  # the missed ones (IoU is (n, 0) without labels)
         counts["images"] += 1
         for row in rows:
-            regions = band_regions(boxes, scores, labels, row["conf"], cover_iou, max_area=max_area)
-            row["too_large"] += too_large(boxes, scores, labels, row["conf"], cover_iou, max_area)
+            regions, big = _band(boxes, scores, labels, row["conf"], cover_iou, MERGE_IOU, max_area)
+            row["too_large"] += big
             hit = iou_cxcywh(regions, true) >= hit_iou
             row["regions"] += len(regions)
             row["missed"] += len(true)
