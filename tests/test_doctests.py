@@ -5,7 +5,7 @@ import importlib
 
 import pytest
 
-PURE = ["selection", "schedule", "mining", "correction", "review", "mutual", "refine", "noise_report", "class_rates", "ignore_band"]
+PURE = ["selection", "schedule", "mining", "correction", "review", "mutual", "refine", "noise_report", "class_rates", "ignore_band", "missing"]
 
 
 @pytest.mark.parametrize("name", PURE)

@@ -118,6 +118,11 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--missed-conf", type=_conf_or_off, default=None,
                    help="beyond the paper: background where both models see an object above this confidence is not "
                         "taught as background (missed objects); off by default ('off' turns a hyp's value off)")
+    p.add_argument("--miss-rate", type=float, default=None, metavar="M",
+                   help="beyond the paper: the share of objects the labels are believed to miss (a prior, e.g. from "
+                        "'convert noise-report' on a hand-checked sample); the positives' class targets (anchor head: "
+                        "objectness) are divided by 1 - M, capped at 1, the positive-unlabelled correction of teaching "
+                        "missed objects as background; also in plain training (default 0: off)")
     p.add_argument("--mine-conf", type=_conf_or_off, default=None,
                    help="beyond the paper: objects both models detect above this confidence and no label covers are "
                         "added as boxes (mining missed objects; default 0.5, 'off' for the paper's method)")
@@ -234,7 +239,7 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
         "select_signal": args.select_signal, "select_combine": args.select_combine,
         "object_reduce": args.object_reduce, "noise_rate": args.noise_rate, "ramp_epochs": args.ramp_epochs,
         "cpu_threads": args.threads, "drop_obj": args.drop_obj, "drop_terms": args.drop_terms,
-        "missed_conf": args.missed_conf, "box_correct": args.box_correct,
+        "missed_conf": args.missed_conf, "miss_rate": args.miss_rate, "box_correct": args.box_correct,
         "class_correct": args.class_correct, "class_conf": args.class_conf, "rate_cap": args.rate_cap,
         "relabel_conf": args.relabel_conf, "rebox_conf": args.rebox_conf,
         "extent_iou": args.extent_iou, "extent_conf": args.extent_conf,

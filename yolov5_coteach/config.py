@@ -27,6 +27,7 @@ DROP_TERMS = ("all", "split")
 RATE_CAPS = ("none", "mixture")
 BALANCES = ("none", "class", "median")
 DROP_RULES = ("peer", "both")
+MAX_MISS_RATE = 0.9  # miss_rate: a prior over this calls every labelled box a tenth of its class, a typo not a belief
 CORRECT_GATES = ("conf", "agree", "agree-median", "agree-frozen")
 # (agree_floor, agree_margin) of each gate when unset: the frozen judges with a floor were measured only as (0.1, 0.1)
 # (benchmarks/README.md, "Frozen judges and a floor"); the live gates, and the review queue's suggested fix under the
@@ -128,6 +129,11 @@ class CoTeachConfig:
         missed_conf: beyond the paper (issue 12): background anchors (anchor head: cells) where *both* models
             predict an object with confidence above this are left out of the background term, as a missed object
             there would be (never taught as background); ``None`` turns it off. Active once the forget rate is > 0.
+        miss_rate: beyond the paper: the share ``m`` of objects the labels are believed to miss (a prior, like
+            ``noise_rate``). The positives' class targets (anchor head: objectness targets, the term that teaches
+            missed objects as background) are divided by ``1 − m`` and capped at 1: the positive-unlabelled correction
+            of the background term's bias (``missing.py``). From the first epoch, in every mode, plain training too.
+            0 (the paper) turns it off.
         select_balance: beyond the paper (issue 15), default ``median``: the whole mini-batch is ranked at once on each
             candidate's score divided by its class's median score in the batch (``selection.center_per_group``), so
             what is unusually bad *for its class* goes, with no quota per class; ``none`` (the paper) ranks the raw
@@ -264,6 +270,7 @@ class CoTeachConfig:
     extent_class: str = "other"  # ... only where both also name one other class (other) | for every such box (any)
     extent_memory: float | None = None  # ... and (other) only where they did so in most readings of the box, decay β
     missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
+    miss_rate: float = 0.0  # share of objects the labels are believed to miss: positive targets / (1 - m) (0: off)
     mine_conf: float | None = 0.5  # add boxes both models detect above this and no label covers (paper: None, off)
     mine_pool: int | None = None  # mined boxes both EMA models find in this many epoch-start passes in a row join
     #                               the image's labels (off: None)
@@ -375,6 +382,11 @@ class CoTeachConfig:
         _in("extent_class", EXTENT_CLASSES)
         if not 0.0 <= float(self.mutual) <= 10.0:
             raise ValueError(f"coteach key 'mutual' must be in [0, 10] (0 = off), got {self.mutual}")
+        m = self.miss_rate
+        if isinstance(m, bool) or not isinstance(m, (int, float)) or not 0.0 <= float(m) <= MAX_MISS_RATE:
+            raise ValueError(f"coteach key 'miss_rate' must be a number in [0, {MAX_MISS_RATE}] (the share of objects "
+                             f"the labels miss; 0 = off), got {m!r}")
+        self.miss_rate = float(m)
         for key in ("missed_conf", "mine_conf", "relabel_conf", "rebox_conf", "extent_iou"):
             v = getattr(self, key)
             if v is not None and not 0.0 < float(v) < 1.0:

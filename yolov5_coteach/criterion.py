@@ -139,6 +139,9 @@ class CoTeachCriterion:
         if loss_g is not None and cfg.terms and "obj" in cfg.terms and not loss_f.has_objectness:
             raise ValueError("select_loss term 'obj' needs a head with objectness; this head has none")
         self.loss_f, self.loss_g, self.cfg = loss_f, loss_g, cfg
+        for fam in (loss_f, loss_g):  # missed objects: the families' positive targets (missing.py)
+            if fam is not None:
+                fam.miss_rate = cfg.miss_rate
         self.rate = 0.0
         self.mined = 0  # boxes added by mining (mine_conf) since the trainer last reset it (each epoch)
         self.relabelled = 0  # dropped boxes kept under another class (relabel_conf), counted like ``mined``

@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 
 from .ignore_regions import points_in_regions, regions_to_pixels
+from .missing import unbiased_targets
 from .mutual import bernoulli_kl, categorical_kl
 from .compat import DFLoss, bbox2dist, bbox_iou, is_end2end_head, make_anchors, v8DetectionLoss
 
@@ -105,6 +106,7 @@ class AnchorFreeLoss(v8DetectionLoss):
 
     family = "anchor-free"
     has_objectness = False
+    miss_rate = 0.0  # the share of objects the labels are believed to miss (missing.py; set by the criterion)
 
     def __init__(self, model, tal_topk: int = 10):
         """Build from a detection model; heads with the end-to-end loss are refused (never trained wrongly)."""
@@ -305,7 +307,8 @@ class AnchorFreeLoss(v8DetectionLoss):
             tss_cls = (ts * kept_cls[..., None]).sum().clamp_(min=1)
         if a.region is not None:  # background inside an ignore region: not taught as background
             ignore = a.region if ignore is None else ignore | a.region
-        bce = self.bce(d.pred_scores, ts.to(dtype))  # (b, a, nc)
+        # missed objects (miss_rate): the positives' class targets divided by 1 - m, capped at 1 (missing.py)
+        bce = self.bce(d.pred_scores, unbiased_targets(ts, self.miss_rate).to(dtype))  # (b, a, nc)
         if self.class_weights is not None:
             bce = bce * self.class_weights
         if ignore is not None:

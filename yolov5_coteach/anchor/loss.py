@@ -25,6 +25,7 @@ from torch import nn
 
 from ..compat import bbox_iou
 from ..ignore_regions import points_in_regions, regions_to_pixels
+from ..missing import unbiased_targets
 from ..mutual import bernoulli_kl
 
 UPSTREAM_HYP = {"obj": 0.7, "anchor_t": 4.0, "obj_pw": 1.0, "cls_pw": 1.0}  # hyp.scratch-high values not in Ultralytics
@@ -221,6 +222,7 @@ class AnchorLoss(ComputeLoss):
 
     family = "anchor"
     has_objectness = True
+    miss_rate = 0.0  # the share of objects the labels are believed to miss (missing.py; set by the criterion)
     signals = ("hard",)  # the paper's terms; Ultralytics' assigner-weighted ablation has no meaning here
 
     def decode(self, preds) -> list[torch.Tensor]:
@@ -422,7 +424,7 @@ class AnchorLoss(ComputeLoss):
                 elif self.drop_obj == "positive":  # still an object (the public per-anchor fork); box and class dropped
                     with torch.no_grad():
                         iou_d = self.pred_iou(ps[drop], a.pos.anchors[i][drop], a.pos.tbox[i][drop])
-                    tobj[cells] = iou_d.clamp(0).type(tobj.dtype)
+                    tobj[cells] = unbiased_targets(iou_d.clamp(0).type(tobj.dtype), self.miss_rate)
                 # "background": the cell keeps weight 1 and target 0, i.e. taught as no object
             iou_b = None
             if kept_box.any():
@@ -442,7 +444,8 @@ class AnchorLoss(ComputeLoss):
                 if a.soft is not None and a.soft_obj:  # soft distillation: objectness × the teacher's confidence
                     iou = iou * a.soft[a.pos.rows[i][kept]].amax(-1).type(iou.dtype)
                 weight[bk, ak, gjk, gik] = 1.0  # ... unless a kept positive shares it
-                tobj[bk, ak, gjk, gik] = iou
+                # missed objects (miss_rate): objectness is the term that teaches them as background (missing.py)
+                tobj[bk, ak, gjk, gik] = unbiased_targets(iou, self.miss_rate)
                 if self.nc > 1:
                     if a.soft is not None:  # soft distillation: the teacher's scores of the positive's target row
                         t = a.soft[a.pos.rows[i][kept]].type(psk.dtype)
