@@ -209,3 +209,23 @@ def test_paired_gap_is_measured_between_the_pairs_controls():
     assert noisy_demo.paired_gap(0.432, 0.418, 0.488, "f+g") == " +20% |"
     assert noisy_demo.paired_gap(0.410, 0.418, 0.488, "f+g") == " -11% |"
     assert noisy_demo.paired_gap(0.432, 0.418, 0.488, "f") == " |"  # a single model has no paired gap
+
+
+def test_some_runs_hands_noisy_demo_its_settings(monkeypatch, capsys):
+    import some_runs
+
+    seen = []
+
+    def fake_run_one(name, seed, args):
+        seen.append((name, seed, args.profile, args.tag, args.extra, args.threads, args.workers, args.epochs))
+        return {"f": {"metrics/mAP50-95(B)": 0.4, "last5": 0.3}, "g": {"metrics/mAP50-95(B)": 0.5, "last5": 0.4}}
+
+    monkeypatch.setattr(noisy_demo, "run_one", fake_run_one)
+    line = some_runs.run("miss-0.3:defaults:2:pu30:--miss-rate,0.3", 25)
+    assert seen == [("defaults", 2, "miss-0.3", "pu30", ["--miss-rate", "0.3"], 1, 1, 25)]
+    assert '"f+g": {"best": 0.45, "last5": 0.35}' in line
+    some_runs.run("clean-labels:noisy:0", 25)  # no tag, no extra; the clean labels as a profile
+    assert seen[-1][:5] == ("noisy", 0, "clean-labels", "", [])
+    assert noisy_demo.PROFILES["clean-labels"] == noisy_demo._OFF
+    with pytest.raises(SystemExit, match="unknown profile or run"):
+        some_runs.run("miss-0.7:defaults:0", 25)
