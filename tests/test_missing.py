@@ -127,3 +127,57 @@ def test_anchor_head_moves_only_the_positives_objectness_targets():
         if pos.any():
             assert (gb[..., 4][pos] <= ga[..., 4][pos] + 1e-9).all()  # a higher target: pushed up at least as hard
     assert any(not torch.equal(ga[..., 4], gb[..., 4]) for ga, gb in zip(g0, g1))
+
+
+def test_remaining_rates_by_hand():
+    from yolov5_coteach.missing import remaining_miss_rates
+
+    # 7 cars given and 2 added: 0.3 - 2 * 0.7 / 7 = 0.1; persons: none added; signs: none given, the prior stays
+    r = remaining_miss_rates(0.3, torch.tensor([7, 1, 0]), torch.tensor([2, 0, 1]))
+    assert torch.allclose(r, torch.tensor([0.1, 0.3, 0.3]))
+    assert torch.equal(remaining_miss_rates(0.3, torch.tensor([7]), torch.tensor([9])), torch.tensor([0.0]))
+
+
+def test_the_refinements_added_boxes_lower_the_rates_the_pair_trains_with():
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from tests.test_loss import make_model
+    from yolov5_coteach.pair import CoTeachPair
+    from yolov5_coteach.trainer import set_remaining_miss_rates
+
+    pair = CoTeachPair(make_model(0), make_model(1), CoTeachConfig(miss_rate=0.3))
+    pair.nc = 3
+    pair.criterion = pair.init_criterion()
+    labels = [{"cls": np.array([[0], [0], [0], [0], [1]])}, {"cls": np.array([[0], [0], [0]])}]  # 7 cars, 1 person
+    box = [0.5, 0.5, 0.1, 0.1]
+    refined = {"a.jpg": (torch.tensor([[0, *box]] * 4 + [[1, *box], [0, *box], [0, *box]]),
+                         torch.tensor([0, 1, 2, 3, 4, -1, -1])),  # two cars added
+               "b.jpg": (torch.tensor([[0, *box]] * 3 + [[2, *box]]), torch.tensor([0, 1, 2, -1]))}  # a sign added
+    trainer = SimpleNamespace(model=pair, coteach=CoTeachConfig(miss_rate=0.3), data={"names": {0: "car"}},
+                              train_loader=SimpleNamespace(dataset=SimpleNamespace(labels=labels)))
+    rates = set_remaining_miss_rates(trainer, refined)
+    assert torch.allclose(rates, torch.tensor([0.1, 0.3, 0.3]))
+    assert pair.criterion.loss_f.miss_rate is rates and pair.criterion.loss_g.miss_rate is rates
+    assert pair.init_criterion().loss_g.miss_rate is rates  # a criterion built later (a resume) gets them too
+
+
+def test_a_rate_per_class_moves_only_that_class():
+    from tests.test_loss import make_batch, make_model
+    from yolov5_coteach.loss import AnchorFreeLoss
+
+    model, batch = make_model(0), make_batch()
+    fam = AnchorFreeLoss(model)
+    d = fam.decode(model(batch["img"]))
+    a = fam.assign(d, batch)
+    ts = a.target_scores
+    moved = unbiased_targets(ts, torch.tensor([0.3, 0.0, 0.0]))
+    assert torch.equal(moved[..., 1:], ts[..., 1:]) and torch.equal(moved[..., 0], unbiased_targets(ts[..., 0], 0.3))
+    fam.miss_rate = torch.tensor([0.3, 0.0, 0.0])
+    per_class, _ = fam.masked_loss(d, a)
+    fam.miss_rate = 0.3
+    every, _ = fam.masked_loss(d, a)
+    fam.miss_rate = 0.0
+    none, _ = fam.masked_loss(d, a)
+    assert len({float(x[1].detach()) for x in (per_class, every, none)}) == 3  # class 0's share alone, all, nothing
