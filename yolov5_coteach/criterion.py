@@ -139,7 +139,9 @@ class CoTeachCriterion:
         if loss_g is not None and cfg.terms and "obj" in cfg.terms and not loss_f.has_objectness:
             raise ValueError("select_loss term 'obj' needs a head with objectness; this head has none")
         self.loss_f, self.loss_g, self.cfg = loss_f, loss_g, cfg
-        self.set_miss_rates(None)  # missed objects: the families' positive targets (missing.py)
+        for fam in (loss_f, loss_g):  # missed objects: the families' positive targets (missing.py)
+            if fam is not None:
+                fam.miss_rate = cfg.miss_rate
         self.rate = 0.0
         self.mined = 0  # boxes added by mining (mine_conf) since the trainer last reset it (each epoch)
         self.relabelled = 0  # dropped boxes kept under another class (relabel_conf), counted like ``mined``
@@ -164,13 +166,6 @@ class CoTeachCriterion:
         self.class_scales = None  # (C,) set by update_class_scales at each epoch start; None: every class 1
         names = tuple(loss_f.loss_names)
         self.loss_names = names + (tuple(f"g_{n}" for n in names) + ("keep_f", "keep_g") if loss_g else ())
-
-    def set_miss_rates(self, rates: torch.Tensor | None) -> None:
-        """Give both families the share of objects missed (missing.py): ``rates`` (C,), each class's share once the
-        in-run refinement has added boxes (``missing.remaining_miss_rates``), or None for the prior ``miss_rate``."""
-        for fam in (self.loss_f, self.loss_g):
-            if fam is not None:
-                fam.miss_rate = self.cfg.miss_rate if rates is None or self.cfg.miss_rate == 0 else rates
 
     def selection_groups(self, batch: dict) -> torch.Tensor | None:
         """Each target row's group for the balanced ranking: ``batch["cls"]`` as it is, or with ``size_strata`` its

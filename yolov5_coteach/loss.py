@@ -106,7 +106,7 @@ class AnchorFreeLoss(v8DetectionLoss):
 
     family = "anchor-free"
     has_objectness = False
-    miss_rate = 0.0  # the share of objects the labels are believed to miss, or (C,) per class (missing.py; criterion)
+    miss_rate = 0.0  # the share of objects the labels are believed to miss (missing.py; set by the criterion)
 
     def __init__(self, model, tal_topk: int = 10):
         """Build from a detection model; heads with the end-to-end loss are refused (never trained wrongly)."""

@@ -31,31 +31,11 @@ def unbiased_targets(targets: torch.Tensor, miss_rate: float) -> torch.Tensor:
     """The BCE targets of the positives for labels that miss ``miss_rate`` of the objects: ``min(1, t / (1 − m))``.
 
     Zero targets (background, and a positive's other classes) stay zero, so the whole target tensor of a loss can be
-    passed. ``miss_rate`` 0 returns ``targets`` itself; a tensor gives each class (the last dim) its own rate, or,
-    of the targets' shape, each target its own.
+    passed. ``miss_rate`` 0 returns ``targets`` itself.
 
     >>> unbiased_targets(torch.tensor([0.0, 0.35, 0.7, 0.9]), 0.3)
     tensor([0.0000, 0.5000, 1.0000, 1.0000])
     """
-    if not torch.is_tensor(miss_rate):
-        if miss_rate == 0:
-            return targets
-        return (targets / (1.0 - miss_rate)).clamp(max=1.0)
-    return (targets / (1.0 - miss_rate.to(targets))).clamp(max=1.0)  # one rate per class (the last dim) or target
-
-
-def remaining_miss_rates(miss_rate: float, given: torch.Tensor, added: torch.Tensor) -> torch.Tensor:
-    """Each class's share of objects still missed once the pair has added ``added`` boxes to its ``given`` labels.
-
-    The prior ``m`` is about the labels as given: a class with ``n`` labels has ``n / (1 − m)`` objects, ``m`` of
-    them missed. Every box the in-run refinement adds (taken as a found missed object) lowers that share by
-    ``(1 − m) / n``, down to 0; a class with no given label keeps ``m``. Returns (C,) float.
-
-    >>> remaining_miss_rates(0.3, torch.tensor([700, 70, 0]), torch.tensor([150, 0, 5]))
-    tensor([0.1500, 0.3000, 0.3000])
-    >>> remaining_miss_rates(0.3, torch.tensor([100]), torch.tensor([80]))  # more added than missed: 0
-    tensor([0.])
-    """
-    given, added = given.double(), added.double()
-    found = torch.where(given > 0, added * (1.0 - miss_rate) / given.clamp(min=1), torch.zeros_like(given))
-    return (miss_rate - found).clamp(min=0.0).float()
+    if miss_rate == 0:
+        return targets
+    return (targets / (1.0 - miss_rate)).clamp(max=1.0)

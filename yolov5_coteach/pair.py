@@ -44,7 +44,6 @@ class CoTeachPair(nn.Module):
         self.extent_memory_state = None  # extent_memory: likewise
         self.class_readings_state = None  # class_rates: the interrupted epoch's confidence readings, likewise
         self.size_edges = None  # size_strata: the train labels' size edges (the trainer sets them)
-        self.miss_rates = None  # miss_rate: each class's share still missed after the in-run refinement (trainer)
         for k in ("stride", "names", "nc", "yaml", "args"):
             if hasattr(model_f, k):
                 setattr(self, k, getattr(model_f, k))
@@ -72,7 +71,6 @@ class CoTeachPair(nn.Module):
         loss_g = build_loss_family(self.model_g) if self.model_g is not None else None
         criterion = CoTeachCriterion(build_loss_family(self.model_f), loss_g, cfg)
         criterion.size_edges = self.size_edges
-        criterion.set_miss_rates(self.miss_rates)
         if self.memory_state is not None and criterion.memory is not None:
             for side, state in self.memory_state.items():
                 criterion.memory[side].load_state_dict(state)

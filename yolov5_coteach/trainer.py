@@ -39,7 +39,6 @@ from .config import CoTeachConfig, split_overrides
 from .anchor.upstream import is_upstream_checkpoint, load_upstream_checkpoint
 from .ignore_regions import IgnoreRegionDataset, points_in_regions, split_ignore_rows
 from .memory import split_box_ids, trainer_memory
-from .missing import remaining_miss_rates
 from .soft import SoftLabelDataset, split_soft_scores
 from .resources import find_config
 from .refine import (RefineConfig, offsets_by_name, rebox_candidates, refine_due, refine_with_sources,
@@ -869,31 +868,6 @@ def give_refined(trainer: CoTeachTrainer, refined: dict) -> None:
     trainer._refined = refined
     trainer.train_loader.dataset.refined = {k: (r.numpy(), s.numpy()) for k, (r, s) in refined.items()}
     trainer.train_loader.reset()  # the workers hold a copy of the dataset: start them again on the new labels
-    if trainer.coteach.miss_rate > 0:  # the boxes the refinement added are missed objects found: less is missed
-        set_remaining_miss_rates(trainer, refined)
-
-
-def set_remaining_miss_rates(trainer: CoTeachTrainer, refined: dict) -> torch.Tensor:
-    """``miss_rate`` with the in-run refinement: each class's share of objects still missed once the boxes the
-    refinement added to the given labels (source −1) are counted as found (``missing.remaining_miss_rates``), given to
-    the pair (and its criterion) for the coming epochs. Returns the (C,) rates."""
-    pair = unwrap_model(trainer.model)
-    nc = int(pair.nc)
-    given, added = torch.zeros(nc), torch.zeros(nc)
-    for lb in trainer.train_loader.dataset.labels:  # the labels as given (the refined ones are served apart)
-        cls = torch.from_numpy(np.asarray(lb["cls"]).reshape(-1).astype(np.int64))
-        given += torch.bincount(cls[(cls >= 0) & (cls < nc)], minlength=nc).float()
-    for rows, src in refined.values():
-        new = rows[src.view(-1) == -1][:, 0].long()
-        added += torch.bincount(new[(new >= 0) & (new < nc)], minlength=nc).float()
-    rates = remaining_miss_rates(float(trainer.coteach.miss_rate), given, added)
-    pair.miss_rates = rates
-    if getattr(pair, "criterion", None) is not None:
-        pair.criterion.set_miss_rates(rates)
-    names = trainer.data.get("names") or {}
-    LOGGER.info("co-teaching: share of objects still missed (miss_rate, after the boxes the refinement added): "
-                + ", ".join(f"{names.get(c, c)} {float(r):.3f}" for c, r in enumerate(rates)))
-    return rates
 
 
 @torch.no_grad()

@@ -222,7 +222,7 @@ class AnchorLoss(ComputeLoss):
 
     family = "anchor"
     has_objectness = True
-    miss_rate = 0.0  # the share of objects the labels are believed to miss, or (C,) per class (missing.py; criterion)
+    miss_rate = 0.0  # the share of objects the labels are believed to miss (missing.py; set by the criterion)
     signals = ("hard",)  # the paper's terms; Ultralytics' assigner-weighted ablation has no meaning here
 
     def decode(self, preds) -> list[torch.Tensor]:
@@ -385,11 +385,6 @@ class AnchorLoss(ComputeLoss):
                 cls.append(torch.zeros_like(ps[:, 4]))
         return {"box": torch.cat(box), "cls": torch.cat(cls), "obj": torch.cat(obj)}
 
-    def _miss_rate(self, tcls: torch.Tensor):
-        """``miss_rate`` for positives of classes ``tcls``: the float itself, or each one's class rate (a (C,) tensor)."""
-        m = self.miss_rate
-        return m[tcls.long()] if torch.is_tensor(m) else m
-
     def masked_loss(self, p, a: AnchorAssignment, keep: torch.Tensor | None = None, ignore: torch.Tensor | None = None,
                     keep_cls: torch.Tensor | None = None):
         """``ComputeLoss`` on the kept positives; ``ignore`` (B,) drops whole images (per-image co-teaching).
@@ -429,7 +424,7 @@ class AnchorLoss(ComputeLoss):
                 elif self.drop_obj == "positive":  # still an object (the public per-anchor fork); box and class dropped
                     with torch.no_grad():
                         iou_d = self.pred_iou(ps[drop], a.pos.anchors[i][drop], a.pos.tbox[i][drop])
-                    tobj[cells] = unbiased_targets(iou_d.clamp(0).type(tobj.dtype), self._miss_rate(a.pos.tcls[i][drop]))
+                    tobj[cells] = unbiased_targets(iou_d.clamp(0).type(tobj.dtype), self.miss_rate)
                 # "background": the cell keeps weight 1 and target 0, i.e. taught as no object
             iou_b = None
             if kept_box.any():
@@ -450,7 +445,7 @@ class AnchorLoss(ComputeLoss):
                     iou = iou * a.soft[a.pos.rows[i][kept]].amax(-1).type(iou.dtype)
                 weight[bk, ak, gjk, gik] = 1.0  # ... unless a kept positive shares it
                 # missed objects (miss_rate): objectness is the term that teaches them as background (missing.py)
-                tobj[bk, ak, gjk, gik] = unbiased_targets(iou, self._miss_rate(a.pos.tcls[i][kept]))
+                tobj[bk, ak, gjk, gik] = unbiased_targets(iou, self.miss_rate)
                 if self.nc > 1:
                     if a.soft is not None:  # soft distillation: the teacher's scores of the positive's target row
                         t = a.soft[a.pos.rows[i][kept]].type(psk.dtype)
