@@ -1,6 +1,7 @@
 """Run chosen noisy_demo runs, without the references noisy_demo.py trains first (their digits are known).
 
-    python benchmarks/some_runs.py --jobs 2 miss-0.3:plain:0:pu30:--miss-rate,0.3 miss-0.3:defaults:1:pu30:--miss-rate,0.3
+    python benchmarks/some_runs.py --jobs 2 miss-0.3:plain:0:pu30:--miss-rate,0.3 \
+        miss-0.3:defaults:1:pu15:--miss-rate,0.15
 
 Each run is ``PROFILE:RUN:SEED[:TAG[:EXTRA]]``: a noisy_demo profile and run name (``clean-labels``: the demo's clean
 labels as a profile, so a co-teaching run with --extra can train on them), the seed, the name suffix and the extra

@@ -119,10 +119,11 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="beyond the paper: background where both models see an object above this confidence is not "
                         "taught as background (missed objects); off by default ('off' turns a hyp's value off)")
     p.add_argument("--miss-rate", type=float, default=None, metavar="M",
-                   help="beyond the paper: the share of objects the labels are believed to miss (a prior, e.g. the missed share "
-                        "'python -m yolov5_coteach.convert noise-report' prints for a hand-checked sample); the positives' class targets (anchor head: "
-                        "objectness) are divided by 1 - M, capped at 1, the positive-unlabelled correction of teaching "
-                        "missed objects as background; also in plain training (default 0: off)")
+                   help="beyond the paper: the share of objects the labels are believed to miss (a prior, e.g. the "
+                        "missed share 'python -m yolov5_coteach.convert noise-report' prints for a hand-checked "
+                        "sample); the positives' class targets (anchor head: objectness) are divided by 1 - M, capped "
+                        "at 1, the positive-unlabelled correction of teaching missed objects as background; also in "
+                        "plain training (default 0: off; measured: 0.15 for a pair, the share itself for one model)")
     p.add_argument("--mine-conf", type=_conf_or_off, default=None,
                    help="beyond the paper: objects both models detect above this confidence and no label covers are "
                         "added as boxes (mining missed objects; default 0.5, 'off' for the paper's method)")

@@ -18,8 +18,8 @@ the unbiased risk adds ``m / (1 − m)`` times each labelled positive's "object"
 
 so the correction is a change of the positive targets only; the background term stays as it is. Above 1 that
 target would push a logit up without bound (the reason Kiryo et al. clip the risk), so ``unbiased_targets`` caps
-it at 1: exact for targets up to ``1 − m``, a harder target above. The rate ``m`` is the user's prior (``--miss-rate``,
-like the forget rate's r̂), never read from the labels' noise sidecar.
+it at 1: exact for targets up to ``1 − m``, a harder target above. The rate ``m`` is the user's prior
+(``--miss-rate``, like the forget rate's r̂), never read from the labels' noise sidecar.
 """
 
 from __future__ import annotations
