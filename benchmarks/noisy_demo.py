@@ -61,6 +61,8 @@ CLEAN = ("clean", "clean-pair")
 _OFF = {"miss": 0.0, "loose": 0.0, "wrong": 0.0, "halluc": 0.0, "background": 0.0}
 PROFILES = {
     "default": {},
+    # every rate 0: the clean labels as a profile, so a co-teaching run (with --extra) can train on them
+    "clean-labels": dict(_OFF),
     "miss": {**_OFF, "miss": 0.15},
     "loose": {**_OFF, "loose": 0.5},
     "wrong": {**_OFF, "wrong": 0.3},

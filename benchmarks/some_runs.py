@@ -20,8 +20,6 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import noisy_demo  # noqa: E402
 
-noisy_demo.PROFILES.setdefault("clean-labels", dict(noisy_demo._OFF))  # every rate 0: the clean labels themselves
-
 
 def run(spec: str, epochs: int) -> str:
     profile, name, seed, tag, extra = (spec.split(":", 4) + ["", ""])[:5]
