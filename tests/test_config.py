@@ -267,3 +267,47 @@ def test_size_strata_flag_and_its_limits(tmp_path):
                 {"size_strata": 3, "select_balance": "none"}):  # no groups to cut
         with pytest.raises(ValueError, match="size_strata"):
             CoTeachConfig(**bad)
+
+
+@pytest.mark.parametrize(
+    "flags, says",
+    [
+        (["--miss-rate", "2"], "train-coteach: error: coteach key 'miss_rate' must be a number in [0, 0.9]"),
+        (["--set", "select_loss=box+iou"], "train-coteach: error: coteach key 'select_loss' must be '+'-joined"),
+        (["--set", "nois_rate=0.3"], "train-coteach: error: 'nois_rate' is neither an Ultralytics argument nor a "
+                                     "co-teaching key (similar keys: noise_rate"),
+        (["--set", "foo=1", "lr=0.1"], "train-coteach: error: 'foo' is neither an Ultralytics argument nor a "
+                                                "co-teaching key; 'lr' is neither"),
+        (["--set", "epochs=abc"], "train-coteach: error: 'epochs=abc' is of invalid type str"),
+        (["--set", "fliplr=3"], "train-coteach: error: 'fliplr=3' is an invalid value"),
+        (["--set", "novalue"], "train-coteach: error: --set expects KEY=VALUE, got 'novalue'"),
+        (["--weights", "a.pt", "b.pt", "c.pt"], "train-coteach: error: --weights takes one or two .pt files, got 3"),
+    ],
+)
+def test_cli_rejects_a_bad_setting_in_one_line_before_building_anything(tmp_path, monkeypatch, flags, says):
+    """Every kind of bad setting (a co-teaching value, an unknown key, an Ultralytics value of the wrong type) ends
+    the console script with one line naming it, and before a trainer is built (so before a model or a dataset)."""
+    from yolov5_coteach import trainer as trainer_module
+    from yolov5_coteach.cli import cli
+
+    def built(*a, **k):
+        raise AssertionError("a trainer was built before the settings were checked")
+
+    monkeypatch.setattr(trainer_module.CoTeachTrainer, "__init__", built)
+    d = tmp_path / "d.yaml"
+    d.write_text("names: {0: a}\n")
+    with pytest.raises(SystemExit) as e:
+        cli(["--data", str(d), "--project", str(tmp_path), *flags])
+    msg = str(e.value.code)
+    assert msg.startswith(says) and "\n" not in msg and "Traceback" not in msg, msg
+
+
+def test_settings_check_passes_good_settings_and_leaves_them_as_given(tmp_path):
+    from yolov5_coteach.cli import check_settings
+
+    ov = {"model": "yolov5n.yaml", "data": "demo.yaml", "epochs": 3, "hide_labels": True, "miss_rate": 0.15,
+          "noise_rate": 0.2}
+    before = dict(ov)
+    check_settings(ov)  # a deprecated Ultralytics key is Ultralytics' to rename, not an error
+    assert ov == before  # upstream renames deprecated keys in place: the check works on a copy
+    check_settings({"resume": str(tmp_path / "last.pt"), "foo": 1})  # a resume's settings are the checkpoint's

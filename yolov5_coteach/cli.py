@@ -272,6 +272,43 @@ def resolve_overrides(args: argparse.Namespace) -> dict:
     return ov  # ramp_epochs unset -> the trainer's one default, half of the epochs (CoTeachConfig.resolve_ramp)
 
 
+class SettingsError(ValueError):
+    """A setting a run cannot start with: a co-teaching key's value, an unknown key or an Ultralytics value of the
+    wrong type. ``train-coteach`` prints it as one line; it is raised before any model or dataset is built."""
+
+
+def check_settings(overrides: dict) -> None:
+    """Check every key of a run's merged settings before anything is built, so that a typo in a flag, a hyp file or
+    ``--set`` ends at once with a message naming the key, not in a traceback from inside the trainer.
+
+    The co-teaching keys go through ``CoTeachConfig``'s own validation, the rest through Ultralytics' (``get_cfg``,
+    ``compat.check_ultralytics_args``). A key that is neither is reported with the near names of both families. A
+    resumed run takes its settings from the checkpoint, which the trainer checks.
+    """
+    import difflib
+
+    from .compat import DEFAULT_CFG_KEYS, UltralyticsArgsError, check_ultralytics_args
+    from .config import CoTeachConfig, split_overrides
+
+    if overrides.get("resume"):
+        return
+    ul, ct = split_overrides(dict(overrides))
+    try:
+        check_ultralytics_args(ul)
+    except UltralyticsArgsError as e:
+        if not e.unknown:
+            raise SettingsError(str(e)) from None
+        known = sorted(CoTeachConfig.keys() | set(DEFAULT_CFG_KEYS))
+        lines = [f"'{k}' is neither an Ultralytics argument nor a co-teaching key"
+                 + (f" (similar keys: {', '.join(near)})" if (near := difflib.get_close_matches(k, known, n=3)) else "")
+                 for k in e.unknown]
+        raise SettingsError("; ".join(lines)) from None
+    try:
+        CoTeachConfig.from_dict(ct)
+    except (TypeError, ValueError) as e:
+        raise SettingsError(str(e)) from None
+
+
 def summary(trainer) -> dict:
     """Final metrics of both models, as printed at the end of a run."""
     out = {"f": dict(trainer.metrics or {}), "save_dir": str(trainer.save_dir), "best": str(trainer.best)}
@@ -323,14 +360,18 @@ def main(args: argparse.Namespace):
     from .trainer import CoTeachTrainer
 
     rounds = int(getattr(args, "refine_rounds", 0) or 0)
-    ov = resolve_overrides(args)
+    try:
+        ov = resolve_overrides(args)
+    except ValueError as e:  # --weights, --set (a hyp file that is not a mapping)
+        raise SettingsError(str(e)) from None
     if rounds < 0:
-        raise ValueError(f"--refine-rounds must be >= 0, got {rounds}")
+        raise SettingsError(f"--refine-rounds must be >= 0, got {rounds}")
     # checked before the first round trains, not after it: a plain run has no review queue to refine from
     if rounds and (args.resume or ov.get("coteach_mode", "per-object") in ("none", "soft")
                    or ov.get("review") is False):
-        raise ValueError("--refine-rounds needs a co-teaching pair with its review queue (a per-object or per-image "
+        raise SettingsError("--refine-rounds needs a co-teaching pair with its review queue (a per-object or per-image "
                          "run, review on) and a fresh run: resume a round's own last.pt without it")
+    check_settings(ov)
     trainer = CoTeachTrainer(overrides=ov)
     trainer.train()
     first = Path(trainer.save_dir).name
@@ -349,11 +390,14 @@ def main(args: argparse.Namespace):
 
 
 def cli(argv=None):
-    """Console-script entry point: a missing dataset or config ends with its message, not a traceback."""
+    """Console-script entry point: a missing dataset or config, or a bad setting, ends with its message, not a
+    traceback."""
     from .convert.common import DatasetNotFoundError
 
     try:
         main(get_args_parser().parse_args(argv))
+    except SettingsError as e:
+        raise SystemExit(f"train-coteach: error: {e}") from None
     except Exception as e:  # noqa: BLE001 - only the user-facing kinds below are turned into a message
         err = e
         while err is not None and not isinstance(err, DatasetNotFoundError):

@@ -6,6 +6,7 @@ imported here; ``tests/test_compat.py`` imports each one, so an upgrade that mov
 
 from __future__ import annotations
 
+import logging
 import random
 import re
 from contextlib import contextmanager
@@ -124,6 +125,35 @@ def train_split_loader(trainer):
     with global_rng_kept():
         ds = trainer.build_dataset(trainer.data["train"], mode="val", batch=trainer.batch_size)
         return build_dataloader(ds, trainer.batch_size, 0, shuffle=False, rank=-1)
+
+
+def check_ultralytics_args(args: dict) -> None:
+    """Ultralytics' own checks of its keys and their value types (``get_cfg``), run before anything is built.
+
+    Upstream raises ``SyntaxError`` for an unknown key (after logging the ``yolo`` command's help, which is not this
+    tool's and is held back here) and ``TypeError`` / ``ValueError`` for a value of the wrong type or range. All three
+    come out as one :class:`UltralyticsArgsError` with upstream's message; ``unknown`` names the unknown keys.
+    ``args`` is not changed (upstream renames deprecated keys in place; a copy is checked).
+    """
+    level = LOGGER.level
+    LOGGER.setLevel(logging.ERROR)  # the help text and deprecation warnings: the real build logs the warnings once
+    try:
+        get_cfg(DEFAULT_CFG, dict(args))
+    except SyntaxError as e:  # ultralytics 8.4 cfg/__init__.py check_dict_alignment: "'x' is not a valid YOLO argument"
+        msg = str(e.msg if e.msg else e).strip()
+        raise UltralyticsArgsError(msg, [k for k in args if f"'{k}' is not a valid YOLO argument" in msg]) from None
+    except (TypeError, ValueError) as e:
+        raise UltralyticsArgsError(str(e).strip(), []) from None
+    finally:
+        LOGGER.setLevel(level)
+
+
+class UltralyticsArgsError(ValueError):
+    """An Ultralytics key that is unknown, or a value of the wrong type, found by :func:`check_ultralytics_args`."""
+
+    def __init__(self, message: str, unknown: list[str]):
+        super().__init__(message)
+        self.unknown = unknown
 
 
 def is_end2end_head(model) -> bool:
