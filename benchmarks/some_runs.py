@@ -21,14 +21,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import noisy_demo  # noqa: E402
 
 
-def run(spec: str, epochs: int) -> str:
+def parse(spec: str) -> tuple[str, str, int, str, str]:
+    """``PROFILE:RUN:SEED[:TAG[:EXTRA]]`` → its five parts, or a clear error naming the spec."""
     profile, name, seed, tag, extra = (spec.split(":", 4) + ["", ""])[:5]
-    if profile not in noisy_demo.PROFILES or name not in noisy_demo.RUNS:
-        raise SystemExit(f"some_runs: error: unknown profile or run in {spec!r} (profiles: "
-                         f"{', '.join(noisy_demo.PROFILES)}; runs: {', '.join(noisy_demo.RUNS)})")
+    if profile not in noisy_demo.PROFILES or name not in noisy_demo.RUNS or not seed.isdigit():
+        raise SystemExit(f"some_runs: error: unknown profile or run, or a seed that is no integer, in {spec!r} "
+                         f"(profiles: {', '.join(noisy_demo.PROFILES)}; runs: {', '.join(noisy_demo.RUNS)})")
+    return profile, name, int(seed), tag, extra
+
+
+def run(spec: str, epochs: int) -> str:
+    profile, name, seed, tag, extra = parse(spec)
     a = Namespace(epochs=epochs, imgsz=128, batch=32, cfg="yolov5n.yaml", profile=profile, threads=1, workers=1,
                   tag=tag, extra=extra.split(",") if extra else [], force=False)
-    r = noisy_demo.run_one(name, int(seed), a)
+    r = noisy_demo.run_one(name, seed, a)
     if "g" in r:
         r["f+g"] = {k: (r["f"][k] + r["g"][k]) / 2 for k in r["f"] if k in r["g"]}
     cells = {m: {"best": round(r[m]["metrics/mAP50-95(B)"], 4), "last5": round(r[m].get("last5", float("nan")), 4)}
@@ -44,6 +50,8 @@ def main():
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--epochs", type=int, default=25)
     args = p.parse_args()
+    for spec in args.runs:  # every spec checked before the first run starts, not when its turn comes
+        parse(spec)
     with ThreadPoolExecutor(max(1, args.jobs)) as pool:
         list(pool.map(lambda s: run(s, args.epochs), args.runs))
 

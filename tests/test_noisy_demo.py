@@ -229,3 +229,12 @@ def test_some_runs_hands_noisy_demo_its_settings(monkeypatch, capsys):
     assert noisy_demo.PROFILES["clean-labels"] == noisy_demo._OFF
     with pytest.raises(SystemExit, match="unknown profile or run"):
         some_runs.run("miss-0.7:defaults:0", 25)
+    # a bad spec anywhere in the list stops the command before the first run, not when its turn comes
+    n = len(seen)
+    monkeypatch.setattr(sys, "argv", ["some_runs.py", "miss-0.3:defaults:0", "mix:defaults:2"])
+    with pytest.raises(SystemExit, match="'mix:defaults:2'"):
+        some_runs.main()
+    monkeypatch.setattr(sys, "argv", ["some_runs.py", "miss-0.3:defaults:x"])
+    with pytest.raises(SystemExit, match="no integer"):
+        some_runs.main()
+    assert len(seen) == n
