@@ -6,27 +6,13 @@ import torch
 import torch.nn.functional as F
 
 from yolov5_coteach.config import CoTeachConfig
-from yolov5_coteach.missing import peer_trust, unbiased_targets
+from yolov5_coteach.missing import unbiased_targets
 
 
 def test_targets_by_hand():
     t = torch.tensor([0.0, 0.14, 0.35, 0.7, 1.0])
     assert torch.allclose(unbiased_targets(t, 0.3), torch.tensor([0.0, 0.2, 0.5, 1.0, 1.0]))  # /0.7, capped at 1
     assert unbiased_targets(t, 0.0) is t  # off: the tensor itself
-
-
-def test_trusted_targets_by_hand():
-    # k = 0.3 / 0.7: a positive's target t·(1 + k·trust); trust 1 is the whole correction, 0 the label as given
-    t = torch.tensor([0.35, 0.35, 0.35, 0.0, 0.8])
-    trust = torch.tensor([0.0, 0.7, 1.0, 1.0, 1.0])
-    assert torch.allclose(unbiased_targets(t, 0.3, trust), torch.tensor([0.35, 0.455, 0.5, 0.0, 1.0]))
-    assert torch.equal(unbiased_targets(t, 0.3, torch.ones(5)), unbiased_targets(t, 0.3))
-    # the peer's probability of each positive's labelled class (class 1, then class 0), none off the positives
-    ts = torch.tensor([[[0.0, 0.6], [0.9, 0.0], [0.0, 0.0]]])
-    z = torch.tensor([[[5.0, 0.0], [torch.logit(torch.tensor(0.25)), 4.0], [3.0, 3.0]]], requires_grad=True)
-    w = peer_trust(z, ts, torch.tensor([[True, True, False]]))
-    assert w.shape == (1, 3, 1) and not w.requires_grad
-    assert torch.allclose(w.view(-1), torch.tensor([0.5, 0.25, 0.0]))
 
 
 def test_the_target_change_is_the_unbiased_risk():

@@ -27,7 +27,6 @@ DROP_TERMS = ("all", "split")
 RATE_CAPS = ("none", "mixture")
 BALANCES = ("none", "class", "median")
 DROP_RULES = ("peer", "both")
-MISS_TRUST = ("none", "peer")
 MAX_MISS_RATE = 0.9  # miss_rate: a prior over this calls every labelled box a tenth of its class, a typo not a belief
 CORRECT_GATES = ("conf", "agree", "agree-median", "agree-frozen")
 # (agree_floor, agree_margin) of each gate when unset: the frozen judges with a floor were measured only as (0.1, 0.1)
@@ -272,7 +271,6 @@ class CoTeachConfig:
     extent_memory: float | None = None  # ... and (other) only where they did so in most readings of the box, decay β
     missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
     miss_rate: float = 0.0  # share of objects the labels are believed to miss: positive targets / (1 - m) (0: off)
-    miss_trust: str = "none"  # miss_rate: every positive's whole correction (none) | scaled by the peer's score (peer)
     mine_conf: float | None = 0.5  # add boxes both models detect above this and no label covers (paper: None, off)
     mine_pool: int | None = None  # mined boxes both EMA models find in this many epoch-start passes in a row join
     #                               the image's labels (off: None)
@@ -382,7 +380,6 @@ class CoTeachConfig:
         _in("mutual_where", MUTUAL_WHERE)
         _in("refine_gate", REFINE_GATES)
         _in("extent_class", EXTENT_CLASSES)
-        _in("miss_trust", MISS_TRUST)
         if not 0.0 <= float(self.mutual) <= 10.0:
             raise ValueError(f"coteach key 'mutual' must be in [0, 10] (0 = off), got {self.mutual}")
         m = self.miss_rate

@@ -28,7 +28,6 @@ from .correction import (
 from .distributed import gather_candidates, world_size
 from .memory import SelectionMemory, remembered_majority
 from .mining import mine_batch
-from .missing import peer_trust
 from .selection import (
     aggregate_terms,
     candidate_scores,
@@ -139,9 +138,6 @@ class CoTeachCriterion:
         """Store both loss families and the settings."""
         if loss_g is not None and cfg.terms and "obj" in cfg.terms and not loss_f.has_objectness:
             raise ValueError("select_loss term 'obj' needs a head with objectness; this head has none")
-        if cfg.miss_trust != "none" and cfg.miss_rate > 0 and (loss_g is None or loss_f.has_objectness):
-            raise ValueError("coteach key 'miss_trust: peer' needs a pair (a co-teaching mode) of anchor-free models: "
-                             "the peer scores each positive, and the anchor head's objectness has no such reading yet")
         self.loss_f, self.loss_g, self.cfg = loss_f, loss_g, cfg
         for fam in (loss_f, loss_g):  # missed objects: the families' positive targets (missing.py)
             if fam is not None:
@@ -601,15 +597,8 @@ class CoTeachCriterion:
             self.correct_classes(batch, (lf_fam, d_f, a_f, lg_fam, d_g), (lg_fam, d_g, a_g, lf_fam, d_f),
                                  cache=class_maxes)
         # keep_cls only when split: a family without it (the interface before drop_terms) still works for "all"
-        if self.cfg.miss_rate > 0 and self.cfg.miss_trust == "peer":  # each positive's correction × the peer's score
-            trust = {"miss_trust": peer_trust(d_g.pred_scores, a_f.target_scores, a_f.fg)}, \
-                {"miss_trust": peer_trust(d_f.pred_scores, a_g.target_scores, a_g.fg)}
-        else:
-            trust = {}, {}
-        loss_f, items_f = lf_fam.masked_loss(d_f, a_f, keep_f, ignore_f, *([cls_f] if cls_f is not None else []),
-                                             **trust[0])
-        loss_g, items_g = lg_fam.masked_loss(d_g, a_g, keep_g, ignore_g, *([cls_g] if cls_g is not None else []),
-                                             **trust[1])
+        loss_f, items_f = lf_fam.masked_loss(d_f, a_f, keep_f, ignore_f, *([cls_f] if cls_f is not None else []))
+        loss_g, items_g = lg_fam.masked_loss(d_g, a_g, keep_g, ignore_g, *([cls_g] if cls_g is not None else []))
         if self.rate > 0 and self.cfg.mutual > 0:  # each model also learns from its peer's predictions
             ramp = min(1.0, self.rate / self.cfg.noise_rate) if self.cfg.noise_rate > 0 else 1.0
             w = float(self.cfg.mutual) * ramp

@@ -267,7 +267,6 @@ class AnchorFreeLoss(v8DetectionLoss):
         keep: torch.Tensor | None = None,
         ignore: torch.Tensor | None = None,
         keep_cls: torch.Tensor | None = None,
-        miss_trust: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Training loss (box, cls, dfl; gains applied, not multiplied by batch size) on kept positives only.
 
@@ -287,8 +286,6 @@ class AnchorFreeLoss(v8DetectionLoss):
             keep_cls (torch.Tensor, optional): (B, A) bool, positives whose classification is trained, when it is
                 judged apart from the box (``drop_terms=split``): then ``keep`` governs only the box and DFL terms,
                 each group normalised by its own kept target mass. Defaults to ``keep``.
-            miss_trust (torch.Tensor, optional): (B, A, 1) with ``miss_rate``: each positive's share of the missed-object
-                correction (``missing.unbiased_targets``); None: every positive's whole share.
 
         Returns:
             loss (torch.Tensor): (3,) box, cls, dfl.
@@ -311,7 +308,7 @@ class AnchorFreeLoss(v8DetectionLoss):
         if a.region is not None:  # background inside an ignore region: not taught as background
             ignore = a.region if ignore is None else ignore | a.region
         # missed objects (miss_rate): the positives' class targets divided by 1 - m, capped at 1 (missing.py)
-        bce = self.bce(d.pred_scores, unbiased_targets(ts, self.miss_rate, miss_trust).to(dtype))  # (b, a, nc)
+        bce = self.bce(d.pred_scores, unbiased_targets(ts, self.miss_rate).to(dtype))  # (b, a, nc)
         if self.class_weights is not None:
             bce = bce * self.class_weights
         if ignore is not None:

@@ -27,40 +27,15 @@ from __future__ import annotations
 import torch
 
 
-def unbiased_targets(targets: torch.Tensor, miss_rate: float, trust: torch.Tensor | None = None) -> torch.Tensor:
+def unbiased_targets(targets: torch.Tensor, miss_rate: float) -> torch.Tensor:
     """The BCE targets of the positives for labels that miss ``miss_rate`` of the objects: ``min(1, t / (1 − m))``.
 
     Zero targets (background, and a positive's other classes) stay zero, so the whole target tensor of a loss can be
     passed. ``miss_rate`` 0 returns ``targets`` itself.
 
-    ``trust`` (broadcastable to ``targets``, in [0, 1]): how likely each positive is a real object. In the PU risk a
-    labelled positive stands in for ``k = m / (1 − m)`` missed objects like it; a false box stands in for none, so its
-    share is ``k·trust`` and its target ``t·(1 + k·trust)`` (``trust`` 1: ``t / (1 − m)``; 0: ``t`` as given).
-
     >>> unbiased_targets(torch.tensor([0.0, 0.35, 0.7, 0.9]), 0.3)
     tensor([0.0000, 0.5000, 1.0000, 1.0000])
-    >>> unbiased_targets(torch.tensor([0.35, 0.35, 0.35]), 0.3, torch.tensor([0.0, 0.7, 1.0]))
-    tensor([0.3500, 0.4550, 0.5000])
     """
     if miss_rate == 0:
         return targets
-    if trust is None:
-        return (targets / (1.0 - miss_rate)).clamp(max=1.0)
-    k = miss_rate / (1.0 - miss_rate)
-    return (targets * (1.0 + k * trust)).clamp(max=1.0)
-
-
-def peer_trust(peer_scores: torch.Tensor, target_scores: torch.Tensor, fg: torch.Tensor) -> torch.Tensor:
-    """(B, A, 1) the peer's probability of each positive's labelled class at that anchor (0 off the positives).
-
-    ``peer_scores`` (B, A, nc) logits of the other model on the same anchor grid, ``target_scores`` (B, A, nc) this
-    model's targets (a positive's labelled class is its one non-zero entry), ``fg`` (B, A) its positives. Detached:
-    the trust weighs a target and is not trained.
-
-    >>> ts = torch.tensor([[[0.0, 0.8], [0.0, 0.0]]]); z = torch.tensor([[[0.0, 2.0], [3.0, 3.0]]])
-    >>> peer_trust(z, ts, torch.tensor([[True, False]])).squeeze(-1)
-    tensor([[0.8808, 0.0000]])
-    """
-    cls = target_scores.argmax(-1, keepdim=True)
-    p = peer_scores.detach().float().sigmoid().gather(-1, cls)
-    return p * fg[..., None].to(p.dtype)
+    return (targets / (1.0 - miss_rate)).clamp(max=1.0)
