@@ -47,8 +47,10 @@ RUNS = {
     # Base is one model from f's initialisation only, so a pair's f+g against Base also measures how good g's
     # initialisation happened to be; against this control (noisy labels, and "clean-pair" on clean labels) it does
     # not. --runs pair-plain clean-pair adds the paired gap column.
-    "pair-plain": ["--mode", "per-object", "--noise-rate", "0", "--refine-every", "off"],
-    "clean-pair": ["--mode", "per-object", "--noise-rate", "0", "--refine-every", "off"],
+    # --miss-rate 0: the two models train as Base does (the pair's missed-object prior is the package's since session
+    # 59, not the control's)
+    "pair-plain": ["--mode", "per-object", "--noise-rate", "0", "--refine-every", "off", "--miss-rate", "0"],
+    "clean-pair": ["--mode", "per-object", "--noise-rate", "0", "--refine-every", "off", "--miss-rate", "0"],
 }
 # the references: never given --extra or --tag; the clean ones train on the clean labels of any profile
 PAIRED = ("pair-plain", "clean-pair")  # the pair's controls, not run unless named in --runs

@@ -15,11 +15,11 @@ def test_tables_follow_the_paper():
                                           "Base (ground truth)"]
     by = {r.name: r for r in main_rows}
     assert by["Per-object co-teaching"].paper == (46.61, 22.05)
-    assert by["Soft distillation"].flags == ["--mode", "soft", "--box-gains", "ultralytics"]
-    # the paper's rows rank as the paper does, mine nothing, move no class and refine no label, whatever the package's
-    # defaults
+    assert by["Soft distillation"].flags == ["--mode", "soft", "--box-gains", "ultralytics", "--miss-rate", "0"]
+    # the paper's rows rank as the paper does, mine nothing, move no class, refine no label and believe no object
+    # missed, whatever the package's defaults
     paper = ["--select-balance", "none", "--mine-conf", "off", "--class-correct", "0", "--refine-every", "off",
-             "--box-gains", "ultralytics"]
+             "--box-gains", "ultralytics", "--miss-rate", "0"]
     assert by["Per-object co-teaching"].flags == ["--mode", "per-object", *paper]
     assert by["Standard co-teaching"].flags == ["--mode", "per-image", *paper]
     assert by["Per-object co-teaching (package defaults)"].paper is None  # beyond the paper: no number to compare

@@ -56,7 +56,8 @@ def test_nothing_dropped_equals_upstream_exactly(model):
 def test_pair_at_rate_zero_equals_upstream_for_each_model():
     f, g = make_model(0), make_model(1)
     batch = make_batch()
-    pair = CoTeachPair(f, g, CoTeachConfig(noise_rate=0.3))
+    # without the pair's default missed-object prior, which moves the positives' targets by design (test_missing.py)
+    pair = CoTeachPair(f, g, CoTeachConfig(noise_rate=0.3, miss_rate=0))
     pair.rate = 0.0
     loss, items = pair(batch)
     up_f = v8DetectionLoss(f)(f(batch["img"]), batch)[0]

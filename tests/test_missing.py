@@ -45,9 +45,18 @@ def test_the_score_a_missed_class_is_pulled_to():
     assert grad_at(0.6, t) > 0.01  # as given, a right score 0.6 is pushed down
 
 
-def test_config_key_and_its_limits():
-    assert CoTeachConfig().miss_rate == 0.0
-    assert CoTeachConfig(miss_rate=0.3).miss_rate == 0.3
+def test_config_key_its_default_per_mode_and_its_limits():
+    from yolov5_coteach.config import PAIR_MISS_RATE
+
+    # unset: a per-object pair's prior (session 59), nothing believed missed in the other modes (the paper's)
+    assert PAIR_MISS_RATE == 0.15 and CoTeachConfig().miss_rate == 0.15
+    for mode in ("none", "soft", "per-image"):
+        assert CoTeachConfig(coteach_mode=mode).miss_rate == 0.0
+    assert CoTeachConfig(miss_rate=0.3).miss_rate == 0.3 and CoTeachConfig(miss_rate=0).miss_rate == 0.0
+    assert CoTeachConfig(coteach_mode="none", miss_rate=0.3).miss_rate == 0.3
+    # the filled-in value is not "given": switching the mode of a default config resolves it for the new mode
+    assert "miss_rate" not in CoTeachConfig().given() and CoTeachConfig(miss_rate=0.15).given()["miss_rate"] == 0.15
+    assert CoTeachConfig(**{**CoTeachConfig().given(), "coteach_mode": "none"}).miss_rate == 0.0
     for bad in (-0.1, 0.95, True, "0.3"):
         with pytest.raises(ValueError, match="miss_rate"):
             CoTeachConfig(miss_rate=bad)
@@ -60,7 +69,11 @@ def test_cli_flag(tmp_path):
     d = tmp_path / "d.yaml"
     d.write_text("names: {0: a}\n")
     parse = get_args_parser().parse_args
-    assert CoTeachConfig(**split_overrides(resolve_overrides(parse(["--data", str(d)])))[1]).miss_rate == 0.0
+    assert CoTeachConfig(**split_overrides(resolve_overrides(parse(["--data", str(d)])))[1]).miss_rate == 0.15
+    plain = resolve_overrides(parse(["--data", str(d), "--mode", "none"]))
+    assert CoTeachConfig(**split_overrides(plain)[1]).miss_rate == 0.0
+    off = resolve_overrides(parse(["--data", str(d), "--miss-rate", "0"]))
+    assert CoTeachConfig(**split_overrides(off)[1]).miss_rate == 0.0
     ov = resolve_overrides(parse(["--data", str(d), "--miss-rate", "0.25"]))
     assert CoTeachConfig(**split_overrides(ov)[1]).miss_rate == 0.25
 

@@ -126,14 +126,16 @@ def test_mode_none_trains_one_model(tiny_demo, tmp_path):
 
 
 def test_pair_at_rate_zero_trains_f_exactly_as_plain_training(tiny_demo, tmp_path):
-    """At forget rate 0 with nothing refined, f is plain training: the same weights after 2 epochs, bit for bit. The
+    """At forget rate 0 with nothing refined and no missed-object prior, f is plain training: the same weights after 2 epochs, bit for bit. The
     pair's own passes between epochs (g's validation, the noise probe, which is on for the demo's noise record) build
     loaders and draw from Python's global ``random``, as the train augmentation does; they keep its state, so the pair
     sees the augmentations plain training sees (before session 49 they did not, and f's second epoch differed)."""
     from yolov5_coteach.trainer import read_checkpoint
 
     base = run(tmp_path, tiny_demo, "--epochs", "2", "--name", "base", "--mode", "none")
-    pair = run(tmp_path, tiny_demo, "--epochs", "2", "--name", "pair", "--noise-rate", "0", "--refine-every", "off")
+    # --miss-rate 0: the pair's missed-object prior (its default since session 59) changes the targets by design
+    pair = run(tmp_path, tiny_demo, "--epochs", "2", "--name", "pair", "--noise-rate", "0", "--refine-every", "off",
+               "--miss-rate", "0")
     assert pair.noise_probe is not None and pair.validator_g is not None  # the passes plain training does not make
     rows = {t: list(csv.DictReader(open(t.save_dir / "results.csv"))) for t in (base, pair)}
     assert [r["train/box_loss"] for r in rows[base]] == [r["train/box_loss"] for r in rows[pair]]

@@ -123,7 +123,8 @@ def get_args_parser() -> argparse.ArgumentParser:
                         "missed share 'python -m yolov5_coteach.convert noise-report' prints for a hand-checked "
                         "sample); the positives' class targets (anchor head: objectness) are divided by 1 - M, capped "
                         "at 1, the positive-unlabelled correction of teaching missed objects as background; also in "
-                        "plain training (default 0: off; measured: 0.15 for a pair, the share itself for one model)")
+                        "plain training (default: 0.15 for a per-object pair, 0 (off) in every other mode; measured: "
+                        "0.15 for a pair, the share itself for one model)")
     p.add_argument("--mine-conf", type=_conf_or_off, default=None,
                    help="beyond the paper: objects both models detect above this confidence and no label covers are "
                         "added as boxes (mining missed objects; default 0.5, 'off' for the paper's method)")

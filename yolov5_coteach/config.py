@@ -27,6 +27,7 @@ DROP_TERMS = ("all", "split")
 RATE_CAPS = ("none", "mixture")
 BALANCES = ("none", "class", "median")
 DROP_RULES = ("peer", "both")
+PAIR_MISS_RATE = 0.15  # miss_rate of a per-object pair when unset (session 59: every profile, 3 seeds)
 MAX_MISS_RATE = 0.9  # miss_rate: a prior over this calls every labelled box a tenth of its class, a typo not a belief
 CORRECT_GATES = ("conf", "agree", "agree-median", "agree-frozen")
 # (agree_floor, agree_margin) of each gate when unset: the frozen judges with a floor were measured only as (0.1, 0.1)
@@ -133,7 +134,9 @@ class CoTeachConfig:
             ``noise_rate``). The positives' class targets (anchor head: objectness targets, the term that teaches
             missed objects as background) are divided by ``1 − m`` and capped at 1: the positive-unlabelled correction
             of the background term's bias (``missing.py``). From the first epoch, in every mode, plain training too.
-            0 (the paper) turns it off.
+            0 (the paper) turns it off. Unset: ``PAIR_MISS_RATE`` (0.15) for a per-object pair, the default since
+            session 59 (README "Why these defaults"), and 0 in every other mode, where it was not measured as a
+            default (plain training: the share itself, ``--miss-rate M``).
         select_balance: beyond the paper (issue 15), default ``median``: the whole mini-batch is ranked at once on each
             candidate's score divided by its class's median score in the batch (``selection.center_per_group``), so
             what is unusually bad *for its class* goes, with no quota per class; ``none`` (the paper) ranks the raw
@@ -270,7 +273,8 @@ class CoTeachConfig:
     extent_class: str = "other"  # ... only where both also name one other class (other) | for every such box (any)
     extent_memory: float | None = None  # ... and (other) only where they did so in most readings of the box, decay β
     missed_conf: float | None = None  # ignore background where both models score an object above this (off: None)
-    miss_rate: float = 0.0  # share of objects the labels are believed to miss: positive targets / (1 - m) (0: off)
+    miss_rate: float | None = None  # share of objects the labels miss: positive targets / (1 - m) (0: off; unset:
+    # PAIR_MISS_RATE for a per-object pair, 0 otherwise)
     mine_conf: float | None = 0.5  # add boxes both models detect above this and no label covers (paper: None, off)
     mine_pool: int | None = None  # mined boxes both EMA models find in this many epoch-start passes in a row join
     #                               the image's labels (off: None)
@@ -382,6 +386,9 @@ class CoTeachConfig:
         _in("extent_class", EXTENT_CLASSES)
         if not 0.0 <= float(self.mutual) <= 10.0:
             raise ValueError(f"coteach key 'mutual' must be in [0, 10] (0 = off), got {self.mutual}")
+        if self.miss_rate is None:  # a pair's prior; one model's default is the paper's (nothing believed missed)
+            self.miss_rate = PAIR_MISS_RATE if self.coteach_mode == "per-object" else 0.0
+            derived["miss_rate"] = self.miss_rate
         m = self.miss_rate
         if isinstance(m, bool) or not isinstance(m, (int, float)) or not 0.0 <= float(m) <= MAX_MISS_RATE:
             raise ValueError(f"coteach key 'miss_rate' must be a number in [0, {MAX_MISS_RATE}] (the share of objects "
@@ -463,7 +470,7 @@ class CoTeachConfig:
 
     def given(self) -> dict[str, Any]:
         """``to_dict`` without the values ``validate`` filled in for unset keys (``rate_cap``, ``agree_floor``,
-        ``agree_margin``), so that merging other keys into it and building anew resolves those for the new settings,
+        ``agree_margin``, ``miss_rate``), so that merging other keys into it and building anew resolves those for the new settings,
         e.g. the ``agree-frozen`` gate's own floor when an override switches the gate."""
         derived = self.__dict__.get("_derived", {})
         return {k: v for k, v in self.to_dict().items() if not (k in derived and derived[k] == v)}

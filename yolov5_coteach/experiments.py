@@ -42,7 +42,8 @@ from .noise import write_text_atomic
 # package's defaults centre it on each class's median, mine boxes both models see, move a box's class where both name
 # another and refine the labels within the run every 5 epochs, issues 12 and 15)
 # the paper's training: Ultralytics' loss gains on the anchor-free head (the anchor head keeps the paper's either way)
-PAPER_TRAINING = ["--box-gains", "ultralytics"]
+# and no missed-object prior (the package's pairs believe 15 % of the objects missed, session 59)
+PAPER_TRAINING = ["--box-gains", "ultralytics", "--miss-rate", "0"]
 PAPER_METHOD = ["--select-balance", "none", "--mine-conf", "off", "--class-correct", "0", "--refine-every", "off",
                 *PAPER_TRAINING]
 PAPER_MAIN = {
