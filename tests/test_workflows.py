@@ -116,6 +116,17 @@ def test_resume_refuses_corrupt_and_foreign_checkpoints(api_run, tmp_path):
     with pytest.raises(ValueError, match=r"other.pt: written with co-teaching keys .* \(score_target; saved values "
                                          r"score_target='object'\)"):
         CoTeachTrainer(overrides={"resume": str(other)})
+    from yolov5_coteach.trainer import _read_coteach_from_ckpt
+
+    old = tmp_path / "old.pt"  # a run of a version before the missed-object prior: no miss_rate key at all
+    ck = read_checkpoint(t.last)
+    ck["coteach"] = {k: v for k, v in ck["coteach"].items() if k != "miss_rate"}
+    ck.update(epoch=0, optimizer={"state": {}})
+    torch.save(ck, old)
+    assert ck["coteach"]["coteach_mode"] == "per-object" and _read_coteach_from_ckpt(old)["miss_rate"] == 0.0
+    ck["coteach"]["miss_rate"] = 0.25  # a saved prior is resumed as saved
+    torch.save(ck, old)
+    assert _read_coteach_from_ckpt(old)["miss_rate"] == 0.25
 
 
 def test_full_disk_while_saving_keeps_the_previous_checkpoint(api_run, monkeypatch):

@@ -110,6 +110,8 @@ def _read_coteach_from_ckpt(resume) -> dict | None:
             f"saved values {', '.join(f'{k}={ct[k]!r}' for k in unknown)}): resume it with the version that wrote it, "
             f"or start a new run from its weights (--weights {p})"
         )
+    # written before session 58 (no missed-object prior then): resumed as it was trained, not with today's pair default
+    ct.setdefault("miss_rate", 0.0)
     return ct
 
 
