@@ -370,8 +370,8 @@ def main(args: argparse.Namespace):
     # checked before the first round trains, not after it: a plain run has no review queue to refine from
     if rounds and (args.resume or ov.get("coteach_mode", "per-object") in ("none", "soft")
                    or ov.get("review") is False):
-        raise SettingsError("--refine-rounds needs a co-teaching pair with its review queue (a per-object or per-image "
-                         "run, review on) and a fresh run: resume a round's own last.pt without it")
+        raise SettingsError("--refine-rounds needs a co-teaching pair with its review queue (a per-object or "
+                            "per-image run, review on) and a fresh run: resume a round's own last.pt without it")
     check_settings(ov)
     trainer = CoTeachTrainer(overrides=ov)
     trainer.train()

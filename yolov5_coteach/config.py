@@ -470,8 +470,9 @@ class CoTeachConfig:
 
     def given(self) -> dict[str, Any]:
         """``to_dict`` without the values ``validate`` filled in for unset keys (``rate_cap``, ``agree_floor``,
-        ``agree_margin``, ``miss_rate``), so that merging other keys into it and building anew resolves those for the new settings,
-        e.g. the ``agree-frozen`` gate's own floor when an override switches the gate."""
+        ``agree_margin``, ``miss_rate``), so that merging other keys into it and building anew resolves those for the
+        new settings, e.g. the ``agree-frozen`` gate's own floor when an override switches the gate, or a pair's
+        missed-object prior when an override switches the mode."""
         derived = self.__dict__.get("_derived", {})
         return {k: v for k, v in self.to_dict().items() if not (k in derived and derived[k] == v)}
 
